@@ -1,0 +1,309 @@
+"""The device firmware as a CAN node, without I/O (sans-IO).
+
+What every board of the rig does, whatever its plant: CANopen-like NMT states
+with a heartbeat, enable/disable by the command frame, zero-order hold of the
+latest valid command, a command watchdog with a latched fail-safe state,
+E2E checks on the command, EMCY frames on every fault, a status frame.
+
+The node never touches a bus or a clock: :meth:`DeviceFirmware.on_message`
+takes received frames and :meth:`DeviceFirmware.tick` returns the frames of
+one 1 ms tick.  The real-time runner calls them from the clock; the lockstep
+runner from simulated time; both exchange the same encoded frames.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol as TypingProtocol, Mapping
+
+import can
+
+from rig.protocol import E2EReceiver, E2EStatus, load_protocol
+from rig.states import (EMCY_ERROR_CODE, FAIL_SAFE_FAULTS, FaultCode, NmtCommand, NmtState,
+                        fault_bits)
+from rig.errors import ConfigError, FrameError
+
+
+class Device(TypingProtocol):
+    """The board without its bus (see firmware_sim/devices)."""
+
+    name: str
+    dt: float
+
+    def reset(self) -> None: ...
+    def apply(self, command: Mapping[str, float]) -> None: ...
+    def fail_safe(self) -> None: ...
+    def step(self) -> None: ...
+    def sense(self) -> dict[str, float]: ...
+    def limit_faults(self) -> set[int]: ...
+
+
+@dataclass(frozen=True)
+class FirmwareConfig:
+    """Settings of the board's firmware; times in ticks of 1 ms."""
+
+    node_id: int | None = None      # None: the DBC's default node
+    watchdog_ticks: int = 20        # no valid command for this long -> fail-safe
+    heartbeat_ticks: int = 100      # 10 Hz
+    status_ticks: int = 100         # 10 Hz
+    e2e_error_limit: int = 5        # consecutive invalid commands before an E2E EMCY
+    auto_start: bool = False        # go operational at boot, without an NMT start
+
+    def __post_init__(self) -> None:
+        for name in ("watchdog_ticks", "heartbeat_ticks", "status_ticks", "e2e_error_limit"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"firmware setting {name} must be >= 1, got {getattr(self, name)}")
+
+
+@dataclass
+class FirmwareCounters:
+    """What the firmware counted; reported in the status frame and at the end."""
+
+    ticks: int = 0
+    commands_ok: int = 0
+    deadline_misses: int = 0
+    watchdog_trips: int = 0
+    e2e_errors: int = 0
+    e2e_lost: int = 0
+    bad_frames: int = 0       # unknown to this node's protocol, wrong DLC, undecodable
+    range_errors: int = 0
+    emcy_sent: int = 0
+
+
+class DeviceFirmware:
+    """One board's firmware: the plant, its sensors and its protocol."""
+
+    def __init__(self, device: Device, config: FirmwareConfig | None = None) -> None:
+        self.device = device
+        self.config = config or FirmwareConfig()
+        self.proto = load_protocol(device.name, node_id=self.config.node_id)
+        self.node_id = self.proto.node_id
+        self._cmd = self.proto.command
+        self._rx = E2EReceiver()
+        self.counters = FirmwareCounters()
+        self.events: list[tuple[int, str]] = []  # (tick, text): state changes, for the log
+        self._reset_node()
+
+    # -- state ---------------------------------------------------------------
+    def _reset_node(self) -> None:
+        self.device.reset()
+        self.device.fail_safe()
+        self.nmt = NmtState.BOOT_UP
+        self.enabled = False
+        self.fail_safe = False
+        self.faults: set[int] = set()
+        self._latched: set[int] = set()
+        self._last_valid_tick: int | None = None
+        self._fresh_command: Mapping[str, float] | None = None
+        self._awaiting_command = False
+        self._consecutive_invalid = 0
+        self._seq = {"sensors": 0, "status": 0}
+        self._pending: list[can.Message] = []
+        self._booted = False
+
+    def _event(self, text: str) -> None:
+        self.events.append((self.counters.ticks, text))
+
+    def _set_nmt(self, state: NmtState) -> None:
+        if state != self.nmt:
+            self._event(f"NMT {self.nmt.name} -> {state.name}")
+            self.nmt = state
+            if state != NmtState.OPERATIONAL:
+                self._disable("NMT state")
+
+    def _disable(self, why: str) -> None:
+        if self.enabled:
+            self._event(f"disabled ({why})")
+        self.enabled = False
+        self._awaiting_command = False
+        self.device.fail_safe()
+
+    def _trip(self, fault: FaultCode, value: float = 0.0) -> None:
+        """Raise a fault: EMCY once per onset; fail-safe for the latched kinds."""
+        if fault in self.faults:
+            return
+        self.faults.add(fault)
+        self._emcy(fault, value)
+        if fault in FAIL_SAFE_FAULTS:
+            self._latched.add(fault)
+            if not self.fail_safe:
+                self._event(f"fail-safe: {fault.name}")
+            self.fail_safe = True
+            if fault == FaultCode.WATCHDOG:
+                self.counters.watchdog_trips += 1
+            self._disable(fault.name)
+
+    def _clear_faults(self) -> None:
+        """ResetFault: clear what is no longer active; contact stays while it lasts."""
+        still = {f for f in self.device.limit_faults()}
+        if self.faults - still:
+            self._event(f"faults reset: {sorted(FaultCode(f).name for f in self.faults - still)}")
+        self.faults &= still
+        self._latched &= still
+        self.fail_safe = bool(self._latched)
+        if not self.faults:
+            self._emcy(FaultCode.NONE, 0.0)
+
+    # -- frames in -----------------------------------------------------------
+    def on_message(self, msg: can.Message) -> None:
+        """Take one received frame; never raises for a bad frame (counted instead)."""
+        if msg.is_error_frame or msg.is_remote_frame:
+            return
+        fid = msg.arbitration_id
+        if fid == self.proto.nmt.frame_id and not msg.is_extended_id:
+            self._on_nmt(bytes(msg.data))
+        elif fid == self._cmd.frame_id and not msg.is_extended_id:
+            self._on_command(bytes(msg.data))
+        # every other frame belongs to another node: a real board ignores it
+
+    def _on_nmt(self, data: bytes) -> None:
+        try:
+            values = self.proto.nmt.decode(data)
+        except FrameError:
+            self.counters.bad_frames += 1
+            return
+        target = int(values["NodeId"])
+        if target not in (0, self.node_id):
+            return
+        cs = int(values["Command"])
+        if cs == NmtCommand.START:
+            self._set_nmt(NmtState.OPERATIONAL)
+        elif cs == NmtCommand.STOP:
+            self._set_nmt(NmtState.STOPPED)
+        elif cs == NmtCommand.ENTER_PRE_OPERATIONAL:
+            self._set_nmt(NmtState.PRE_OPERATIONAL)
+        elif cs in (NmtCommand.RESET_NODE, NmtCommand.RESET_COMMUNICATION):
+            self._event("NMT reset")
+            counters = self.counters
+            self._reset_node()
+            self.counters = counters
+        else:
+            self.counters.bad_frames += 1
+
+    def _on_command(self, data: bytes) -> None:
+        try:
+            result = self._rx.check(self._cmd.frame_id, data)
+        except FrameError:
+            self.counters.bad_frames += 1
+            self._invalid_command()
+            return
+        if result.status not in (E2EStatus.OK, E2EStatus.INITIAL, E2EStatus.WRONG_SEQUENCE):
+            self.counters.e2e_errors += 1
+            self._invalid_command()
+            return
+        if result.status == E2EStatus.WRONG_SEQUENCE:
+            self.counters.e2e_lost += result.lost
+        try:
+            values = self._cmd.decode(data)
+        except FrameError:
+            self.counters.bad_frames += 1
+            self._invalid_command()
+            return
+        self._consecutive_invalid = 0
+        if self.nmt != NmtState.OPERATIONAL:
+            return
+        if values.get("ResetFault"):
+            self._clear_faults()
+        if not values.get("Enable"):
+            self._disable("command")
+            self._last_valid_tick = self.counters.ticks
+            return
+        if self.fail_safe:
+            return  # latched: only ResetFault (with the fault gone) re-enables
+        if not self.enabled:
+            self.enabled = True
+            self._event("enabled")
+        self._fresh_command = values
+        self._last_valid_tick = self.counters.ticks
+        self.counters.commands_ok += 1
+
+    def _invalid_command(self) -> None:
+        self._consecutive_invalid += 1
+        if self._consecutive_invalid == self.config.e2e_error_limit:
+            self._trip(FaultCode.E2E, float(self._consecutive_invalid))
+
+    # -- one tick ------------------------------------------------------------
+    def tick(self) -> list[can.Message]:
+        """Run one 1 ms tick; return the frames to transmit, in order."""
+        out = self._pending
+        self._pending = []
+        k = self.counters.ticks
+        if not self._booted:
+            self._booted = True
+            out.append(self._heartbeat(NmtState.BOOT_UP))
+            self._set_nmt(NmtState.OPERATIONAL if self.config.auto_start
+                          else NmtState.PRE_OPERATIONAL)
+        if FaultCode.E2E in self.faults and self._consecutive_invalid == 0:
+            self.faults.discard(FaultCode.E2E)  # valid commands again: the E2E fault clears
+        if self.enabled:
+            self._apply_command(k)
+        self.device.step()
+        self._check_limits()
+        if self.nmt == NmtState.OPERATIONAL:
+            out.append(self._frame(self.proto.sensors, self.device.sense(), "sensors"))
+            self._awaiting_command = self.enabled
+        if k % self.config.heartbeat_ticks == 0:
+            out.append(self._heartbeat(self.nmt))
+        if k % self.config.status_ticks == 0 and self.nmt != NmtState.BOOT_UP:
+            out.append(self._frame(self.proto.status, self.status_values(), "status"))
+        out.extend(self._pending)
+        self._pending = []
+        self.counters.ticks += 1
+        return out
+
+    def _apply_command(self, k: int) -> None:
+        cmd, self._fresh_command = self._fresh_command, None
+        if cmd is not None:
+            self._check_range(cmd)
+            self.device.apply(cmd)
+            return
+        if self._awaiting_command:
+            self.counters.deadline_misses += 1  # hold the previous command
+        last = self._last_valid_tick if self._last_valid_tick is not None else k
+        if k - last >= self.config.watchdog_ticks:
+            self._trip(FaultCode.WATCHDOG, float(k - last))
+
+    def _check_range(self, cmd: Mapping[str, float]) -> None:
+        for name, (lo, hi) in self._cmd.ranges.items():
+            v = cmd.get(name)
+            if v is not None and not lo <= v <= hi:
+                self.counters.range_errors += 1
+                self._trip(FaultCode.COMMAND_RANGE, float(v))
+                return
+        self.faults.discard(FaultCode.COMMAND_RANGE)
+
+    def _check_limits(self) -> None:
+        active = self.device.limit_faults()
+        for f in active:
+            self._trip(FaultCode(f))
+        for f in list(self.faults):
+            if f in (FaultCode.END_STOP, FaultCode.OVER_PRESSURE) and f not in active:
+                self.faults.discard(f)  # transient limit faults clear when the limit does
+
+    # -- frames out ----------------------------------------------------------
+    def status_values(self) -> dict[str, float]:
+        return {"NmtState": int(self.nmt), "Enabled": int(self.enabled),
+                "FailSafe": int(self.fail_safe), "FaultBits": fault_bits(self.faults),
+                "DeadlineMisses": self.counters.deadline_misses % 65536,
+                "WatchdogTrips": self.counters.watchdog_trips % 256}
+
+    def _frame(self, codec, values: Mapping[str, float], seq: str) -> can.Message:
+        n = self._seq[seq]
+        self._seq[seq] = (n + 1) % 15  # E2E Profile 1 counter 0..14
+        data = codec.encode(values, counter=n)
+        return can.Message(arbitration_id=codec.frame_id, data=data, is_extended_id=False)
+
+    def _heartbeat(self, state: NmtState) -> can.Message:
+        codec = self.proto.heartbeat
+        return can.Message(arbitration_id=codec.frame_id, data=codec.encode({"NmtState": int(state)}),
+                           is_extended_id=False)
+
+    def _emcy(self, fault: FaultCode, value: float) -> None:
+        codec = self.proto.emcy
+        values = {"ErrorCode": EMCY_ERROR_CODE[fault], "ErrorRegister": 0x81 if fault else 0,
+                  "FaultCode": int(fault), "FaultValue": value,
+                  "Tick": self.counters.ticks % 65536}
+        self._pending.append(can.Message(arbitration_id=codec.frame_id, data=codec.encode(values),
+                                         is_extended_id=False))
+        self.counters.emcy_sent += 1
+        self._event(f"EMCY {fault.name} value={value:g}")

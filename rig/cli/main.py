@@ -1,0 +1,60 @@
+"""``rig``: the hilrig command line.
+
+Each subcommand is a module of this package with ``add_parser(subparsers)``
+(which adds its parser) and ``run(args) -> int``.  Errors of the rig print as
+``error: ...`` with exit code 1 (2 for usage); a traceback only with --debug.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from typing import Sequence
+
+from rig.errors import ConfigError, RigError
+
+SUBCOMMANDS = ("run", "device", "control", "record", "replay", "view", "reproduce",
+               "bus", "campaign", "bench")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="rig",
+        description="hilrig: hardware-in-the-loop test rig over CAN. Run a controller against an "
+                    "emulated device, record every frame to MCAP, view it in Rerun, replay it.")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name in SUBCOMMANDS:
+        try:
+            module = importlib.import_module(f"rig.cli.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"rig.cli.{name}":
+                continue  # subcommand not built in this version
+            raise
+        p = module.add_parser(sub)
+        p.set_defaults(_run=module.run)
+        if not any(a.dest == "debug" for a in p._actions):
+            p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                           help="show tracebacks on errors")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except (RigError, OSError) as exc:
+        if getattr(args, "debug", False):
+            raise
+        print(f"error: {exc}", file=sys.stderr)
+        return 2 if isinstance(exc, ConfigError) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

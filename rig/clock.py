@@ -1,0 +1,140 @@
+"""The 1 kHz tick clock: absolute deadlines, sleeping to each, measuring lateness.
+
+Deadlines are ``t0 + k * period`` on ``time.perf_counter_ns`` (CLOCK_MONOTONIC,
+shared by every process on the host), so lateness never accumulates.  The
+clock sleeps to each deadline; it spins through the last ``spin_ns`` only if
+asked, because on a 2-core machine shared with the rest of the rig spinning
+takes the CPU the other processes need (measured: it made lateness worse).
+
+The clock does not own the loop: a node asks :meth:`remaining_s` and blocks in
+its own I/O call (``bus.recv(timeout)``) until the next deadline, so it
+receives frames while it waits and never polls.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class TimingStats:
+    """Lateness and work per tick, in microseconds."""
+
+    ticks: int
+    late_p50_us: float
+    late_p99_us: float
+    late_p999_us: float
+    late_max_us: float
+    work_p50_us: float
+    work_p99_us: float
+    overruns: int  # ticks started a whole period or more late
+
+    def as_dict(self) -> dict[str, float]:
+        return dict(self.__dict__)
+
+
+class StatsRing:
+    """A bounded record of per-tick samples (ns), so a long run does not grow memory."""
+
+    def __init__(self, capacity: int = 1 << 20) -> None:
+        self._buf = np.zeros(capacity, dtype=np.int64)
+        self._n = 0
+
+    def add(self, value_ns: int) -> None:
+        self._buf[self._n % len(self._buf)] = value_ns
+        self._n += 1
+
+    def __len__(self) -> int:
+        return self._n
+
+    def values_us(self) -> np.ndarray:
+        return self._buf[: min(self._n, len(self._buf))] / 1000.0
+
+
+def percentiles_us(values_us: np.ndarray, qs: tuple[float, ...]) -> list[float]:
+    if values_us.size == 0:
+        return [float("nan")] * len(qs)
+    return [float(v) for v in np.percentile(values_us, qs)]
+
+
+class TickClock:
+    """Absolute-deadline periodic clock.
+
+    Usage::
+
+        clock = TickClock(1_000_000)
+        clock.start()
+        while running:
+            wait = clock.remaining_s()
+            if wait > 0:
+                handle(bus.recv(timeout=wait))   # or clock.sleep()
+                continue
+            k = clock.begin_tick()
+            ... work ...
+            clock.end_tick()
+    """
+
+    def __init__(self, period_ns: int = 1_000_000, *, spin_ns: int = 0,
+                 now: Callable[[], int] = time.perf_counter_ns) -> None:
+        if period_ns <= 0:
+            raise ValueError(f"period must be positive, got {period_ns} ns")
+        self.period_ns = period_ns
+        self.spin_ns = spin_ns
+        self._now = now
+        self.t0_ns = 0
+        self.k = 0
+        self.overruns = 0
+        self._tick_start = 0
+        self.lateness = StatsRing()
+        self.work = StatsRing()
+
+    def start(self, t0_ns: int | None = None) -> None:
+        """Set tick 0's deadline (default: one period from now)."""
+        self.t0_ns = (self._now() + self.period_ns) if t0_ns is None else t0_ns
+        self.k = 0
+
+    @property
+    def deadline_ns(self) -> int:
+        return self.t0_ns + self.k * self.period_ns
+
+    def remaining_s(self) -> float:
+        """Seconds until the next deadline; 0.0 when it is due."""
+        rem = self.deadline_ns - self._now()
+        if rem <= self.spin_ns:
+            return 0.0
+        return (rem - self.spin_ns) / 1e9
+
+    def sleep(self) -> None:
+        """Sleep to the next deadline (then spin ``spin_ns`` if configured)."""
+        rem = self.remaining_s()
+        if rem > 0:
+            time.sleep(rem)
+        while self.spin_ns and self._now() < self.deadline_ns:
+            pass  # only with a core of its own: see the module docstring
+
+    def begin_tick(self) -> int:
+        """Mark the start of the due tick; return its index."""
+        now = self._now()
+        late = now - self.deadline_ns
+        self.lateness.add(late)
+        if late >= self.period_ns:
+            self.overruns += 1
+        self._tick_start = now
+        return self.k
+
+    def end_tick(self) -> None:
+        self.work.add(self._now() - self._tick_start)
+        self.k += 1
+
+    def stats(self) -> TimingStats:
+        late = self.lateness.values_us()
+        work = self.work.values_us()
+        p50, p99, p999, pmax = percentiles_us(late, (50, 99, 99.9, 100))
+        w50, w99 = percentiles_us(work, (50, 99))
+        return TimingStats(ticks=len(self.lateness), late_p50_us=p50, late_p99_us=p99,
+                           late_p999_us=p999, late_max_us=pmax, work_p50_us=w50,
+                           work_p99_us=w99, overruns=self.overruns)

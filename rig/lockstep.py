@@ -1,0 +1,110 @@
+"""Lockstep: the device firmware and the controller node stepped in one process on
+simulated time, exchanging the same encoded frames as on the bus.
+
+Deterministic for a seed, as fast as the CPU allows: what tests, paper
+reproductions and fault campaigns use.  Each simulated tick is 1 ms of
+simulated wall time; the device advances its model by its ``dt``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Iterable
+
+import can
+import numpy as np
+
+from firmware_sim.firmware import DeviceFirmware, FirmwareConfig
+from rig import registry
+from rig.control_node import ControllerConfig, ControllerNode
+from rig.metrics import stack_rows
+
+TICK_S = 1e-3
+BOOT_TICKS = 2  # boot-up heartbeat and NMT start, then the first sensor frame
+
+# A link models what the bus does to frames between the nodes (faults, for one).
+Link = Callable[[list[can.Message], float], list[can.Message]]
+
+
+@dataclass
+class RunResult:
+    """One closed-loop run: per-tick series and what the nodes counted."""
+
+    device: str
+    law: str
+    scenario: str
+    seed: int
+    dt: float
+    k: np.ndarray
+    monitor: dict[str, np.ndarray]
+    truth: dict[str, np.ndarray]
+    commands: dict[str, np.ndarray]
+    firmware: DeviceFirmware
+    node: ControllerNode
+    frames: list[can.Message] = field(default_factory=list)
+
+    @property
+    def t(self) -> np.ndarray:
+        return self.k * self.dt
+
+
+def run_lockstep(device: str, law: str | None = None, scenario: str | None = None, *,
+                 seed: int = 0, duration: float | None = None, device_options: dict | None = None,
+                 firmware_config: FirmwareConfig | None = None, link: Link | None = None,
+                 keep_frames: bool = False, ticks: int | None = None,
+                 on_tick: Callable[[int, DeviceFirmware, ControllerNode], Iterable[can.Message]] | None = None,
+                 ) -> RunResult:
+    """Run ``device`` under ``law`` on ``scenario`` for the scenario's duration (model time).
+
+    ``link`` may drop, delay, corrupt frames (it sees each batch with its time);
+    ``on_tick`` may inject frames of its own each tick.
+    """
+    law, scenario = registry.resolve(device, law, scenario)
+    sc = registry.scenarios(device)[scenario]
+    dev = registry.make_device(device, scenario, seed=seed, options=device_options)
+    fw = DeviceFirmware(dev, firmware_config)
+    node = ControllerNode(device, registry.make_controller(device, law, scenario),
+                          ControllerConfig(node_id=fw.node_id))
+    if ticks is None:
+        ticks = BOOT_TICKS + int(round((duration if duration is not None else sc.duration) / dev.dt))
+    monitor_rows: list[dict[str, float]] = []
+    truth_rows: list[dict[str, float]] = []
+    cmd_rows: list[dict[str, float]] = []
+    ks: list[int] = []
+    frames: list[can.Message] = []
+    sensors_id = fw.proto.sensors.frame_id
+
+    def deliver(batch: list[can.Message], t: float, to_device: bool) -> list[can.Message]:
+        if link is not None:
+            batch = link(batch, t)
+        replies: list[can.Message] = []
+        for msg in batch:
+            msg.timestamp = t
+            if keep_frames:
+                frames.append(msg)
+            if to_device:
+                fw.on_message(msg)
+            else:
+                k_before = node.k
+                answer = node.on_message(msg)
+                replies.extend(answer)
+                if msg.arbitration_id == sensors_id and node.k != k_before and answer:
+                    ks.append(node.k)
+                    monitor_rows.append(node.controller.monitor())
+                    cmd_rows.append(dict(node.last_command or {}))
+                    truth_rows.append(dev.truth())
+        return replies
+
+    for tick in range(ticks):
+        t = tick * TICK_S
+        out = fw.tick()
+        if on_tick is not None:
+            out.extend(on_tick(tick, fw, node))
+        replies = deliver(out, t, to_device=False)
+        node.poll(t)
+        # commands travel within the same tick period: the device applies them next tick
+        deliver(replies, t + 0.5 * TICK_S, to_device=True)
+    return RunResult(device=device, law=law, scenario=scenario, seed=seed, dt=dev.dt,
+                     k=np.array(ks, dtype=float), monitor=stack_rows(monitor_rows),
+                     truth=stack_rows(truth_rows), commands=stack_rows(cmd_rows), firmware=fw, node=node,
+                     frames=frames)

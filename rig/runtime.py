@@ -1,0 +1,136 @@
+"""Real-time loops: the device on its 1 kHz clock, the controller on its frames.
+
+Both block in ``bus.recv(timeout)`` when idle (the device until its next
+deadline), so neither spins.  Each returns a report (a JSON-able dict) that
+``rig run`` gathers into its summary and the recording's events.
+"""
+
+from __future__ import annotations
+
+import signal
+import time
+from dataclasses import asdict
+from typing import Callable
+
+import can
+import numpy as np
+
+from firmware_sim.firmware import DeviceFirmware
+from rig.clock import StatsRing, TickClock, percentiles_us
+from rig.control_node import ControllerNode
+from rig.errors import BusError
+from rig.metrics import stack_rows
+
+
+class StopFlag:
+    """Set by SIGINT/SIGTERM (or by the caller); checked once per loop turn."""
+
+    def __init__(self) -> None:
+        self.set = False
+        self.reason = ""
+
+    def __call__(self, signum: int, _frame: object) -> None:
+        self.set = True
+        self.reason = signal.Signals(signum).name
+
+    def install(self) -> "StopFlag":
+        signal.signal(signal.SIGINT, self)
+        signal.signal(signal.SIGTERM, self)
+        return self
+
+
+def _send(bus: can.BusABC, msg: can.Message) -> None:
+    try:
+        bus.send(msg)
+    except can.CanError as exc:
+        raise BusError(f"sending 0x{msg.arbitration_id:03X} failed: {exc}") from exc
+
+
+def device_loop(bus: can.BusABC, fw: DeviceFirmware, *, duration_s: float | None,
+                stop: StopFlag, on_event: Callable[[str], None] | None = None,
+                clock: TickClock | None = None) -> dict:
+    """Run the board's firmware at 1 kHz until ``duration_s`` or a stop."""
+    clock = clock or TickClock(1_000_000)
+    max_ticks = None if duration_s is None else int(round(duration_s * 1000))
+    seen_events = 0
+    clock.start()
+    while not stop.set:
+        wait = clock.remaining_s()
+        if wait > 0:
+            msg = bus.recv(timeout=wait)
+            if msg is not None:
+                fw.on_message(msg)
+            continue
+        clock.begin_tick()
+        for frame in fw.tick():
+            _send(bus, frame)
+        clock.end_tick()
+        if on_event is not None and len(fw.events) > seen_events:
+            for _tick, text in fw.events[seen_events:]:
+                on_event(text)
+            seen_events = len(fw.events)
+        if max_ticks is not None and clock.k >= max_ticks:
+            break
+    return {"role": "device", "device": fw.device.name, "node_id": fw.node_id,
+            "stopped_by": stop.reason or "duration", "timing": clock.stats().as_dict(),
+            "counters": asdict(fw.counters), "final_state": fw.status_values(),
+            "events": [f"tick {k}: {text}" for k, text in fw.events[-200:]]}
+
+
+def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float | None,
+                    stop: StopFlag, keep_series: bool = True,
+                    on_event: Callable[[str], None] | None = None) -> dict:
+    """Answer every sensor frame with a command until ``duration_s`` (wall) or a stop.
+
+    Records the compute latency (frame received to command sent) and, when
+    ``keep_series``, the law's monitor values for the summary's indices.
+    """
+    compute = StatsRing()
+    series_k: list[int] = []
+    series: list[dict[str, float]] = []
+    commands: list[dict[str, float]] = []
+    for frame in node.start():
+        _send(bus, frame)
+    t_start = time.perf_counter()
+    seen_events = 0
+    sensors_id = node.proto.sensors.frame_id
+    while not stop.set:
+        now = time.perf_counter()
+        if duration_s is not None and now - t_start >= duration_s:
+            break
+        msg = bus.recv(timeout=0.05)
+        if msg is not None:
+            t_rx = time.perf_counter_ns()
+            k_before = node.k
+            replies = node.on_message(msg, now=t_rx / 1e9)
+            for reply in replies:
+                _send(bus, reply)
+            if msg.arbitration_id == sensors_id and replies:
+                compute.add(time.perf_counter_ns() - t_rx)
+                if keep_series and node.k != k_before:
+                    series_k.append(node.k)
+                    series.append(node.controller.monitor())
+                    commands.append(dict(node.last_command or {}))
+        node.poll(time.perf_counter())
+        if on_event is not None and len(node.events) > seen_events:
+            for _t, text in node.events[seen_events:]:
+                on_event(text)
+            seen_events = len(node.events)
+    for frame in node.stop():
+        try:
+            _send(bus, frame)
+        except BusError:
+            break  # the bus went away first: the device's watchdog takes over
+    c50, c99, cmax = percentiles_us(compute.values_us(), (50, 99, 100))
+    counters = asdict(node.counters)
+    counters["emcy"] = counters["emcy"][-50:]
+    return {"role": "controller", "device": node.device_name, "stopped_by": stop.reason or "duration",
+            "compute_us": {"p50": c50, "p99": c99, "max": cmax, "n": len(compute)},
+            "counters": counters, "events": [text for _t, text in node.events[-200:]],
+            "series": {"k": series_k, "monitor": series, "commands": commands} if keep_series else None}
+
+
+def series_arrays(series: dict) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Turn a controller report's series into arrays (k, monitor, commands)."""
+    return (np.array(series["k"], dtype=float), stack_rows(series["monitor"]),
+            stack_rows(series["commands"]))
