@@ -1,0 +1,177 @@
+"""The passive recorder node: like candump, it records every frame it sees and never sends.
+
+It sleeps in ``bus.recv(timeout)``; the timeout is the time to the next due
+flush or statistics window, so an idle recorder wakes ~10 times a second and
+a busy one never waits.  Rig events arrive as JSON lines (from the process
+that started it, on its stdin) through a reader thread that blocks in
+``readline``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from typing import IO, Any, Callable, Iterable, Mapping
+
+import can
+
+from rig.errors import BusError, RecordingError
+from rig.recording.signals import SignalDecoders, parse_devices
+from rig.recording.timing import PassiveTiming
+from rig.recording.writer import Compression, McapRecorder
+
+STOP_KIND = "stop"  # an event of this kind ends the recording after it is written
+
+
+@dataclass(frozen=True)
+class RecordSummary:
+    """What a recording run saw and wrote."""
+
+    path: str
+    frames_seen: int
+    frames_written: int
+    decoded: int
+    decode_errors: int
+    events: int
+    seconds: float
+
+
+def e2e_checker(decoders: SignalDecoders) -> Callable[[int, bytes], tuple[bool, int]] | None:
+    """``(frame_id, data) -> (ok, lost)`` from ``rig.protocol.E2EReceiver``, if it exists."""
+    try:
+        from rig.protocol import E2EReceiver, E2EStatus
+    except ImportError:
+        return None
+    rx = E2EReceiver()
+
+    def check(frame_id: int, data: bytes) -> tuple[bool, int]:
+        status = rx.check(frame_id, data)
+        return status is E2EStatus.OK, int(getattr(status, "lost", 0) or 0)
+
+    return check if decoders.by_id else None
+
+
+def _read_events(stream: IO[str], out: "queue.SimpleQueue[dict[str, Any] | None]") -> None:
+    for line in iter(stream.readline, ""):
+        line = line.strip()
+        if not line:
+            continue
+        try:
+            event = json.loads(line)
+            if not isinstance(event, dict):
+                raise ValueError("not a JSON object")
+        except ValueError as exc:
+            event = {"kind": "bad-event", "source": "recorder",
+                     "text": f"unreadable event line {line[:200]!r}: {exc}"}
+        out.put(event)
+    out.put(None)  # end of the stream
+
+
+def _write_event(rec: McapRecorder, event: Mapping[str, Any]) -> None:
+    detail = event.get("detail")
+    rec.write_event(str(event.get("kind", "event")), str(event.get("text", "")),
+                    source=str(event.get("source", "")),
+                    detail=detail if isinstance(detail, Mapping) else {"value": detail},
+                    time_ns=event.get("time_ns"))
+
+
+def record(bus: can.BusABC, path: str | os.PathLike, *,
+           devices: str | Iterable[str] | Mapping[str, int] | None = None,
+           stop_event: threading.Event | None = None, duration: float | None = None,
+           events_in: IO[str] | None = None, decoders: SignalDecoders | None = None,
+           bitrate: float = 1_000_000, data_bitrate: float | None = None,
+           window_s: float = 1.0, compression: Compression = Compression.ZSTD,
+           flush_interval_ns: int = 100_000_000, settings: Mapping[str, Any] | None = None,
+           on_window: Callable[[RecordSummary], None] | None = None) -> RecordSummary:
+    """Record every frame on ``bus`` to ``path`` until stopped.
+
+    Args:
+        bus: any python-can bus; only ``recv`` is called.
+        path: the ``.mcap`` file to write.
+        devices: devices (and node IDs) whose frames are decoded, see
+            :func:`parse_devices`; ignored when ``decoders`` is given.
+        stop_event: set it to stop; ``duration``: stop after so many seconds.
+        events_in: JSON lines ``{"kind", "text", "source", "detail", "time_ns"}``,
+            written to ``/rig/events``; a ``"stop"`` event ends the recording.
+        bitrate, data_bitrate: for the bus load statistics.
+        window_s: period of the ``/rig/timing`` window statistics.
+        settings: written as MCAP metadata and as the ``start`` event's detail.
+        on_window: called after each statistics window (for progress display).
+    """
+    if decoders is None:
+        decoders = SignalDecoders.for_devices(parse_devices(devices))
+    timing = PassiveTiming(decoders.ids("sensors"), decoders.ids("command"), bitrate=bitrate,
+                           data_bitrate=data_bitrate, e2e_check=e2e_checker(decoders))
+    events: queue.SimpleQueue[dict[str, Any] | None] = queue.SimpleQueue()
+    if events_in is not None:
+        threading.Thread(target=_read_events, args=(events_in, events), daemon=True,
+                         name="recorder-events").start()
+    stop = stop_event or threading.Event()
+    t0 = time.monotonic()
+    deadline = None if duration is None else time.monotonic_ns() + int(duration * 1e9)
+    window_ns = int(window_s * 1e9)
+    next_window = time.monotonic_ns() + window_ns
+    seen = 0
+    meta = {k: json.dumps(v, default=str) for k, v in (settings or {}).items()}
+    rec = McapRecorder(path, decoders=decoders, compression=compression,
+                       flush_interval_ns=flush_interval_ns, metadata=meta)
+
+    def summary() -> RecordSummary:
+        return RecordSummary(rec.path, seen, rec.frames, rec.decoded, rec.decode_errors,
+                             rec.events, time.monotonic() - t0)
+
+    def write_window() -> None:
+        end = timing.last_ns if timing.last_ns is not None else time.time_ns()
+        for row in timing.window(end):
+            rec.write_timing(row, time_ns=end)
+        if on_window is not None:
+            on_window(summary())
+
+    with rec:
+        rec.write_event("start", f"recording {rec.path}", source="recorder",
+                        detail={"devices": sorted({e.device for e in decoders.entries()}),
+                                **(settings or {})})
+        while not stop.is_set():
+            now = time.monotonic_ns()
+            if deadline is not None and now >= deadline:
+                break
+            if now >= next_window:
+                write_window()
+                next_window = now + window_ns
+            timeout = min(rec.seconds_to_flush(), (next_window - now) / 1e9)
+            if deadline is not None:
+                timeout = min(timeout, (deadline - now) / 1e9)
+            try:
+                msg = bus.recv(timeout=max(timeout, 0.001))
+            except can.CanError as exc:
+                rec.write_event("fault", f"bus receive failed: {exc}", source="recorder")
+                raise BusError(f"recorder: receiving from the bus failed: {exc}") from exc
+            if msg is not None:
+                seen += 1
+                rec.write_frame(msg)
+                timing.observe(rec.last_timestamp_ns, msg.arbitration_id, bytes(msg.data),
+                               dlc=msg.dlc, extended=msg.is_extended_id,
+                               remote=msg.is_remote_frame, fd=msg.is_fd, brs=msg.bitrate_switch)
+            else:
+                rec.flush_if_due()
+            while not events.empty():
+                event = events.get_nowait()
+                if event is None:
+                    continue
+                _write_event(rec, event)
+                if event.get("kind") == STOP_KIND:
+                    stop.set()
+        end = timing.last_ns if timing.last_ns is not None else time.time_ns()
+        write_window()
+        for row in timing.run(end):
+            rec.write_timing(row, time_ns=end)
+        rec.write_event("stop", f"{seen} frames seen, {rec.frames} written", source="recorder",
+                        detail={"frames_seen": seen, "frames_written": rec.frames,
+                                "decoded": rec.decoded, "decode_errors": rec.decode_errors})
+    if rec.frames != seen:  # cannot happen unless a write was lost: say so loudly
+        raise RecordingError(f"recorder saw {seen} frames but wrote {rec.frames} to {rec.path}")
+    return summary()

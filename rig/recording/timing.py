@@ -1,0 +1,169 @@
+"""Passive timing statistics: what a listener can tell from bus timestamps alone.
+
+Per device: sensor-frame period and its jitter, the sensor-to-command round
+trip (the first command after each sensor frame), E2E errors seen; bus-wide:
+frames and bus load.  Bus load is given as two bounds, from frame lengths
+without stuff bits and with worst-case stuffing: the exact stuffing of every
+frame (``rig.bus.bitlen.message_bits``) costs ~35 us per frame, too much for
+a recorder meant to keep up with a full bus.
+"""
+
+from __future__ import annotations
+
+from array import array
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from rig.bus.bitlen import frame_bits, worst_case_bits
+
+
+@lru_cache(maxsize=512)
+def frame_bit_bounds(dlc_bytes: int, extended: bool, remote: bool, fd: bool,
+                     brs: bool) -> tuple[int, int]:
+    """(bits without stuffing, worst-case bits) of one frame at the nominal rate.
+
+    With BRS the data-phase bits are scaled to the nominal rate by the caller.
+    """
+    exact = frame_bits(0, bytes(dlc_bytes), extended=extended, remote=remote, fd=fd, brs=brs,
+                       dlc=dlc_bytes if remote else None)
+    worst = worst_case_bits(0 if remote else dlc_bytes, extended=extended, fd=fd, brs=brs)
+    return exact.total - exact.stuff, worst.total
+
+
+def percentiles_us(values_ns: "array | list[int]", prefix: str) -> dict[str, float]:
+    """``<prefix>_p50_us``, ``_p99_us``, ``_max_us`` of ns values (empty: nothing)."""
+    if not values_ns:
+        return {}
+    a = np.asarray(values_ns, dtype=float) / 1e3
+    p50, p99 = np.percentile(a, [50, 99])
+    return {f"{prefix}_p50_us": float(p50), f"{prefix}_p99_us": float(p99),
+            f"{prefix}_max_us": float(a.max())}
+
+
+@dataclass
+class _Device:
+    sensor_frames: int = 0
+    command_frames: int = 0
+    e2e_errors: int = 0
+    lost_frames: int = 0
+    last_sensor_ns: int | None = None
+    awaiting_command: bool = False
+    # compact int64 arrays: a run-long recording keeps every period
+    periods: array = field(default_factory=lambda: array("q"))
+    round_trips: array = field(default_factory=lambda: array("q"))
+
+    def stats(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"sensor_frames": self.sensor_frames,
+                               "command_frames": self.command_frames,
+                               "e2e_errors": self.e2e_errors, "lost_frames": self.lost_frames}
+        out.update(percentiles_us(self.periods, "period"))
+        if self.periods:
+            p = np.asarray(self.periods, dtype=float)
+            dev = np.abs(p - np.median(p)) / 1e3
+            out["jitter_p99_us"] = float(np.percentile(dev, 99))
+            out["jitter_max_us"] = float(dev.max())
+        out.update(percentiles_us(self.round_trips, "round_trip"))
+        return out
+
+
+class PassiveTiming:
+    """Accumulates statistics per window and per run.
+
+    Args:
+        sensor_ids: sensor frame ID -> device.
+        command_ids: command frame ID -> device.
+        bitrate: nominal bitrate in bit/s; ``data_bitrate`` for CAN FD BRS.
+        e2e_check: ``(frame_id, data) -> ok`` for E2E-protected IDs, or ``None``.
+    """
+
+    def __init__(self, sensor_ids: Mapping[int, str], command_ids: Mapping[int, str], *,
+                 bitrate: float = 1_000_000, data_bitrate: float | None = None,
+                 e2e_check: Callable[[int, bytes], tuple[bool, int]] | None = None) -> None:
+        self.sensor_ids = dict(sensor_ids)
+        self.command_ids = dict(command_ids)
+        self.bitrate = float(bitrate)
+        self.data_ratio = float(bitrate) / float(data_bitrate or bitrate)
+        self.e2e_check = e2e_check
+        devices = sorted(set(self.sensor_ids.values()) | set(self.command_ids.values()))
+        self._window = self._fresh(devices)
+        self._run = self._fresh(devices)
+        self.window_start_ns: int | None = None
+        self.run_start_ns: int | None = None
+        self.last_ns: int | None = None
+
+    @staticmethod
+    def _fresh(devices: list[str]) -> dict[str, Any]:
+        return {"frames": 0, "bits": 0.0, "bits_worst": 0.0,
+                "devices": {d: _Device() for d in devices}}
+
+    def observe(self, t_ns: int, frame_id: int, data: bytes, *, dlc: int, extended: bool = False,
+                remote: bool = False, fd: bool = False, brs: bool = False) -> None:
+        """Account for one frame seen at bus time ``t_ns``."""
+        if self.run_start_ns is None:
+            self.run_start_ns = self.window_start_ns = t_ns
+        self.last_ns = t_ns
+        bits, worst = frame_bit_bounds(len(data) if not remote else dlc, extended, remote, fd, brs)
+        if brs:  # data-phase bits take less time: count them at the nominal rate
+            bits, worst = bits * self.data_ratio, worst * self.data_ratio
+        sensor_dev = self.sensor_ids.get(frame_id)
+        command_dev = self.command_ids.get(frame_id)
+        e2e = None
+        if self.e2e_check is not None and (sensor_dev or command_dev):
+            e2e = self.e2e_check(frame_id, data)
+        for acc in (self._window, self._run):
+            acc["frames"] += 1
+            acc["bits"] += bits
+            acc["bits_worst"] += worst
+            if sensor_dev is not None:
+                d = acc["devices"][sensor_dev]
+                d.sensor_frames += 1
+                if d.last_sensor_ns is not None:
+                    d.periods.append(t_ns - d.last_sensor_ns)
+                d.last_sensor_ns = t_ns
+                d.awaiting_command = True
+            elif command_dev is not None:
+                d = acc["devices"][command_dev]
+                d.command_frames += 1
+                if d.awaiting_command and d.last_sensor_ns is not None:
+                    d.round_trips.append(t_ns - d.last_sensor_ns)
+                d.awaiting_command = False
+            else:
+                continue
+            if e2e is not None:
+                ok, lost = e2e
+                d.e2e_errors += 0 if ok else 1
+                d.lost_frames += lost
+
+    def _rows(self, acc: Mapping[str, Any], scope: str, start: int | None,
+              end: int) -> list[dict[str, Any]]:
+        start = end if start is None else start
+        span = max(end - start, 1) / 1e9
+        bus = {"scope": scope, "source": "recorder", "device": "", "window_start_ns": start,
+               "window_end_ns": end, "frames": acc["frames"],
+               "bus_load": acc["bits"] / self.bitrate / span,
+               "bus_load_worst": acc["bits_worst"] / self.bitrate / span}
+        rows = [bus]
+        for name, dev in acc["devices"].items():
+            rows.append({"scope": scope, "source": "recorder", "device": name,
+                         "window_start_ns": start, "window_end_ns": end, **dev.stats()})
+        return rows
+
+    def window(self, end_ns: int) -> list[dict[str, Any]]:
+        """Rows of the window ending at ``end_ns`` (one bus-wide, one per device); resets it."""
+        rows = self._rows(self._window, "window", self.window_start_ns, end_ns)
+        carry = {n: (d.last_sensor_ns, d.awaiting_command)
+                 for n, d in self._window["devices"].items()}
+        self._window = self._fresh(list(carry))
+        for n, (last, awaiting) in carry.items():  # a round trip may span two windows
+            self._window["devices"][n].last_sensor_ns = last
+            self._window["devices"][n].awaiting_command = awaiting
+        self.window_start_ns = end_ns
+        return rows
+
+    def run(self, end_ns: int | None = None) -> list[dict[str, Any]]:
+        """Rows of the whole run so far."""
+        end = end_ns if end_ns is not None else (self.last_ns or 0)
+        return self._rows(self._run, "run", self.run_start_ns, end)
