@@ -1,0 +1,114 @@
+"""The servo valve board's controller: laws, the paper's tasks, and the adapter the rig calls.
+
+Laws (``controllers/hydraulic_laws.py``): ``bc-td`` (the paper's TD-based backstepping),
+``bc`` (the same law with backward-difference derivatives: Fig. 4's baseline) and ``pi``.
+
+Tuning of BC-TD for the emulated rig (beta = 1.5e8, 1 ms tick, 16-bit LVDT, 12-bit
+pressures, TD velocity).  The paper's rig gains (k1, k2, k3, wt) = (60, 40, 120, 80)
+track but lose to PI on this plant (PLANTS.md's check: 2.9 mm vs 2.3 mm IAPE on test 2);
+its simulation gains (150, 80, 1200, 100) put k3 * dt = 1.2, past what a 1 ms
+zero-order hold with a 2.3 ms valve lag tolerates.  The defaults (150, 80, 400, 100)
+with a velocity TD at w_vel = 300 rad/s are the ones measured by
+``python tests/closed_loop_hydraulic.py`` (see that table).
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+from typing import Any, Mapping, Sequence
+
+from controllers.hydraulic_laws import PI, Backstepping, NumericalBackstepping
+from controllers.references import Sine, Square
+from controllers.scenario import Scenario
+
+DT = 1e-3
+"""Model time per tick, s (physical time: the rig runs at 1 kHz)."""
+VOLTS_PER_UNIT = 10.0
+"""+-1 spool command = +-10 V at the valve amplifier: IMSC is stated in V^2."""
+NOISE_STD = 1e-5
+"""Position noise of the Fig. 4 study, m [rec]: the paper's band-limited white noise, level lost."""
+
+LAWS = {"bc-td": Backstepping, "bc": NumericalBackstepping, "pi": PI}
+DEFAULT_LAW = "bc-td"
+
+_SKIP = 1.0  # s: the start-up transient the indices leave out
+SCENARIOS = {
+    "sim": Scenario("sim", Sine(0.040, 0.020, 4 * math.pi), 5.0,
+                    "Fig. 4: 40 + 20 sin(4 pi t) mm with LVDT noise", {"x0": 0.040, "noise": True,
+                                                                        "noise_std": NOISE_STD},
+                    skip=_SKIP),
+    "test1": Scenario("test1", Sine(0.055, 0.010, math.pi), 10.0,
+                      "Table 4 test 1: 55 + 10 sin(pi t) mm", {"x0": 0.055}, skip=_SKIP),
+    "test2": Scenario("test2", Sine(0.055, 0.005, 4 * math.pi), 10.0,
+                      "Table 4 test 2: 55 + 5 sin(4 pi t) mm", {"x0": 0.055}, skip=_SKIP),
+    "test3": Scenario("test3", Square(0.055, 0.005, 0.2), 10.0,
+                      "Table 4 test 3: square 55 +- 5 mm at 0.2 Hz (two periods)", {"x0": 0.055},
+                      skip=_SKIP),
+}
+DEFAULT_SCENARIO = "test2"
+
+
+def _law_options(cls: type) -> set[str]:
+    return {n for n in inspect.signature(cls.__init__).parameters if n != "self"}
+
+
+class Controller:
+    """A hydraulic law wired to the frame protocol's signals.
+
+    ``step`` takes the sensor signals (``Position`` m, ``P1``, ``P2`` Pa) at tick ``k``
+    and returns ``{"SpoolCmd": u}``, u saturated to the signal's range -1..1 (a NaN
+    from the law becomes 0, the centred spool).  Options: the scenario's
+    ``law_options``, overridden by ``explicit_options`` (the law's keyword arguments,
+    e.g. ``k1=60``); an unknown one raises ValueError naming it.
+    """
+
+    dt = DT
+
+    def __init__(self, law: str = DEFAULT_LAW, scenario: str = DEFAULT_SCENARIO,
+                 **explicit_options: Any) -> None:
+        if law not in LAWS:
+            raise ValueError(f"unknown hydraulic law {law!r}; known: {sorted(LAWS)}")
+        if scenario not in SCENARIOS:
+            raise ValueError(f"unknown hydraulic scenario {scenario!r}; known: {sorted(SCENARIOS)}")
+        self.law_name, self.scenario = law, SCENARIOS[scenario]
+        options = {**self.scenario.law_options, **explicit_options}
+        allowed = _law_options(LAWS[law])
+        for key in options:
+            if key not in allowed:
+                raise ValueError(f"unknown option {key!r} for hydraulic law {law!r}; known: {sorted(allowed)}")
+        self.law = LAWS[law](**options)
+        self.reset()
+
+    def reset(self) -> None:
+        self.law.reset()
+        self._k: int | None = None
+        self._monitor: dict[str, float] = {}
+
+    def step(self, sensors: Mapping[str, float], k: int) -> dict[str, float]:
+        """Sensor signals at tick ``k`` -> command signals (lost frames stretch the step's dt)."""
+        gap = 1 if self._k is None or k <= self._k else k - self._k
+        self._k = k
+        ref = self.scenario.reference(k * DT)
+        y = sensors["Position"]
+        u = self.law.step((y, sensors["P1"], sensors["P2"]), ref, gap * DT)
+        u_sat = 0.0 if math.isnan(u) else (-1.0 if u < -1.0 else (1.0 if u > 1.0 else u))
+        self._monitor = {"r": ref[0], "e": y - ref[0], "u": u_sat, **self.law.last}
+        return {"SpoolCmd": u_sat}
+
+    def monitor(self) -> dict[str, float]:
+        """Reference, tracking error (measured - reference), command and the law's estimates."""
+        return dict(self._monitor)
+
+
+def indices(errors: Sequence[float], commands: Sequence[float]) -> dict[str, float]:
+    """The paper's (31)-(33): IAPE = max|e| (m), IMSE = mean(e^2) (m^2), IMSC = mean(u^2) (V^2).
+
+    ``commands`` in -1..1; IMSC in V^2 at the valve amplifier (+-1 = +-10 V).
+    """
+    if not errors or len(errors) != len(commands):
+        raise ValueError(f"indices need equal, non-empty series, got {len(errors)} and {len(commands)}")
+    n = len(errors)
+    return {"IAPE": max(abs(e) for e in errors),
+            "IMSE": sum(e * e for e in errors) / n,
+            "IMSC": sum((VOLTS_PER_UNIT * u) ** 2 for u in commands) / n}

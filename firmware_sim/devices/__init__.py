@@ -1,0 +1,1 @@
+"""The emulated boards without their bus: plant, sensors, actuator, limit checks."""

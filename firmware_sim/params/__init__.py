@@ -1,0 +1,1 @@
+"""Parameter sets of the emulated boards, one module per device."""

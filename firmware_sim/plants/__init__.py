@@ -1,0 +1,1 @@
+"""Plant models of the emulated boards: pure dynamics and per-tick steppers."""
