@@ -1,0 +1,227 @@
+"""End-to-end protection in the manner of AUTOSAR E2E Profile 1.
+
+Layout of a protected frame: byte 0 is the CRC-8 SAE J1850 (poly 0x1D, init 0xFF,
+xorout 0xFF) over the data ID (the frame's arbitration ID, low byte then high
+byte, Profile 1's "both" mode) followed by bytes 1..n-1; the low nibble of byte 1
+is the alive counter.
+
+Counter choice: Profile 1's 0..14 (:data:`COUNTER_MODULUS` = 15).  A sender
+passes any tick index ``k`` and the frame carries ``k % 15``; a received counter
+of 15 is never valid and is classified :attr:`E2EStatus.CRC_ERROR` (an invalid
+frame), as a real Profile 1 receiver would reject it.
+
+The receiver returns an :class:`E2EResult` ``(status, lost, counter)``; ``lost``
+is the number of frames missed before this one (only non-zero for
+``WRONG_SEQUENCE``).
+"""
+
+from __future__ import annotations
+
+import enum
+from functools import lru_cache
+from typing import Callable, Mapping, NamedTuple
+
+from rig.errors import ConfigError, FrameError
+
+COUNTER_MODULUS = 15
+_POLY, _INIT, _XOROUT = 0x1D, 0xFF, 0xFF
+
+
+@lru_cache(maxsize=None)
+def _tables() -> dict[str, bytes]:
+    """CRC-8 tables: one byte per step (T), two bytes per step (U), and the
+    same with the final xorout folded in (TX, UX), so the last step needs no xor."""
+    t = bytearray(256)
+    for i in range(256):
+        c = i
+        for _ in range(8):
+            c = ((c << 1) ^ _POLY) & 0xFF if c & 0x80 else (c << 1) & 0xFF
+        t[i] = c
+    # U[x | y << 8] = state after bytes x then y, starting from state 0 (x already xored with it)
+    u = bytes(t[t[i & 0xFF] ^ (i >> 8)] for i in range(65536))
+    return {"T": bytes(t), "TX": bytes(c ^ _XOROUT for c in t), "U": u,
+            "UX": bytes(c ^ _XOROUT for c in u)}
+
+
+def crc8_sae_j1850(data: bytes, init: int = _INIT, *, final: bool = True) -> int:
+    """CRC-8 SAE J1850 of ``data`` (check value of b"123456789" is 0x4B)."""
+    t = _tables()["T"]
+    c = init
+    for b in data:
+        c = t[c ^ b]
+    return c ^ _XOROUT if final else c
+
+
+def _data_id_state(data_id: int) -> int:
+    if not 0 <= data_id <= 0xFFFF:
+        raise ConfigError(f"E2E data ID 0x{data_id:X} does not fit in 16 bits")
+    return crc8_sae_j1850(bytes((data_id & 0xFF, data_id >> 8)), final=False)
+
+
+def e2e_crc(data_id: int, data: bytes) -> int:
+    """The Profile 1 CRC of a frame (``data`` with its byte 0, which is skipped)."""
+    return crc8_sae_j1850(bytes(data[1:]), _data_id_state(data_id))
+
+
+def crc_expression(data_id: int, length: int, var: str = "v") -> str:
+    """Python source of an expression that computes the frame's CRC from ``var``.
+
+    ``var`` holds the whole frame as ``int.from_bytes(data, "little")`` (byte 0
+    ignored).  The expression uses the tables ``T, TX, U, UX`` (see
+    :func:`crc_namespace`); the data ID's contribution is a constant.
+    """
+    if length < 2:
+        raise ConfigError(f"E2E frame 0x{data_id:03X} needs at least 2 bytes, has {length}")
+    expr = str(_data_id_state(data_id))
+    pos = 1  # byte index into the frame
+    while pos < length:
+        two = length - pos >= 2
+        last = pos + (2 if two else 1) >= length
+        table = ("UX" if last else "U") if two else ("TX" if last else "T")
+        expr = f"{table}[({var} >> {8 * pos} & {0xFFFF if two else 0xFF}) ^ {expr}]"
+        pos += 2 if two else 1
+    return expr
+
+
+def crc_namespace() -> dict[str, bytes]:
+    """The tables that :func:`crc_expression` refers to."""
+    return dict(_tables())
+
+
+@lru_cache(maxsize=None)
+def crc_function(data_id: int, length: int) -> Callable[[int], int]:
+    """A compiled ``f(v) -> crc`` for frames of ``length`` bytes with ``data_id``."""
+    src = f"def crc(v):\n    return {crc_expression(data_id, length)}\n"
+    namespace = crc_namespace()
+    exec(compile(src, f"<e2e crc 0x{data_id:03X}/{length}>", "exec"), namespace)
+    return namespace["crc"]
+
+
+def protect(data_id: int, data: bytes, counter: int) -> bytes:
+    """``data`` with the counter (``counter % 15``) and the CRC written in."""
+    if len(data) < 2:
+        raise FrameError(f"frame 0x{data_id:03X}: {len(data)} bytes cannot carry E2E", data_id)
+    v = int.from_bytes(data, "little") & ~0xFFF | (counter % COUNTER_MODULUS) << 8
+    v |= crc_function(data_id, len(data))(v)
+    return v.to_bytes(len(data), "little")
+
+
+class E2EStatus(enum.Enum):
+    """Receiver classification of one frame (or of a silent ID, for TIMEOUT)."""
+
+    INITIAL = "initial"            # first valid frame of an ID (or first after a timeout)
+    OK = "ok"                      # counter advanced by exactly 1
+    REPEATED = "repeated"          # same counter as the last valid frame: not new data
+    WRONG_SEQUENCE = "wrong_sequence"  # counter jumped: ``lost`` frames missed
+    CRC_ERROR = "crc_error"        # CRC mismatch or invalid counter 15: discard
+    TIMEOUT = "timeout"            # no valid frame within the configured time
+
+
+class E2EResult(NamedTuple):
+    """What :meth:`E2EReceiver.check` found; ``counter`` is None for CRC errors."""
+
+    status: E2EStatus
+    lost: int = 0
+    counter: int | None = None
+
+    @property
+    def valid(self) -> bool:
+        """True if the frame carries new, intact data (INITIAL, OK, WRONG_SEQUENCE)."""
+        return self.status in _NEW_DATA
+
+
+_NEW_DATA = frozenset({E2EStatus.INITIAL, E2EStatus.OK, E2EStatus.WRONG_SEQUENCE})
+_CRC_ERROR = E2EResult(E2EStatus.CRC_ERROR)
+
+
+class _Track:
+    __slots__ = ("counter", "time", "timed_out", "last")
+
+    def __init__(self, counter: int, time: float | None, last: E2EResult) -> None:
+        self.counter = counter
+        self.time = time
+        self.timed_out = False
+        self.last = last
+
+
+class E2EReceiver:
+    """Per-ID E2E state of a receiver.
+
+    Args:
+        timeout_s: a frame ID with no new valid frame for longer than this is
+            TIMEOUT (see :meth:`check_timeout`); None: no timeouts.
+        timeouts: per-ID overrides of ``timeout_s``.
+
+    Time is whatever clock the caller passes as ``now`` (bus timestamps,
+    simulated time); the receiver reads no clock itself.
+    """
+
+    def __init__(self, timeout_s: float | None = None,
+                 timeouts: Mapping[int, float] | None = None) -> None:
+        self.timeout_s = timeout_s
+        self.timeouts = dict(timeouts or {})
+        self._tracks: dict[int, _Track] = {}
+
+    def _timeout(self, frame_id: int) -> float | None:
+        return self.timeouts.get(frame_id, self.timeout_s)
+
+    def check(self, frame_id: int, data: bytes, now: float | None = None) -> E2EResult:
+        """Classify one received frame of ``frame_id``; ``now`` enables timeouts.
+
+        Raises:
+            FrameError: ``data`` is shorter than the 2-byte E2E header.
+        """
+        n = len(data)
+        if n < 2:
+            raise FrameError(f"frame 0x{frame_id:03X}: {n} bytes cannot carry E2E", frame_id)
+        if crc_function(frame_id, n)(int.from_bytes(data, "little")) != data[0]:
+            return _CRC_ERROR
+        counter = data[1] & 0x0F
+        if counter >= COUNTER_MODULUS:
+            return _CRC_ERROR
+        track = self._tracks.get(frame_id)
+        limit = self._timeout(frame_id)
+        stale = (track is not None and limit is not None and now is not None
+                 and track.time is not None and now - track.time > limit)
+        if track is None or track.timed_out or stale:
+            result = E2EResult(E2EStatus.INITIAL, 0, counter)
+            self._tracks[frame_id] = _Track(counter, now, result)
+            return result
+        delta = (counter - track.counter) % COUNTER_MODULUS
+        if delta == 0:
+            result = E2EResult(E2EStatus.REPEATED, 0, counter)  # not new: no refresh of time
+        else:
+            status = E2EStatus.OK if delta == 1 else E2EStatus.WRONG_SEQUENCE
+            result = E2EResult(status, delta - 1, counter)
+            track.counter = counter
+            track.time = now
+        track.last = result
+        return result
+
+    def check_timeout(self, now: float) -> list[int]:
+        """The frame IDs that timed out since the last call (each reported once).
+
+        An ID times out when its last new valid frame is older than its timeout;
+        its next valid frame is INITIAL again.
+        """
+        out = []
+        for frame_id, track in self._tracks.items():
+            limit = self._timeout(frame_id)
+            if (not track.timed_out and limit is not None and track.time is not None
+                    and now - track.time > limit):
+                track.timed_out = True
+                track.last = E2EResult(E2EStatus.TIMEOUT, 0, None)
+                out.append(frame_id)
+        return out
+
+    def last(self, frame_id: int) -> E2EResult | None:
+        """The last classification of ``frame_id`` (TIMEOUT once timed out)."""
+        track = self._tracks.get(frame_id)
+        return track.last if track is not None else None
+
+    def reset(self, frame_id: int | None = None) -> None:
+        """Forget one ID's state (or all): its next frame is INITIAL."""
+        if frame_id is None:
+            self._tracks.clear()
+        else:
+            self._tracks.pop(frame_id, None)
