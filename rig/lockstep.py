@@ -8,6 +8,7 @@ simulated wall time; the device advances its model by its ``dt``.
 
 from __future__ import annotations
 
+import heapq
 from dataclasses import dataclass, field
 from typing import Callable, Iterable
 
@@ -17,13 +18,36 @@ import numpy as np
 from firmware_sim.firmware import DeviceFirmware, FirmwareConfig
 from rig import registry
 from rig.control_node import ControllerConfig, ControllerNode
+from rig.faults import FaultInjector
 from rig.metrics import stack_rows
 
 TICK_S = 1e-3
 BOOT_TICKS = 2  # boot-up heartbeat and NMT start, then the first sensor frame
 
-# A link models what the bus does to frames between the nodes (faults, for one).
-Link = Callable[[list[can.Message], float], list[can.Message]]
+
+
+class FaultLink:
+    """The bus between the two nodes in lockstep, with an injector's faults.
+
+    Frames held back (delay) wait in a queue per direction and are delivered
+    once simulated time reaches their release time.
+    """
+
+    def __init__(self, injector: FaultInjector) -> None:
+        self.injector = injector
+        self._queues: dict[bool, list[tuple[float, int, can.Message]]] = {True: [], False: []}
+        self._seq = 0
+
+    def __call__(self, batch: list[can.Message], t: float, to_device: bool) -> list[can.Message]:
+        queue = self._queues[to_device]
+        for msg in batch:
+            for release, frame in self.injector.process(msg, t):
+                heapq.heappush(queue, (release, self._seq, frame))
+                self._seq += 1
+        out = []
+        while queue and queue[0][0] <= t + 1e-12:
+            out.append(heapq.heappop(queue)[2])
+        return out
 
 
 @dataclass
@@ -48,15 +72,20 @@ class RunResult:
         return self.k * self.dt
 
 
+def _copy_all(frames: list[can.Message]) -> list[can.Message]:
+    return [can.Message(arbitration_id=m.arbitration_id, data=m.data, is_extended_id=m.is_extended_id,
+                        timestamp=m.timestamp) for m in frames]
+
+
 def run_lockstep(device: str, law: str | None = None, scenario: str | None = None, *,
                  seed: int = 0, duration: float | None = None, device_options: dict | None = None,
-                 firmware_config: FirmwareConfig | None = None, link: Link | None = None,
+                 firmware_config: FirmwareConfig | None = None, faults: FaultInjector | None = None,
                  keep_frames: bool = False, ticks: int | None = None,
                  on_tick: Callable[[int, DeviceFirmware, ControllerNode], Iterable[can.Message]] | None = None,
                  ) -> RunResult:
     """Run ``device`` under ``law`` on ``scenario`` for the scenario's duration (model time).
 
-    ``link`` may drop, delay, corrupt frames (it sees each batch with its time);
+    ``faults`` drop, delay, corrupt... frames between the nodes and may babble;
     ``on_tick`` may inject frames of its own each tick.
     """
     law, scenario = registry.resolve(device, law, scenario)
@@ -73,10 +102,11 @@ def run_lockstep(device: str, law: str | None = None, scenario: str | None = Non
     ks: list[int] = []
     frames: list[can.Message] = []
     sensors_id = fw.proto.sensors.frame_id
+    link = FaultLink(faults) if faults is not None else None
 
     def deliver(batch: list[can.Message], t: float, to_device: bool) -> list[can.Message]:
         if link is not None:
-            batch = link(batch, t)
+            batch = link(batch, t, to_device)
         replies: list[can.Message] = []
         for msg in batch:
             msg.timestamp = t
@@ -100,6 +130,10 @@ def run_lockstep(device: str, law: str | None = None, scenario: str | None = Non
         out = fw.tick()
         if on_tick is not None:
             out.extend(on_tick(tick, fw, node))
+        if faults is not None:
+            noise = faults.babble(t)  # a babbling node's frames reach both nodes
+            deliver(list(noise), t, to_device=True)
+            out.extend(_copy_all(noise))
         replies = deliver(out, t, to_device=False)
         node.poll(t)
         # commands travel within the same tick period: the device applies them next tick

@@ -69,3 +69,19 @@ def make_device(device: str, scenario: str | None = None, *, seed: int = 0,
     merged.update(options or {})
     opts = mod.DeviceOptions.from_mapping(merged)
     return mod.Device(seed=seed, options=opts)
+
+
+def model_dt(device: str) -> float:
+    """Model time per 1 ms tick."""
+    return float(make_device(device).dt)
+
+
+def device_frame_ids(node_ids: dict[str, int] | None = None) -> dict[str, list[int]]:
+    """Every frame ID each device's protocol uses (for faults by device)."""
+    from rig.protocol import load_protocol
+    out: dict[str, list[int]] = {}
+    for dev in DEVICES:
+        proto = load_protocol(dev, node_id=(node_ids or {}).get(dev))
+        out[dev] = sorted(c.frame_id for c in (proto.sensors, proto.command, proto.status,
+                                               proto.heartbeat, proto.emcy))
+    return out

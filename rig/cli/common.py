@@ -1,0 +1,113 @@
+"""Options shared by the subcommands: bus flags, real-time flags, value types."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from rig.errors import ConfigError
+from rig.registry import DEVICES
+
+
+def positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value > 0 or value != value or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
+    return value
+
+
+def node_id(text: str) -> int:
+    try:
+        value = int(text, 0)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if not 1 <= value <= 127:
+        raise argparse.ArgumentTypeError(f"a CANopen node ID is 1..127, got {value}")
+    return value
+
+
+def add_device_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("device", choices=DEVICES, help="which board")
+
+
+def add_bus_flags(parser: argparse.ArgumentParser) -> None:
+    from rig.bus import add_bus_arguments
+    add_bus_arguments(parser)
+
+
+def open_bus_from_args(args: argparse.Namespace, **extra: Any):
+    from rig.bus import bus_kwargs_from_args, open_bus
+    kwargs = bus_kwargs_from_args(args)
+    kwargs.update(extra)
+    return open_bus(**kwargs)
+
+
+def add_realtime_flags(parser: argparse.ArgumentParser, default_priority: int) -> None:
+    group = parser.add_argument_group("real-time")
+    group.add_argument("--realtime", choices=("auto", "off"), default="auto",
+                       help="ask for SCHED_FIFO, locked memory and a frozen GC where permitted "
+                            "(default: auto)")
+    group.add_argument("--priority", type=int, default=default_priority,
+                       help=f"SCHED_FIFO priority 1..99 (default {default_priority})")
+    group.add_argument("--cpu", type=int, action="append", default=None,
+                       help="pin to this CPU (repeatable)")
+
+
+def apply_realtime_from_args(args: argparse.Namespace, log) -> Any:
+    from rig.realtime import apply_realtime
+    if args.realtime == "off":
+        return None
+    if not 1 <= args.priority <= 99:
+        raise ConfigError(f"--priority must be 1..99, got {args.priority}")
+    report = apply_realtime(priority=args.priority, cpus=tuple(args.cpu) if args.cpu else None)
+    log(f"real-time: {report.summary()}")
+    return report
+
+
+def add_report_flag(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--report", type=Path, default=None,
+                        help="write the end-of-run report (JSON) to this file")
+
+
+def write_report(path: Path | None, report: dict) -> None:
+    if path is None:
+        return
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(report, default=float))
+    tmp.replace(path)
+
+
+class Log:
+    """State changes to stderr, stamped with seconds since start."""
+
+    def __init__(self, name: str, quiet: bool = False) -> None:
+        self.name = name
+        self.quiet = quiet
+        self.t0 = time.monotonic()
+
+    def __call__(self, text: str) -> None:
+        if not self.quiet:
+            print(f"[{time.monotonic() - self.t0:8.3f}] {self.name}: {text}", file=sys.stderr,
+                  flush=True)
+
+
+_BUS_VALUE_FLAGS = ("interface", "channel", "bitrate", "data_bitrate", "timing", "config")
+
+
+def bus_flags_from_args(args: argparse.Namespace) -> tuple[str, ...]:
+    """The bus flags as given, to hand the same bus to child processes."""
+    out: list[str] = []
+    for name in _BUS_VALUE_FLAGS:
+        value = getattr(args, name, None)
+        if value is not None:
+            out += [f"--{name.replace('_', '-')}", str(value)]
+    if getattr(args, "fd", False):
+        out.append("--fd")
+    return tuple(out)

@@ -1,0 +1,60 @@
+"""``rig control NAME``: the controller alone, against an emulated or a real board."""
+
+from __future__ import annotations
+
+import argparse
+
+from rig.cli import common
+
+
+def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = sub.add_parser("control", help="run a controller against a device on a bus",
+                       description="Run a control law behind the board's frame protocol: it starts "
+                                   "the device (NMT), answers each sensor frame with a command and "
+                                   "reports tracking indices at the end. Point it at real hardware "
+                                   "with the bus flags alone.")
+    common.add_device_argument(p)
+    common.add_bus_flags(p)
+    p.add_argument("--controller", default=None, help="control law (default: the paper's)")
+    p.add_argument("--scenario", default=None, help="reference task (default: the device's first)")
+    p.add_argument("--node-id", type=common.node_id, default=None, help="the device's node ID")
+    p.add_argument("--duration", type=common.positive_float, default=None,
+                   help="wall-clock seconds (default: the scenario's length at 1 kHz)")
+    p.add_argument("--quiet", action="store_true", help="do not log events")
+    common.add_report_flag(p)
+    common.add_realtime_flags(p, default_priority=59)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from rig import registry
+    from rig.control_node import ControllerConfig, ControllerNode
+    from rig.metrics import tracking_indices
+    from rig.runtime import StopFlag, controller_loop, series_arrays
+
+    log = common.Log(f"control {args.device}", args.quiet)
+    law, scenario = registry.resolve(args.device, args.controller, args.scenario)
+    sc = registry.scenarios(args.device)[scenario]
+    dt = registry.model_dt(args.device)
+    duration = args.duration if args.duration is not None else sc.duration / dt / 1000.0
+    node = ControllerNode(args.device, registry.make_controller(args.device, law, scenario),
+                          ControllerConfig(node_id=args.node_id))
+    stop = StopFlag().install()
+    with common.open_bus_from_args(args) as bus:
+        log(f"{law} on {scenario} for {duration:g} s, device node {node.proto.node_id}")
+        rt = common.apply_realtime_from_args(args, log)
+        report = controller_loop(bus, node, duration_s=duration, stop=stop, on_event=log)
+    report.update(law=law, scenario=scenario, realtime=rt.summary() if rt else "off")
+    k, monitor, commands = series_arrays(report["series"])
+    report["indices"] = tracking_indices(k * dt, monitor, commands, skip=sc.skip)
+    report["series"] = None
+    c = report["counters"]
+    log(f"stopped ({report['stopped_by']}): {c['sensor_ok']} sensor frames, {c['commands_sent']} commands, "
+        f"lost {c['sensor_lost']}, CRC errors {c['sensor_crc_errors']}, "
+        f"compute p99 {report['compute_us']['p99']:.0f} us")
+    for name, value in report["indices"].items():
+        log(f"{name} = {value:.4g}")
+    if c["sensor_ok"] == 0:
+        log("no sensor frame arrived: is the device running on this bus and node?")
+    common.write_report(args.report, report)
+    return 0 if c["sensor_ok"] > 0 else 1

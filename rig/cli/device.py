@@ -1,0 +1,56 @@
+"""``rig device NAME``: one device emulator alone on any bus."""
+
+from __future__ import annotations
+
+import argparse
+
+from rig.cli import common
+
+
+def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = sub.add_parser("device", help="run one device emulator on a bus",
+                       description="Run the emulated board's firmware at 1 kHz on a bus "
+                                   "(embedded by default; any python-can interface). "
+                                   "It boots, sends its heartbeat and waits for an NMT start.")
+    common.add_device_argument(p)
+    common.add_bus_flags(p)
+    p.add_argument("--node-id", type=common.node_id, default=None, help="CANopen node ID (1..127)")
+    p.add_argument("--scenario", default=None, help="take the device options of this scenario")
+    p.add_argument("--seed", type=int, default=0, help="seed of noise, disturbance, spread")
+    p.add_argument("--watchdog-ms", type=int, default=20,
+                   help="no valid command for this long puts the device in fail-safe (default 20)")
+    p.add_argument("--auto-start", action="store_true", help="go operational without an NMT start")
+    p.add_argument("--duration", type=common.positive_float, default=None,
+                   help="stop after this many seconds (default: until Ctrl-C)")
+    p.add_argument("--quiet", action="store_true", help="do not log state changes")
+    common.add_report_flag(p)
+    common.add_realtime_flags(p, default_priority=60)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from firmware_sim.firmware import DeviceFirmware, FirmwareConfig
+    from rig import registry
+    from rig.runtime import StopFlag, device_loop
+
+    log = common.Log(f"device {args.device}", args.quiet)
+    if args.watchdog_ms < 1:
+        raise common.ConfigError(f"--watchdog-ms must be >= 1, got {args.watchdog_ms}")
+    if args.scenario is not None:
+        registry.resolve(args.device, None, args.scenario)
+    dev = registry.make_device(args.device, args.scenario, seed=args.seed)
+    fw = DeviceFirmware(dev, FirmwareConfig(node_id=args.node_id, watchdog_ticks=args.watchdog_ms,
+                                            auto_start=args.auto_start))
+    stop = StopFlag().install()
+    with common.open_bus_from_args(args) as bus:
+        log(f"node {fw.node_id} on {bus.channel_info}; model time {dev.dt:g} per 1 ms tick")
+        rt = common.apply_realtime_from_args(args, log)
+        report = device_loop(bus, fw, duration_s=args.duration, stop=stop, on_event=log)
+    report["realtime"] = rt.summary() if rt else "off"
+    t = report["timing"]
+    log(f"stopped ({report['stopped_by']}): {t['ticks']} ticks, lateness p50 {t['late_p50_us']:.0f} us "
+        f"p99 {t['late_p99_us']:.0f} us max {t['late_max_us']:.0f} us, "
+        f"deadline misses {report['counters']['deadline_misses']}, "
+        f"watchdog trips {report['counters']['watchdog_trips']}")
+    common.write_report(args.report, report)
+    return 0

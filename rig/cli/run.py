@@ -1,0 +1,78 @@
+"""``rig run DEVICE``: the whole rig in real time, as separate processes.
+
+The embedded bus (or the bus the flags name), the device emulator, the
+controller and a passive recorder each run as their own process; this one
+starts them, shows progress, stops them all cleanly (at the end, on Ctrl-C,
+or when one dies, saying which and why) and prints the summary.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from rig.cli import common
+
+
+def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = sub.add_parser("run", help="run a controller against an emulated device, recording to MCAP",
+                       description="Start the bus, the device emulator, the controller and the "
+                                   "recorder as separate processes at 1 kHz; record every frame to "
+                                   "MCAP; print tracking indices, loop timing and bus load.")
+    common.add_device_argument(p)
+    p.add_argument("--controller", default=None, help="control law (default: the paper's)")
+    p.add_argument("--scenario", default=None, help="reference task (default: the device's first)")
+    p.add_argument("--duration", type=common.positive_float, default=10.0,
+                   help="wall-clock seconds of control (default 10)")
+    p.add_argument("--out", type=Path, default=Path("logs"), help="folder for the recording (default logs/)")
+    p.add_argument("--seed", type=int, default=0, help="seed of noise, disturbance, spread")
+    p.add_argument("--watchdog-ms", type=int, default=20, help="device command watchdog (default 20 ms)")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="inject a fault, e.g. drop:ids=0x181,rate=0.01 (repeatable; see docs/faults.md)")
+    p.add_argument("--faults", type=Path, default=None, help="a TOML file of [[fault]] tables")
+    p.add_argument("--view", action="store_true", help="open the recording in the Rerun viewer at the end")
+    p.add_argument("--verbose", action="store_true", help="show the processes' logs")
+    common.add_bus_flags(p)
+    p.add_argument("--realtime", choices=("auto", "off"), default="auto",
+                   help="SCHED_FIFO and locked memory for device and controller where permitted")
+    return p
+
+
+def _recording_path(out: Path, device: str, law: str, scenario: str) -> Path:
+    if out.suffix == ".mcap":
+        out.parent.mkdir(parents=True, exist_ok=True)
+        return out
+    out.mkdir(parents=True, exist_ok=True)
+    return out / f"{device}-{law}-{scenario}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
+
+
+def run(args: argparse.Namespace) -> int:
+    from rig import registry
+    from rig.faults import load_fault_file, parse_fault_flag
+    from rig.orchestra import Rig, RigSettings
+    from rig.summary import format_summary
+
+    law, scenario = registry.resolve(args.device, args.controller, args.scenario)
+    if args.watchdog_ms < 1:
+        raise common.ConfigError(f"--watchdog-ms must be >= 1, got {args.watchdog_ms}")
+    # validate fault specs here, so a typo fails before anything starts
+    for text in args.fault:
+        parse_fault_flag(text, registry.device_frame_ids())
+    if args.faults is not None:
+        load_fault_file(args.faults, registry.device_frame_ids())
+    path = _recording_path(args.out, args.device, law, scenario)
+    settings = RigSettings(device=args.device, law=law, scenario=scenario, duration_s=args.duration,
+                           seed=args.seed, watchdog_ms=args.watchdog_ms, path=path,
+                           bus_flags=common.bus_flags_from_args(args), realtime=args.realtime,
+                           faults=tuple(args.fault), fault_file=args.faults, verbose=args.verbose)
+    result = Rig(settings).run()
+    print(format_summary(result))
+    if args.view:
+        from rig.cli import view
+        view.run(argparse.Namespace(path=path, save=None, debug=False))
+    return 0 if result.ok else 1

@@ -1,0 +1,194 @@
+"""``rig run``'s conductor: the bus, recorder, device and controller processes of one run."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from rig.errors import RigError
+from rig.processes import Child, ChildDied, rig_argv, watch
+
+
+@dataclass(frozen=True)
+class RigSettings:
+    device: str
+    law: str
+    scenario: str
+    duration_s: float
+    seed: int
+    watchdog_ms: int
+    path: Path
+    bus_flags: tuple[str, ...]
+    realtime: str = "auto"
+    faults: tuple[str, ...] = ()
+    fault_file: Path | None = None
+    verbose: bool = False
+
+    @property
+    def embedded(self) -> bool:
+        flags = list(self.bus_flags)
+        return "--interface" not in flags or flags[flags.index("--interface") + 1] == "hilrig"
+
+
+@dataclass
+class RunOutcome:
+    settings: RigSettings
+    reports: dict[str, dict] = field(default_factory=dict)
+    bus_stats: dict | None = None
+    problems: list[str] = field(default_factory=list)
+    wall_s: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+class Rig:
+    """Starts the processes in order, watches them, stops them in reverse order."""
+
+    def __init__(self, settings: RigSettings) -> None:
+        self.s = settings
+        self.tmp = Path(tempfile.mkdtemp(prefix="hilrig-run-"))
+        flags = list(settings.bus_flags)
+        if settings.embedded and "--channel" not in flags:
+            flags += ["--channel", f"run{os.getpid()}"]  # a bus of this run's own
+        self.bus_flags = flags
+        self.children: list[Child] = []
+
+    def _child(self, name: str, argv: list[str], stdin_pipe: bool = False) -> Child:
+        child = Child(name, argv, self.tmp / f"{name}.log", stdin_pipe=stdin_pipe)
+        self.children.append(child)
+        return child.start()
+
+    def _fault_flags(self) -> list[str]:
+        out: list[str] = []
+        for f in self.s.faults:
+            out += ["--fault", f]
+        if self.s.fault_file is not None:
+            out += ["--faults", str(self.s.fault_file)]
+        return out
+
+    def run(self) -> RunOutcome:
+        s = self.s
+        outcome = RunOutcome(settings=s)
+        t0 = time.monotonic()
+        recorder: Child | None = None
+        try:
+            if s.embedded:
+                server = self._child("bus", rig_argv("bus", "serve", *self.bus_flags))
+                self._wait_bus(server)
+            recorder = self._child("recorder", rig_argv(
+                "record", *self.bus_flags, "--out", str(s.path), "--devices", s.device,
+                "--report", str(self.tmp / "recorder.json")), stdin_pipe=True)
+            self._wait_file(recorder, s.path)
+            recorder.tell({"kind": "settings", "source": "rig run", "text": "run settings",
+                           "detail": {"device": s.device, "controller": s.law, "scenario": s.scenario,
+                                      "duration_s": s.duration_s, "seed": s.seed,
+                                      "watchdog_ms": s.watchdog_ms, "bus": self.bus_flags,
+                                      "faults": list(s.faults)}})
+            device = self._child("device", rig_argv(
+                "device", s.device, *self.bus_flags, "--scenario", s.scenario, "--seed", str(s.seed),
+                "--watchdog-ms", str(s.watchdog_ms), "--report", str(self.tmp / "device.json"),
+                "--realtime", s.realtime, *self._fault_flags()))
+            controller = self._child("controller", rig_argv(
+                "control", s.device, *self.bus_flags, "--controller", s.law, "--scenario", s.scenario,
+                "--duration", str(s.duration_s), "--report", str(self.tmp / "controller.json"),
+                "--realtime", s.realtime, *self._fault_flags()))
+            recorder.tell({"kind": "start", "source": "rig run",
+                           "text": f"device pid {device.pid}, controller pid {controller.pid}"})
+            watch(self.children, until=controller, timeout=s.duration_s + 30.0,
+                  tick=self._progress(t0))
+            device.stop()
+        except ChildDied as exc:
+            outcome.problems.append(str(exc))
+            if recorder is not None:
+                recorder.tell({"kind": "fault", "source": "rig run", "text": str(exc).splitlines()[0]})
+        except KeyboardInterrupt:
+            outcome.problems.append("interrupted (Ctrl-C): stopped every process")
+        finally:
+            self._finish(outcome, recorder)
+        outcome.wall_s = time.monotonic() - t0
+        return outcome
+
+    def _progress(self, t0: float):
+        if not os.isatty(2):
+            return None
+        from tqdm import tqdm
+        bar = tqdm(total=round(self.s.duration_s), unit="s", desc=f"{self.s.device} {self.s.law}",
+                   leave=False)
+
+        def tick() -> None:
+            bar.n = min(round(time.monotonic() - t0), bar.total)
+            bar.refresh()
+        return tick
+
+    def _wait_bus(self, server: Child, timeout: float = 10.0) -> None:
+        from rig.bus import bus_ready
+        deadline = time.monotonic() + timeout
+        while not bus_ready(self.bus_flags):
+            if not server.alive():
+                raise ChildDied(f"bus server (pid {server.pid}) failed: {server.why()}\n{server.tail()}")
+            if time.monotonic() > deadline:
+                raise ChildDied(f"bus server (pid {server.pid}) not ready after {timeout:.0f} s")
+            time.sleep(0.05)
+
+    def _wait_file(self, child: Child, path: Path, timeout: float = 15.0) -> None:
+        deadline = time.monotonic() + timeout
+        while not path.exists():
+            if not child.alive():
+                raise ChildDied(f"{child.name} (pid {child.pid}) failed: {child.why()}\n{child.tail()}")
+            if time.monotonic() > deadline:
+                raise ChildDied(f"{child.name} (pid {child.pid}) did not open {path}")
+            time.sleep(0.05)
+        time.sleep(0.2)  # let it subscribe before the device boots
+
+    def _finish(self, outcome: RunOutcome, recorder: Child | None) -> None:
+        by_name = {c.name: c for c in self.children}
+        for name in ("controller", "device"):
+            if name in by_name:
+                by_name[name].stop()
+                report = _read_json(self.tmp / f"{name}.json")
+                if report is not None:
+                    outcome.reports[name] = report
+                elif not outcome.problems:
+                    outcome.problems.append(f"{name} wrote no report: {by_name[name].why()}\n"
+                                            f"{by_name[name].tail()}")
+        time.sleep(0.1)  # frames in flight reach the recorder
+        if self.s.embedded and "bus" in by_name and by_name["bus"].alive():
+            from rig.bus import bus_stats
+            try:
+                outcome.bus_stats = bus_stats(self.bus_flags)
+            except RigError as exc:
+                outcome.problems.append(f"bus statistics unavailable: {exc}")
+        if recorder is not None:
+            for name, report in outcome.reports.items():
+                recorder.tell({"kind": "report", "source": name, "text": f"{name} report",
+                               "detail": {k: v for k, v in report.items() if k != "series"}})
+            if outcome.bus_stats is not None:
+                recorder.tell({"kind": "report", "source": "bus", "text": "bus statistics",
+                               "detail": outcome.bus_stats})
+            recorder.tell({"kind": "stop", "source": "rig run", "text": "end of run"})
+            recorder.close_stdin()
+            if recorder.wait(10.0) is None:
+                recorder.stop()
+            rec = _read_json(self.tmp / "recorder.json")
+            if rec is not None:
+                outcome.reports["recorder"] = rec
+            else:
+                outcome.problems.append(f"recorder wrote no report: {recorder.why()}\n{recorder.tail()}")
+        for child in reversed(self.children):
+            child.stop()
+        if self.s.verbose:
+            for child in self.children:
+                print(f"--- {child.name} (pid {child.pid}, {child.why()}) ---\n{child.tail(40)}")
