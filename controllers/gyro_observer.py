@@ -1,0 +1,166 @@
+"""The gyroscope's adaptive RBF neural observer (Lu & Fei 2017, section 3), sampled at the tick.
+
+Continuous observer, eq. (7), in the paper's normalised units (tau = w0 t):
+
+    X^' = A X^ + B (W^T sigma(X^) + u + v) + K y~,      y~ = y - C^T X^
+    v   = D sat(y~ / phi)                               robust term, Remark 3 (31)
+    W^' = F sigma_bar y~^T,  sigma_bar = sigma / (s+3)  adaptation, eq. (29)
+
+Choices where the text lost the equations (documented, not the paper's digits):
+- K is 4x2; the paper gives it as diag(900, 900).  We read it as the injection
+  into the position rows (K1 = 900 I, velocity rows 0): then H(s) = C^T(sI-A+KC^T)^-1 B
+  has relative degree 2 and H(s) L(s), L(s) = s + 3, has relative degree 1 and is
+  SPR per axis (3 (w^2 - W^2) + 900 W^2 > 0 for all W), as Lemma 1 needs.
+- The robust term of (31) is D y~/|y~| (a sign).  At a 1 ms zero-order hold a
+  sign of gain 900 chatters, so it gets a boundary layer of width ``phi``; inside
+  it v is a linear velocity-row gain g = D/phi on y~.  v then estimates the lumped
+  uncertainty delta = f_m + d with bandwidth about g/K1, and what it misses
+  (about K1 delta'/g) is what the loop tracks with: phi = 2e-3 (g = 4.5e5, bandwidth
+  500) gives 0.3-0.5 % RMS tracking error with d and a 10 % f_m; phi = 1e-2 gave
+  1.5-2.5 %.  Smaller phi buys accuracy with drive jitter (g x 1 LSB = 45 per LSB
+  of pick-off) and is unstable at 1 ms below phi = 5e-4.
+- The Gaussians are exp(-|X^ - c|^2 / (2 b^2)) (the Fei group's convention).
+
+Discretisation (a predictor over the tick h): u, v, W^T sigma and y~ are held, so
+the exact zero-order-hold solution is X^+ = Phi X^ + G (u + W^T sigma + v) + GK y~,
+Phi = e^{A h}.  The plant's drive really is held, so the model part is exact; a
+forward-Euler step of the gain 900 (K1 h = 0.9) would not be.  In the linear zone
+the error matrix Phi - (GK + G D/phi) C^T has spectral radius 0.57 at h = 1e-3;
+:class:`RbfObserver` refuses gains whose sampled error dynamics are unstable.
+sigma_bar is filtered exactly (e^{-3h}); W uses forward Euler (F h = 1e-5).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+# The controller's copy of the nominal model (firmware_sim.params.gyro [lit]); the
+# plant's true parameters may differ (f_m).  tests/test_law_gyro.py checks they agree.
+NOMINAL_K = ((355.3, 70.99), (70.99, 532.9))
+NOMINAL_C = ((0.01, 0.002 - 2 * 0.1), (0.002 + 2 * 0.1, 0.01))  # D + 2 Omega, Oz = 0.1
+
+
+def expm(m: np.ndarray) -> np.ndarray:
+    """Matrix exponential by scaling and squaring of a Taylor series (small matrices)."""
+    norm = float(np.abs(m).sum(axis=1).max())
+    s = max(0, int(math.ceil(math.log2(norm / 0.25)))) if norm > 0.25 else 0
+    a = m / 2.0 ** s
+    term, out = np.eye(len(m)), np.eye(len(m))
+    for i in range(1, 20):
+        term = term @ a / i
+        out = out + term
+    for _ in range(s):
+        out = out @ out
+    return out
+
+
+def model_matrix() -> np.ndarray:
+    """The paper's A for X = [x, x', y, y'] reordered to X = [x, y, x', y']."""
+    a = np.zeros((4, 4))
+    a[0, 2] = a[1, 3] = 1.0
+    a[2:, :2] = -np.array(NOMINAL_K)
+    a[2:, 2:] = -np.array(NOMINAL_C)
+    return a
+
+
+def zoh(a: np.ndarray, b: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact zero-order-hold discretisation: (e^{A h}, integral_0^h e^{A s} ds B)."""
+    n, m = b.shape
+    aug = np.zeros((n + m, n + m))
+    aug[:n, :n], aug[:n, n:] = a * h, b * h
+    e = expm(aug)
+    return e[:n, :n], e[:n, n:]
+
+
+@dataclass(frozen=True)
+class ObserverGains:
+    """The paper's observer numbers (section 5) and the boundary layer of the robust term."""
+
+    k1: float = 900.0       # [paper] observer gain K = diag(900, 900), position rows
+    robust: float = 900.0   # [paper] robust gain D = diag(900, 900)
+    phi: float = 2e-3       # [rec] boundary layer of D sat(y~/phi): D/phi = 4.5e5
+    f: float = 0.01         # [paper] adaptation gain F = 0.01 I
+    nodes: int = 40         # [paper] hidden nodes
+    centre: float = 0.1     # [paper] c = 0.1 * ones
+    width: float = 0.3      # [paper] b = 0.3 * ones
+    filter_pole: float = 3.0  # [paper] L^-1(s) = 1 / (s + 3)
+
+
+class RbfObserver:
+    """Sampled adaptive RBF neural state observer for X = [x, y, x', y'] (see module doc)."""
+
+    def __init__(self, gains: ObserverGains, h: float) -> None:
+        self.gains, self.h = gains, h
+        a = model_matrix()
+        bk = np.zeros((4, 4))
+        bk[2, 0] = bk[3, 1] = 1.0          # B: force into the velocity rows
+        bk[0, 2] = bk[1, 3] = gains.k1     # K: innovation into the position rows
+        self._phi, g = zoh(a, bk, h)
+        self._phi_half, g_half = zoh(a, bk, 0.5 * h)
+        c = np.zeros((2, 4))
+        c[0, 0] = c[1, 1] = 1.0
+        lin = g[:, :2] * (gains.robust / gains.phi if gains.phi > 0 else 0.0) + g[:, 2:]
+        self.spectral_radius = float(max(abs(np.linalg.eigvals(self._phi - lin @ c))))
+        if self.spectral_radius >= 1.0:
+            raise ValueError(f"gyro observer gains k1={gains.k1}, robust={gains.robust}, "
+                             f"phi={gains.phi} are unstable at h={h}: "
+                             f"spectral radius {self.spectral_radius:.3f}")
+        self._rows = [tuple(float(v) for v in np.concatenate([self._phi[i], g[i]]))
+                      for i in range(4)]
+        self._rows_half = [tuple(float(v) for v in np.concatenate([self._phi_half[i], g_half[i]]))
+                           for i in range(4)]
+        self._centres = np.full((gains.nodes, 4), gains.centre)
+        self._inv2b2 = 1.0 / (2.0 * gains.width ** 2)
+        self._lag = math.exp(-gains.filter_pole * h)
+        self._lag_in = (1.0 - self._lag) / gains.filter_pole
+        self.reset()
+
+    def reset(self) -> None:
+        """X^ = 0 (the paper's X0), W^ = 0, filter state 0."""
+        self.xhat = [0.0, 0.0, 0.0, 0.0]
+        self.weights = np.zeros((self.gains.nodes, 2))
+        self._sbar = np.zeros(self.gains.nodes)
+        self.innov = (0.0, 0.0)
+        self.robust = (0.0, 0.0)
+        self.fhat = (0.0, 0.0)
+
+    def correct(self, y: tuple[float, float]) -> None:
+        """Take the measured positions: innovation, robust term, network output."""
+        g = self.gains
+        ex, ey = y[0] - self.xhat[0], y[1] - self.xhat[1]
+        self.innov = (ex, ey)
+        if g.phi > 0:
+            self.robust = (g.robust * max(-1.0, min(1.0, ex / g.phi)),
+                           g.robust * max(-1.0, min(1.0, ey / g.phi)))
+        else:
+            self.robust = (math.copysign(g.robust, ex) if ex else 0.0,
+                           math.copysign(g.robust, ey) if ey else 0.0)
+        d = np.asarray(self.xhat) - self._centres
+        self._sigma = np.exp(-(d * d).sum(axis=1) * self._inv2b2)
+        fx, fy = self.weights.T @ self._sigma
+        self.fhat = (float(fx), float(fy))
+
+    def _propagate(self, rows: list, u: tuple[float, float], innov: tuple[float, float]) -> list[float]:
+        ix, iy = u[0] + self.fhat[0] + self.robust[0], u[1] + self.fhat[1] + self.robust[1]
+        x = self.xhat
+        return [r[0] * x[0] + r[1] * x[1] + r[2] * x[2] + r[3] * x[3]
+                + r[4] * ix + r[5] * iy + r[6] * innov[0] + r[7] * innov[1] for r in rows]
+
+    def half_step(self, u: tuple[float, float]) -> list[float]:
+        """The estimate at mid-tick under drive ``u`` (for zero-order-hold compensation)."""
+        return self._propagate(self._rows_half, u, self.innov)
+
+    def predict(self, u: tuple[float, float]) -> None:
+        """Advance X^ over the tick with the held drive; adapt W^ (eq. (29))."""
+        self.xhat = self._propagate(self._rows, u, self.innov)
+        if self.gains.f:
+            step = self.h * self.gains.f
+            self.weights += step * np.outer(self._sbar, self.innov)
+        self._sbar = self._lag * self._sbar + self._lag_in * self._sigma
+
+    def coast(self, u: tuple[float, float]) -> None:
+        """Advance X^ over a tick with no measurement (a lost sensor frame)."""
+        self.xhat = self._propagate(self._rows, u, (0.0, 0.0))
