@@ -173,7 +173,7 @@ class FaultInjector:
     def __post_init__(self) -> None:
         self._rng = random.Random(self.seed)
         self._held: list[can.Message] = []  # reorder: frames waiting for the next one
-        self._babble_next: dict[int, float] = {}
+        self._babble_next: dict[int, int] = {}
 
     def _note(self, t: float, kind: FaultKind, frame_id: int, detail: str = "") -> None:
         self.log.append(Injected(t, kind, frame_id, detail))
@@ -223,19 +223,22 @@ class FaultInjector:
         return _copy(msg, bytes(data))
 
     def babble(self, t: float) -> list[can.Message]:
-        """Frames a babbling node puts on the bus up to time ``t``."""
+        """Frames a babbling node puts on the bus up to time ``t`` (inclusive)."""
         out: list[can.Message] = []
         for i, spec in enumerate(self.specs):
-            if spec.kind != FaultKind.BABBLE or not spec.active(t):
+            if spec.kind != FaultKind.BABBLE or t < spec.start:
                 continue
-            nxt = self._babble_next.setdefault(i, max(spec.start, 0.0))
-            while nxt <= t:
+            n = self._babble_next.get(i, 0)  # frames sent so far: times start + n / rate
+            while True:
+                when = spec.start + n / spec.rate
+                if when > t or when >= spec.end:
+                    break
                 data = bytes(self._rng.getrandbits(8) for _ in range(spec.babble_dlc))
                 out.append(can.Message(arbitration_id=spec.babble_id, data=data,
-                                       is_extended_id=False, timestamp=nxt))
-                self._note(nxt, spec.kind, spec.babble_id)
-                nxt += 1.0 / spec.rate
-            self._babble_next[i] = nxt
+                                       is_extended_id=False, timestamp=when))
+                self._note(when, spec.kind, spec.babble_id)
+                n += 1
+            self._babble_next[i] = n
         return out
 
     def counts(self) -> dict[str, int]:
