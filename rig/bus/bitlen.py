@@ -11,6 +11,7 @@ switch is modelled at bit boundaries.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -43,38 +44,61 @@ def fd_dlc_length(n: int) -> int:
     raise ValueError(f"CAN FD payload of {n} bytes exceeds 64")
 
 
-def _bits(value: int, width: int) -> list[int]:
-    return [(value >> (width - 1 - i)) & 1 for i in range(width)]
+def _bits(value: int, width: int) -> str:
+    return format(value, f"0{width}b")
 
 
-def _crc(bits: Sequence[int], poly: int, width: int, init: int = 0) -> int:
-    crc = init
-    top = 1 << (width - 1)
+def _crc_table(poly: int, width: int) -> tuple[int, ...]:
     mask = (1 << width) - 1
-    for b in bits:
-        fb = b ^ (1 if crc & top else 0)
-        crc = (crc << 1) & mask
-        if fb:
-            crc ^= poly
+    top = 1 << (width - 1)
+    table = []
+    for byte in range(256):
+        crc = byte << (width - 8)
+        for _ in range(8):
+            crc = ((crc << 1) ^ poly) & mask if crc & top else (crc << 1) & mask
+        table.append(crc)
+    return tuple(table)
+
+
+_CRC15_TABLE = _crc_table(0x4599, 15)
+
+
+def _crc15(bits: str) -> int:
+    """CAN CRC-15 of a bit string (init 0), byte-wise from a table.
+
+    Leading zeros leave a zero-initialised CRC unchanged, so the string is
+    left-padded to whole bytes.
+    """
+    n = -len(bits) % 8
+    crc = 0
+    for byte in int(bits, 2).to_bytes((len(bits) + n) // 8, "big"):
+        crc = ((crc << 8) & 0x7FFF) ^ _CRC15_TABLE[((crc >> 7) ^ byte) & 0xFF]
     return crc
 
 
-def count_stuff_bits(bits: Sequence[int], upto: int | None = None) -> int:
+# runs shorter than 4 cannot reach 5 even with a carried stuff bit
+_LONG_RUN = re.compile("0{4,}|1{4,}")
+
+
+def count_stuff_bits(bits: Sequence[int] | str, upto: int | None = None) -> int:
     """Stuff bits a transmitter inserts into ``bits`` (after five equal bits).
 
-    With ``upto``, only those inserted after the first ``upto`` bits.
+    With ``upto``, only those inserted while sending the first ``upto`` bits.
+    A stuff bit is the complement of the run it ends, so it counts as the
+    first bit of the next run when a run's length (with such a carried bit)
+    is a multiple of five.
     """
+    s = bits if isinstance(bits, str) else "".join("1" if b else "0" for b in bits)
+    if upto is not None:
+        s = s[:upto]
     stuffed = 0
-    run_bit, run_len = -1, 0
-    for b in bits[:upto]:
-        if b == run_bit:
-            run_len += 1
-        else:
-            run_bit, run_len = b, 1
-        if run_len == 5:
-            stuffed += 1
-            # the complementary stuff bit starts a new run of length 1
-            run_bit, run_len = 1 - b, 1
+    carry_end = -1  # where a run ended with a stuff bit
+    for m in _LONG_RUN.finditer(s):
+        start, end = m.span()
+        k, r = divmod(end - start + (start == carry_end), 5)
+        if k:
+            stuffed += k
+            carry_end = -1 if r else end
     return stuffed
 
 
@@ -83,16 +107,14 @@ def _dlc_code(n: int) -> int:
 
 
 def _header(arbitration_id: int, extended: bool, remote: bool, fd: bool, brs: bool,
-            dlc: int) -> list[int]:
-    bits = [0]  # SOF
+            dlc: int) -> str:
+    rtr = "0" if fd or not remote else "1"  # FD has RRS (always dominant) in its place
     if extended:
-        bits += _bits(arbitration_id >> 18, 11) + [1, 1] + _bits(arbitration_id & 0x3FFFF, 18)
-        bits += [0 if fd else int(remote)]  # RRS (FD) / RTR
-        bits += [1, 0, int(brs), 0] if fd else [0, 0]  # FDF res BRS ESI / r1 r0
+        bits = "0" + _bits(arbitration_id >> 18, 11) + "11" + _bits(arbitration_id & 0x3FFFF, 18)
+        bits += rtr + ("10" + str(int(brs)) + "0" if fd else "00")  # FDF res BRS ESI / r1 r0
     else:
-        bits += _bits(arbitration_id, 11)
-        bits += [0 if fd else int(remote), 0]  # RRS/RTR, IDE
-        bits += [1, 0, int(brs), 0] if fd else [0]  # FDF res BRS ESI / r0
+        bits = "0" + _bits(arbitration_id, 11) + rtr + "0"  # SOF ID RTR/RRS IDE
+        bits += "10" + str(int(brs)) + "0" if fd else "0"  # FDF res BRS ESI / r0
     return bits + _bits(dlc, 4)
 
 
@@ -110,10 +132,10 @@ def frame_bits(arbitration_id: int, data: bytes = b"", *, extended: bool = False
         if remote:
             data = b""
     header = _header(arbitration_id, extended, remote, fd, brs, code)
-    payload = [b for byte in data for b in _bits(byte, 8)]
+    payload = _bits(int.from_bytes(data, "big"), 8 * len(data)) if data else ""
     if not fd:
         body = header + payload
-        body += _bits(_crc(body, 0x4599, 15), 15)
+        body += _bits(_crc15(body), 15)
         stuff = count_stuff_bits(body)
         return FrameBits(nominal=len(body) + stuff + _TRAILER, stuff=stuff)
     dynamic = header + payload

@@ -1,0 +1,345 @@
+"""The embedded bus as a python-can interface: ``can.Bus(interface="hilrig", channel="rig0")``.
+
+Received messages are :class:`EmbeddedMessage`: ``timestamp`` is the end of
+the frame's bus slot (its EOF plus the 3-bit intermission, when the bus is
+free again) and ``sof_timestamp`` its start of frame, both CLOCK_MONOTONIC
+seconds (``time.monotonic()`` / ``time.perf_counter()`` on Linux) shared by
+every process on the host; ``timestamp - sof_timestamp`` is the frame's
+``bitlen.message_bits(msg).duration_s(bitrate, data_bitrate)`` in
+``bitrate`` timing and 0 in ``ideal`` timing.
+
+``send`` returns once the frame is written to the server's socket (checked,
+in arbitration; not yet on the wire); it blocks, up to ``timeout``, only
+while this node already has 256 frames waiting (a full TX FIFO).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import can
+
+from rig.bus.embedded import wire
+from rig.errors import BusError, ConfigError, FrameError
+
+_HSIZE = wire.HEADER.size
+_PACKAGE_ROOT = str(Path(__file__).resolve().parents[3])  # holds the ``rig`` package
+DEFAULT_CHANNEL = "rig0"
+DEFAULT_BITRATE = 1_000_000
+
+
+class EmbeddedMessage(can.Message):
+    """A received frame with its start-of-frame bus time as well."""
+
+    __slots__ = ("sof_timestamp",)
+
+
+def _handshake_flags(fd: bool | None, timing: str | None, own: bool, monitor: bool) -> int:
+    flags = wire.H_MONITOR if monitor else 0
+    if own:
+        flags |= wire.H_OWN
+    if fd is not None:
+        flags |= wire.H_FD_GIVEN | (wire.H_FD if fd else 0)
+    if timing is not None:
+        flags |= wire.H_TIMING_GIVEN | (wire.H_IDEAL if timing == "ideal" else 0)
+    return flags
+
+
+def _recv_record(sock: socket.socket, buf: bytearray, what: str) -> tuple:
+    """One control record (blocking, with the socket's timeout); rest stays in ``buf``."""
+    while True:
+        if len(buf) >= _HSIZE:
+            head = wire.HEADER.unpack_from(buf)
+            end = _HSIZE + head[3]
+            if len(buf) >= end:
+                payload = bytes(buf[_HSIZE:end])
+                del buf[:end]
+                return head + (payload,)
+        try:
+            data = sock.recv(1 << 16)
+        except socket.timeout:
+            raise BusError(f"{what}: the server did not answer") from None
+        if not data:
+            raise ConnectionResetError(f"{what}: the server closed the connection")
+        buf += data
+
+
+def _hello(sock: socket.socket, buf: bytearray, channel: str, *, bitrate: int | None,
+           data_bitrate: int | None, fd: bool | None, timing: str | None, own: bool,
+           monitor: bool) -> tuple:
+    sock.sendall(wire.HEADER.pack(wire.HELLO, _handshake_flags(fd, timing, own, monitor), 0, 0,
+                                  bitrate or 0, float(data_bitrate or 0), float(wire.VERSION)))
+    kind, flags, _, _, rate, data_rate, _, payload = _recv_record(
+        sock, buf, f"embedded bus channel {channel!r}")
+    if kind == wire.REFUSE:
+        raise BusError(f"embedded bus channel {channel!r} refused the connection: "
+                       f"{payload.decode(errors='replace')}; open it with the bus's settings "
+                       f"(see `rig bus stats --channel {channel}`) or stop its server")
+    if kind != wire.WELCOME:
+        raise BusError(f"embedded bus channel {channel!r}: unexpected answer {kind}")
+    return bool(flags & wire.H_FD), "ideal" if flags & wire.H_IDEAL else "bitrate", rate, \
+        int(data_rate)
+
+
+def _start_server(channel: str, bitrate: int, data_bitrate: int | None, fd: bool, timing: str,
+                  linger: float, timeout: float) -> None:
+    """Start a detached server for ``channel`` and wait until it listens."""
+    cmd = [sys.executable, "-m", "rig.bus.embedded.server", "--channel", channel,
+           "--bitrate", str(bitrate), "--timing", timing, "--auto", "--linger", str(linger)]
+    if fd:
+        cmd.append("--fd")
+    if data_bitrate:
+        cmd += ["--data-bitrate", str(data_bitrate)]
+    if hasattr(os, "fork"):
+        cmd.append("--detach")
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (_PACKAGE_ROOT, env.get("PYTHONPATH")) if p)
+    log_path = wire.runtime_dir() / f"{channel}.log"
+    r, w = os.pipe()
+    try:
+        with open(log_path, "ab") as log:
+            proc = subprocess.Popen(cmd + ["--ready-fd", str(w)], pass_fds=(w,), env=env,
+                                    stdin=subprocess.DEVNULL, stdout=log, stderr=log)
+        os.close(w)
+        w = -1
+        answer = b""
+        deadline = time.monotonic() + timeout
+        while not answer.endswith(b"\n"):
+            ready, _, _ = select.select([r], [], [], max(0.0, deadline - time.monotonic()))
+            chunk = os.read(r, 512) if ready else b""
+            if not chunk:
+                break
+            answer += chunk
+        if hasattr(os, "fork"):
+            proc.wait(timeout)  # the forking parent, gone at once (else: the server itself)
+    except (OSError, subprocess.SubprocessError) as exc:
+        raise BusError(f"cannot start the embedded bus server for channel {channel!r}: "
+                       f"{exc}") from exc
+    finally:
+        os.close(r)
+        if w >= 0:
+            os.close(w)
+    if answer.strip() != b"ok":
+        why = answer.decode(errors="replace").strip() or "it exited without a word"
+        raise BusError(f"the embedded bus server for channel {channel!r} did not start ({why}); "
+                       f"see {log_path}")
+
+
+class EmbeddedBus(can.BusABC):
+    """A node on the embedded bus (python-can interface ``hilrig``).
+
+    Args:
+        channel: the bus's name (default ``rig0``); one server per channel.
+        can_filters: as python-can defines them (applied in this process).
+        bitrate: arbitration bitrate; None takes the running bus's (1 Mbit/s if new).
+        data_bitrate: CAN FD data-phase bitrate (default: the bitrate).
+        fd: a CAN FD bus; None takes the running bus's (classic if new).
+        timing: ``"bitrate"`` (frames hold the bus for their bit time) or
+            ``"ideal"`` (delivered at once); or a ``can.BitTiming`` /
+            ``can.BitTimingFd`` giving the bitrates.
+        receive_own_messages: also receive the frames this node sends.
+        linger: seconds an auto-started server outlives its last node.
+        start_server: start a server if none runs (else :class:`BusError`).
+    """
+
+    def __init__(self, channel: Any = DEFAULT_CHANNEL, can_filters: Any = None, *,
+                 bitrate: int | None = None, data_bitrate: int | None = None,
+                 fd: bool | None = None, timing: Any = None,
+                 receive_own_messages: bool = False, linger: float = 2.0,
+                 start_server: bool = True, connect_timeout: float = 15.0,
+                 **unknown: Any) -> None:
+        if unknown:  # python-can passes config-file keys here: refuse typos, do not drop them
+            raise ConfigError(f"unknown option(s) for the embedded bus: {', '.join(unknown)} "
+                              f"(known: bitrate, data_bitrate, fd, timing, "
+                              f"receive_own_messages, can_filters, linger, start_server)")
+        self.channel = wire.check_channel(DEFAULT_CHANNEL if channel is None else channel)
+        if isinstance(timing, can.BitTimingFd):
+            bitrate, data_bitrate, fd = timing.nom_bitrate, timing.data_bitrate, True
+            timing = None
+        elif isinstance(timing, can.BitTiming):
+            bitrate, timing = timing.bitrate, None
+        elif timing is not None and timing not in wire.TIMINGS:
+            raise ConfigError(f"timing {timing!r} is not one of {', '.join(wire.TIMINGS)}")
+        bitrate = None if bitrate is None else wire.check_bitrate(bitrate)
+        data_bitrate = None if data_bitrate is None else \
+            wire.check_bitrate(data_bitrate, "data bitrate")
+        if data_bitrate and fd is False:
+            raise ConfigError(f"data bitrate {data_bitrate} needs a CAN FD bus (fd=True)")
+        self._send_lock = threading.Lock()
+        self._rx: deque[EmbeddedMessage] = deque()
+        self._buf = bytearray()
+        self._own = bool(receive_own_messages)
+        self._sock = self._connect(bitrate, data_bitrate, fd, timing, linger, start_server,
+                                   connect_timeout)
+        self._sock.settimeout(0.0)  # sends and receives try first, then select()
+        self._can_protocol = can.CanProtocol.CAN_FD if self.fd else can.CanProtocol.CAN_20
+        self.channel_info = (f"hilrig embedded bus {self.channel!r} ({self.bitrate} bit/s"
+                             f"{f', FD data {self.data_bitrate} bit/s' if self.fd else ''}, "
+                             f"{self.timing} timing)")
+        super().__init__(self.channel, can_filters)
+
+    def _connect(self, bitrate: int | None, data_bitrate: int | None, fd: bool | None,
+                 timing: str | None, linger: float, start_server: bool,
+                 timeout: float) -> socket.socket:
+        ch = self.channel
+        for _ in range(3):  # a server may be closing just as we connect: try again
+            try:
+                sock = wire.connect(ch, timeout)
+            except (OSError, ValueError):
+                if not start_server:
+                    raise BusError(f"no embedded bus server serves channel {ch!r} "
+                                   f"(start one: rig bus serve --channel {ch})") from None
+                with wire.channel_lock(ch):
+                    try:
+                        sock = wire.connect(ch, timeout)
+                    except (OSError, ValueError):
+                        _start_server(ch, bitrate or DEFAULT_BITRATE, data_bitrate, bool(fd),
+                                      timing or "bitrate", linger, timeout)
+                        try:
+                            sock = wire.connect(ch, timeout)
+                        except (OSError, ValueError) as exc:
+                            raise BusError(f"embedded bus server for channel {ch!r} started "
+                                           f"but cannot be reached: {exc}") from exc
+            try:
+                self.fd, self.timing, self.bitrate, self.data_bitrate = _hello(
+                    sock, self._buf, ch, bitrate=bitrate, data_bitrate=data_bitrate, fd=fd,
+                    timing=timing, own=self._own, monitor=False)
+                return sock
+            except (ConnectionError, BrokenPipeError):
+                sock.close()
+                self._buf.clear()
+            except BaseException:
+                sock.close()
+                raise
+        raise BusError(f"embedded bus channel {ch!r}: the server kept closing connections; "
+                       f"see {wire.runtime_dir() / (ch + '.log')}")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Hand ``msg`` to the bus; :class:`FrameError` if it is not a valid frame."""
+        flags = (wire.EXT if msg.is_extended_id else 0) | (wire.RTR if msg.is_remote_frame else 0) \
+            | (wire.FD if msg.is_fd else 0) | (wire.BRS if msg.bitrate_switch else 0) \
+            | (wire.ESI if msg.error_state_indicator else 0)
+        data = bytes(msg.data) if msg.data else b""
+        if msg.is_error_frame:
+            raise FrameError(f"frame 0x{msg.arbitration_id:X}: error frames cannot be sent",
+                             msg.arbitration_id)
+        wire.check_frame(msg.arbitration_id, flags, msg.dlc, len(data), self.fd)
+        rec = wire.HEADER.pack(wire.FRAME, flags, msg.dlc, len(data), msg.arbitration_id,
+                               time.monotonic(), 0.0) + data
+        with self._send_lock:
+            view = memoryview(rec)
+            deadline = None if timeout is None else time.monotonic() + timeout
+            while view:
+                try:
+                    view = view[self._sock.send(view):]
+                    continue
+                except BlockingIOError:
+                    pass
+                except OSError as exc:
+                    raise BusError(f"embedded bus channel {self.channel!r}: send failed: "
+                                   f"{exc}") from exc
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0 or \
+                        not select.select([], [self._sock], [], left)[1]:
+                    raise can.CanOperationError(
+                        f"send of frame 0x{msg.arbitration_id:X} timed out after {timeout} s "
+                        f"(the bus is saturated)")
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        rx = self._rx
+        if rx:
+            return rx.popleft(), False
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            try:
+                data = self._sock.recv(1 << 16)
+            except BlockingIOError:
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0 or \
+                        not select.select([self._sock], [], [], left)[0]:
+                    return None, False
+                continue
+            except OSError as exc:
+                raise BusError(f"embedded bus channel {self.channel!r}: {exc}") from exc
+            if not data:
+                raise BusError(f"embedded bus channel {self.channel!r}: the server went away")
+            self._parse(data)
+            if rx:
+                return rx.popleft(), False
+
+    def _parse(self, data: bytes) -> None:
+        buf = self._buf
+        buf += data
+        off, n, channel, append = 0, len(buf), self.channel, self._rx.append
+        unpack = wire.HEADER.unpack_from
+        while n - off >= _HSIZE:
+            kind, flags, dlc, length, aid, sof, eof = unpack(buf, off)
+            end = off + _HSIZE + length
+            if end > n:
+                break
+            if kind == wire.FRAME:
+                msg = EmbeddedMessage(
+                    timestamp=eof, arbitration_id=aid, is_extended_id=bool(flags & wire.EXT),
+                    is_remote_frame=bool(flags & wire.RTR), is_fd=bool(flags & wire.FD),
+                    bitrate_switch=bool(flags & wire.BRS),
+                    error_state_indicator=bool(flags & wire.ESI), dlc=dlc,
+                    data=buf[off + _HSIZE:end], channel=channel,
+                    is_rx=not flags & wire.OWN, check=False)
+                msg.sof_timestamp = sof
+                append(msg)
+            off = end
+        del buf[:off]
+
+    def stats(self) -> dict:
+        """The bus's counters and load (see :func:`stats`)."""
+        return stats(self.channel)
+
+    def shutdown(self) -> None:
+        if not self._is_shutdown:
+            self._sock.close()
+        super().shutdown()
+
+    @staticmethod
+    def _detect_available_configs() -> list[dict]:
+        try:
+            names = sorted(p.stem for p in wire.runtime_dir().glob("*.sock"))
+        except BusError:
+            return []
+        return [{"interface": "hilrig", "channel": name} for name in names]
+
+
+def stats(channel: Any = DEFAULT_CHANNEL, timeout: float = 5.0) -> dict:
+    """Counters and bus load of a running channel, from any process.
+
+    Keys: ``frames``, ``per_id`` (``"0x181"``; 8 hex digits: extended),
+    ``load_window`` (busy fraction over the last ``window_s``), ``load_total``
+    (since the server started, ``uptime_s``), ``busy_s``, ``errors``
+    (``invalid_frames``, ``protocol_errors``, ``rx_overruns``), ``nodes``,
+    ``pending`` and the bus settings.  Load counts modelled bit time.
+    """
+    ch = wire.check_channel(channel)
+    try:
+        sock = wire.connect(ch, timeout)
+    except (OSError, ValueError):
+        raise BusError(f"no embedded bus server serves channel {ch!r} (nothing has it open; "
+                       f"start one: rig bus serve --channel {ch})") from None
+    with sock:
+        buf = bytearray()
+        try:
+            _hello(sock, buf, ch, bitrate=None, data_bitrate=None, fd=None, timing=None,
+                   own=False, monitor=True)
+            sock.sendall(wire.HEADER.pack(wire.STATS, 0, 0, 0, 0, 0.0, 0.0))
+            reply = _recv_record(sock, buf, f"stats of channel {ch!r}")
+        except OSError as exc:
+            raise BusError(f"embedded bus channel {ch!r}: stats failed: {exc}") from exc
+    return json.loads(reply[-1])

@@ -1,0 +1,440 @@
+"""The embedded bus server: one process per channel, owner of the bus timeline.
+
+Run ``python -m rig.bus.embedded.server --channel rig0`` (or ``rig bus serve``);
+clients start one themselves (``--auto``: it exits ``--linger`` seconds after
+its last node leaves).  One thread, one ``select`` call: it sleeps until a
+record arrives or the frame on the wire reaches its end (``select`` because
+its timeout has microsecond resolution, epoll's only milliseconds).
+
+Timeline in ``bitrate`` timing: a frame joins arbitration at its send time
+(stamped by the client on the shared CLOCK_MONOTONIC); whenever the bus
+falls idle, every frame ready by then contends and the lowest arbitration
+key wins; it starts (SOF) at ``max(bus free, its send time)`` and ends its
+slot ``bitlen.message_bits`` bit times later (EOF + 3-bit intermission),
+when it is delivered to every node.  In ``ideal`` timing a frame is
+delivered on arrival with ``sof == eof ==`` the server's receive time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import heapq
+import json
+import os
+import select
+import signal
+import socket
+import sys
+import time
+from collections import Counter, deque
+from typing import Sequence
+
+from rig.bus.bitlen import frame_bits
+from rig.bus.embedded import wire
+from rig.bus.embedded.pipeline import Frame, Stage
+from rig.errors import FrameError, RigError
+
+TX_QUEUE_LIMIT = 256  # frames a node may have waiting; beyond, its sends block
+OUT_LIMIT = 4 << 20  # bytes buffered for a node that does not read; beyond, it overruns
+_HSIZE = wire.HEADER.size
+
+
+class _Client:
+    __slots__ = ("sock", "inbuf", "out", "greeted", "node", "own", "pending", "paused")
+
+    def __init__(self, sock: socket.socket) -> None:
+        self.sock = sock
+        self.inbuf = bytearray()
+        self.out = bytearray()
+        self.greeted = False
+        self.node = False
+        self.own = False
+        self.pending = 0
+        self.paused = False
+
+
+class BusServer:
+    """The bus of one channel; :meth:`serve` runs it until stopped."""
+
+    def __init__(self, channel: str, *, bitrate: int = 1_000_000,
+                 data_bitrate: int | None = None, fd: bool = False, timing: str = "bitrate",
+                 auto_exit: bool = False, linger: float = 2.0, window: float = 1.0,
+                 stages: Sequence[Stage] | None = None) -> None:
+        if timing not in wire.TIMINGS:
+            raise RigError(f"timing {timing!r} is not one of {', '.join(wire.TIMINGS)}")
+        self.channel = wire.check_channel(channel)
+        self.bitrate = wire.check_bitrate(bitrate)
+        self.data_bitrate = wire.check_bitrate(data_bitrate, "data bitrate") \
+            if data_bitrate else self.bitrate
+        self.fd, self.ideal = bool(fd), timing == "ideal"
+        self.auto_exit, self.linger, self.window = auto_exit, linger, window
+        self.stages: Sequence[Stage] = tuple(stages) if stages else (Stage(),)
+        self._clients: dict[socket.socket, _Client] = {}
+        self._nodes: list[_Client] = []
+        self._listener: socket.socket | None = None
+        self._arrivals: list[tuple[float, int, Frame]] = []  # by ready time
+        self._contending: list[Frame] = []  # by arbitration key
+        self._on_wire: Frame | None = None
+        self._bus_free = 0.0
+        self._seq = 0
+        self._durations: dict[tuple, float] = {}
+        self._exit_at: float | None = None
+        self.started = time.monotonic()
+        self.frames = 0
+        self.busy = 0.0
+        self.per_id: Counter[str] = Counter()
+        self.errors: Counter[str] = Counter()
+        self._recent: deque[tuple[float, float]] = deque()
+
+    # -- socket plumbing ---------------------------------------------------
+    def bind(self) -> None:
+        """Listen on the channel's address (the caller ensures no other server)."""
+        path = wire.socket_path(self.channel)
+        if wire.use_unix():
+            path.unlink(missing_ok=True)  # stale, from a server that was killed
+            sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            sock.bind(str(path))
+        else:
+            sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            sock.bind(("127.0.0.1", 0))
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text(str(sock.getsockname()[1]))
+            tmp.replace(path)
+        sock.listen(64)
+        sock.setblocking(False)
+        self._listener = sock
+
+    def close(self) -> None:
+        if self._listener is not None:
+            self._listener.close()
+            self._listener = None
+            wire.socket_path(self.channel).unlink(missing_ok=True)
+        for sock in list(self._clients):
+            sock.close()
+        self._clients.clear()
+        self._nodes.clear()
+
+    def serve(self) -> None:
+        """Run until a signal, or (``auto_exit``) ``linger`` s after the last node left."""
+        assert self._listener is not None, "bind() first"
+        if self.auto_exit:
+            self._exit_at = time.monotonic() + self.linger + 5.0  # the starter is connecting
+        wake: float | None = None
+        while True:
+            now = time.monotonic()
+            deadline = min((t for t in (wake, self._exit_at) if t is not None), default=None)
+            if self._exit_at is not None and now >= self._exit_at:
+                return
+            readers = [self._listener] + [c.sock for c in self._clients.values() if not c.paused]
+            writers = [c.sock for c in self._nodes if c.out]
+            r, w, _ = select.select(readers, writers, [],
+                                    None if deadline is None else max(0.0, deadline - now))
+            now = time.monotonic()
+            for sock in r:
+                if sock is self._listener:
+                    self._accept()
+                elif sock in self._clients:
+                    self._read(self._clients[sock], now)
+            wake = None if self.ideal else self._advance(now)
+            self._flush()
+
+    def _accept(self) -> None:
+        try:
+            sock, _ = self._listener.accept()  # type: ignore[union-attr]
+        except OSError:
+            return
+        sock.setblocking(False)
+        self._clients[sock] = _Client(sock)
+
+    def _drop(self, client: _Client, error: str | None = None) -> None:
+        if error:
+            self.errors[error] += 1
+        self._clients.pop(client.sock, None)
+        if client in self._nodes:
+            self._nodes.remove(client)
+            if not self._nodes and self.auto_exit:
+                self._exit_at = time.monotonic() + self.linger
+        client.sock.close()
+
+    def _send(self, client: _Client, kind: int, flags: int = 0, aid: int = 0,
+              t1: float = 0.0, t2: float = 0.0, payload: bytes = b"") -> None:
+        client.out += wire.HEADER.pack(kind, flags, 0, len(payload), aid, t1, t2) + payload
+
+    def _flush(self) -> None:
+        for client in [c for c in self._clients.values() if c.out]:
+            try:
+                n = client.sock.send(client.out)
+            except BlockingIOError:
+                continue
+            except OSError:
+                self._drop(client)
+                continue
+            del client.out[:n]
+
+    # -- records -------------------------------------------------------------
+    def _read(self, client: _Client, now: float) -> None:
+        try:
+            data = client.sock.recv(1 << 18)
+        except BlockingIOError:
+            return
+        except OSError:
+            data = b""
+        if not data:
+            self._flush_one(client)
+            self._drop(client)
+            return
+        buf = client.inbuf
+        buf += data
+        off, n = 0, len(buf)
+        while n - off >= _HSIZE:
+            kind, flags, dlc, length, aid, t1, t2 = wire.HEADER.unpack_from(buf, off)
+            if length > (wire.MAX_PAYLOAD if kind == wire.FRAME else wire.MAX_CONTROL_PAYLOAD):
+                self._drop(client, "protocol_errors")
+                return
+            end = off + _HSIZE + length
+            if end > n:
+                break
+            payload = bytes(buf[off + _HSIZE:end])
+            off = end
+            if kind == wire.FRAME and client.node:
+                self._submit(client, aid, flags, dlc, payload, t1, now)
+            elif kind == wire.HELLO and not client.greeted:
+                if not self._hello(client, flags, aid, t1, t2):
+                    return
+            elif kind == wire.STATS and client.greeted:
+                self._send(client, wire.STATS, payload=json.dumps(self.stats(now)).encode())
+            else:
+                self._drop(client, "protocol_errors")
+                return
+        del buf[:off]
+
+    def _flush_one(self, client: _Client) -> None:
+        try:
+            client.sock.send(client.out)
+        except OSError:
+            pass
+
+    def _hello(self, client: _Client, flags: int, bitrate: int, data_bitrate: float,
+               version: float) -> bool:
+        problems = []
+        if version != wire.VERSION:
+            problems.append(f"protocol version {version:g}, server speaks {wire.VERSION}")
+        if bitrate and bitrate != self.bitrate:
+            problems.append(f"bitrate {bitrate} asked, bus runs at {self.bitrate}")
+        if data_bitrate and int(data_bitrate) != self.data_bitrate:
+            problems.append(f"data bitrate {int(data_bitrate)} asked, bus runs at "
+                            f"{self.data_bitrate}")
+        if flags & wire.H_FD_GIVEN and bool(flags & wire.H_FD) != self.fd:
+            problems.append(f"fd={bool(flags & wire.H_FD)} asked, bus is "
+                            f"{'CAN FD' if self.fd else 'classic CAN'}")
+        if flags & wire.H_TIMING_GIVEN and bool(flags & wire.H_IDEAL) != self.ideal:
+            problems.append(f"timing {'ideal' if flags & wire.H_IDEAL else 'bitrate'} asked, "
+                            f"bus runs {'ideal' if self.ideal else 'bitrate'}")
+        if problems:
+            self._send(client, wire.REFUSE, payload="; ".join(problems).encode())
+            self._flush_one(client)
+            self._drop(client)
+            return False
+        client.greeted = True
+        if not flags & wire.H_MONITOR:
+            client.node, client.own = True, bool(flags & wire.H_OWN)
+            self._nodes.append(client)
+            self._exit_at = None
+        self._send(client, wire.WELCOME, (wire.H_FD if self.fd else 0) |
+                   (wire.H_IDEAL if self.ideal else 0), self.bitrate, self.data_bitrate,
+                   self.started)
+        return True
+
+    # -- the per-frame path -------------------------------------------------
+    def _submit(self, client: _Client, aid: int, flags: int, dlc: int, data: bytes,
+                sent: float, now: float) -> None:
+        try:
+            wire.check_frame(aid, flags, dlc, len(data), self.fd)
+        except FrameError:
+            self.errors["invalid_frames"] += 1
+            return
+        ready = sent if now - 1.0 < sent <= now else now  # a sane send time, else arrival
+        self._seq += 1
+        frame = Frame(aid, flags, dlc, data, ready, client, self._seq,
+                      wire.arbitration_key(aid, flags))
+        for stage in self.stages:
+            for f in stage.submit(frame, now):
+                if self.ideal:
+                    f.sof = f.eof = now
+                    self._finish(f)
+                else:
+                    client.pending += 1
+                    heapq.heappush(self._arrivals, (f.ready, f.seq, f))
+        if client.pending >= TX_QUEUE_LIMIT:
+            client.paused = True  # its socket fills and its sends block, as a full TX FIFO
+
+    def _duration(self, f: Frame) -> float:
+        key = (f.arbitration_id, f.flags, f.dlc, f.data)
+        d = self._durations.get(key)
+        if d is None:
+            if len(self._durations) > 8192:
+                self._durations.clear()
+            d = self._durations[key] = frame_bits(
+                f.arbitration_id, f.data, extended=bool(f.flags & wire.EXT),
+                remote=bool(f.flags & wire.RTR), fd=bool(f.flags & wire.FD),
+                brs=bool(f.flags & wire.BRS), dlc=f.dlc).duration_s(self.bitrate,
+                                                                    self.data_bitrate)
+        return d
+
+    def _advance(self, now: float) -> float | None:
+        """Run the bus timeline up to ``now``; the next time it needs attention."""
+        arrivals, contending = self._arrivals, self._contending
+        while True:
+            f = self._on_wire
+            if f is not None:
+                if f.eof > now:
+                    return f.eof
+                self._on_wire = None
+                self._bus_free = f.eof
+                f.sender.pending -= 1
+                if f.sender.paused and f.sender.pending < TX_QUEUE_LIMIT // 2:
+                    f.sender.paused = False
+                self._finish(f)
+            if contending:
+                t = self._bus_free  # they have waited since the last decision
+            elif arrivals:
+                t = max(self._bus_free, arrivals[0][0])
+            else:
+                return None
+            if t > now:
+                return t
+            while arrivals and arrivals[0][0] <= t:
+                heapq.heappush(contending, heapq.heappop(arrivals)[2])
+            f = heapq.heappop(contending)
+            f.sof = t
+            f.eof = t + self._duration(f)
+            self._on_wire = f
+
+    def _finish(self, f: Frame) -> None:
+        for stage in self.stages:
+            f = stage.on_wire(f)  # type: ignore[assignment]
+            if f is None:
+                return
+        dur = self._duration(f)
+        self.frames += 1
+        self.busy += dur
+        ext = f.flags & wire.EXT
+        self.per_id[f"0x{f.arbitration_id:08X}" if ext else f"0x{f.arbitration_id:03X}"] += 1
+        recent = self._recent
+        recent.append((f.eof - dur, f.eof))
+        while recent[0][1] < f.eof - self.window:
+            recent.popleft()
+        head = (f.flags, f.dlc, len(f.data), f.arbitration_id, f.sof, f.eof)
+        rec = wire.HEADER.pack(wire.FRAME, *head) + f.data
+        for c in self._nodes:
+            if c is f.sender:
+                if not c.own:
+                    continue
+                c.out += wire.HEADER.pack(wire.FRAME, f.flags | wire.OWN, *head[1:]) + f.data
+            elif len(c.out) < OUT_LIMIT:
+                c.out += rec
+            else:
+                self.errors["rx_overruns"] += 1  # that node is not reading: it loses frames
+
+    def stats(self, now: float) -> dict:
+        """Counters and bus load (modelled bit time over wall time)."""
+        lo = now - self.window
+        recent = sum(min(e, now) - max(s, lo) for s, e in self._recent if e > lo and s < now)
+        uptime = max(now - self.started, 1e-9)
+        return {"channel": self.channel, "bitrate": self.bitrate,
+                "data_bitrate": self.data_bitrate, "fd": self.fd,
+                "timing": "ideal" if self.ideal else "bitrate", "nodes": len(self._nodes),
+                "uptime_s": uptime, "frames": self.frames, "busy_s": self.busy,
+                "load_total": self.busy / uptime, "window_s": self.window,
+                "load_window": recent / self.window,
+                "pending": len(self._arrivals) + len(self._contending),
+                "errors": {k: self.errors[k] for k in
+                           ("invalid_frames", "protocol_errors", "rx_overruns")},
+                "per_id": dict(sorted(self.per_id.most_common(2000)))}
+
+
+def _low_timer_slack() -> None:
+    """Ask Linux for 1 ns timer slack (default 50 us) so wake-ups land on time."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(29, 1, 0, 0, 0)  # PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        pass
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m rig.bus.embedded.server",
+                                description="Serve one channel of the embedded CAN bus.")
+    p.add_argument("--channel", default="rig0")
+    p.add_argument("--bitrate", type=int, default=1_000_000)
+    p.add_argument("--data-bitrate", type=int, default=None)
+    p.add_argument("--fd", action="store_true")
+    p.add_argument("--timing", choices=wire.TIMINGS, default="bitrate")
+    p.add_argument("--auto", action="store_true",
+                   help="exit --linger seconds after the last node leaves")
+    p.add_argument("--linger", type=float, default=2.0)
+    p.add_argument("--ready-fd", type=int, default=None,
+                   help="write 'ok' or the error to this fd once listening (starter holds the lock)")
+    p.add_argument("--detach", action="store_true", help="fork into a new session first")
+    return p
+
+
+def run_server(server: BusServer, ready_fd: int | None = None) -> None:
+    """Bind (under the channel lock unless a starter holds it) and serve until stopped."""
+    def _stop(signum: int, _frame: object) -> None:
+        raise SystemExit(0)
+
+    signal.signal(signal.SIGTERM, _stop)
+    _low_timer_slack()
+    try:
+        if ready_fd is None:
+            with wire.channel_lock(server.channel):
+                try:
+                    wire.connect(server.channel, 1.0).close()
+                except (OSError, ValueError):
+                    server.bind()
+                else:
+                    raise RigError(f"an embedded bus server already serves channel "
+                                   f"{server.channel!r} ({wire.socket_path(server.channel)})")
+        else:
+            server.bind()
+    except BaseException as exc:
+        if ready_fd is not None:
+            os.write(ready_fd, f"error: {exc}\n".encode())
+            os.close(ready_fd)
+        raise
+    if ready_fd is not None:
+        os.write(ready_fd, b"ok\n")
+        os.close(ready_fd)
+    try:
+        server.serve()
+    finally:
+        server.close()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.detach:
+        if os.fork():
+            os._exit(0)  # the starter reaps this at once; the server lives on, unparented
+        os.setsid()
+    try:
+        try:
+            server = BusServer(args.channel, bitrate=args.bitrate,
+                               data_bitrate=args.data_bitrate, fd=args.fd, timing=args.timing,
+                               auto_exit=args.auto, linger=args.linger)
+        except RigError as exc:
+            if args.ready_fd is not None:
+                os.write(args.ready_fd, f"error: {exc}\n".encode())
+            raise
+        run_server(server, args.ready_fd)
+    except KeyboardInterrupt:
+        return 0
+    except (RigError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,191 @@
+"""What the embedded bus's server and clients share: addresses, records, frame checks.
+
+Every record on a connection is one fixed header, :data:`HEADER`, followed by
+``length`` payload bytes::
+
+    kind u8 | flags u8 | dlc u8 | length u16 | arbitration_id u32 | t1 f64 | t2 f64
+
+- ``FRAME`` client -> server: ``t1`` is the send time; server -> client:
+  ``t1`` start of frame, ``t2`` end of the frame's bus slot (see below).
+- ``HELLO`` client -> server: ``arbitration_id`` = bitrate (0: any), ``t1`` =
+  data bitrate (0: any), ``t2`` = protocol version, flags ``H_*``.
+- ``WELCOME`` server -> client: the bus settings, same fields; ``REFUSE``:
+  payload is the reason (UTF-8). ``STATS``: request (empty) / reply (JSON).
+
+Times are CLOCK_MONOTONIC seconds (``time.monotonic()``, the same clock as
+``time.perf_counter()`` on Linux), shared by every process on the host.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+import socket
+import struct
+import tempfile
+from pathlib import Path
+from typing import Iterator
+
+try:
+    import fcntl
+except ImportError:  # not on Windows: there the starter race is not guarded
+    fcntl = None  # type: ignore[assignment]
+
+from rig.bus.bitlen import FD_LENGTHS
+from rig.errors import BusError, ConfigError, FrameError
+
+VERSION = 1
+HEADER = struct.Struct("<BBBHIdd")
+MAX_PAYLOAD = 64
+MAX_CONTROL_PAYLOAD = 60000
+
+# record kinds
+FRAME, HELLO, WELCOME, REFUSE, STATS = 1, 2, 3, 4, 5
+
+# frame flags
+EXT, RTR, FD, BRS, ESI, OWN = 1, 2, 4, 8, 16, 32
+FRAME_FLAGS = EXT | RTR | FD | BRS | ESI
+
+# hello / welcome flags
+H_FD, H_FD_GIVEN, H_IDEAL, H_TIMING_GIVEN, H_OWN, H_MONITOR = 1, 2, 4, 8, 16, 32
+
+TIMINGS = ("bitrate", "ideal")
+_CHANNEL = re.compile(r"[A-Za-z0-9_.-]{1,64}\Z")
+_FD_LENGTH_SET = frozenset(FD_LENGTHS)
+
+
+def check_channel(channel: object) -> str:
+    """The channel name as a string; it names files, so keep it plain."""
+    name = str(channel)
+    if not _CHANNEL.match(name) or name.startswith("."):
+        raise ConfigError(f"embedded bus channel {name!r} is not a plain name "
+                          f"(letters, digits, '_', '.', '-'; at most 64)")
+    return name
+
+
+def check_bitrate(value: object, what: str = "bitrate") -> int:
+    """A bitrate in bit/s, 1 kbit/s .. 16 Mbit/s."""
+    try:
+        rate = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise ConfigError(f"{what} {value!r} is not a number of bit/s") from None
+    if not rate.is_integer() or not 1_000 <= rate <= 16_000_000:
+        raise ConfigError(f"{what} {value!r} is not a whole number of bit/s in 1000..16000000")
+    return int(rate)
+
+
+def runtime_dir() -> Path:
+    """Per-user directory of the servers' sockets, locks and logs.
+
+    ``$HILRIG_RUNTIME_DIR``, else ``$XDG_RUNTIME_DIR/hilrig``, else
+    ``<tmp>/hilrig-<uid>``; created mode 0700.
+    """
+    explicit = os.environ.get("HILRIG_RUNTIME_DIR")
+    xdg = os.environ.get("XDG_RUNTIME_DIR")
+    if explicit:
+        path = Path(explicit)
+    elif xdg and os.path.isdir(xdg) and os.access(xdg, os.W_OK):
+        path = Path(xdg) / "hilrig"
+    else:
+        uid = os.getuid() if hasattr(os, "getuid") else os.getpid()
+        path = Path(tempfile.gettempdir()) / f"hilrig-{uid}"
+    try:
+        path.mkdir(mode=0o700, parents=True, exist_ok=True)
+    except OSError as exc:
+        raise BusError(f"cannot create the embedded bus runtime directory {path}: {exc}; "
+                       f"set HILRIG_RUNTIME_DIR to a writable directory") from exc
+    return path
+
+
+def use_unix() -> bool:
+    return hasattr(socket, "AF_UNIX")
+
+
+def socket_path(channel: str) -> Path:
+    """The Unix socket of ``channel`` (or, without AF_UNIX, its TCP port file)."""
+    return runtime_dir() / (f"{channel}.sock" if use_unix() else f"{channel}.port")
+
+
+def connect(channel: str, timeout: float) -> socket.socket:
+    """A connected socket to ``channel``'s server; OSError if none is listening."""
+    path = socket_path(channel)
+    if use_unix():
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        target: object = str(path)
+    else:
+        port = int(path.read_text())  # FileNotFoundError / ValueError: no server
+        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        target = ("127.0.0.1", port)
+    sock.settimeout(timeout)
+    try:
+        sock.connect(target)
+    except BaseException:
+        sock.close()
+        raise
+    return sock
+
+
+def check_frame(arbitration_id: int, flags: int, dlc: int, length: int, fd_bus: bool) -> None:
+    """Raise :class:`FrameError` unless the frame can go on this bus."""
+    ext = flags & EXT
+    if flags & ~FRAME_FLAGS:
+        raise FrameError(f"frame 0x{arbitration_id:X}: unknown flag bits 0x{flags:02X}",
+                         arbitration_id)
+    if not 0 <= arbitration_id <= (0x1FFFFFFF if ext else 0x7FF):
+        kind = "29-bit limit 0x1FFFFFFF" if ext else \
+            "11-bit limit 0x7FF (set is_extended_id for a 29-bit ID)"
+        raise FrameError(f"arbitration ID 0x{arbitration_id:X} exceeds the {kind}",
+                         arbitration_id)
+    name = f"frame 0x{arbitration_id:X}"
+    if flags & FD:
+        if not fd_bus:
+            raise FrameError(f"{name} is a CAN FD frame but the bus is classic CAN "
+                             f"(open it with fd=True)", arbitration_id)
+        if flags & RTR:
+            raise FrameError(f"{name}: CAN FD has no remote frames", arbitration_id)
+        if length not in _FD_LENGTH_SET:
+            raise FrameError(f"{name}: CAN FD payload of {length} bytes is not one of "
+                             f"{', '.join(map(str, FD_LENGTHS))}", arbitration_id)
+        if dlc != length:
+            raise FrameError(f"{name}: DLC {dlc} does not match its {length} data bytes",
+                             arbitration_id)
+        return
+    if flags & (BRS | ESI):
+        raise FrameError(f"{name}: bitrate switch / ESI need a CAN FD frame", arbitration_id)
+    if dlc > 8:
+        raise FrameError(f"{name}: DLC {dlc} exceeds 8 on classic CAN", arbitration_id)
+    if flags & RTR:
+        if length:
+            raise FrameError(f"{name}: a remote frame carries no data ({length} bytes given)",
+                             arbitration_id)
+    elif length != dlc:
+        raise FrameError(f"{name}: DLC {dlc} does not match its {length} data bytes",
+                         arbitration_id)
+
+
+def arbitration_key(arbitration_id: int, flags: int) -> int:
+    """Lower wins: the arbitration field's bits (0 dominant) as one integer.
+
+    Standard: ID, RTR, IDE=0; extended: base ID, SRR=1, IDE=1, ID extension,
+    RTR.  So at equal base ID a standard data frame beats an extended one,
+    and data beats remote.
+    """
+    rtr = 1 if flags & RTR and not flags & FD else 0
+    if flags & EXT:
+        return (((arbitration_id >> 18) << 2 | 0b11) << 19) | (arbitration_id & 0x3FFFF) << 1 | rtr
+    return (arbitration_id << 2 | rtr << 1) << 19
+
+
+@contextlib.contextmanager
+def channel_lock(channel: str) -> Iterator[None]:
+    """Hold the channel's lock file: one starter of its server at a time."""
+    path = runtime_dir() / f"{channel}.lock"
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+    try:
+        if fcntl is not None:
+            fcntl.flock(fd, fcntl.LOCK_EX)  # held for a server start: well under a second
+        yield
+    finally:
+        os.close(fd)  # releases the lock
