@@ -1,0 +1,191 @@
+"""Replay a recording: back onto a bus with its timing, or offline through a controller.
+
+``onto_bus`` re-sends the recorded frames of one side (the device's, say) at
+their original relative times, so a controller under test runs against a
+recorded device; it reports how far each send was from its schedule.
+
+``through_controller`` feeds the recorded device frames, in order, to a fresh
+controller node and compares the commands it answers with the recorded ones:
+bit-identical for the same deterministic controller, a diff summary otherwise.
+The same offline pass gives the law's monitor values (reference, error,
+estimates) that are not on the bus: :func:`monitor_series`, for viewing.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import can
+import numpy as np
+
+from rig import registry
+from rig.control_node import ControllerConfig, ControllerNode
+from rig.errors import RecordingError
+from rig.protocol import DEVICES, load_protocol
+from rig.recording.reader import Truncation, frame_to_message, iter_recorded
+from rig.recording.topics import EVENTS_TOPIC, RAW_TOPIC
+
+SIDES = ("device", "controller")
+
+
+def read_frames(path: Path, truncation: Truncation = Truncation.RAISE) -> list[can.Message]:
+    """Every raw frame of a recording, in order."""
+    return [frame_to_message(r.decode()) for r in iter_recorded(path, topics=(RAW_TOPIC,),
+                                                                  truncation=truncation)]
+
+
+def read_settings(path: Path) -> dict:
+    """The run settings (device, controller, scenario, ...) from the events channel."""
+    for rec in iter_recorded(path, topics=(EVENTS_TOPIC,), truncation=Truncation.STOP):
+        ev = rec.decode()
+        if ev.kind == "settings" and ev.detail_json:
+            try:
+                return json.loads(ev.detail_json)
+            except ValueError:
+                continue
+    return {}
+
+
+def side_ids(device: str, node_id: int | None = None) -> dict[str, set[int]]:
+    """Frame IDs sent by each side of one device's protocol."""
+    p = load_protocol(device, node_id=node_id)
+    return {"device": {p.sensors.frame_id, p.status.frame_id, p.heartbeat.frame_id, p.emcy.frame_id},
+            "controller": {p.command.frame_id, p.nmt.frame_id}}
+
+
+def detect_device(frames: list[can.Message]) -> str:
+    """The device whose sensor frames a recording holds most of."""
+    counts = {d: 0 for d in DEVICES}
+    sensor_ids = {load_protocol(d).sensors.frame_id: d for d in DEVICES}
+    for m in frames:
+        if m.arbitration_id in sensor_ids:
+            counts[sensor_ids[m.arbitration_id]] += 1
+    best = max(counts, key=counts.get)
+    if counts[best] == 0:
+        raise RecordingError("the recording holds no sensor frame of any known device; "
+                             "name the device with --device")
+    return best
+
+
+@dataclass
+class ReplayTiming:
+    frames: int
+    late_p50_us: float
+    late_p99_us: float
+    late_max_us: float
+
+
+def onto_bus(frames: list[can.Message], bus: can.BusABC, ids: set[int], *, speed: float = 1.0,
+             stop=None) -> ReplayTiming:
+    """Send the frames whose ID is in ``ids`` at their recorded relative times."""
+    chosen = [m for m in frames if m.arbitration_id in ids and not m.is_error_frame]
+    lateness: list[int] = []
+    if not chosen:
+        return ReplayTiming(0, float("nan"), float("nan"), float("nan"))
+    ts0 = chosen[0].timestamp
+    t0 = time.perf_counter_ns() + 20_000_000
+    for m in chosen:
+        if stop is not None and stop.set:
+            break
+        due = t0 + int((m.timestamp - ts0) / speed * 1e9)
+        wait = due - time.perf_counter_ns()
+        if wait > 0:
+            time.sleep(wait / 1e9)
+        lateness.append(time.perf_counter_ns() - due)
+        bus.send(can.Message(arbitration_id=m.arbitration_id, data=m.data, is_extended_id=m.is_extended_id,
+                             is_fd=m.is_fd, bitrate_switch=m.bitrate_switch, is_remote_frame=m.is_remote_frame,
+                             dlc=m.dlc))
+    late = np.array(lateness) / 1000.0
+    return ReplayTiming(len(lateness), float(np.percentile(late, 50)), float(np.percentile(late, 99)),
+                        float(late.max()))
+
+
+@dataclass
+class ControllerReplay:
+    """The offline pass of a controller over recorded device frames."""
+
+    device: str
+    law: str
+    scenario: str
+    pairs: int = 0             # sensor frames that the recording answered with a command
+    identical: int = 0
+    differing: int = 0
+    missing: int = 0           # recorded answers the offline controller did not give, or vice versa
+    first_difference: str = ""
+    max_abs_diff: dict[str, float] = field(default_factory=dict)
+    monitor: list[tuple[int, dict[str, float]]] = field(default_factory=list)  # (log_time_ns, values)
+
+    @property
+    def bit_identical(self) -> bool:
+        return self.pairs > 0 and self.differing == 0 and self.missing == 0
+
+
+def _answers(frames: list[can.Message], sensors_id: int, command_id: int
+             ) -> list[tuple[can.Message, can.Message | None]]:
+    """Each sensor frame with the first command recorded after it (before the next sensor frame)."""
+    out: list[tuple[can.Message, can.Message | None]] = []
+    for m in frames:
+        if m.arbitration_id == sensors_id:
+            out.append((m, None))
+        elif m.arbitration_id == command_id and out and out[-1][1] is None:
+            out[-1] = (out[-1][0], m)
+    return out
+
+
+def through_controller(frames: list[can.Message], device: str, law: str | None = None,
+                       scenario: str | None = None, node_id: int | None = None) -> ControllerReplay:
+    """Run a controller over the recorded device frames; compare with the recorded commands."""
+    law, scenario = registry.resolve(device, law, scenario)
+    node = ControllerNode(device, registry.make_controller(device, law, scenario),
+                          ControllerConfig(node_id=node_id))
+    ids = side_ids(device, node_id)
+    sensors_id, command_id = node.proto.sensors.frame_id, node.proto.command.frame_id
+    answers = dict((id(s), c) for s, c in _answers(frames, sensors_id, command_id))
+    result = ControllerReplay(device=device, law=law, scenario=scenario)
+    codec = node.proto.command
+    for m in frames:
+        if m.arbitration_id not in ids["device"]:
+            continue
+        k_before = node.k
+        replies = [r for r in node.on_message(m, now=m.timestamp) if r.arbitration_id == command_id]
+        if m.arbitration_id != sensors_id:
+            continue
+        if node.k != k_before:
+            result.monitor.append((int(round(m.timestamp * 1e9)), node.controller.monitor()))
+        recorded = answers.get(id(m))
+        mine = replies[0] if replies else None
+        if recorded is None and mine is None:
+            continue
+        if recorded is None or mine is None:
+            result.missing += 1
+            continue
+        result.pairs += 1
+        if bytes(recorded.data) == bytes(mine.data):
+            result.identical += 1
+            continue
+        result.differing += 1
+        a, b = codec.decode(bytes(recorded.data)), codec.decode(bytes(mine.data))
+        for key in a:
+            if key in ("CRC", "Counter"):
+                continue
+            d = abs(a[key] - b[key])
+            result.max_abs_diff[key] = max(result.max_abs_diff.get(key, 0.0), d)
+        if not result.first_difference:
+            result.first_difference = (f"at t={m.timestamp:.6f}: recorded {bytes(recorded.data).hex()} "
+                                       f"vs offline {bytes(mine.data).hex()}")
+    return result
+
+
+def monitor_series(path: Path) -> Iterator[tuple[int, str, dict[str, float]]]:
+    """``(log_time_ns, device, values)`` of the recorded run's controller, recomputed offline."""
+    frames = read_frames(path, Truncation.STOP)
+    settings = read_settings(path)
+    device = settings.get("device") or detect_device(frames)
+    law, scenario = settings.get("controller"), settings.get("scenario")
+    replay = through_controller(frames, device, law, scenario)
+    for t_ns, values in replay.monitor:
+        yield t_ns, device, values
