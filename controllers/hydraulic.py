@@ -4,12 +4,22 @@ Laws (``controllers/hydraulic_laws.py``): ``bc-td`` (the paper's TD-based backst
 ``bc`` (the same law with backward-difference derivatives: Fig. 4's baseline) and ``pi``.
 
 Tuning of BC-TD for the emulated rig (beta = 1.5e8, 1 ms tick, 16-bit LVDT, 12-bit
-pressures, TD velocity).  The paper's rig gains (k1, k2, k3, wt) = (60, 40, 120, 80)
-track but lose to PI on this plant (PLANTS.md's check: 2.9 mm vs 2.3 mm IAPE on test 2);
-its simulation gains (150, 80, 1200, 100) put k3 * dt = 1.2, past what a 1 ms
-zero-order hold with a 2.3 ms valve lag tolerates.  The defaults (150, 80, 400, 100)
-with a velocity TD at w_vel = 300 rad/s are the ones measured by
-``python tests/closed_loop_hydraulic.py`` (see that table).
+pressures, velocity from a TD on the position).  The paper's rig gains (k1, k2, k3, wt)
+= (60, 40, 120, 80) track but lose to PI on this plant (PLANTS.md's check: 2.9 mm vs
+2.3 mm IAPE on test 2); its simulation gains (150, 80, 1200, 100) put k3 * dt = 1.2,
+past what a 1 ms zero-order hold with the valve's ~2.3 ms lag tolerates (k3 = 400
+already limit-cycles with a 300 rad/s velocity TD).  The defaults (400, 200, 300, 100)
+with the velocity TD at w_vel = 500 rad/s came from a grid over k1 100..500, k3
+150..400, wt 100..300, w_vel 150..500 on test1/test2 with seal friction and on sim
+with noise: the stiffness (1 + k1 k2) m sets the error under friction, k3 and w_vel
+are the highest that stay smooth at the tick.  ``python tests/closed_loop_hydraulic.py``
+prints the resulting table.
+
+The rig tests (test1..3) run with a Coulomb seal friction of 20 N [rec] (Remark 8 names
+the rig's friction; FC_REC in firmware_sim/params/hydraulic.py): without it the ideal
+model favours BC-TD by a factor of ~50 at 0.5 Hz, far from Table 4's shape.  Backstepping
+without an integrator is a force loop: a constant load force F gives a static error
+F / ((1 + k1 k2) m), so the gravity load of Remark 8 is left off (option ``load``).
 """
 
 from __future__ import annotations
@@ -26,6 +36,8 @@ DT = 1e-3
 """Model time per tick, s (physical time: the rig runs at 1 kHz)."""
 VOLTS_PER_UNIT = 10.0
 """+-1 spool command = +-10 V at the valve amplifier: IMSC is stated in V^2."""
+FRICTION = 20.0
+"""Coulomb friction of the rig tests, N [rec] (= firmware_sim.params.hydraulic.FC_REC)."""
 NOISE_STD = 1e-5
 """Position noise of the Fig. 4 study, m [rec]: the paper's band-limited white noise, level lost."""
 
@@ -33,17 +45,18 @@ LAWS = {"bc-td": Backstepping, "bc": NumericalBackstepping, "pi": PI}
 DEFAULT_LAW = "bc-td"
 
 _SKIP = 1.0  # s: the start-up transient the indices leave out
+_RIG = {"x0": 0.055, "friction": FRICTION}
 SCENARIOS = {
     "sim": Scenario("sim", Sine(0.040, 0.020, 4 * math.pi), 5.0,
                     "Fig. 4: 40 + 20 sin(4 pi t) mm with LVDT noise", {"x0": 0.040, "noise": True,
                                                                         "noise_std": NOISE_STD},
                     skip=_SKIP),
     "test1": Scenario("test1", Sine(0.055, 0.010, math.pi), 10.0,
-                      "Table 4 test 1: 55 + 10 sin(pi t) mm", {"x0": 0.055}, skip=_SKIP),
+                      "Table 4 test 1: 55 + 10 sin(pi t) mm", _RIG, skip=_SKIP),
     "test2": Scenario("test2", Sine(0.055, 0.005, 4 * math.pi), 10.0,
-                      "Table 4 test 2: 55 + 5 sin(4 pi t) mm", {"x0": 0.055}, skip=_SKIP),
+                      "Table 4 test 2: 55 + 5 sin(4 pi t) mm", _RIG, skip=_SKIP),
     "test3": Scenario("test3", Square(0.055, 0.005, 0.2), 10.0,
-                      "Table 4 test 3: square 55 +- 5 mm at 0.2 Hz (two periods)", {"x0": 0.055},
+                      "Table 4 test 3: square 55 +- 5 mm at 0.2 Hz (two periods)", _RIG,
                       skip=_SKIP),
 }
 DEFAULT_SCENARIO = "test2"

@@ -35,7 +35,7 @@ class PlantModel:
     beta: float = 1.5e8
     Ps: float = 3e6
     Pr: float = 1e5
-    Ci: float = 5e-15
+    Ci: float = 5e-15 / 60000.0
     L: float = 0.1
     kq: float = 5.0 / 60000.0 / math.sqrt(35e5)
     dp_reg: float = 1e4
@@ -103,8 +103,8 @@ class Backstepping:
 
     differentiator = TrackingDifferentiator
 
-    def __init__(self, k1: float = 150.0, k2: float = 80.0, k3: float = 200.0, wt: float = 100.0,
-                 w_vel: float = 300.0, bm_spread: float = 5.0, delta_b: float = 1.0,
+    def __init__(self, k1: float = 400.0, k2: float = 200.0, k3: float = 300.0, wt: float = 100.0,
+                 w_vel: float = 500.0, bm_spread: float = 5.0, delta_b: float = 1.0,
                  k2r_max: float = 100.0, model: PlantModel | None = None) -> None:
         self.k1, self.k2, self.k3 = k1, k2, k3
         self.bm_spread, self.delta_b, self.k2r_max = bm_spread, delta_b, k2r_max

@@ -47,7 +47,7 @@ class HydraulicParams:
         rho: oil density, kg/m^3 [paper] (Table 1: 900; enters only through kq).
         Ps: supply pressure, Pa [paper] (30 bar, section 5 and Table 1).
         Pr: return pressure, Pa [paper] (Tables 1, 3: 1e5).
-        Ci: internal leakage, m^3/(s Pa) [paper] (Table 1 "5e-15", units garbled; negligible).
+        Ci: internal leakage, m^3/(s Pa) [paper] (Table 1: 5e-15 L/min/Pa, converted; negligible).
         L: stroke, m [rec] (the text's "8e-4 m" is garbled; the references reach 65 mm).
         kq: valve flow gain at full spool, m^3/(s sqrt(Pa)) [rec]: Moog D633, 5 L/min at
             35 bar per land, kq = Qn / sqrt(35e5) (from the text's garbled "0.083").
@@ -77,7 +77,7 @@ class HydraulicParams:
     rho: float = 900.0
     Ps: float = 3e6
     Pr: float = 1e5
-    Ci: float = 5e-15
+    Ci: float = 5e-15 / 60000.0
     L: float = 0.1
     kq: float = 5.0 / 60000.0 / math.sqrt(35e5)
     wv: float = 887.364
