@@ -132,16 +132,24 @@ class E2EResult(NamedTuple):
 
 _NEW_DATA = frozenset({E2EStatus.INITIAL, E2EStatus.OK, E2EStatus.WRONG_SEQUENCE})
 _CRC_ERROR = E2EResult(E2EStatus.CRC_ERROR)
+_TIMEOUT = E2EResult(E2EStatus.TIMEOUT)
+# every other result, prebuilt: a NamedTuple costs more to create than the check itself
+_INITIAL = tuple(E2EResult(E2EStatus.INITIAL, 0, c) for c in range(COUNTER_MODULUS))
+_REPEATED = tuple(E2EResult(E2EStatus.REPEATED, 0, c) for c in range(COUNTER_MODULUS))
+_ADVANCED = tuple(tuple(E2EResult(E2EStatus.OK if delta == 1 else E2EStatus.WRONG_SEQUENCE,
+                                  delta - 1, c) for c in range(COUNTER_MODULUS))
+                  for delta in range(COUNTER_MODULUS))  # [delta][counter]; delta 0 unused
 
 
 class _Track:
-    __slots__ = ("counter", "time", "timed_out", "last")
+    __slots__ = ("counter", "time", "limit", "timed_out", "last")
 
-    def __init__(self, counter: int, time: float | None, last: E2EResult) -> None:
+    def __init__(self, counter: int, time: float | None, limit: float | None) -> None:
         self.counter = counter
         self.time = time
+        self.limit = limit
         self.timed_out = False
-        self.last = last
+        self.last = _INITIAL[counter]
 
 
 class E2EReceiver:
@@ -180,19 +188,16 @@ class E2EReceiver:
         if counter >= COUNTER_MODULUS:
             return _CRC_ERROR
         track = self._tracks.get(frame_id)
-        limit = self._timeout(frame_id)
-        stale = (track is not None and limit is not None and now is not None
-                 and track.time is not None and now - track.time > limit)
-        if track is None or track.timed_out or stale:
-            result = E2EResult(E2EStatus.INITIAL, 0, counter)
-            self._tracks[frame_id] = _Track(counter, now, result)
-            return result
+        if track is None or track.timed_out or (
+                now is not None and track.limit is not None and track.time is not None
+                and now - track.time > track.limit):
+            self._tracks[frame_id] = _Track(counter, now, self._timeout(frame_id))
+            return _INITIAL[counter]
         delta = (counter - track.counter) % COUNTER_MODULUS
         if delta == 0:
-            result = E2EResult(E2EStatus.REPEATED, 0, counter)  # not new: no refresh of time
+            result = _REPEATED[counter]  # not new data: the time is not refreshed
         else:
-            status = E2EStatus.OK if delta == 1 else E2EStatus.WRONG_SEQUENCE
-            result = E2EResult(status, delta - 1, counter)
+            result = _ADVANCED[delta][counter]
             track.counter = counter
             track.time = now
         track.last = result
@@ -206,11 +211,10 @@ class E2EReceiver:
         """
         out = []
         for frame_id, track in self._tracks.items():
-            limit = self._timeout(frame_id)
-            if (not track.timed_out and limit is not None and track.time is not None
-                    and now - track.time > limit):
+            if (not track.timed_out and track.limit is not None and track.time is not None
+                    and now - track.time > track.limit):
                 track.timed_out = True
-                track.last = E2EResult(E2EStatus.TIMEOUT, 0, None)
+                track.last = _TIMEOUT
                 out.append(frame_id)
         return out
 

@@ -1,0 +1,1 @@
+"""The DBC files (a package only so that setuptools ships them as package data)."""

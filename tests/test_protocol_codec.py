@@ -1,0 +1,159 @@
+"""Compiled codecs against cantools: same bytes, same values, saturation, errors."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from rig.errors import FrameError, RangeError, RigError
+from rig.protocol import DEVICES, compile_protocol, e2e_crc, load_protocol
+
+CODECS = [(dev, c.name) for dev in DEVICES for c in load_protocol(dev).codecs]
+
+
+def _pair(device: str, name: str):
+    proto = compile_protocol(device)
+    return proto.by_name(name), proto.database.get_message_by_name(name)
+
+
+def _signal_values(message) -> st.SearchStrategy[dict]:
+    """Random physical values across each signal's DBC range."""
+    fields = {}
+    for sig in message.signals:
+        if sig.conversion.scale == 1 and sig.conversion.offset == 0:
+            fields[sig.name] = st.integers(int(sig.minimum), int(sig.maximum))
+        else:
+            fields[sig.name] = st.floats(sig.minimum, sig.maximum, allow_nan=False)
+    return st.fixed_dictionaries(fields)
+
+
+def _lsb(message, name: str) -> float:
+    return message.get_signal_by_name(name).conversion.scale
+
+
+def _cantools_bytes(codec, message, values: dict) -> bytes:
+    """cantools' bytes, with the E2E CRC (computed over cantools' own payload)."""
+    data = bytearray(message.encode({**values, **({"CRC": 0} if codec.e2e else {})}, strict=True))
+    if codec.e2e:
+        data[0] = e2e_crc(codec.frame_id, bytes(data))
+    return bytes(data)
+
+
+@pytest.mark.parametrize("device,name", CODECS)
+def test_bytes_and_values_match_cantools(device: str, name: str) -> None:
+    codec, message = _pair(device, name)
+
+    @settings(max_examples=150, deadline=None)
+    @given(_signal_values(message))
+    def check(values: dict) -> None:
+        ours = codec.encode(values)
+        assert ours == _cantools_bytes(codec, message, values)
+        decoded = codec.decode(ours)
+        theirs = message.decode(ours, decode_choices=False)
+        assert set(decoded) == set(theirs)
+        for sig, x in theirs.items():
+            assert abs(decoded[sig] - x) <= _lsb(message, sig)
+            if not (codec.e2e and sig == "CRC"):  # the CRC is computed, not taken
+                assert abs(decoded[sig] - values[sig]) <= 0.5 * _lsb(message, sig) * (1 + 1e-9)
+
+    check()
+    assert codec.saturations == 0
+
+
+@pytest.mark.parametrize("device,name", CODECS)
+def test_decode_of_any_payload_matches_cantools(device: str, name: str) -> None:
+    codec, message = _pair(device, name)
+
+    @settings(max_examples=100, deadline=None)
+    @given(st.binary(min_size=codec.length, max_size=codec.length))
+    def check(data: bytes) -> None:
+        ours = codec.decode(data)
+        for sig, x in message.decode(data, decode_choices=False).items():
+            assert abs(ours[sig] - x) <= _lsb(message, sig)
+
+    check()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("delta", [-1, 1])
+def test_out_of_range_saturates_and_counts(device: str, delta: int) -> None:
+    proto = compile_protocol(device)
+    codec = proto.command
+    name = next(s for s in codec.signal_names if s not in ("CRC", "Counter", "Enable", "ResetFault"))
+    lo, hi = codec.ranges[name]
+    beyond = (hi + (hi - lo)) if delta > 0 else (lo - (hi - lo))
+    out = codec.decode(codec.encode({name: beyond}, counter=0))
+    assert out[name] == pytest.approx(hi if delta > 0 else lo, abs=_lsb(
+        proto.database.get_message_by_name(codec.name), name))
+    assert codec.saturations == 1 and codec.saturated[name] == 1
+    codec.encode({name: math.inf * delta}, counter=1)
+    assert codec.saturations == 2
+    codec.encode({name: (lo + hi) / 2}, counter=2)
+    assert codec.saturations == 2
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_strict_raises_range_error_naming_frame_signal_value(device: str) -> None:
+    codec = compile_protocol(device, strict=True).command
+    name = codec.signal_names[-1]
+    hi = codec.ranges[name][1]
+    with pytest.raises(RangeError) as err:
+        codec.encode({name: hi * 3 + 1}, counter=0)
+    text = str(err.value)
+    assert f"0x{codec.frame_id:03X}" in text and name in text and repr(hi * 3 + 1) in text
+    assert err.value.frame_id == codec.frame_id
+    assert codec.saturations == 0
+
+
+@pytest.mark.parametrize("strict", [False, True])
+@pytest.mark.parametrize("bad", [math.nan, None, "0.5"])
+def test_nan_and_non_numbers_never_encode(strict: bool, bad) -> None:
+    codec = compile_protocol("hydraulic", strict=strict).command
+    with pytest.raises(RangeError, match="0x201"):
+        codec.encode({"SpoolCmd": bad}, counter=0)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("role", ["sensors", "command", "status", "heartbeat", "emcy", "nmt"])
+@pytest.mark.parametrize("change", [-1, 1])
+def test_wrong_dlc_raises_frame_error_naming_id(device: str, role: str, change: int) -> None:
+    codec = getattr(load_protocol(device), role)
+    data = codec.encode({}, counter=0)
+    bad = data[:-1] if change < 0 else data + b"\x00"
+    with pytest.raises(FrameError, match=f"0x{codec.frame_id:03X}") as err:
+        codec.decode(bad)
+    assert err.value.frame_id == codec.frame_id
+
+
+def test_unknown_signal_name_is_an_error() -> None:
+    codec = load_protocol("hydraulic").command
+    with pytest.raises(FrameError, match="SpolCmd"):
+        codec.encode({"SpolCmd": 0.3, "Enable": 1}, counter=0)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_missing_signals_default_to_zero(device: str) -> None:
+    codec = load_protocol(device).command
+    values = codec.decode(codec.encode({"Enable": 1}, counter=7))
+    assert values["Enable"] == 1 and values["Counter"] == 7
+    assert all(values[s] == 0 for s in codec.signal_names if s not in ("CRC", "Counter", "Enable"))
+
+
+@pytest.mark.parametrize("k", [0, 1, 14, 15, 16, 1000, 123457])
+def test_counter_is_tick_modulo_15(k: int) -> None:
+    codec = load_protocol("gyro").sensors
+    values = codec.decode(codec.encode({"PosX": 0.5}, counter=k))
+    assert values["Counter"] == k % 15
+
+
+def test_decoded_frame_encodes_to_itself() -> None:
+    codec = load_protocol("electrostatic").sensors
+    data = codec.encode({"Gap": 2e-6, "Velocity": -0.1}, counter=4)
+    assert codec.encode(codec.decode(data)) == data
+
+
+def test_errors_are_rig_errors() -> None:
+    assert issubclass(RangeError, FrameError) and issubclass(FrameError, RigError)
