@@ -46,8 +46,13 @@ class Result:
 
 def run(law: str = "rbf-bs", scenario: str = "sine", *, seed: int = 0,
         duration: float | None = None, device_options: Mapping[str, Any] | None = None,
-        law_options: Mapping[str, Any] | None = None, quantised: bool = True) -> Result:
-    """One closed-loop run; ``device_options`` are merged over the scenario's."""
+        law_options: Mapping[str, Any] | None = None, quantised: bool = True,
+        drop_every: int = 0) -> Result:
+    """One closed-loop run; ``device_options`` are merged over the scenario's.
+
+    ``drop_every = n > 0`` loses every n-th sensor frame: the controller skips that
+    tick (and coasts over it at the next) and the device holds its last command.
+    """
     sc = SCENARIOS[scenario]
     opts = DeviceOptions.from_mapping({**sc.device_options, **(device_options or {})})
     dev, ctl = Device(seed=seed, options=opts), Controller(law, scenario, **(law_options or {}))
@@ -59,6 +64,9 @@ def run(law: str = "rbf-bs", scenario: str = "sine", *, seed: int = 0,
     observed = law != "pd"
     for k in range(n):
         s = dev.sense()
+        if drop_every and k % drop_every == drop_every - 1:
+            dev.step()
+            continue
         if quantised:
             s = {key: quantise(v, POS_LSB) for key, v in s.items()}
         cmd = ctl.step(s, k)

@@ -1,0 +1,109 @@
+"""Gyroscope laws: the observer's discretisation, the adapter, and the closed loop (issue 5)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from closed_loop_gyro import run
+from controllers import gyro
+from controllers.gyro_observer import (NOMINAL_C, NOMINAL_K, ObserverGains, RbfObserver,
+                                       expm, model_matrix)
+from firmware_sim.params.gyro import NOMINAL
+from firmware_sim.plants.gyro import make_stepper
+
+DURATION = 20.0   # model units: the a1 = a2 = 5 transient (rate ~5) is gone after the first half
+
+
+def test_controller_nominal_model_is_the_plant_nominal() -> None:
+    assert np.array(NOMINAL_K) == pytest.approx(np.array(NOMINAL.stiffness()))
+    assert np.array(NOMINAL_C) == pytest.approx(np.array(NOMINAL.damping_coriolis()))
+
+
+@pytest.mark.parametrize("h", [1e-3, 0.05, 2.0])
+def test_expm_matches_scipy(h: float) -> None:
+    a = model_matrix() * h
+    assert np.abs(expm(a) - scipy.linalg.expm(a)).max() < 1e-9 * max(1.0, np.abs(scipy.linalg.expm(a)).max())
+
+
+def test_sampled_observer_is_stable_and_unstable_gains_are_refused() -> None:
+    assert RbfObserver(ObserverGains(), 1e-3).spectral_radius < 0.7
+    with pytest.raises(ValueError, match="unstable"):
+        RbfObserver(ObserverGains(phi=2e-4), 1e-3)
+
+
+def test_observer_converges_from_a_wrong_initial_state() -> None:
+    # Open loop, no disturbance, nominal plant started off X^ = 0: the estimate must
+    # find position and (unmeasured) velocity; rate >= 100 per unit => 1 unit is plenty.
+    obs = RbfObserver(ObserverGains(), 1e-3)
+    step = make_stepper(NOMINAL, 1e-3)
+    s = (0.5, -0.3, 2.0, 1.0)
+    for k in range(1000):
+        u = (200.0 * math.sin(4.0 * k * 1e-3), 100.0)
+        obs.correct((s[0], s[1]))
+        obs.predict(u)
+        s = step(s, *u)
+    err = [abs(a - b) for a, b in zip(s, obs.xhat)]
+    assert max(err[:2]) < 1e-6 and max(err[2:]) < 1e-4, err
+
+
+@pytest.mark.parametrize("bad", [{"law": "lqr"}, {"scenario": "step"}, {"a3": 1.0}, {"phii": 1.0}])
+def test_controller_rejects_unknown_names(bad: dict) -> None:
+    with pytest.raises(ValueError, match=str(next(iter(bad.values())) if "law" in bad or "scenario" in bad
+                                           else next(iter(bad)))):
+        gyro.Controller(**bad)
+
+
+@pytest.mark.parametrize("law", sorted(gyro.LAWS))
+def test_controller_outputs_the_command_signals_within_range(law: str) -> None:
+    ctl = gyro.Controller(law)
+    out = ctl.step({"PosX": 3.0, "PosY": -3.0}, 0)   # far off: the law wants a huge drive
+    assert set(out) == {"ForceX", "ForceY"}
+    assert all(abs(v) <= gyro.U_MAX for v in out.values())
+    mon = ctl.monitor()
+    assert mon["err_x"] == pytest.approx(3.0 - mon["ref_x"]) and "ref_y" in mon
+    ctl.reset()
+    assert ctl.monitor() == {}
+
+
+def test_defaults_and_scenarios() -> None:
+    assert gyro.DEFAULT_LAW == "rbf-bs" and gyro.DEFAULT_LAW in gyro.LAWS
+    assert {"sine", "random", "nominal"} <= set(gyro.SCENARIOS)
+    for sc in gyro.SCENARIOS.values():
+        assert sc.skip == pytest.approx(sc.duration / 2)
+
+
+# Issue 5: both axes track with RMS error over the second half below 2 % of the
+# reference amplitude, and the observer's position-estimation error stays bounded.
+# The bound 1e-3 is ten pick-off LSBs and 0.1 % of the amplitude; measured ~2e-4.
+@pytest.mark.parametrize("scenario", ["sine", "random", "nominal"])
+def test_rbf_bs_tracks_both_axes_under_the_papers_disturbances(scenario: str) -> None:
+    r = run("rbf-bs", scenario, duration=DURATION)
+    assert r.rel_x < 0.02 and r.rel_y < 0.02, r
+    assert r.obs_max < 1e-3, r
+    assert r.faults == 0 and r.u_max < 0.5 * gyro.U_MAX
+
+
+def test_rbf_bs_survives_20_percent_parameter_error_and_pickoff_noise() -> None:
+    r = run("rbf-bs", "random", duration=DURATION,
+            device_options={"spread": 0.2, "noise": True, "noise_std": 1e-4})
+    assert r.rel_x < 0.02 and r.rel_y < 0.02, r
+
+
+def test_rbf_bs_coasts_over_lost_sensor_frames() -> None:
+    r = run("rbf-bs", "sine", duration=DURATION, drop_every=10)   # 10 % of frames lost
+    assert r.rel_x < 0.02 and r.rel_y < 0.02, r
+
+
+def test_the_observer_law_beats_plain_pd_under_disturbance() -> None:
+    # PD has no estimate of d and f_m: its error is the lumped force over its stiffness.
+    bs, pd = run("rbf-bs", "sine", duration=DURATION), run("pd", "sine", duration=DURATION)
+    assert pd.rms_x > 3 * bs.rms_x and pd.rms_y > 3 * bs.rms_y, (bs, pd)
+
+
+def test_quantisation_matters_little() -> None:
+    q, f = (run("rbf-bs", "nominal", duration=10.0, quantised=v) for v in (True, False))
+    assert f.rms_x <= q.rms_x < f.rms_x + 1e-3
