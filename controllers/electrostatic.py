@@ -34,11 +34,15 @@ A2_NOMINAL = 1.1e-22 / (2.0 * 1.9e-10 * W0 * 8e-18)  # xi / (2 m w0 g0^3)
 NOMINAL = (1.0, A2_NOMINAL, 1.0)  # (a1, a2, beta)
 V_MAX = 20.0               # drive range per electrode, V
 DT = 1e-2                  # model time per tick: the device's dt
-Y_GUARD = 0.02             # x1 kept inside (Y_GUARD, 2 - Y_GUARD) in the allocation (no 1/0)
+Y_GUARD = 0.02             # measured x1 kept inside (Y_GUARD, 2 - Y_GUARD) (no 1/0)
 
 LAWS = {"blf-fs": BlfFullState, "blf-of": BlfOutputFeedback,
         "quad-fs": QuadFullState, "quad-of": QuadOutputFeedback}
 DEFAULT_LAW = "blf-of"
+# Per-family gains [rec] (the paper's were lost): full state adapts faster (gamma dt = 0.1,
+# its regressors are O(1)); barrier and quadratic laws of a family share every gain.
+LAW_DEFAULTS: dict[str, dict[str, float]] = {"blf-fs": {"gamma": 10.0}, "quad-fs": {"gamma": 10.0},
+                                             "blf-of": {}, "quad-of": {}}
 
 
 def limits(y: float) -> tuple[float, float]:
@@ -76,7 +80,7 @@ def _noise(n: float) -> Scenario:
                     description=f"sine tracking with measurement noise {n} * uniform(-1, 1) on x1, "
                                 "low-pass filtered, barrier narrowed by eq. (54)",
                     device_options={"noise": True, "noise_level": n},
-                    law_options={**_barrier_options(0.4, 1.6), "lowpass": 0.05, "margin": _NOISE_MARGIN},
+                    law_options={**_barrier_options(0.4, 1.6), "lowpass": 0.02, "margin": _NOISE_MARGIN},
                     skip=20.0)
 
 
@@ -90,9 +94,13 @@ SCENARIOS: dict[str, Scenario] = {
                      law_options=_barrier_options(0.4, 1.6), skip=20.0),
     "noise0.005": _noise(0.005),
     "noise0.01": _noise(0.01),
-    # contrast: an aggressive transition to 1.7 (quintic in 1 tau) where the quadratic law overshoots
+    # contrast: an aggressive transition to 1.7 (quintic in 1 tau) under an unmodelled constant
+    # load pushing the plate toward the bottom electrode (0.3 of the spring force at full gap)
     "sp1.7-fast": _setpoint(1.7, transition=1.0),
-    "sp0.3-fast": _setpoint(0.3, transition=1.0),
+    "sp1.7-load": replace(_setpoint(1.7, transition=1.0), name="sp1.7-load",
+                          description="fast transition to 1.7 with a constant load 0.3 toward the "
+                                      "bottom electrode (unmodelled): the barrier's contrast task",
+                          device_options={"disturbance": "step", "disturbance_amplitude": 0.3}),
     "hold": Scenario(name="hold", reference=Constant(1.0), duration=50.0,
                      description="hold the plate at g0", law_options=_barrier_options(1.0, 1.0)),
 }
@@ -113,7 +121,7 @@ class Controller:
         if scenario not in SCENARIOS:
             raise ValueError(f"electrostatic scenario {scenario!r} unknown; expected one of {sorted(SCENARIOS)}")
         self.scenario = SCENARIOS[scenario]
-        options: dict[str, Any] = {**self.scenario.law_options, **explicit_options}
+        options: dict[str, Any] = {**LAW_DEFAULTS[law], **self.scenario.law_options, **explicit_options}
         for key in options:
             if key not in _GAIN_KEYS:
                 raise ValueError(f"electrostatic law option {key!r} unknown; expected one of {sorted(_GAIN_KEYS)}")
@@ -128,7 +136,8 @@ class Controller:
 
     def step(self, sensors: Mapping[str, float], k: int) -> dict[str, float]:
         """ES_Sensors at tick k -> ES_Command voltages (Va, Vb in V, within 0..V_MAX)."""
-        y = sensors["Gap"] / G0
+        # a reading inside an insulating layer is impossible; clamp so that 1/x1 stays finite
+        y = min(max(sensors["Gap"] / G0, Y_GUARD), 2.0 - Y_GUARD)
         x2 = sensors.get("Velocity", 0.0) / (G0 * W0)
         v = self.law.step((y, x2), self.scenario.reference(k * DT), DT)
         va, vb = allocate(v, y)

@@ -31,8 +31,8 @@ class Gains:
 
     c0: float = 1.0        # linear part of the virtual control (0 = the paper's cube alone; see Barrier)
     c1: float = 1.0        # virtual control gain on the z1-cubed term (Remark 2)
-    c2: float = 5.0        # z2 gain
-    gamma: float = 1.0     # adaptation gain (Gamma = gamma I)
+    c2: float = 10.0       # z2 gain (c2 dt = 0.1 at the tick)
+    gamma: float = 1.0     # adaptation gain (Gamma = gamma I); the adapter uses 10 for full state
     gamma_rho: float = 1.0  # output feedback: gain of the 1/beta estimate
     ko1: float = 6.0       # output feedback: K-filter gains, A0 = [[-ko1, 1], [-ko2, 0]]
     ko2: float = 9.0

@@ -81,7 +81,7 @@ def run(law: str, scenario: str, duration: float | None = None, seed: int = 1,
 TABLE = [(law, sc) for sc in ("sp0.3", "sp0.6", "sp1.4", "sp1.7", "sine")
          for law in ("blf-fs", "blf-of")] + \
         [(law, sc) for sc in ("noise0.005", "noise0.01") for law in ("blf-fs", "blf-of")] + \
-        [(law, sc) for sc in ("sp1.7-fast", "sp0.3-fast", "sine") for law in ("blf-fs", "quad-fs", "blf-of", "quad-of")]
+        [(law, sc) for sc in ("sp1.7-fast", "sp1.7-load") for law in ("blf-fs", "quad-fs", "blf-of", "quad-of")]
 
 
 def main(duration: float | None = None) -> None:
