@@ -74,6 +74,33 @@ def test_records_every_frame_events_and_timing(tmp_path):
     assert any(r.scope == "window" for r in topics["/rig/timing"])
 
 
+def test_protocol_decoding_and_e2e_errors_seen(tmp_path):
+    protocol = pytest.importorskip("rig.protocol")
+    proto = protocol.load_protocol("gyro", node_id=2)
+    rx, tx = _virtual_pair(f"e2e-{os.getpid()}")
+    counters = [0, 1, 2, 2, 3, 7, 8]  # one repeat, one jump of 3 lost frames
+    stop = threading.Event()
+    try:
+        for c in counters:
+            tx.send(can.Message(arbitration_id=proto.sensors.frame_id, is_extended_id=False,
+                                data=proto.sensors.encode({"PosX": 0.25, "PosY": -0.5}, counter=c)))
+        tx.send(can.Message(arbitration_id=proto.sensors.frame_id, data=b"\x00\x01",
+                            is_extended_id=False))  # wrong DLC: raw only
+        threading.Timer(0.5, stop.set).start()
+        summary = record(rx, tmp_path / "e2e.mcap", devices="gyro", stop_event=stop)
+    finally:
+        rx.shutdown()
+        tx.shutdown()
+    assert summary.frames_written == len(counters) + 1
+    assert summary.decoded == len(counters) and summary.decode_errors == 1
+    got = {}
+    for rec in iter_recorded(summary.path):
+        got.setdefault(rec.topic, []).append(rec.decode())
+    assert [m.PosX for m in got["/can/gyro/GYR_Sensors"]] == [0.25] * len(counters)
+    run = next(r for r in got["/rig/timing"] if r.scope == "run" and r.device == "gyro")
+    assert run.e2e_errors == 3 and run.lost_frames == 3  # repeat, jump, short frame
+
+
 def test_idle_recorder_sleeps(tmp_path):
     rx, tx = _virtual_pair(f"idle-{os.getpid()}")
     try:

@@ -60,6 +60,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         summary = record(bus, out, devices=devices, stop_event=stop, duration=args.duration,
                          events_in=sys.stdin if args.events_stdin else None, bitrate=bitrate,
+                         data_bitrate=getattr(args, "data_bitrate", None),
                          window_s=args.window, settings={"bus": vars_bus(args)},
                          on_window=progress)
     finally:
@@ -79,7 +80,8 @@ def run(args: argparse.Namespace) -> int:
 
 def vars_bus(args: argparse.Namespace) -> dict:
     """The bus settings of the command line, for the recording's metadata."""
-    return {k: getattr(args, k) for k in ("interface", "channel", "bitrate", "fd")
+    return {k: getattr(args, k) for k in ("interface", "channel", "bitrate", "fd",
+                                          "data_bitrate", "timing")
             if getattr(args, k, None) is not None}
 
 

@@ -41,16 +41,21 @@ class RecordSummary:
 
 
 def e2e_checker(decoders: SignalDecoders) -> Callable[[int, bytes], tuple[bool, int]] | None:
-    """``(frame_id, data) -> (ok, lost)`` from ``rig.protocol.E2EReceiver``, if it exists."""
+    """``(frame_id, data) -> (ok, lost)`` from ``rig.protocol.E2EReceiver``, if it exists.
+
+    An error is a repeated, out-of-sequence or corrupted frame; ``lost`` counts
+    the frames a counter jump skipped.
+    """
     try:
         from rig.protocol import E2EReceiver, E2EStatus
     except ImportError:
         return None
     rx = E2EReceiver()
+    fine = (E2EStatus.INITIAL, E2EStatus.OK)
 
     def check(frame_id: int, data: bytes) -> tuple[bool, int]:
-        status = rx.check(frame_id, data)
-        return status is E2EStatus.OK, int(getattr(status, "lost", 0) or 0)
+        result = rx.check(frame_id, data)
+        return result.status in fine, result.lost
 
     return check if decoders.by_id else None
 
