@@ -4,7 +4,7 @@ Both sides take the same dict of physical values (every signal) and give back
 a dict of physical values; both are timed in the same run, interleaved, best of
 ``--repeat`` rounds.  The E2E cost (protect + receiver check) is timed apart.
 
-    python bench/bench_codec.py [--number 20000] [--repeat 5] [--check]
+    python bench/bench_codec.py [--number 2000] [--repeat 25] [--check]
 """
 
 from __future__ import annotations
@@ -67,8 +67,8 @@ def bench_frame(codec, message, number: int, repeat: int) -> tuple[float, float,
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--number", type=int, default=20000, help="calls per round (ours)")
-    parser.add_argument("--repeat", type=int, default=5, help="rounds; the best is reported")
+    parser.add_argument("--number", type=int, default=2000, help="calls per round (ours)")
+    parser.add_argument("--repeat", type=int, default=25, help="rounds; the best is reported")
     parser.add_argument("--check", action="store_true",
                         help=f"exit 1 unless every frame is <= {GOAL_US} us and >= {GOAL_RATIO}x")
     args = parser.parse_args(argv)

@@ -157,3 +157,13 @@ def test_decoded_frame_encodes_to_itself() -> None:
 
 def test_errors_are_rig_errors() -> None:
     assert issubclass(RangeError, FrameError) and issubclass(FrameError, RigError)
+
+
+def test_encode_flagged_reports_this_call() -> None:
+    codec = compile_protocol("gyro").command
+    assert codec.encode_flagged({"ForceX": 1e6, "ForceY": -1e6}, counter=0)[1] == 2
+    data, n = codec.encode_flagged({"ForceX": 10.0}, counter=1)
+    assert n == 0 and codec.decode(data)["ForceX"] == pytest.approx(10.0)
+    assert codec.saturated == {"ForceX": 1, "ForceY": 1}
+    codec.reset_saturations()
+    assert codec.saturations == 0 and not codec.saturated

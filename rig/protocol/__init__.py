@@ -24,8 +24,8 @@ from rig.protocol.codec import Codec
 from rig.protocol.e2e import (COUNTER_MODULUS, E2EReceiver, E2EResult, E2EStatus,
                               crc8_sae_j1850, e2e_crc, protect)
 
-__all__ = ["COUNTER_MODULUS", "DEFAULT_NODE_IDS", "DEVICES", "Codec", "E2EReceiver",
-           "E2EResult", "E2EStatus", "Protocol", "compile_protocol", "crc8_sae_j1850",
+__all__ = ["Budget", "COUNTER_MODULUS", "DEFAULT_NODE_IDS", "DEVICES", "Codec", "E2EReceiver",
+           "E2EResult", "E2EStatus", "Protocol", "bus_budget", "compile_protocol", "crc8_sae_j1850",
            "dbc_path", "e2e_crc", "load_database", "load_protocol", "protect"]
 
 DEVICES = ("hydraulic", "gyro", "electrostatic")
@@ -151,3 +151,7 @@ def load_protocol(device: str, node_id: int | None = None, *, strict: bool = Fal
 @lru_cache(maxsize=None)
 def _cached(device: str, node_id: int, strict: bool) -> Protocol:
     return Protocol(device, node_id, strict=strict)
+
+
+# the budget module uses load_protocol: import it once the names above exist
+from rig.protocol.budget import Budget, bus_budget  # noqa: E402

@@ -62,6 +62,13 @@ class Codec:
     def __repr__(self) -> str:
         return f"Codec({self.name}, 0x{self.frame_id:03X}, {self.length} bytes)"
 
+    def encode_flagged(self, values: Mapping[str, Any],
+                       counter: int | None = None) -> tuple[bytes, int]:
+        """``encode``, and how many of this call's values were saturated."""
+        before = self.saturations
+        data = self.encode(values, counter)
+        return data, self.saturations - before
+
     def _saturate(self, name: str, value: Any) -> float:
         """Slow path of encode: a value outside its range (or not a number)."""
         lo, hi = self.ranges[name]
