@@ -52,7 +52,8 @@ def run(law: str, scenario: str, duration: float | None = None, seed: int = 1,
     ctl = Controller(law, scenario, **law_options)
     ka = ctl.gains.ka - ctl.gains.margin
     kb = ctl.gains.kb - ctl.gains.margin
-    lo, hi = dev._stepper.c.lo, dev._stepper.c.hi
+    lo = dev.params.d / dev.scale.g0  # the insulating layers, in x1
+    hi = (2.0 * dev.params.g0 - dev.params.d) / dev.scale.g0
     n = round((duration or sc.duration) / dev.dt)
     tail = round(10.0 / dev.dt)
     margin, max_err, vmax, tail_err, barrier_ok = math.inf, 0.0, 0.0, 0.0, True
