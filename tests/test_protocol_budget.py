@@ -62,3 +62,16 @@ def test_one_device() -> None:
 def test_bad_settings(kwargs: dict) -> None:
     with pytest.raises(ConfigError):
         bus_budget(**kwargs)
+
+
+@pytest.mark.parametrize("argv,bus", [([], "classic CAN 1 Mbit/s"),
+                                      (["--fd", "--data-bitrate", "5000000"], "CAN FD 1/5 Mbit/s")])
+def test_module_cli_prints_the_table(capsys, argv: list, bus: str) -> None:
+    from rig.protocol.budget import main
+
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert bus in out.splitlines()[0]
+    fd = "--fd" in argv
+    expected = bus_budget(fd=fd, data_bitrate=5_000_000 if fd else None).load
+    assert out.splitlines()[-1].endswith(f"{100 * expected:.2f}%")

@@ -153,5 +153,9 @@ def _cached(device: str, node_id: int, strict: bool) -> Protocol:
     return Protocol(device, node_id, strict=strict)
 
 
-# the budget module uses load_protocol: import it once the names above exist
-from rig.protocol.budget import Budget, bus_budget  # noqa: E402
+def __getattr__(name: str) -> Any:
+    # rig.protocol.budget imports this package: load it on first use, not here
+    if name in ("Budget", "bus_budget"):
+        from rig.protocol import budget
+        return getattr(budget, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -102,3 +102,26 @@ def bus_budget(bitrate: int = 1_000_000, fd: bool = False, data_bitrate: int | N
             length = fd_dlc_length(codec.length) if fd else codec.length
             rows.append(BudgetRow(device, codec.name, codec.frame_id, length, bits, rate, seconds))
     return Budget(tuple(rows), bitrate, fd, data_bitrate if brs else None)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m rig.protocol.budget``: print the budget table."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description="Worst-case bus load of the devices' frames.")
+    parser.add_argument("--bitrate", type=int, default=1_000_000, help="(arbitration) bit/s")
+    parser.add_argument("--fd", action="store_true", help="CAN FD frames")
+    parser.add_argument("--data-bitrate", type=int, default=None, help="CAN FD data bit/s (BRS)")
+    parser.add_argument("--rate", type=float, default=1000, help="tick rate of sensors/command, Hz")
+    parser.add_argument("devices", nargs="*", help=f"default: {' '.join(DEVICES)}")
+    args = parser.parse_args(argv)
+    try:
+        budget = bus_budget(args.bitrate, args.fd, args.data_bitrate, args.devices or None, args.rate)
+    except ConfigError as exc:
+        parser.error(str(exc))
+    print(budget.format())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
