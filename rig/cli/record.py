@@ -32,6 +32,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help='read rig events as JSON lines on stdin ({"kind": ..., "text": ...}); '
                         'a "stop" event ends the recording')
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    common.add_report_flag(p)
     return p
 
 
@@ -75,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"events          {summary.events}")
     print(f"seconds         {summary.seconds:.1f}")
     print(f"file            {summary.path}")
+    common.write_report(args.report, {"role": "recorder", **summary.__dict__})
     return 0
 
 

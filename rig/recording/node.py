@@ -9,6 +9,7 @@ that started it, on its stdin) through a reader thread that blocks in
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import queue
@@ -38,6 +39,7 @@ class RecordSummary:
     decode_errors: int
     events: int
     seconds: float
+    timing: tuple[dict[str, Any], ...] = ()  # the per-run /rig/timing rows (bus-wide, per device)
 
 
 def e2e_checker(decoders: SignalDecoders) -> Callable[[int, bytes], tuple[bool, int]] | None:
@@ -172,11 +174,12 @@ def record(bus: can.BusABC, path: str | os.PathLike, *,
                     stop.set()
         end = timing.last_ns if timing.last_ns is not None else time.time_ns()
         write_window()
-        for row in timing.run(end):
+        run_rows = tuple(timing.run(end))
+        for row in run_rows:
             rec.write_timing(row, time_ns=end)
         rec.write_event("stop", f"{seen} frames seen, {rec.frames} written", source="recorder",
                         detail={"frames_seen": seen, "frames_written": rec.frames,
                                 "decoded": rec.decoded, "decode_errors": rec.decode_errors})
     if rec.frames != seen:  # cannot happen unless a write was lost: say so loudly
         raise RecordingError(f"recorder saw {seen} frames but wrote {rec.frames} to {rec.path}")
-    return summary()
+    return dataclasses.replace(summary(), timing=run_rows)
