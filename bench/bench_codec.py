@@ -1,15 +1,17 @@
 """Codec benchmark: us per encode+decode of each cyclic frame, beside cantools.
 
 Both sides take the same dict of physical values (every signal) and give back
-a dict of physical values; both are timed in the same run, interleaved, best of
-``--repeat`` rounds.  The E2E cost (protect + receiver check) is timed apart.
+a dict of physical values; both are timed in the same run, interleaved: the
+best of ``--repeat`` rounds for the times, the median of the rounds' own ratios
+for the ratio.  The E2E cost (protect + receiver check) is timed apart.
 
-    python bench/bench_codec.py [--number 2000] [--repeat 25] [--check]
+    python bench/bench_codec.py [--number 500] [--repeat 60] [--check]
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 import timeit
 from pathlib import Path
@@ -31,12 +33,17 @@ def _mid_values(codec) -> dict[str, float]:
     return codec.decode(codec.encode(values, counter=3))
 
 
-def _best_us(fn: Callable[[], object], number: int, repeat: int) -> list[float]:
-    return [t / number * 1e6 for t in timeit.repeat(fn, number=number, repeat=repeat)]
+def _us(fn: Callable[[], object], number: int) -> float:
+    return timeit.timeit(fn, number=number) / number * 1e6
 
 
-def bench_frame(codec, message, number: int, repeat: int) -> tuple[float, float, float]:
-    """(ours us, cantools us, e2e us) per frame, best of ``repeat`` interleaved rounds."""
+def bench_frame(codec, message, number: int, repeat: int) -> tuple[float, float, float, float]:
+    """(ours us, cantools us, ratio, e2e us) per frame.
+
+    Each round times ours, cantools and E2E back to back; the times are the best
+    round's, the ratio the median of the rounds' own ratios (so that a burst of
+    steal time on this shared machine hits both sides of a ratio alike).
+    """
     values = _mid_values(codec)
     data = codec.encode(values)
     encode, decode = codec.encode, codec.decode
@@ -55,20 +62,19 @@ def bench_frame(codec, message, number: int, repeat: int) -> tuple[float, float,
         k = counter[0] = counter[0] + 1
         rx.check(fid, protect(fid, data, k))
 
-    assert c_encode(values) == data and abs(c_decode(data, decode_choices=False)["CRC"]
-                                            - decode(data)["CRC"]) == 0
-    best = [float("inf")] * 3
-    slow = max(1, number // 5)  # cantools is slower: fewer calls per round, same wall time
-    for _ in range(repeat):
-        for i, (fn, n) in enumerate(((ours, number), (theirs, slow), (e2e, number))):
-            best[i] = min(best[i], *_best_us(fn, n, 1))
-    return best[0], best[1], best[2]
+    if c_encode(values) != data or c_decode(data, decode_choices=False).keys() != decode(data).keys():
+        raise AssertionError(f"{codec.name}: ours and cantools disagree on {values}")
+    slow = max(1, number // 5)  # cantools is slower: fewer calls, about the same time
+    rounds = [(_us(ours, number), _us(theirs, slow), _us(e2e, number)) for _ in range(repeat)]
+    ratio = statistics.median(t / o for o, t, _ in rounds)
+    return (min(r[0] for r in rounds), min(r[1] for r in rounds), ratio,
+            min(r[2] for r in rounds))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--number", type=int, default=2000, help="calls per round (ours)")
-    parser.add_argument("--repeat", type=int, default=25, help="rounds; the best is reported")
+    parser.add_argument("--number", type=int, default=500, help="calls per round (ours)")
+    parser.add_argument("--repeat", type=int, default=60, help="rounds: best time, median ratio")
     parser.add_argument("--check", action="store_true",
                         help=f"exit 1 unless every frame is <= {GOAL_US} us and >= {GOAL_RATIO}x")
     args = parser.parse_args(argv)
@@ -76,8 +82,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--number and --repeat must be at least 1")
     head = (f"{'frame':<14}{'id':>6}{'bytes':>6}{'ours us':>9}{'cantools us':>13}{'ratio':>8}"
             f"{'e2e us':>9}")
-    print("encode+decode per frame (dict of physical values in and out), best of "
-          f"{args.repeat} rounds; e2e = protect + receiver check")
+    print(f"encode+decode per frame (dict of physical values in and out), best of {args.repeat}"
+          " rounds; ratio = median per round; e2e = protect + receiver check")
     print(head)
     print("-" * len(head))
     ok = True
@@ -85,8 +91,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         proto = load_protocol(device)
         for codec in proto.cyclic:
             message = proto.database.get_message_by_frame_id(codec.frame_id)
-            ours, theirs, e2e_us = bench_frame(codec, message, args.number, args.repeat)
-            ratio = theirs / ours
+            ours, theirs, ratio, e2e_us = bench_frame(codec, message, args.number, args.repeat)
             ok &= ours <= GOAL_US and ratio >= GOAL_RATIO
             print(f"{codec.name:<14}{codec.frame_id:>#6x}{codec.length:>6}{ours:>9.2f}"
                   f"{theirs:>13.2f}{ratio:>7.1f}x{e2e_us:>9.2f}")

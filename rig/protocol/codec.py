@@ -194,9 +194,10 @@ def generate_source(codec: Codec, message: Any) -> str:
            f"        if len(data) != {n}:",
            f"            raise FrameError('frame 0x{fid:03X} ({codec.name}): DLC ' + str(len(data))"
            f" + ' but {n} expected', {fid})",
-           "        v = int.from_bytes(data, 'little')",
+           "        v = from_bytes(data, 'little')",
            f"        return {{{fields}}}"]
     return "\n".join(["def _factory(codec):", "    sat = codec._saturate",
+                      "    from_bytes = int.from_bytes",
                       f"    KNOWN = frozenset({codec.signal_names!r})"]
                      + enc + dec + ["    return encode, decode", ""])
 
