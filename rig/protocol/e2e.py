@@ -88,7 +88,7 @@ def crc_namespace() -> dict[str, bytes]:
     return dict(_tables())
 
 
-@lru_cache(maxsize=None)
+@lru_cache(maxsize=1024)  # bounded: a babbling node may send any ID and length
 def crc_function(data_id: int, length: int) -> Callable[[int], int]:
     """A compiled ``f(v) -> crc`` for frames of ``length`` bytes with ``data_id``."""
     src = f"def crc(v):\n    return {crc_expression(data_id, length)}\n"
