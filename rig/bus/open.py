@@ -152,7 +152,8 @@ def open_bus(interface: str | None = None, channel: Any = None, bitrate: int | N
         raise BusError(f"cannot open the {what}: {exc}; {_hint(iface, ch, exc)}") from exc
 
 
-def _bitrate(text: str) -> int:
+def bitrate_arg(text: str) -> int:
+    """argparse type of a bitrate flag."""
     try:
         value = float(text)
     except ValueError:
@@ -172,10 +173,10 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--interface", default=None, metavar="NAME",
                    help="python-can interface: hilrig (embedded, default), socketcan, pcan, ...")
     g.add_argument("--channel", default=None, help="e.g. rig0, vcan0, can0, PCAN_USBBUS1")
-    g.add_argument("--bitrate", type=_bitrate, default=None, help="arbitration bitrate, bit/s")
+    g.add_argument("--bitrate", type=bitrate_arg, default=None, help="arbitration bitrate, bit/s")
     g.add_argument("--fd", action=argparse.BooleanOptionalAction, default=None,
                    help="CAN FD")
-    g.add_argument("--data-bitrate", type=_bitrate, default=None,
+    g.add_argument("--data-bitrate", type=bitrate_arg, default=None,
                    help="CAN FD data-phase bitrate, bit/s")
     g.add_argument("--timing", choices=("ideal", "bitrate"), default=None,
                    help="embedded bus: frames take their bit time (bitrate, default) or "

@@ -182,7 +182,7 @@ class BusServer:
             data = b""
         if not data:
             self._flush_one(client)
-            self._drop(client)
+            self._drop(client, "protocol_errors" if client.inbuf else None)  # cut mid-record
             return
         buf = client.inbuf
         buf += data
