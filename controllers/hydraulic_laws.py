@@ -144,6 +144,7 @@ class Backstepping:
         V1 = mo.Vh + mo.A1 * y
         V2 = mo.Vh + mo.A2 * (mo.L - y)
         leak = mo.Ci * (P1 - P2)
+        # A1m f3 - A2m f4 from (7); the text's f4 has "A1 x2", a typo for A2 x2 (rod side).
         f = -mo.beta / mo.m * (mo.A1 * (mo.A1 * x2 + leak) / V1 + mo.A2 * (mo.A2 * x2 + leak) / V2)
         num = -e2 - self.k3 * e3 + self._td_b.update(beta, dt) - f
         # g3, g4 depend on the sign of u through R1, R2; the denominator is positive for

@@ -169,7 +169,7 @@ class Device:
         return faults
 
     def truth(self) -> dict[str, float]:
-        """The true state, the held command and model time."""
+        """The true state, the held command, the disturbance force of the next tick, model time."""
         xp, vp, P1, P2, xv, xvd = self.plant.x
         return {"xp": xp, "vp": vp, "P1": P1, "P2": P2, "xv": xv, "xvd": xvd,
                 "u": self.u, "fd": self._force(), "t": self.k * self.dt}
