@@ -9,7 +9,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from rig.errors import RigError
+from rig.bus import EMBEDDED
+from rig.errors import BusError, RigError
 from rig.processes import Child, ChildDied, rig_argv, watch
 
 
@@ -30,8 +31,26 @@ class RigSettings:
 
     @property
     def embedded(self) -> bool:
-        flags = list(self.bus_flags)
-        return "--interface" not in flags or flags[flags.index("--interface") + 1] == "hilrig"
+        """Whether the bus is the embedded one (flag, else CAN_INTERFACE, else the default)."""
+        return (_flag(self.bus_flags, "--interface") or os.environ.get("CAN_INTERFACE")
+                or EMBEDDED) == EMBEDDED
+
+
+def _flag(flags: "list[str] | tuple[str, ...]", name: str) -> str | None:
+    flags = list(flags)
+    return flags[flags.index(name) + 1] if name in flags else None
+
+
+def _without(flags: list[str], name: str) -> list[str]:
+    if name not in flags:
+        return list(flags)
+    i = flags.index(name)
+    return flags[:i] + flags[i + 2:]
+
+
+def _stats(flags: list[str]) -> dict:
+    from rig.bus.embedded.client import stats
+    return stats(_flag(flags, "--channel") or os.environ.get("CAN_CHANNEL") or "rig0", timeout=1.0)
 
 
 @dataclass
@@ -86,11 +105,12 @@ class Rig:
         recorder: Child | None = None
         try:
             if s.embedded:
-                server = self._child("bus", rig_argv("bus", "serve", *self.bus_flags))
+                server = self._child("bus", rig_argv("bus", "serve", *_without(self.bus_flags, "--interface")))
                 self._wait_bus(server)
             recorder = self._child("recorder", rig_argv(
                 "record", *self.bus_flags, "--out", str(s.path), "--devices", s.device,
-                "--report", str(self.tmp / "recorder.json")), stdin_pipe=True)
+                "--report", str(self.tmp / "recorder.json"), "--events-stdin", "--quiet"),
+                stdin_pipe=True)
             self._wait_file(recorder, s.path)
             recorder.tell({"kind": "settings", "source": "rig run", "text": "run settings",
                            "detail": {"device": s.device, "controller": s.law, "scenario": s.scenario,
@@ -134,9 +154,13 @@ class Rig:
         return tick
 
     def _wait_bus(self, server: Child, timeout: float = 10.0) -> None:
-        from rig.bus import bus_ready
         deadline = time.monotonic() + timeout
-        while not bus_ready(self.bus_flags):
+        while True:
+            try:
+                _stats(self.bus_flags)
+                return
+            except BusError:
+                pass
             if not server.alive():
                 raise ChildDied(f"bus server (pid {server.pid}) failed: {server.why()}\n{server.tail()}")
             if time.monotonic() > deadline:
@@ -166,9 +190,8 @@ class Rig:
                                             f"{by_name[name].tail()}")
         time.sleep(0.1)  # frames in flight reach the recorder
         if self.s.embedded and "bus" in by_name and by_name["bus"].alive():
-            from rig.bus import bus_stats
             try:
-                outcome.bus_stats = bus_stats(self.bus_flags)
+                outcome.bus_stats = _stats(self.bus_flags)
             except RigError as exc:
                 outcome.problems.append(f"bus statistics unavailable: {exc}")
         if recorder is not None:

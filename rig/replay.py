@@ -25,6 +25,7 @@ import numpy as np
 from rig import registry
 from rig.control_node import ControllerConfig, ControllerNode
 from rig.errors import RecordingError
+from rig.metrics import standard_tracking
 from rig.protocol import DEVICES, load_protocol
 from rig.recording.reader import Truncation, frame_to_message, iter_recorded
 from rig.recording.topics import EVENTS_TOPIC, RAW_TOPIC
@@ -188,4 +189,4 @@ def monitor_series(path: Path) -> Iterator[tuple[int, str, dict[str, float]]]:
     law, scenario = settings.get("controller"), settings.get("scenario")
     replay = through_controller(frames, device, law, scenario)
     for t_ns, values in replay.monitor:
-        yield t_ns, device, values
+        yield t_ns, device, {**values, **standard_tracking(device, values)}

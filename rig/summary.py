@@ -37,10 +37,11 @@ def summary_rows(o: RunOutcome) -> list[tuple[str, str]]:
                      f"max {_fmt(t.get('late_max_us'), ' us', 3)}  ({t.get('ticks')} ticks)"))
         rows.append(("device work/tick", f"p50 {_fmt(t.get('work_p50_us'), ' us', 3)}  "
                      f"p99 {_fmt(t.get('work_p99_us'), ' us', 3)}"))
-    rt = _get(rec, "timing", s.device) or {}
+    rt = next((r for r in rec.get("timing", ()) if r.get("device") == s.device), {})
     if rt:
-        rows.append(("round trip", f"sensor->command on the bus p50 {_fmt(rt.get('rtt_p50_us'), ' us', 3)}  "
-                     f"p99 {_fmt(rt.get('rtt_p99_us'), ' us', 3)}  max {_fmt(rt.get('rtt_max_us'), ' us', 3)}"))
+        rows.append(("round trip", f"sensor->command on the bus p50 {_fmt(rt.get('round_trip_p50_us'), ' us', 3)}  "
+                     f"p99 {_fmt(rt.get('round_trip_p99_us'), ' us', 3)}  "
+                     f"max {_fmt(rt.get('round_trip_max_us'), ' us', 3)}"))
     c = ctl.get("compute_us") or {}
     if c:
         rows.append(("controller compute", f"p50 {_fmt(c.get('p50'), ' us', 3)}  p99 {_fmt(c.get('p99'), ' us', 3)}"))
@@ -59,7 +60,7 @@ def summary_rows(o: RunOutcome) -> list[tuple[str, str]]:
                      f"heartbeat timeouts {cc.get('heartbeat_timeouts', 0)}"))
     b = o.bus_stats or {}
     if b:
-        rows.append(("bus load", f"mean {_fmt(b.get('load_total'), '', 3)}  peak 1 s {_fmt(b.get('load_peak'), '', 3)}  "
+        rows.append(("bus load", f"mean {_fmt(b.get('load_total'), '', 3)}  last {b.get('window_s', 1):g} s {_fmt(b.get('load_window'), '', 3)}  "
                      f"({b.get('timing', '?')} timing, {b.get('bitrate', '?')} bit/s)"))
     on_bus = b.get("frames")
     recorded = rec.get("frames_written")

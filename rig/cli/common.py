@@ -111,3 +111,33 @@ def bus_flags_from_args(args: argparse.Namespace) -> tuple[str, ...]:
     if getattr(args, "fd", False):
         out.append("--fd")
     return tuple(out)
+
+
+def add_fault_flags(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("fault injection (on the frames this process sends)")
+    group.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                       help="KIND[:key=value,...], e.g. drop:ids=0x181,rate=0.01 (repeatable; "
+                            "kinds: drop delay duplicate corrupt reorder babble bus-off)")
+    group.add_argument("--faults", type=Path, default=None, metavar="FILE",
+                       help="a TOML file of [[fault]] tables")
+
+
+def fault_specs_from_args(args: argparse.Namespace) -> list:
+    from rig.faults import load_fault_file, parse_fault_flag
+    from rig.registry import device_frame_ids
+    ids = device_frame_ids()
+    specs = [parse_fault_flag(text, ids) for text in getattr(args, "fault", [])]
+    if getattr(args, "faults", None) is not None:
+        specs += load_fault_file(args.faults, ids)
+    return specs
+
+
+def wrap_faults(bus, specs: list, seed: int, log):
+    """The bus itself, or a :class:`rig.faultbus.FaultBus` over it when faults are asked for."""
+    if not specs:
+        return bus, None
+    from rig.faultbus import FaultBus
+    from rig.faults import FaultInjector
+    injector = FaultInjector(specs, seed=seed)
+    log(f"injecting {len(specs)} fault(s): " + ", ".join(s.kind.value for s in specs))
+    return FaultBus(bus, tx=injector), injector

@@ -22,6 +22,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="wall-clock seconds (default: the scenario's length at 1 kHz)")
     p.add_argument("--quiet", action="store_true", help="do not log events")
     common.add_report_flag(p)
+    common.add_fault_flags(p)
     common.add_realtime_flags(p, default_priority=59)
     return p
 
@@ -39,14 +40,20 @@ def run(args: argparse.Namespace) -> int:
     duration = args.duration if args.duration is not None else sc.duration / dt / 1000.0
     node = ControllerNode(args.device, registry.make_controller(args.device, law, scenario),
                           ControllerConfig(node_id=args.node_id))
+    specs = common.fault_specs_from_args(args)
     stop = StopFlag().install()
-    with common.open_bus_from_args(args) as bus:
-        log(f"{law} on {scenario} for {duration:g} s, device node {node.proto.node_id}")
+    raw_bus = common.open_bus_from_args(args)
+    bus, injector = common.wrap_faults(raw_bus, specs, 1, log)
+    with bus:
+        log(f"{law} on {scenario} for {duration:g} s, device node {node.proto.node_id} "
+            f"on {raw_bus.channel_info}")
         rt = common.apply_realtime_from_args(args, log)
         report = controller_loop(bus, node, duration_s=duration, stop=stop, on_event=log)
+    if injector is not None:
+        report["faults_injected"] = injector.counts()
     report.update(law=law, scenario=scenario, realtime=rt.summary() if rt else "off")
     k, monitor, commands = series_arrays(report["series"])
-    report["indices"] = tracking_indices(k * dt, monitor, commands, skip=sc.skip)
+    report["indices"] = tracking_indices(args.device, k * dt, monitor, commands, skip=sc.skip)
     report["series"] = None
     c = report["counters"]
     log(f"stopped ({report['stopped_by']}): {c['sensor_ok']} sensor frames, {c['commands_sent']} commands, "

@@ -24,6 +24,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="stop after this many seconds (default: until Ctrl-C)")
     p.add_argument("--quiet", action="store_true", help="do not log state changes")
     common.add_report_flag(p)
+    common.add_fault_flags(p)
     common.add_realtime_flags(p, default_priority=60)
     return p
 
@@ -41,11 +42,16 @@ def run(args: argparse.Namespace) -> int:
     dev = registry.make_device(args.device, args.scenario, seed=args.seed)
     fw = DeviceFirmware(dev, FirmwareConfig(node_id=args.node_id, watchdog_ticks=args.watchdog_ms,
                                             auto_start=args.auto_start))
+    specs = common.fault_specs_from_args(args)
     stop = StopFlag().install()
-    with common.open_bus_from_args(args) as bus:
-        log(f"node {fw.node_id} on {bus.channel_info}; model time {dev.dt:g} per 1 ms tick")
+    raw_bus = common.open_bus_from_args(args)
+    bus, injector = common.wrap_faults(raw_bus, specs, args.seed, log)
+    with bus:
+        log(f"node {fw.node_id} on {raw_bus.channel_info}; model time {dev.dt:g} per 1 ms tick")
         rt = common.apply_realtime_from_args(args, log)
         report = device_loop(bus, fw, duration_s=args.duration, stop=stop, on_event=log)
+    if injector is not None:
+        report["faults_injected"] = injector.counts()
     report["realtime"] = rt.summary() if rt else "off"
     t = report["timing"]
     log(f"stopped ({report['stopped_by']}): {t['ticks']} ticks, lateness p50 {t['late_p50_us']:.0f} us "
