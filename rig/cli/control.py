@@ -53,7 +53,12 @@ def run(args: argparse.Namespace) -> int:
         report["faults_injected"] = injector.counts()
     report.update(law=law, scenario=scenario, realtime=rt.summary() if rt else "off")
     k, monitor, commands = series_arrays(report["series"])
-    report["indices"] = tracking_indices(args.device, k * dt, monitor, commands, skip=sc.skip)
+    skip = sc.skip
+    if k.size and skip >= k[-1] * dt:  # a run shorter than the start-up transient: index its second half
+        skip = k[-1] * dt / 2
+        log(f"run shorter than the scenario's {sc.skip:g} start-up skip: indices over t >= {skip:g}")
+    report["indices"] = tracking_indices(args.device, k * dt, monitor, commands, skip=skip)
+    report["indices_skip"] = skip
     report["series"] = None
     c = report["counters"]
     log(f"stopped ({report['stopped_by']}): {c['sensor_ok']} sensor frames, {c['commands_sent']} commands, "
