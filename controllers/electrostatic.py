@@ -95,12 +95,12 @@ SCENARIOS: dict[str, Scenario] = {
     "noise0.005": _noise(0.005),
     "noise0.01": _noise(0.01),
     # contrast: an aggressive transition to 1.7 (quintic in 1 tau) under an unmodelled constant
-    # load pushing the plate toward the bottom electrode (0.3 of the spring force at full gap)
+    # load pushing the plate toward the bottom electrode (0.2 of the spring force at full gap)
     "sp1.7-fast": _setpoint(1.7, transition=1.0),
     "sp1.7-load": replace(_setpoint(1.7, transition=1.0), name="sp1.7-load",
-                          description="fast transition to 1.7 with a constant load 0.3 toward the "
+                          description="fast transition to 1.7 with a constant load 0.2 toward the "
                                       "bottom electrode (unmodelled): the barrier's contrast task",
-                          device_options={"disturbance": "step", "disturbance_amplitude": 0.3}),
+                          device_options={"disturbance": "step", "disturbance_amplitude": 0.2}),
     "hold": Scenario(name="hold", reference=Constant(1.0), duration=50.0,
                      description="hold the plate at g0", law_options=_barrier_options(1.0, 1.0)),
 }
