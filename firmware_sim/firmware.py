@@ -21,6 +21,7 @@ import can
 from rig.protocol import E2EReceiver, E2EStatus, load_protocol
 from rig.states import (EMCY_ERROR_CODE, FAIL_SAFE_FAULTS, FaultCode, NmtCommand, NmtState,
                         fault_bits)
+from rig.control_node import is_stale
 from rig.errors import ConfigError, FrameError
 
 
@@ -65,6 +66,7 @@ class FirmwareCounters:
     watchdog_trips: int = 0
     e2e_errors: int = 0
     e2e_lost: int = 0
+    e2e_stale: int = 0        # late (delayed, reordered) commands: discarded
     bad_frames: int = 0       # unknown to this node's protocol, wrong DLC, undecodable
     range_errors: int = 0
     emcy_sent: int = 0
@@ -97,6 +99,7 @@ class DeviceFirmware:
         self._fresh_command: Mapping[str, float] | None = None
         self._awaiting_command = False
         self._consecutive_invalid = 0
+        self._last_cmd: tuple[int, bytes] | None = None  # (tick, data) of the last new command
         self._seq = {"sensors": 0, "status": 0}
         self._pending: list[can.Message] = []
         self._booted = False
@@ -191,6 +194,13 @@ class DeviceFirmware:
             self.counters.e2e_errors += 1
             self._invalid_command()
             return
+        if result.status == E2EStatus.WRONG_SEQUENCE and self._last_cmd is not None \
+                and is_stale(result.lost, self.counters.ticks - self._last_cmd[0]):
+            self.counters.e2e_stale += 1
+            self._rx.reset(self._cmd.frame_id)  # back to the newest command's counter
+            self._rx.check(self._cmd.frame_id, self._last_cmd[1])
+            return
+        self._last_cmd = (self.counters.ticks, data)
         if result.status == E2EStatus.WRONG_SEQUENCE:
             self.counters.e2e_lost += result.lost
         try:

@@ -34,12 +34,26 @@ class ControllerConfig:
     heartbeat_timeout_s: float = 0.35   # 3.5 heartbeat periods of 100 ms
 
 
+TICK_S = 1e-3       # the device's sensor frame period
+STALE_LOST = 7      # a counter jump this far (or more) may be a late frame rather than losses
+
+
+def is_stale(lost: int, elapsed_ticks: float) -> bool:
+    """A counter jump of ``lost`` + 1 that arrived too soon for that many frames: a late frame.
+
+    A 4-bit counter cannot tell "7..13 frames lost" from "1..7 frames late";
+    the time since the last good frame can (a loss of L frames takes L + 1 periods).
+    """
+    return lost >= STALE_LOST and elapsed_ticks < (lost + 1) / 2
+
+
 @dataclass
 class ControllerCounters:
     sensor_ok: int = 0
     sensor_lost: int = 0
     sensor_repeated: int = 0
     sensor_crc_errors: int = 0
+    sensor_stale: int = 0     # late (delayed, reordered) frames: discarded, counter re-seated
     bad_frames: int = 0
     commands_sent: int = 0
     holds: int = 0
@@ -60,6 +74,7 @@ class ControllerNode:
         self._rx = E2EReceiver()
         self._sensors_id = self.proto.sensors.frame_id
         self._cmd_seq = 0
+        self._last_good: tuple[float, bytes] | None = None  # (time, data) of the last new sensor frame
         self.k = -1
         self.last_command: dict[str, float] | None = None
         self.device_state: dict[str, float] = {}
@@ -93,7 +108,7 @@ class ControllerNode:
             return []
         fid = msg.arbitration_id
         if fid == self._sensors_id:
-            return self._on_sensors(bytes(msg.data))
+            return self._on_sensors(bytes(msg.data), now)
         try:
             if fid == self.proto.heartbeat.frame_id:
                 return self._on_heartbeat(bytes(msg.data), now)
@@ -137,7 +152,7 @@ class ControllerNode:
     def device_faults(self) -> set[FaultCode]:
         return faults_from_bits(int(self.device_state.get("FaultBits", 0)))
 
-    def _on_sensors(self, data: bytes) -> list[can.Message]:
+    def _on_sensors(self, data: bytes, now: float) -> list[can.Message]:
         try:
             result = self._rx.check(self._sensors_id, data)
         except FrameError:
@@ -154,6 +169,13 @@ class ControllerNode:
         except FrameError:
             self.counters.bad_frames += 1
             return self._hold()
+        if result.status == E2EStatus.WRONG_SEQUENCE and self._last_good is not None \
+                and is_stale(result.lost, (now - self._last_good[0]) / TICK_S):
+            self.counters.sensor_stale += 1
+            self._rx.reset(self._sensors_id)  # back to the newest frame's counter
+            self._rx.check(self._sensors_id, self._last_good[1])
+            return []  # old data: its tick was answered (or missed) already
+        self._last_good = (now, data)
         if self.k < 0 or result.status == E2EStatus.INITIAL:
             self.k = 0
             self.controller.reset()

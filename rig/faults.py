@@ -172,14 +172,18 @@ class FaultInjector:
 
     def __post_init__(self) -> None:
         self._rng = random.Random(self.seed)
-        self._held: list[can.Message] = []  # reorder: frames waiting for the next one
+        self._held: dict[object, list[can.Message]] = {}  # reorder: per stream, waiting for the next frame
         self._babble_next: dict[int, int] = {}
 
     def _note(self, t: float, kind: FaultKind, frame_id: int, detail: str = "") -> None:
         self.log.append(Injected(t, kind, frame_id, detail))
 
-    def process(self, msg: can.Message, t: float) -> list[tuple[float, can.Message]]:
-        """What becomes of ``msg`` sent at ``t``: (release time, frame) pairs, maybe none."""
+    def process(self, msg: can.Message, t: float, stream: object = None) -> list[tuple[float, can.Message]]:
+        """What becomes of ``msg`` sent at ``t``: (release time, frame) pairs, maybe none.
+
+        ``stream`` names the path the frame takes (e.g. the direction in lockstep): a
+        reordered frame is released behind the next frame of the same stream.
+        """
         out: list[tuple[float, can.Message]] = []
         release = t
         frame = msg
@@ -205,15 +209,15 @@ class FaultInjector:
                 frame = self._flip(frame, spec.bits)
                 self._note(t, spec.kind, frame.arbitration_id, f"{spec.bits} bit(s)")
             elif spec.kind == FaultKind.REORDER:
-                self._held.append(frame)
+                self._held.setdefault(stream, []).append(frame)
                 self._note(t, spec.kind, frame.arbitration_id, "held behind the next frame")
                 return []
         out.append((release, frame))
         if duplicate:
             out.append((release, _copy(frame)))
-        if self._held:
-            out.extend((release, held) for held in self._held)
-            self._held = []
+        held = self._held.pop(stream, None)
+        if held:
+            out.extend((release, late) for late in held)
         return out
 
     def _flip(self, msg: can.Message, bits: int) -> can.Message:

@@ -41,7 +41,7 @@ class FaultLink:
     def __call__(self, batch: list[can.Message], t: float, to_device: bool) -> list[can.Message]:
         queue = self._queues[to_device]
         for msg in batch:
-            for release, frame in self.injector.process(msg, t):
+            for release, frame in self.injector.process(msg, t, stream=to_device):
                 heapq.heappush(queue, (release, self._seq, frame))
                 self._seq += 1
         out = []
@@ -104,13 +104,13 @@ def run_lockstep(device: str, law: str | None = None, scenario: str | None = Non
     sensors_id = fw.proto.sensors.frame_id
     link = FaultLink(faults) if faults is not None else None
 
-    def deliver(batch: list[can.Message], t: float, to_device: bool) -> list[can.Message]:
+    def deliver(batch: list[can.Message], t: float, to_device: bool, keep: bool = True) -> list[can.Message]:
         if link is not None:
             batch = link(batch, t, to_device)
         replies: list[can.Message] = []
         for msg in batch:
             msg.timestamp = t
-            if keep_frames:
+            if keep_frames and keep:
                 frames.append(msg)
             if to_device:
                 fw.on_message(msg)
@@ -132,7 +132,7 @@ def run_lockstep(device: str, law: str | None = None, scenario: str | None = Non
             out.extend(on_tick(tick, fw, node))
         if faults is not None:
             noise = faults.babble(t)  # a babbling node's frames reach both nodes
-            deliver(list(noise), t, to_device=True)
+            deliver(list(noise), t, to_device=True, keep=False)  # kept once, as the controller gets it
             out.extend(_copy_all(noise))
         replies = deliver(out, t, to_device=False)
         node.poll(t)

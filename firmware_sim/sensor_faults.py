@@ -1,0 +1,202 @@
+"""Sensor faults inside the device: a stuck value, a bias, a noise burst; seeded.
+
+:class:`FaultySensors` wraps any Device (the board without its bus) and
+changes what its ``sense()`` returns for one signal in a time window (seconds
+of device ticks, 1 ms each, counted by ``step()``).  It also carries the
+plausibility checks a real board runs on its ADC samples (the detector, which
+knows nothing of the injection): a value frozen for ``stuck_ticks`` samples in
+a row, or a jump between two samples larger than ``jump_fraction`` of the
+signal's range.  Either raises fault 7 (sensor fault) through
+``limit_faults()``, so the firmware sends its EMCY.  A bias is not detectable
+by one sensor alone; it shows as a tracking offset (docs/faults.md).
+
+Flags: ``stuck:signal=Position,start=2,end=3``, ``bias:signal=Gap,value=1e-8``,
+``noise:signal=PosX,value=0.05,start=1,end=1.2`` (value: bias or noise sd).
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import tomllib
+from dataclasses import dataclass
+from enum import Enum
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+from rig.errors import ConfigError
+
+FAULT_SENSOR = 7  # docs/ARCHITECTURE.md fault codes
+TICK_S = 1e-3
+
+
+class SensorFaultKind(str, Enum):
+    STUCK = "stuck"
+    BIAS = "bias"
+    NOISE = "noise"
+
+
+SENSOR_KINDS = frozenset(k.value for k in SensorFaultKind)
+
+
+@dataclass(frozen=True)
+class SensorFault:
+    """One sensor fault: ``kind`` on ``signal`` during [start, end) seconds."""
+
+    kind: SensorFaultKind
+    signal: str
+    start: float = 0.0
+    end: float = math.inf
+    value: float = 0.0  # bias: added; noise: standard deviation; stuck: unused
+
+    def __post_init__(self) -> None:
+        if not self.signal:
+            raise ConfigError(f"sensor fault {self.kind.value}: needs signal=NAME")
+        if not (self.start >= 0 and self.end > self.start):
+            raise ConfigError(f"sensor fault {self.kind.value}: window start={self.start} "
+                              f"end={self.end} must have 0 <= start < end")
+        if not math.isfinite(self.value) or (self.kind == SensorFaultKind.NOISE and self.value <= 0):
+            raise ConfigError(f"sensor fault {self.kind.value}: value={self.value} "
+                              f"(noise needs a standard deviation > 0)")
+
+
+def is_sensor_fault(text: str) -> bool:
+    """Whether a ``--fault`` flag names a sensor fault (else a bus fault)."""
+    return text.partition(":")[0].strip() in SENSOR_KINDS
+
+
+def sensor_fault_from_mapping(m: Mapping[str, Any]) -> SensorFault:
+    data = dict(m)
+    try:
+        kind = SensorFaultKind(str(data.pop("kind")))
+    except (KeyError, ValueError):
+        raise ConfigError(f"sensor fault kind {m.get('kind')!r}: choose one of "
+                          f"{', '.join(sorted(SENSOR_KINDS))}") from None
+    unknown = set(data) - {"signal", "start", "end", "value"}
+    if unknown:
+        raise ConfigError(f"unknown sensor fault option(s) {', '.join(sorted(unknown))} for "
+                          f"{kind.value}; known: signal, start, end, value")
+    numbers: dict[str, float] = {}
+    for key in ("start", "end", "value"):
+        if key in data:
+            try:
+                numbers[key] = float(data[key])
+            except (TypeError, ValueError):
+                raise ConfigError(f"sensor fault option {key}: not a number: {data[key]!r}") from None
+    return SensorFault(kind, str(data.get("signal", "")), **numbers)
+
+
+def parse_sensor_fault(text: str) -> SensorFault:
+    """``KIND:signal=NAME[,start=S,end=E,value=V]``."""
+    kind, _, rest = text.partition(":")
+    m: dict[str, Any] = {"kind": kind.strip()}
+    for item in filter(None, (x.strip() for x in rest.split(","))):
+        key, eq, value = item.partition("=")
+        if not eq:
+            raise ConfigError(f"sensor fault option {item!r} in {text!r} is not key=value")
+        m[key.strip()] = value.strip()
+    return sensor_fault_from_mapping(m)
+
+
+def load_sensor_faults(path: Path) -> list[SensorFault]:
+    """The sensor-fault ``[[fault]]`` tables of a fault file (bus faults are rig.faults')."""
+    try:
+        doc = tomllib.loads(Path(path).read_text())
+    except OSError as exc:
+        raise ConfigError(f"cannot read fault file {path}: {exc.strerror}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"fault file {path} is not valid TOML: {exc}") from exc
+    tables = doc.get("fault", [])
+    if not isinstance(tables, list):
+        raise ConfigError(f"fault file {path}: use [[fault]] tables")
+    return [sensor_fault_from_mapping(t) for t in tables
+            if isinstance(t, dict) and t.get("kind") in SENSOR_KINDS]
+
+
+class FaultySensors:
+    """``device`` with sensor faults and plausibility checks; every other attribute is the device's.
+
+    Args:
+        device: any Device.
+        faults: the sensor faults; each ``signal`` must be one ``sense()`` returns.
+        ranges: signal -> (lo, hi), for the jump check (e.g. the sensors codec's ``ranges``).
+        seed: of the noise bursts.
+    """
+
+    def __init__(self, device: Any, faults: Iterable[SensorFault], *,
+                 ranges: Mapping[str, tuple[float, float]] | None = None, seed: int = 0,
+                 stuck_ticks: int = 50, jump_fraction: float = 0.05) -> None:
+        self._device = device
+        self.faults = list(faults)
+        self._rng = random.Random(seed ^ 0x5E45)
+        self._steps = 0
+        self._stuck: dict[int, float] = {}  # fault index -> the frozen value
+        self._jump = {name: jump_fraction * (hi - lo) for name, (lo, hi) in (ranges or {}).items()}
+        self._stuck_ticks = stuck_ticks
+        self._last: dict[str, float] = {}
+        self._same: dict[str, int] = {}
+        self._implausible = False
+        self.injected: dict[str, int] = {k.value: 0 for k in SensorFaultKind}  # samples altered
+        self.detections: list[tuple[float, str]] = []  # (t, why) onsets of fault 7
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._device, name)
+
+    @property
+    def t(self) -> float:
+        return self._steps * TICK_S
+
+    def step(self) -> None:
+        self._device.step()
+        self._steps += 1
+
+    def reset(self) -> None:
+        self._device.reset()
+        self._last.clear()
+        self._same.clear()
+        self._implausible = False
+
+    def sense(self) -> dict[str, float]:
+        values = self._device.sense()
+        t = self.t
+        for i, f in enumerate(self.faults):
+            if f.signal not in values:
+                raise ConfigError(f"sensor fault on {f.signal!r}: the {self._device.name} board "
+                                  f"senses {', '.join(values)}")
+            if not f.start <= t < f.end:
+                self._stuck.pop(i, None)
+                continue
+            self.injected[f.kind.value] += 1
+            if f.kind == SensorFaultKind.STUCK:
+                values[f.signal] = self._stuck.setdefault(i, values[f.signal])
+            elif f.kind == SensorFaultKind.BIAS:
+                values[f.signal] += f.value
+            else:
+                values[f.signal] += self._rng.gauss(0.0, f.value)
+        self._check(values, t)
+        return values
+
+    def _check(self, values: Mapping[str, float], t: float) -> None:
+        """The board's plausibility checks on its samples: frozen or jumping values."""
+        why = ""
+        for name, v in values.items():
+            last = self._last.get(name)
+            if last is not None and v == last:
+                self._same[name] = self._same.get(name, 0) + 1
+                if self._same[name] == self._stuck_ticks:
+                    why = f"{name} frozen at {v:g} for {self._stuck_ticks} samples"
+            else:
+                self._same[name] = 0
+            limit = self._jump.get(name)
+            if last is not None and limit and abs(v - last) > limit:
+                why = f"{name} jumped by {v - last:g} in one sample"
+            self._last[name] = v
+        if why and not self._implausible:
+            self.detections.append((t, why))
+        self._implausible = self._implausible or bool(why)
+
+    def limit_faults(self) -> set[int]:
+        faults = set(self._device.limit_faults())
+        if self._implausible:
+            faults.add(FAULT_SENSOR)
+        return faults
