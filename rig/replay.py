@@ -112,10 +112,10 @@ class ControllerReplay:
     device: str
     law: str
     scenario: str
-    pairs: int = 0             # sensor frames that the recording answered with a command
+    pairs: int = 0             # recorded commands compared with an offline one
     identical: int = 0
     differing: int = 0
-    missing: int = 0           # recorded answers the offline controller did not give, or vice versa
+    missing: int = 0           # commands on one side with no counterpart on the other
     first_difference: str = ""
     max_abs_diff: dict[str, float] = field(default_factory=dict)
     monitor: list[tuple[int, dict[str, float]]] = field(default_factory=list)  # (log_time_ns, values)
@@ -125,58 +125,51 @@ class ControllerReplay:
         return self.pairs > 0 and self.differing == 0 and self.missing == 0
 
 
-def _answers(frames: list[can.Message], sensors_id: int, command_id: int
-             ) -> list[tuple[can.Message, can.Message | None]]:
-    """Each sensor frame with the first command recorded after it (before the next sensor frame)."""
-    out: list[tuple[can.Message, can.Message | None]] = []
-    for m in frames:
-        if m.arbitration_id == sensors_id:
-            out.append((m, None))
-        elif m.arbitration_id == command_id and out and out[-1][1] is None:
-            out[-1] = (out[-1][0], m)
-    return out
-
-
 def through_controller(frames: list[can.Message], device: str, law: str | None = None,
                        scenario: str | None = None, node_id: int | None = None) -> ControllerReplay:
-    """Run a controller over the recorded device frames; compare with the recorded commands."""
+    """Run a controller over the recorded device frames; compare with the recorded commands.
+
+    The controller answers every device frame it takes with at most one
+    command, so the n-th command it gives offline is compared with the n-th
+    command recorded (whatever the bus timing did to their interleaving).  A
+    last recorded command with Enable = 0 (the controller's sign-off) has no
+    offline twin and is not counted as a difference; device frames after the
+    last recorded command went unanswered and are not replayed.
+    """
     law, scenario = registry.resolve(device, law, scenario)
     node = ControllerNode(device, registry.make_controller(device, law, scenario),
                           ControllerConfig(node_id=node_id))
     ids = side_ids(device, node_id)
     sensors_id, command_id = node.proto.sensors.frame_id, node.proto.command.frame_id
-    answers = dict((id(s), c) for s, c in _answers(frames, sensors_id, command_id))
     result = ControllerReplay(device=device, law=law, scenario=scenario)
     codec = node.proto.command
-    for m in frames:
-        if m.arbitration_id not in ids["device"]:
+    recorded = [m for m in frames if m.arbitration_id == command_id and not m.is_extended_id]
+    offline: list[tuple[float, can.Message]] = []
+    # what the device sent after the recorded controller's last command, nobody answered
+    last = max((i for i, m in enumerate(frames) if m.arbitration_id == command_id), default=len(frames))
+    for m in frames[:last]:
+        if m.arbitration_id not in ids["device"] or m.is_extended_id:
             continue
         k_before = node.k
-        replies = [r for r in node.on_message(m, now=m.timestamp) if r.arbitration_id == command_id]
-        if m.arbitration_id != sensors_id:
-            continue
-        if node.k != k_before:
+        offline += [(m.timestamp, r) for r in node.on_message(m, now=m.timestamp)
+                    if r.arbitration_id == command_id]
+        if m.arbitration_id == sensors_id and node.k != k_before:
             result.monitor.append((int(round(m.timestamp * 1e9)), node.controller.monitor()))
-        recorded = answers.get(id(m))
-        mine = replies[0] if replies else None
-        if recorded is None and mine is None:
-            continue
-        if recorded is None or mine is None:
-            result.missing += 1
-            continue
+    if len(recorded) == len(offline) + 1 and not codec.decode(bytes(recorded[-1].data)).get("Enable"):
+        recorded = recorded[:-1]
+    result.missing = abs(len(recorded) - len(offline))
+    for rec, (t, mine) in zip(recorded, offline):
         result.pairs += 1
-        if bytes(recorded.data) == bytes(mine.data):
+        if bytes(rec.data) == bytes(mine.data):
             result.identical += 1
             continue
         result.differing += 1
-        a, b = codec.decode(bytes(recorded.data)), codec.decode(bytes(mine.data))
+        a, b = codec.decode(bytes(rec.data)), codec.decode(bytes(mine.data))
         for key in a:
-            if key in ("CRC", "Counter"):
-                continue
-            d = abs(a[key] - b[key])
-            result.max_abs_diff[key] = max(result.max_abs_diff.get(key, 0.0), d)
+            if key not in ("CRC", "Counter"):
+                result.max_abs_diff[key] = max(result.max_abs_diff.get(key, 0.0), abs(a[key] - b[key]))
         if not result.first_difference:
-            result.first_difference = (f"at t={m.timestamp:.6f}: recorded {bytes(recorded.data).hex()} "
+            result.first_difference = (f"at t={t:.6f}: recorded {bytes(rec.data).hex()} "
                                        f"vs offline {bytes(mine.data).hex()}")
     return result
 

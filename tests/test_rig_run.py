@@ -1,0 +1,119 @@
+"""The rig end to end in real time: bus, recorder, device and controller as separate processes.
+
+Each device runs 2 s of wall time through ``rig run``; the recording must hold
+every frame that crossed the bus, read back with the mcap package, decode with
+the DBC, convert to Rerun, and replay bit-identically through the controller.
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+from collections import Counter
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from rig.orchestra import Rig, RigSettings
+from rig.protocol import load_database, load_protocol
+from rig.recording.reader import read_messages
+from rig.replay import read_frames, through_controller
+from rig.summary import format_summary
+
+rr_chunk = pytest.importorskip("rerun.chunk")
+LAWS = {"hydraulic": "bc-td", "gyro": "rbf-bs", "electrostatic": "blf-of"}
+SCENARIOS = {"hydraulic": "test2", "gyro": "sine", "electrostatic": "sine"}
+
+
+def run_rig(tmp_path: Path, device: str, seconds: float = 2.0, **extra):
+    settings = RigSettings(device=device, law=LAWS[device], scenario=SCENARIOS[device],
+                           duration_s=seconds, seed=0, watchdog_ms=20,
+                           path=tmp_path / f"{device}.mcap", bus_flags=(), **extra)
+    return Rig(settings).run()
+
+
+@pytest.fixture(scope="module", params=sorted(LAWS))
+def run(request, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp(request.param)
+    return request.param, run_rig(tmp, request.param)
+
+
+def test_run_ends_cleanly_with_every_frame_recorded(run):
+    device, outcome = run
+    assert outcome.ok, outcome.problems
+    on_bus = outcome.bus_stats["frames"]
+    recorded = outcome.reports["recorder"]["frames_written"]
+    assert on_bus == recorded > 3000  # sensors + commands at 1 kHz for 2 s, heartbeats, status
+    assert len(list(read_messages(outcome.settings.path))) == recorded
+    summary = format_summary(outcome)
+    assert "all recorded" in summary and "IAPE" in summary and "round trip" in summary
+
+
+def test_indices_and_timing_in_reports(run):
+    device, outcome = run
+    ctl, dev = outcome.reports["controller"], outcome.reports["device"]
+    assert ctl["counters"]["sensor_ok"] > 1500
+    assert ctl["indices"]["IAPE" if device != "gyro" else "IAPE_x"] > 0
+    assert dev["timing"]["ticks"] >= 2000 and dev["timing"]["late_p50_us"] < 1000
+
+
+def test_mcap_reads_back_with_mcap_and_decodes_with_the_dbc(run):
+    device, outcome = run
+    db = load_database(device)
+    sensors = load_protocol(device).sensors
+    topics: Counter = Counter()
+    with open(outcome.settings.path, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary() is not None  # closed cleanly: indexed
+        for _schema, channel, _message in reader.iter_messages():
+            topics[channel.topic] += 1
+    assert topics["/can/raw"] == outcome.reports["recorder"]["frames_written"]
+    assert topics[f"/can/{device}/{sensors.name}"] > 1500 and topics["/rig/events"] >= 3
+    decoded = [db.decode_message(m.arbitration_id, bytes(m.data))
+               for m in read_messages(outcome.settings.path) if m.arbitration_id == sensors.frame_id]
+    assert len(decoded) == topics[f"/can/{device}/{sensors.name}"]
+    assert set(decoded[0]) == set(sensors.signal_names)
+
+
+def test_replay_through_the_same_controller_is_bit_identical(run):
+    device, outcome = run
+    result = through_controller(read_frames(outcome.settings.path), device, LAWS[device],
+                                SCENARIOS[device])
+    assert result.bit_identical, (result.pairs, result.differing, result.missing, result.first_difference)
+    assert result.pairs > 1500
+
+
+def test_view_builds_an_rrd_with_tracking(run, tmp_path):
+    from rig.replay import monitor_series
+    from rig.view import build_rrd
+    device, outcome = run
+    rrd = tmp_path / "x.rrd"
+    written = build_rrd(outcome.settings.path, rrd, monitor=monitor_series(outcome.settings.path))
+    rows: Counter = Counter()
+    for chunk in rr_chunk.RrdReader(str(rrd)).stream():
+        rows[chunk.entity_path] += chunk.num_rows
+    sensors = load_protocol(device).sensors
+    first = sensors.signal_names[-1]
+    assert rows[f"/signals/{device}/{sensors.name}/{first}"] > 1500
+    axis = "_x" if device == "gyro" else ""
+    n = outcome.reports["controller"]["counters"]["sensor_ok"]
+    assert rows[f"/tracking/{device}/reference{axis}"] == rows[f"/tracking/{device}/error{axis}"] >= n - 1
+    assert {k: rows[k] for k in written} == written
+
+
+@pytest.mark.skipif(shutil.which("rerun") is None, reason="the rerun binary (rerun-sdk) is not on PATH")
+def test_rerun_mcap_convert_yields_the_decoded_fields(run, tmp_path):
+    device, outcome = run
+    sensors = load_protocol(device).sensors
+    rrd = tmp_path / "c.rrd"
+    subprocess.run(["rerun", "mcap", "convert", str(outcome.settings.path), "-o", str(rrd)],
+                   check=True, capture_output=True, timeout=120)
+    fields: set[str] = set()
+    for chunk in rr_chunk.RrdReader(str(rrd)).stream():
+        if chunk.entity_path == f"/can/{device}/{sensors.name}":
+            batch = chunk.to_record_batch()
+            for name in batch.schema.names:
+                if name.endswith(":message"):
+                    fields |= {f.name for f in batch.schema.field(name).type.value_type}
+    assert set(sensors.signal_names) <= fields
