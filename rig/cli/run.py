@@ -74,5 +74,5 @@ def run(args: argparse.Namespace) -> int:
     print(format_summary(result))
     if args.view:
         from rig.cli import view
-        view.run(argparse.Namespace(path=path, save=None, debug=False))
+        view.run(argparse.Namespace(mcap=path, save=None, debug=False))
     return 0 if result.ok else 1
