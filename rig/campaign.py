@@ -66,8 +66,11 @@ def _value(name: str, r_fw, r_node) -> int:
     return int(getattr(r_node.counters, attr))
 
 
-def cases(device: str, start: float = 0.2) -> list[Case]:
-    """The campaign's rows for ``device`` (faults from ``start`` s, after the boot)."""
+def cases(device: str, start: float = 0.2, end: float = 1.4) -> list[Case]:
+    """The campaign's rows for ``device``: faults from ``start`` s (after the boot).
+
+    Rate-driven faults stop at ``end``, so the last one is followed by frames that reveal it.
+    """
     p = load_protocol(device)
     s, c = p.sensors.frame_id, p.command.frame_id
     cyclic = frozenset({s, c})
@@ -76,18 +79,18 @@ def cases(device: str, start: float = 0.2) -> list[Case]:
     signal = next(n for n in p.sensors.ranges if n not in ("CRC", "Counter"))
     e2e = "E2E at both nodes"
     return [
-        Case("drop 1 %", e2e + " (counter gap)", (FaultSpec(FaultKind.DROP, cyclic, 0.01, start),),
+        Case("drop 1 %", e2e + " (counter gap)", (FaultSpec(FaultKind.DROP, cyclic, 0.01, start, end),),
              counters=("ctl.sensor_lost", "fw.e2e_lost")),
         Case("corrupt 1 % (1-3 bits)", e2e + " (CRC-8)",
-             tuple(FaultSpec(FaultKind.CORRUPT, cyclic, 0.004, start, bits=b) for b in (1, 2, 3)),
+             tuple(FaultSpec(FaultKind.CORRUPT, cyclic, 0.004, start, end, bits=b) for b in (1, 2, 3)),
              counters=("ctl.sensor_crc_errors", "fw.e2e_errors")),
         Case("duplicate 1 %", e2e + " (repeated counter)",
-             (FaultSpec(FaultKind.DUPLICATE, cyclic, 0.01, start),),
+             (FaultSpec(FaultKind.DUPLICATE, cyclic, 0.01, start, end),),
              counters=("ctl.sensor_repeated", "fw.e2e_errors")),
         Case("delay 1.5 ms, 1 %", e2e + " (late counter)",
-             (FaultSpec(FaultKind.DELAY, cyclic, 0.01, start, delay=0.0015),),
+             (FaultSpec(FaultKind.DELAY, cyclic, 0.01, start, end, delay=0.0015),),
              counters=("ctl.sensor_stale", "fw.e2e_stale")),
-        Case("reorder 1 %", e2e + " (late counter)", (FaultSpec(FaultKind.REORDER, cyclic, 0.01, start),),
+        Case("reorder 1 %", e2e + " (late counter)", (FaultSpec(FaultKind.REORDER, cyclic, 0.01, start, end),),
              counters=("ctl.sensor_stale", "fw.e2e_stale")),
         Case("babble 0x001 2 kHz", "recorder (foreign ID); nodes ignore it",
              (FaultSpec(FaultKind.BABBLE, rate=2000, start=start, end=start + 0.5),),
@@ -122,7 +125,7 @@ def _latency(inj: list[float], det: list[float]) -> tuple[float, float] | None:
             j += 1
         if j == len(det):
             break
-        pairs.append((det[j] - t) * 1e3)
+        pairs.append(round((det[j] - t) * 1e3, 6))  # ms, without float dust
         j += 1
     return (statistics.median(pairs), max(pairs)) if pairs else None
 
@@ -229,7 +232,7 @@ def run_campaign(device: str, *, seed: int = 0, seconds: float = 1.5,
     clean = run_lockstep(device, seed=seed, ticks=int(seconds / TICK_S), keep_frames=True)
     base = _rms(clean)
     rows = [run_case(device, c, seed=seed, seconds=seconds, base_rms=base)
-            for c in cases(device) if only is None or only(c)]
+            for c in cases(device, end=seconds - 0.1) if only is None or only(c)]
     f, n = clean.firmware.counters, clean.node.counters
     false = (f.e2e_errors + f.e2e_lost + f.e2e_stale + f.watchdog_trips + n.sensor_lost
              + n.sensor_crc_errors + n.sensor_repeated + n.sensor_stale + n.heartbeat_timeouts)
@@ -260,14 +263,21 @@ class StudyResult:
     frames_sent: int
 
 
-def electrostatic_study(runs: int = 200, *, spread: float = 0.3, scenario: str = "noise0.01",
-                        loss: float = 0.01, duration: float | None = None, seed0: int = 0) -> StudyResult:
-    """Seeded lockstep runs with spread parameters, the paper's noise and frame loss."""
+def electrostatic_study(runs: int = 200, *, spread: float = 0.3, scenario: str = "hold",
+                        noise_level: float = 0.01, loss: float = 0.01, duration: float | None = None,
+                        seed0: int = 0) -> StudyResult:
+    """Seeded lockstep runs with spread parameters, the paper's noise and frame loss.
+
+    The default task holds x1 = 1: the spread includes the gap g0 itself, and a
+    unit with g0 30 % short has its bottom electrode at about 1.27 nominal g0,
+    inside the range of the sine task (0.4..1.6), which no controller can track.
+    """
     contacts, margin, worst, lost, sent = 0, math.inf, seed0, 0, 0
     for seed in range(seed0, seed0 + runs):
         injector = FaultInjector([FaultSpec(FaultKind.DROP, rate=loss)], seed=seed)
         r = run_lockstep("electrostatic", scenario=scenario, seed=seed, duration=duration,
-                         device_options={"spread": spread}, faults=injector)
+                         device_options={"spread": spread, "noise": noise_level > 0,
+                                         "noise_level": noise_level}, faults=injector)
         dev = r.firmware.device
         lo, hi = dev.params.d / dev.scale.g0, (2 * dev.params.g0 - dev.params.d) / dev.scale.g0
         x1 = r.truth["x1"]
