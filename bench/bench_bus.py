@@ -1,0 +1,303 @@
+"""Benchmark of the embedded CAN bus, each figure beside its baseline from the same run.
+
+    python bench/bench_bus.py [--short]
+
+1. latency between two processes (one-way and round trip, p50/p99/max), the
+   bus in ``ideal`` and ``bitrate`` timing beside a raw Unix-socket echo;
+   the runs alternate (raw, ideal, bitrate, raw, ...) so drifting noise hits all;
+2. sustained throughput, 1 sender and 3 receivers, no frame lost: ``ideal``
+   beside a raw Unix-socket stream of the same records; ``bitrate`` at
+   1 Mbit/s beside the analytic frame rate of the frames sent;
+3. in ``bitrate`` timing, delivery lateness against each frame's modelled
+   end of frame (``msg.timestamp``), p50/p99/max.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import select
+import socket
+import struct
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import can  # noqa: E402
+
+from rig.bus.bitlen import message_bits  # noqa: E402
+from rig.bus.embedded.client import EmbeddedBus  # noqa: E402
+
+STAMP = struct.Struct("<d")  # send time
+SEQ = struct.Struct("<I")  # sequence number
+PING_GAP_S = 0.0005  # between pings: like a 1 kHz loop, not a hot spin
+RAW_RECORD = 33  # the bus's header + 8 data bytes
+
+
+def _msg(ident: int, payload: bytes) -> can.Message:
+    return can.Message(arbitration_id=ident, is_extended_id=False, data=payload.ljust(8, b"\0"))
+
+
+# -- latency -------------------------------------------------------------------
+def _bus_echo(channel: str, timing: str, ready, out) -> None:
+    bus = EmbeddedBus(channel, timing=timing, linger=0.3)
+    oneway = []
+    ready.set()
+    while True:
+        m = bus.recv()
+        now = time.monotonic()
+        if m.arbitration_id == 0x7FF:
+            break
+        oneway.append(now - STAMP.unpack_from(m.data)[0])
+        bus.send(_msg(0x101, bytes(m.data)))
+    bus.shutdown()
+    out.put(oneway)
+
+
+def _raw_echo(path: str, ready, out) -> None:
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    sock.connect(path)
+    ready.set()
+    oneway = []
+    while True:
+        buf = b""
+        while len(buf) < RAW_RECORD:
+            chunk = sock.recv(RAW_RECORD - len(buf))
+            if not chunk:
+                out.put(oneway)
+                return
+            buf += chunk
+        oneway.append(time.monotonic() - STAMP.unpack_from(buf)[0])
+        sock.sendall(buf)
+
+
+def latency_bus(ctx, timing: str, n: int, channel: str) -> tuple[list, list]:
+    ready, out = ctx.Event(), ctx.Queue()
+    bus = EmbeddedBus(channel, timing=timing, linger=0.3)
+    echo = ctx.Process(target=_bus_echo, args=(channel, timing, ready, out), daemon=True)
+    echo.start()
+    ready.wait()
+    rtt = []
+    for i in range(n):
+        time.sleep(PING_GAP_S)
+        t0 = time.monotonic()
+        bus.send(_msg(0x100, STAMP.pack(t0)))
+        m = bus.recv(5)
+        assert m is not None and m.arbitration_id == 0x101, "echo lost"
+        rtt.append(time.monotonic() - t0)
+    bus.send(_msg(0x7FF, b""))
+    oneway = out.get(timeout=30)
+    echo.join(10)
+    bus.shutdown()
+    return oneway, rtt
+
+
+def _raw_relay(path: str, ready) -> None:
+    """A third process forwarding between two sockets: the floor of any bus server."""
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    listener.bind(path)
+    listener.listen(2)
+    ready.set()
+    a, _ = listener.accept()
+    b, _ = listener.accept()
+    peer = {a: b, b: a}
+    while True:
+        for s in select.select([a, b], [], [])[0]:
+            data = s.recv(1 << 16)
+            if not data:
+                return
+            peer[s].sendall(data)
+
+
+def latency_raw(ctx, n: int, tmp: str, relay: bool = False) -> tuple[list, list]:
+    path = os.path.join(tmp, "echo.sock")
+    ready, out = ctx.Event(), ctx.Queue()
+    if relay:
+        relayed = ctx.Event()
+        hop = ctx.Process(target=_raw_relay, args=(path + ".r", relayed), daemon=True)
+        hop.start()
+        relayed.wait()
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        sock.connect(path + ".r")
+        time.sleep(0.05)  # accepted first: the echo is the relay's second peer
+        echo = ctx.Process(target=_raw_echo, args=(path + ".r", ready, out), daemon=True)
+        echo.start()
+        listener = None
+    else:
+        listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        listener.bind(path)
+        listener.listen(1)
+        echo = ctx.Process(target=_raw_echo, args=(path, ready, out), daemon=True)
+        echo.start()
+        sock, _ = listener.accept()
+    ready.wait()
+    rtt = []
+    for i in range(n):
+        time.sleep(PING_GAP_S)
+        t0 = time.monotonic()
+        sock.sendall(STAMP.pack(t0).ljust(RAW_RECORD, b"\0"))
+        buf = b""
+        while len(buf) < RAW_RECORD:
+            buf += sock.recv(RAW_RECORD - len(buf))
+        rtt.append(time.monotonic() - t0)
+    sock.close()
+    oneway = out.get(timeout=30)
+    echo.join(10)
+    if listener is not None:
+        listener.close()
+    for p in (path, path + ".r"):
+        if os.path.exists(p):
+            os.unlink(p)
+    return oneway, rtt
+
+
+# -- throughput ------------------------------------------------------------------
+def _bus_receiver(channel: str, timing: str, n: int, ready, out) -> None:
+    bus = EmbeddedBus(channel, timing=timing, linger=0.3)
+    ready.wait()
+    seqs, arrivals, late = [], [], []
+    while len(seqs) < n:
+        m = bus.recv(10)
+        if m is None:
+            break
+        now = time.monotonic()
+        seqs.append(SEQ.unpack_from(m.data)[0])
+        arrivals.append(now)
+        late.append(now - m.timestamp)
+    bus.shutdown()
+    out.put((seqs, arrivals, late))
+
+
+def _raw_receiver(path: str, n: int, out) -> None:
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    sock.connect(path)
+    buf, seqs, t_last = bytearray(), [], 0.0
+    while len(seqs) < n:
+        chunk = sock.recv(1 << 16)
+        if not chunk:
+            break
+        buf += chunk
+        k = len(buf) // RAW_RECORD
+        seqs += [SEQ.unpack_from(buf, i * RAW_RECORD)[0] for i in range(k)]
+        del buf[:k * RAW_RECORD]
+        t_last = time.monotonic()
+    out.put((seqs, t_last))
+
+
+def throughput_bus(ctx, timing: str, n: int, channel: str, period: float = 0.0) -> dict:
+    start, out = ctx.Barrier(4), ctx.Queue()
+    bus = EmbeddedBus(channel, timing=timing, linger=0.3)
+    rx = [ctx.Process(target=_bus_receiver, args=(channel, timing, n, start, out), daemon=True)
+          for _ in range(3)]
+    for p in rx:
+        p.start()
+    start.wait()
+    time.sleep(0.2)  # all three have opened the bus
+    msgs = [_msg(0x180, SEQ.pack(k)) for k in range(n)]  # one ID: arbitration keeps FIFO
+    t0 = due = time.monotonic()
+    for m in msgs:
+        if period:  # paced like the rig's 1 kHz traffic, on absolute deadlines
+            due += period
+            time.sleep(max(0.0, due - time.monotonic()))
+        bus.send(m)
+    results = [out.get(timeout=120) for _ in rx]
+    for p in rx:
+        p.join(10)
+    bus.shutdown()
+    lost = sum(n - len(s) for s, _, _ in results)
+    in_order = all(s == list(range(n)) for s, _, _ in results)
+    first = min(a[0] for _, a, _ in results)
+    last = max(a[-1] for _, a, _ in results)
+    late = np.concatenate([np.array(lt) for _, _, lt in results])
+    bits = sum(message_bits(m).total for m in msgs[1:])
+    return {"rate": n / (last - t0), "rate_first_last": (n - 1) / (last - first),
+            "analytic": (n - 1) / (bits / 1e6), "lost": lost, "in_order": in_order,
+            "late": late}
+
+
+def throughput_raw(ctx, n: int, tmp: str) -> float:
+    path = os.path.join(tmp, "stream.sock")
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    listener.bind(path)
+    listener.listen(1)
+    out = ctx.Queue()
+    p = ctx.Process(target=_raw_receiver, args=(path, n, out), daemon=True)
+    p.start()
+    sock, _ = listener.accept()
+    records = [SEQ.pack(k).ljust(RAW_RECORD, b"\0") for k in range(n)]
+    t0 = time.monotonic()
+    for r in records:
+        sock.sendall(r)
+    seqs, t_last = out.get(timeout=120)
+    p.join(10)
+    sock.close()
+    listener.close()
+    os.unlink(path)
+    assert seqs == list(range(n)), "raw stream lost records"
+    return n / (t_last - t0)
+
+
+# -- report ------------------------------------------------------------------------
+def pct(values) -> str:
+    a = np.asarray(values) * 1e6
+    return (f"p50 {np.percentile(a, 50):8.1f}  p99 {np.percentile(a, 99):8.1f}  "
+            f"max {a.max():8.1f} us")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--short", action="store_true", help="a quick run (CI)")
+    args = parser.parse_args()
+    pings = 300 if args.short else 2000
+    n_ideal = 10_000 if args.short else 60_000
+    n_bitrate = 2_000 if args.short else 8_000
+    ctx = mp.get_context("spawn")
+    tmp = tempfile.mkdtemp(prefix="hilrig-bench-")
+    os.environ["HILRIG_RUNTIME_DIR"] = tmp  # private servers, inherited by the children
+
+    lat: dict[str, tuple[list, list]] = {k: ([], []) for k in ("raw", "relay", "ideal",
+                                                               "bitrate")}
+    for rnd in range(2):  # interleaved halves
+        for name in lat:
+            ow, rtt = latency_raw(ctx, pings // 2, tmp, name == "relay") \
+                if name in ("raw", "relay") else \
+                latency_bus(ctx, name, pings // 2, f"lat-{name}-{rnd}")
+            lat[name][0].extend(ow)
+            lat[name][1].extend(rtt)
+    print(f"latency, 2 processes, {pings} pings {PING_GAP_S * 1e3:g} ms apart")
+    floor99 = np.percentile(lat["raw"][1], 99)
+    for name, (ow, rtt) in lat.items():
+        label = {"raw": "raw Unix-socket echo", "relay": "raw echo via a relay process"}.get(
+            name, f"embedded bus, {name}")
+        print(f"  {label:<26} one-way   {pct(ow)}")
+        ratio = "" if name == "raw" else f"   p99 = {np.percentile(rtt, 99) / floor99:.2f}x floor"
+        print(f"  {'':<26} round trip {pct(rtt)}{ratio}")
+
+    raw_rate = throughput_raw(ctx, n_ideal, tmp)
+    ideal = throughput_bus(ctx, "ideal", n_ideal, "thr-ideal")
+    bitrate = throughput_bus(ctx, "bitrate", n_bitrate, "thr-bitrate")
+    paced = throughput_bus(ctx, "bitrate", n_bitrate // 4, "paced", period=0.001)
+    print("throughput, 1 sender -> 3 receivers")
+    print(f"  raw Unix-socket stream, 1 -> 1          {raw_rate:10.0f} frames/s")
+    print(f"  embedded bus, ideal, {n_ideal} frames    {ideal['rate']:10.0f} frames/s  "
+          f"({ideal['rate'] / raw_rate:.2f}x raw; goal >= 30000)  lost {ideal['lost']}, "
+          f"in order: {ideal['in_order']}")
+    dev = bitrate["rate_first_last"] / bitrate["analytic"] - 1
+    print(f"  embedded bus, bitrate 1 Mbit/s, {n_bitrate} frames "
+          f"{bitrate['rate_first_last']:9.0f} frames/s  beside analytic "
+          f"{bitrate['analytic']:.0f} ({100 * dev:+.2f} %; goal within 2 %)  lost "
+          f"{bitrate['lost']}, in order: {bitrate['in_order']}")
+    print("bitrate timing: delivery after the modelled end of frame (3 receivers, back to back)")
+    print(f"  back to back, ~8000 frames/s   lateness {pct(bitrate['late'])}")
+    print(f"  paced, 1 frame per ms          lateness {pct(paced['late'])}  lost {paced['lost']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
