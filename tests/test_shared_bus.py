@@ -1,0 +1,45 @@
+"""Three boards and their three controllers share one embedded bus, each a process of its own."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+from rig.processes import Child, rig_argv
+
+DEVICES = ("hydraulic", "gyro", "electrostatic")
+
+
+def test_three_devices_and_controllers_on_one_bus(tmp_path):
+    flags = ["--channel", f"shared{os.getpid()}", "--timing", "ideal"]
+    children: list[Child] = []
+
+    def start(name: str, *argv: str) -> Child:
+        child = Child(name, rig_argv(*argv), tmp_path / f"{name}.log").start()
+        children.append(child)
+        return child
+
+    try:
+        start("bus", "bus", "serve", *flags)
+        time.sleep(1.0)
+        for dev in DEVICES:
+            # the test is about sharing the bus, not timing: a watchdog that a busy CI host won't trip
+            start(f"device-{dev}", "device", dev, *flags, "--report", str(tmp_path / f"d-{dev}.json"),
+                  "--watchdog-ms", "500")
+        controllers = [start(f"control-{dev}", "control", dev, *flags, "--duration", "2",
+                             "--report", str(tmp_path / f"c-{dev}.json"))
+                       for dev in DEVICES]
+        for c in controllers:
+            assert c.wait(60) == 0, c.tail()
+    finally:
+        for child in reversed(children):
+            child.stop()
+    for dev in DEVICES:
+        ctl = json.loads((tmp_path / f"c-{dev}.json").read_text())
+        device = json.loads((tmp_path / f"d-{dev}.json").read_text())
+        assert ctl["counters"]["sensor_ok"] > 1000, dev
+        # every controller took only its own board's frames: no E2E errors from the others
+        assert ctl["counters"]["sensor_crc_errors"] == 0 and ctl["counters"]["bad_frames"] == 0
+        assert device["counters"]["commands_ok"] > 1000 and device["counters"]["e2e_errors"] == 0
+        assert "NMT PRE_OPERATIONAL -> OPERATIONAL" in " ".join(device["events"])
