@@ -149,7 +149,9 @@ def load_fault_file(path: Path, device_ids: Mapping[str, Iterable[int]] | None =
     tables = doc.get("fault", [])
     if not isinstance(tables, list):
         raise ConfigError(f"fault file {path}: use [[fault]] tables")
-    return [spec_from_mapping(t, device_ids) for t in tables]
+    from firmware_sim.sensor_faults import SENSOR_KINDS  # the device's faults, read by load_sensor_faults
+    return [spec_from_mapping(t, device_ids) for t in tables
+            if not (isinstance(t, dict) and t.get("kind") in SENSOR_KINDS)]
 
 
 @dataclass

@@ -196,8 +196,13 @@ class Rig:
                 outcome.problems.append(f"bus statistics unavailable: {exc}")
         if recorder is not None:
             for name, report in outcome.reports.items():
+                t0_ns = int(report.get("faults_t0_ns") or 0)
+                for t, kind, frame_id, detail in report.get("faults_log") or ():
+                    recorder.tell({"kind": "fault", "source": name, "text": f"injected {kind} on 0x{frame_id:03X}",
+                                   "detail": {"fault": kind, "frame_id": frame_id, "detail": detail, "t_s": t},
+                                   "time_ns": t0_ns + int(t * 1e9)})
                 recorder.tell({"kind": "report", "source": name, "text": f"{name} report",
-                               "detail": {k: v for k, v in report.items() if k != "series"}})
+                               "detail": {k: v for k, v in report.items() if k not in ("series", "faults_log")}})
             if outcome.bus_stats is not None:
                 recorder.tell({"kind": "report", "source": "bus", "text": "bus statistics",
                                "detail": outcome.bus_stats})

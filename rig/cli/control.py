@@ -40,10 +40,14 @@ def run(args: argparse.Namespace) -> int:
     duration = args.duration if args.duration is not None else sc.duration / dt / 1000.0
     node = ControllerNode(args.device, registry.make_controller(args.device, law, scenario),
                           ControllerConfig(node_id=args.node_id))
+    from firmware_sim.sensor_faults import is_sensor_fault
+    args.fault = [f for f in args.fault if not is_sensor_fault(f)]  # sensor faults are the device's
     specs = common.fault_specs_from_args(args)
     stop = StopFlag().install()
     raw_bus = common.open_bus_from_args(args)
     bus, injector = common.wrap_faults(raw_bus, specs, 1, log)
+    import time
+    t0_ns = time.time_ns() - int((time.monotonic() - getattr(bus, "_t0", time.monotonic())) * 1e9)
     with bus:
         log(f"{law} on {scenario} for {duration:g} s, device node {node.proto.node_id} "
             f"on {raw_bus.channel_info}")
@@ -51,6 +55,8 @@ def run(args: argparse.Namespace) -> int:
         report = controller_loop(bus, node, duration_s=duration, stop=stop, on_event=log)
     if injector is not None:
         report["faults_injected"] = injector.counts()
+        report["faults_log"] = [[i.t, i.kind.value, i.frame_id, i.detail] for i in injector.log[:2000]]
+        report["faults_t0_ns"] = t0_ns  # epoch ns of the injector's time 0
     report.update(law=law, scenario=scenario, realtime=rt.summary() if rt else "off")
     k, monitor, commands = series_arrays(report["series"])
     skip = sc.skip

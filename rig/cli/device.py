@@ -39,19 +39,38 @@ def run(args: argparse.Namespace) -> int:
         raise common.ConfigError(f"--watchdog-ms must be >= 1, got {args.watchdog_ms}")
     if args.scenario is not None:
         registry.resolve(args.device, None, args.scenario)
+    from firmware_sim.sensor_faults import (FaultySensors, is_sensor_fault, load_sensor_faults,
+                                            parse_sensor_fault)
+    sensor_faults = [parse_sensor_fault(f) for f in args.fault if is_sensor_fault(f)]
+    if args.faults is not None:
+        sensor_faults += load_sensor_faults(args.faults)
+    args.fault = [f for f in args.fault if not is_sensor_fault(f)]
     dev = registry.make_device(args.device, args.scenario, seed=args.seed)
+    if sensor_faults:
+        from rig.protocol import load_protocol
+        dev = FaultySensors(dev, sensor_faults, ranges=load_protocol(args.device).sensors.ranges,
+                            seed=args.seed)
+        log(f"sensor faults: " + ", ".join(f"{f.kind.value} {f.signal}" for f in sensor_faults))
     fw = DeviceFirmware(dev, FirmwareConfig(node_id=args.node_id, watchdog_ticks=args.watchdog_ms,
                                             auto_start=args.auto_start))
     specs = common.fault_specs_from_args(args)
     stop = StopFlag().install()
     raw_bus = common.open_bus_from_args(args)
     bus, injector = common.wrap_faults(raw_bus, specs, args.seed, log)
+    import time
+    t0_ns = time.time_ns() - int((time.monotonic() - getattr(bus, "_t0", time.monotonic())) * 1e9)
     with bus:
         log(f"node {fw.node_id} on {raw_bus.channel_info}; model time {dev.dt:g} per 1 ms tick")
         rt = common.apply_realtime_from_args(args, log)
         report = device_loop(bus, fw, duration_s=args.duration, stop=stop, on_event=log)
     if injector is not None:
         report["faults_injected"] = injector.counts()
+        report["faults_log"] = [[i.t, i.kind.value, i.frame_id, i.detail] for i in injector.log[:2000]]
+        report["faults_t0_ns"] = t0_ns  # epoch ns of the injector's time 0
+    if sensor_faults:
+        counts = report.setdefault("faults_injected", {})
+        counts.update({f"sensor-{k}": n for k, n in dev.injected.items() if n})
+        report["sensor_fault_detections"] = dev.detections
     report["realtime"] = rt.summary() if rt else "off"
     t = report["timing"]
     log(f"stopped ({report['stopped_by']}): {t['ticks']} ticks, lateness p50 {t['late_p50_us']:.0f} us "

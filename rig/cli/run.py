@@ -37,6 +37,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--faults", type=Path, default=None, help="a TOML file of [[fault]] tables")
     p.add_argument("--view", action="store_true", help="open the recording in the Rerun viewer at the end")
     p.add_argument("--verbose", action="store_true", help="show the processes' logs")
+    p.add_argument("--report", type=Path, default=None,
+                   help="write the processes' reports, bus statistics and problems (JSON) to this file")
     common.add_bus_flags(p)
     p.add_argument("--realtime", choices=("auto", "off"), default="auto",
                    help="SCHED_FIFO and locked memory for device and controller where permitted")
@@ -61,10 +63,15 @@ def run(args: argparse.Namespace) -> int:
     if args.watchdog_ms < 1:
         raise common.ConfigError(f"--watchdog-ms must be >= 1, got {args.watchdog_ms}")
     # validate fault specs here, so a typo fails before anything starts
+    from firmware_sim.sensor_faults import is_sensor_fault, load_sensor_faults, parse_sensor_fault
     for text in args.fault:
-        parse_fault_flag(text, registry.device_frame_ids())
+        if is_sensor_fault(text):
+            parse_sensor_fault(text)
+        else:
+            parse_fault_flag(text, registry.device_frame_ids())
     if args.faults is not None:
         load_fault_file(args.faults, registry.device_frame_ids())
+        load_sensor_faults(args.faults)
     path = _recording_path(args.out, args.device, law, scenario)
     settings = RigSettings(device=args.device, law=law, scenario=scenario, duration_s=args.duration,
                            seed=args.seed, watchdog_ms=args.watchdog_ms, path=path,
@@ -72,6 +79,12 @@ def run(args: argparse.Namespace) -> int:
                            faults=tuple(args.fault), fault_file=args.faults, verbose=args.verbose)
     result = Rig(settings).run()
     print(format_summary(result))
+    common.write_report(args.report, {
+        "settings": {"device": settings.device, "law": law, "scenario": scenario,
+                     "duration_s": settings.duration_s, "path": str(path),
+                     "bus_flags": list(settings.bus_flags)},
+        "reports": result.reports, "bus_stats": result.bus_stats, "problems": result.problems,
+        "wall_s": result.wall_s})
     if args.view:
         from rig.cli import view
         view.run(argparse.Namespace(mcap=path, save=None, debug=False))
