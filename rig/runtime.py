@@ -79,10 +79,13 @@ def device_loop(bus: can.BusABC, fw: DeviceFirmware, *, duration_s: float | None
 
 def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float | None,
                     stop: StopFlag, keep_series: bool = True,
-                    on_event: Callable[[str], None] | None = None) -> dict:
-    """Answer every sensor frame with a command until ``duration_s`` (wall) or a stop.
+                    on_event: Callable[[str], None] | None = None,
+                    first_frame_timeout_s: float = 15.0) -> dict:
+    """Answer every sensor frame with a command for ``duration_s`` (wall) or until a stop.
 
-    Records the compute latency (frame received to command sent) and, when
+    The duration counts from the first sensor frame, so a device that starts
+    later does not shorten the run; none within ``first_frame_timeout_s`` ends
+    it.  Records the compute latency (frame received to command sent) and, when
     ``keep_series``, the law's monitor values for the summary's indices.
     """
     compute = StatsRing()
@@ -91,12 +94,17 @@ def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float 
     commands: list[dict[str, float]] = []
     for frame in node.start():
         _send(bus, frame)
-    t_start = time.perf_counter()
+    t_open = time.perf_counter()
+    t_start: float | None = None
     seen_events = 0
     sensors_id = node.proto.sensors.frame_id
     while not stop.set:
         now = time.perf_counter()
-        if duration_s is not None and now - t_start >= duration_s:
+        if t_start is None:
+            if now - t_open >= first_frame_timeout_s:
+                stop.reason = f"no sensor frame within {first_frame_timeout_s:g} s"
+                break
+        elif duration_s is not None and now - t_start >= duration_s:
             break
         msg = bus.recv(timeout=0.05)
         if msg is not None:
@@ -106,6 +114,8 @@ def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float 
             for reply in replies:
                 _send(bus, reply)
             if msg.arbitration_id == sensors_id and replies:
+                if t_start is None:
+                    t_start = t_rx / 1e9
                 compute.add(time.perf_counter_ns() - t_rx)
                 if keep_series and node.k != k_before:
                     series_k.append(node.k)

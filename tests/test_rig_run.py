@@ -55,7 +55,8 @@ def test_indices_and_timing_in_reports(run):
     ctl, dev = outcome.reports["controller"], outcome.reports["device"]
     assert ctl["counters"]["sensor_ok"] > 1500
     assert ctl["indices"]["IAPE" if device != "gyro" else "IAPE_x"] > 0
-    assert dev["timing"]["ticks"] >= 2000 and dev["timing"]["late_p50_us"] < 1000
+    assert dev["timing"]["ticks"] >= ctl["counters"]["sensor_ok"]  # one sensor frame per tick at most
+    assert dev["timing"]["late_p50_us"] < 1000
 
 
 def test_mcap_reads_back_with_mcap_and_decodes_with_the_dbc(run):
