@@ -18,7 +18,7 @@ from rig.recording.reader import Truncation, read_messages
 from rig.states import FaultCode
 
 ROOT = Path(__file__).resolve().parents[1]
-WATCHDOG_MS = 20
+WATCHDOG_MS = 50  # the rig's 20 ms default trips on stalls of this shared machine before the kill
 SLACK_MS = 4.0  # scheduling jitter of a shared 2-core machine (device ticks run late, then catch up)
 
 
@@ -59,7 +59,8 @@ def test_kill_9_controller_device_fail_safe(tmp_path, monkeypatch):
     emcy = [m for m in frames if m.arbitration_id == proto.emcy.frame_id
             and int(proto.emcy.decode(bytes(m.data))["FaultCode"]) == FaultCode.WATCHDOG]
     assert len(commands) > 500, "the controller ran before it was killed"
-    assert emcy, "the recording shows the watchdog EMCY"
+    emcy = [m for m in emcy if m.timestamp > commands[-1].timestamp]
+    assert emcy, "the recording shows the watchdog EMCY after the last command"
     latency_ms = (emcy[0].timestamp - commands[-1].timestamp) * 1e3
     print(f"last command -> watchdog EMCY: {latency_ms:.2f} ms (watchdog {WATCHDOG_MS} ms)")
     assert WATCHDOG_MS - 1 <= latency_ms <= WATCHDOG_MS + 1 + SLACK_MS

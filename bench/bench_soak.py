@@ -1,0 +1,93 @@
+"""Soak: the whole rig at 1 kHz with the three devices on one embedded bus.
+
+Frames on the bus vs recorded (equal), deadline misses per device, RSS of every
+process at start and end.  ``python bench/bench_soak.py --seconds 600`` is the
+issue's 10 minutes; CI size is ``--seconds 20``.  Growth bound: 20 MB per process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import psutil
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from rig.bus.embedded.client import stats  # noqa: E402
+from rig.processes import Child, rig_argv  # noqa: E402
+from rig.registry import DEVICES  # noqa: E402
+
+GROWTH_MB = 20.0
+
+
+def rss_mb(child: Child) -> float:
+    return psutil.Process(child.pid).memory_info().rss / 2**20
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--seconds", type=float, default=20.0)
+    a = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="hilrig-soak-"))
+    chan = f"soak{os.getpid()}"
+    flags = ["--channel", chan]
+    kids: list[Child] = []
+
+    def start(name: str, *args: str, stdin: bool = False) -> Child:
+        kids.append(Child(name, rig_argv(*args), tmp / f"{name}.log", stdin_pipe=stdin).start())
+        return kids[-1]
+    try:
+        start("bus", "bus", "serve", *flags)
+        time.sleep(1.5)
+        rec = start("recorder", "record", *flags, "--out", str(tmp / "soak.mcap"), "--devices",
+                    ",".join(DEVICES), "--report", str(tmp / "recorder.json"), "--quiet", "--events-stdin",
+                    stdin=True)
+        time.sleep(1.5)
+        for d in DEVICES:
+            start(f"device-{d}", "device", d, *flags, "--realtime", "off", "--quiet",
+                  "--report", str(tmp / f"device-{d}.json"))
+        for d in DEVICES:
+            start(f"control-{d}", "control", d, *flags, "--realtime", "off", "--quiet",
+                  "--duration", str(a.seconds), "--report", str(tmp / f"control-{d}.json"))
+        time.sleep(min(5.0, a.seconds / 4))
+        rss0 = {c.name: rss_mb(c) for c in kids}
+        for c in kids:
+            if c.name.startswith("control"):
+                c.wait(a.seconds + 30)
+        rss1 = {c.name: rss_mb(c) for c in kids if c.alive()}
+        for c in kids:
+            if c.name.startswith("device"):
+                c.stop()
+        time.sleep(0.3)
+        on_bus = stats(chan, timeout=2.0)["frames"]
+        rec.tell({"kind": "stop", "source": "soak", "text": "end"})
+        rec.close_stdin()
+        rec.wait(15)
+    finally:
+        for c in reversed(kids):
+            c.stop()
+    recorded = json.loads((tmp / "recorder.json").read_text())["frames_written"]
+    print(f"soak {a.seconds:g} s, three devices on one bus: frames on the bus {on_bus}, recorded {recorded}"
+          f" ({'equal' if on_bus == recorded else 'NOT EQUAL'})")
+    for d in DEVICES:
+        r = json.loads((tmp / f"device-{d}.json").read_text())
+        print(f"  {d}: ticks {r['timing']['ticks']}, deadline misses {r['counters']['deadline_misses']}, "
+              f"watchdog trips {r['counters']['watchdog_trips']}, lateness p99 {r['timing']['late_p99_us']:.0f} us")
+    worst = 0.0
+    for name, mb in rss0.items():
+        end = rss1.get(name)
+        grow = (end - mb) if end is not None else float("nan")
+        worst = max(worst, grow) if end is not None else worst
+        print(f"  RSS {name:22s} start {mb:6.1f} MB  end {end if end is not None else float('nan'):6.1f} MB")
+    ok = on_bus == recorded and worst <= GROWTH_MB
+    print(f"max RSS growth {worst:.1f} MB (bound {GROWTH_MB:g} MB): {'ok' if ok else 'FAIL'}")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
