@@ -131,10 +131,10 @@ def through_controller(frames: list[can.Message], device: str, law: str | None =
 
     The controller answers every device frame it takes with at most one
     command, so the n-th command it gives offline is compared with the n-th
-    command recorded (whatever the bus timing did to their interleaving).  A
-    last recorded command with Enable = 0 (the controller's sign-off) has no
-    offline twin and is not counted as a difference; device frames after the
-    last recorded command went unanswered and are not replayed.
+    command recorded (whatever the bus timing did to their interleaving).  The
+    controller's sign-off (trailing commands with Enable = 0) has no offline
+    twin; device frames after the live controller stopped reading are answered
+    offline only; neither counts as a difference.
     """
     law, scenario = registry.resolve(device, law, scenario)
     node = ControllerNode(device, registry.make_controller(device, law, scenario),
@@ -155,9 +155,11 @@ def through_controller(frames: list[can.Message], device: str, law: str | None =
                     if r.arbitration_id == command_id]
         if m.arbitration_id == sensors_id and node.k != k_before:
             result.monitor.append((int(round(m.timestamp * 1e9)), node.controller.monitor()))
-    if len(recorded) == len(offline) + 1 and not codec.decode(bytes(recorded[-1].data)).get("Enable"):
-        recorded = recorded[:-1]
-    result.missing = abs(len(recorded) - len(offline))
+    while recorded and not codec.decode(bytes(recorded[-1].data)).get("Enable"):
+        recorded.pop()  # the controller's sign-off (Enable = 0) has no offline twin
+    # device frames that reached the bus after the live controller stopped reading are answered
+    # offline only: extra offline commands at the end are not differences
+    result.missing = max(0, len(recorded) - len(offline))
     for rec, (t, mine) in zip(recorded, offline):
         result.pairs += 1
         if bytes(rec.data) == bytes(mine.data):
