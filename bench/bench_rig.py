@@ -1,0 +1,386 @@
+"""Benchmark of the whole rig at 1 kHz beside a ping-pong floor and a naive loop, interleaved.
+
+    python bench/bench_rig.py [--seconds 60] [--rounds 3] [--devices ...] [--timing both] [--short]
+
+Per timing (embedded bus ``ideal``, then ``bitrate`` at 1 Mbit/s), each round
+runs, in an order rotated per round, each contestant for ``--seconds/--rounds``:
+
+- ``floor``: two processes over a Unix socket pair (``multiprocessing.Pipe``):
+  a :class:`rig.clock.TickClock` ticker sends a record each tick, an echo sends
+  it back; no bus, no codec, no law;
+- ``naive``: two processes over the embedded bus, cantools' generic
+  ``encode_message``/``decode_message`` per frame (the hydraulic DBC), the
+  "device" paced by ``time.sleep(0.001)``, the "controller" a P law;
+- ``rig DEVICE``: ``rig run DEVICE`` itself (bus server, recorder, device,
+  controller as processes), its figures read from ``rig run --report``.
+
+Figures: deadline misses per 1e5 ticks (a tick whose previous sensor frame got
+no command), round trip p50/p99 (rig and naive: sensor end of frame to command
+end of frame on the bus; floor: send to echo received), tick lateness p99
+(naive: each interval's excess over 1 ms), CPU of each process (% of one core,
+steady state), recorder loss (frames on the bus minus recorded). Medians of
+the rounds; goals checked on the ``ideal`` medians.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import select
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import common as bc  # noqa: E402
+from rig.clock import StatsRing, TickClock, percentiles_us  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+DEVICES = ("hydraulic", "gyro", "electrostatic")
+BITRATE = 1_000_000
+SETTLE_S = 2.0  # CPU is counted from this long after a process appears (imports, start-up)
+
+
+def _rt(priority: int, realtime: bool) -> None:
+    if realtime:
+        from rig.realtime import apply_realtime
+        apply_realtime(priority=priority)  # the device's and controller's priorities in rig run
+
+
+def _figures(misses: int, ticks: int, rtt_ns: StatsRing | np.ndarray, late_us: np.ndarray,
+             cpu: dict[str, float]) -> dict[str, float]:
+    rtt = rtt_ns.values_us() if isinstance(rtt_ns, StatsRing) else np.asarray(rtt_ns) / 1e3
+    r50, r99 = percentiles_us(rtt, (50, 99))
+    row = {"misses_1e5": misses / max(ticks, 1) * 1e5, "rtt_p50": r50, "rtt_p99": r99,
+           "late_p99": percentiles_us(np.asarray(late_us), (99,))[0], "ticks": float(ticks)}
+    row.update({f"cpu {k}": v for k, v in cpu.items()})
+    return row
+
+
+# -- the floor: a ticker and an echo over a socket pair ----------------------------------
+def _floor_echo(conn, realtime: bool) -> None:
+    _rt(59, realtime)
+    conn.send_bytes(b"ready")
+    t0, c0 = time.perf_counter(), time.process_time()
+    while (data := conn.recv_bytes()) != b"stop":
+        conn.send_bytes(data)
+    cpu = 100 * (time.process_time() - c0) / (time.perf_counter() - t0)
+    conn.send_bytes(b"cpu %f" % cpu)
+
+
+def _floor_ticker(conn, n: int, realtime: bool, out) -> None:
+    _rt(60, realtime)
+    clock, rtt = TickClock(1_000_000), StatsRing()
+    misses, awaiting, sent = 0, False, 0
+    conn.recv_bytes()  # the echo is up: start ticking (rig run's device too waits for its NMT start)
+    t0, c0 = time.perf_counter(), time.process_time()
+    clock.start()
+    while clock.k < n:
+        wait = clock.remaining_s()
+        if wait > 0:
+            # select(2), not conn.poll(): poll(2) rounds the timeout up to whole milliseconds
+            if select.select([conn], [], [], wait)[0]:
+                conn.recv_bytes()
+                if awaiting:
+                    rtt.add(time.perf_counter_ns() - sent)
+                    awaiting = False
+            continue
+        clock.begin_tick()
+        misses += awaiting
+        sent = time.perf_counter_ns()
+        conn.send_bytes(b"tick%07d" % clock.k)
+        awaiting = True
+        clock.end_tick()
+    cpu = 100 * (time.process_time() - c0) / (time.perf_counter() - t0)
+    out.put(_figures(misses, n, rtt, clock.lateness.values_us(), {"ticker": cpu}))
+
+
+def run_floor(ctx, n: int, realtime: bool, _timing: str) -> dict[str, float]:
+    a, b = ctx.Pipe(duplex=True)  # a Unix socket pair
+    out = ctx.Queue()
+    echo = ctx.Process(target=_floor_echo, args=(b, realtime))
+    ticker = ctx.Process(target=_floor_ticker, args=(a, n, realtime, out))
+    echo.start()
+    ticker.start()
+    row = out.get(timeout=n / 1000 * 3 + 60)
+    ticker.join(10)
+    a.send_bytes(b"stop")
+    while not (reply := a.recv_bytes()).startswith(b"cpu "):
+        pass  # the last tick's echo, unread by the ticker
+    row["cpu echo"] = float(reply[4:])
+    echo.join(10)
+    a.close()
+    return row
+
+
+# -- the naive loop: python-can, cantools' generic codec, time.sleep -------------------------
+def _naive_db():
+    import cantools
+    from rig.protocol import dbc_path
+    db = cantools.database.load_file(str(dbc_path("hydraulic")))
+    return db, db.get_message_by_name("HYD_Sensors"), db.get_message_by_name("HYD_Command")
+
+
+def _naive_controller(channel: str, timing: str, realtime: bool, ready, out) -> None:
+    from rig.bus.embedded.client import EmbeddedBus
+    import can
+    db, sensors, command = _naive_db()
+    bus = EmbeddedBus(channel, timing=timing, linger=0.3)
+    _rt(59, realtime)
+    ready.set()
+    t0, c0, k = time.perf_counter(), time.process_time(), 0
+    while True:
+        msg = bus.recv(timeout=2.0)
+        if msg is None or msg.arbitration_id == 0x7FF:
+            break
+        values = db.decode_message(msg.arbitration_id, msg.data)
+        u = max(-1.0, min(1.0, 20.0 * (0.05 - values["Position"])))  # a P law on the position
+        data = db.encode_message(command.frame_id, {"CRC": 0, "Counter": k % 15, "Enable": 1,
+                                                    "ResetFault": 0, "SpoolCmd": u})
+        bus.send(can.Message(arbitration_id=command.frame_id, data=data, is_extended_id=False))
+        k += 1
+    out.put({"cpu controller": 100 * (time.process_time() - c0) / (time.perf_counter() - t0)})
+    bus.shutdown()
+
+
+def _naive_device(channel: str, timing: str, n: int, realtime: bool, ready, out) -> None:
+    from rig.bus.embedded.client import EmbeddedBus
+    import can
+    db, sensors, command = _naive_db()
+    bus = EmbeddedBus(channel, timing=timing, linger=0.3, receive_own_messages=True,
+                      can_filters=[{"can_id": sensors.frame_id, "can_mask": 0x7FF},
+                                   {"can_id": command.frame_id, "can_mask": 0x7FF}])
+    _rt(60, realtime)
+    ready.wait(30)
+    late, rtt = np.zeros(n), StatsRing()
+    pos, misses, awaiting, sensor_ts = 0.05, 0, False, None
+    t0, c0 = time.perf_counter(), time.process_time()
+    prev = time.perf_counter_ns()
+    for k in range(n):
+        time.sleep(0.001)
+        now = time.perf_counter_ns()
+        late[k], prev = (now - prev - 1_000_000) / 1e3, now
+        got = False
+        while (msg := bus.recv(timeout=0)) is not None:
+            if msg.arbitration_id == sensors.frame_id:
+                sensor_ts = msg.timestamp  # our own frame back, with its bus time
+            else:
+                u = db.decode_message(msg.arbitration_id, msg.data)["SpoolCmd"]
+                pos = min(0.1, max(0.0, pos + 1e-4 * u))
+                if awaiting and sensor_ts is not None:
+                    rtt.add(int((msg.timestamp - sensor_ts) * 1e9))
+                got, awaiting = True, False
+        misses += awaiting and not got
+        data = db.encode_message(sensors.frame_id, {"CRC": 0, "Counter": k % 15, "Position": pos,
+                                                    "P1": 2e6, "P2": 1e6})
+        bus.send(can.Message(arbitration_id=sensors.frame_id, data=data, is_extended_id=False))
+        awaiting = True
+    cpu = 100 * (time.process_time() - c0) / (time.perf_counter() - t0)
+    bus.send(can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False))
+    out.put(_figures(misses, n, rtt, late, {"device": cpu}))
+    bus.shutdown()
+
+
+def run_naive(ctx, n: int, realtime: bool, timing: str) -> dict[str, float]:
+    channel = f"naive{os.getpid()}-{time.monotonic_ns() % 10**9}"
+    ready, out = ctx.Event(), ctx.Queue()
+    ctl = ctx.Process(target=_naive_controller, args=(channel, timing, realtime, ready, out))
+    dev = ctx.Process(target=_naive_device, args=(channel, timing, n, realtime, ready, out))
+    ctl.start()
+    dev.start()
+    row: dict[str, float] = {}
+    for _ in range(2):
+        row.update(out.get(timeout=n / 1000 * 3 + 60))
+    dev.join(10)
+    ctl.join(10)
+    return row
+
+
+# -- the rig itself: rig run, its CPU sampled from /proc ----------------------------------------
+_ROLES = {"bus": "bus server", "record": "recorder", "device": "device", "control": "controller"}
+
+
+def _role(cmdline: list[str]) -> str:
+    if "rig.cli.main" in cmdline:
+        i = cmdline.index("rig.cli.main")
+        return _ROLES.get(cmdline[i + 1] if i + 1 < len(cmdline) else "", "conductor")
+    return "other"
+
+
+class CpuSampler(threading.Thread):
+    """Samples the CPU time of a process tree every 0.25 s (sleeping between samples)."""
+
+    def __init__(self, pid: int) -> None:
+        super().__init__(daemon=True)
+        self.pid = pid
+        self.first: dict[int, tuple[str, float, float]] = {}
+        self.last: dict[int, tuple[float, float]] = {}
+        self.seen: dict[int, float] = {}
+        self.done = threading.Event()
+
+    def run(self) -> None:
+        import psutil
+        while not self.done.wait(0.25):
+            try:
+                root = psutil.Process(self.pid)
+                procs = [root, *root.children(recursive=True)]
+            except psutil.Error:
+                continue
+            now = time.monotonic()
+            for p in procs:
+                cpu = bc.cpu_seconds(p.pid)
+                if cpu is None:
+                    continue
+                self.seen.setdefault(p.pid, now)
+                if p.pid not in self.first and now - self.seen[p.pid] >= SETTLE_S:
+                    try:
+                        self.first[p.pid] = (_role(p.cmdline()), now, cpu)
+                    except psutil.Error:
+                        continue
+                if p.pid in self.first:
+                    self.last[p.pid] = (now, cpu)
+
+    def percent(self) -> dict[str, float]:
+        out: dict[str, float] = {}
+        for pid, (role, t0, c0) in self.first.items():
+            t1, c1 = self.last[pid]
+            if t1 - t0 > 0.5:
+                out[role] = out.get(role, 0.0) + 100 * (c1 - c0) / (t1 - t0)
+        return out
+
+
+def run_rig(device: str, seconds: float, realtime: bool, timing: str, tmp: Path) -> dict[str, float]:
+    report = tmp / f"rig-{device}-{time.monotonic_ns()}.json"
+    argv = [sys.executable, "-m", "rig.cli.main", "run", device, "--duration", f"{seconds:g}",
+            "--out", str(tmp / "logs"), "--report", str(report), "--timing", timing,
+            "--bitrate", str(BITRATE), "--realtime", "auto" if realtime else "off"]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, cwd=REPO)
+    sampler = CpuSampler(proc.pid)
+    sampler.start()
+    text, _ = proc.communicate(timeout=seconds + 90)
+    sampler.done.set()
+    sampler.join(2)
+    if not report.exists():
+        raise RuntimeError(f"rig run {device} wrote no report (exit {proc.returncode}):\n{text.decode()[-2000:]}")
+    r = json.loads(report.read_text())
+    dev, ctl, rec = (r["reports"].get(k, {}) for k in ("device", "controller", "recorder"))
+    rt = next((row for row in rec.get("timing", ()) if row.get("device") == device
+               and row.get("scope", "run") == "run"), {})
+    ticks = int(ctl.get("counters", {}).get("sensor_ok", 0))
+    row = {"misses_1e5": dev["counters"]["deadline_misses"] / max(ticks, 1) * 1e5,
+           "rtt_p50": rt.get("round_trip_p50_us", float("nan")),
+           "rtt_p99": rt.get("round_trip_p99_us", float("nan")),
+           "late_p99": dev["timing"]["late_p99_us"], "ticks": float(ticks)}
+    on_bus, recorded = (r.get("bus_stats") or {}).get("frames"), rec.get("frames_written")
+    row["recorder_loss"] = float(on_bus - recorded) if on_bus is not None and recorded is not None \
+        else float("nan")
+    row.update({f"cpu {k}": v for k, v in sampler.percent().items()})
+    if r.get("problems"):
+        print(f"  rig run {device}: problems: {'; '.join(p.splitlines()[0] for p in r['problems'])}")
+    return row
+
+
+def wire_us(device: str) -> tuple[float, float]:
+    """Modelled wire time (us at 1 Mbit/s, stuffing of zero payload) of the sensor and command frames."""
+    import can
+    from rig.bus.bitlen import message_bits
+    from rig.protocol import load_protocol
+    proto = load_protocol(device)
+    return tuple(message_bits(can.Message(arbitration_id=c.frame_id, is_extended_id=False,
+                                          data=bytes(c.length))).total / BITRATE * 1e6
+                 for c in (proto.sensors, proto.command))
+
+
+# -- report -------------------------------------------------------------------------------------
+def report(timing: str, results: dict[str, list[dict[str, float]]], check: bool) -> bool:
+    """Print one timing's table; return whether the goals hold (checked for ``ideal`` only)."""
+    med = {name: bc.medians(rows) for name, rows in results.items()}
+    print(f"\nembedded bus timing '{timing}'"
+          + (f" at {BITRATE // 1000} kbit/s" if timing == "bitrate" else "")
+          + f": medians of {len(next(iter(results.values())))} interleaved rounds")
+    head = ["contestant", "misses/1e5", "rtt p50 us", "rtt p99 us", "late p99 us", "rec loss"]
+    rows = [[name, bc.fmt(m["misses_1e5"], 0), bc.fmt(m["rtt_p50"]), bc.fmt(m["rtt_p99"]),
+             bc.fmt(m["late_p99"]), bc.fmt(m.get("recorder_loss", float("nan")), 0)]
+            for name, m in med.items()]
+    print(bc.table(head, rows, first_width=22))
+    for name, m in med.items():
+        cpu = {k[4:]: v for k, v in m.items() if k.startswith("cpu ")}
+        total = sum(v for k, v in cpu.items() if k not in ("conductor", "other"))
+        print(f"  CPU {name:<20} " + ", ".join(f"{k} {v:.1f} %" for k, v in sorted(cpu.items()))
+              + (f"  (total {total:.1f} % of one core)" if len(cpu) > 1 else ""))
+    if timing == "bitrate":
+        for name in med:
+            if name.startswith("rig "):
+                s, c = wire_us(name[4:])
+                print(f"  wire time {name[4:]}: sensor frame {s:.0f} us, command frame {c:.0f} us "
+                      f"(the bus round trip includes the command's)")
+    if not check:
+        return True
+    floor = med["floor"]
+    ok = True
+    for name, m in med.items():
+        if not name.startswith("rig "):
+            continue
+        goals = {"misses <= 2x floor": m["misses_1e5"] <= 2 * floor["misses_1e5"],
+                 "rtt p99 <= floor + 300 us": m["rtt_p99"] <= floor["rtt_p99"] + 300,
+                 "no recorder loss": all(r.get("recorder_loss") == 0 for r in results[name])}
+        ok &= all(goals.values())
+        print(f"  goals {name}: " + ", ".join(f"{g} {'met' if v else 'NOT met'}" for g, v in goals.items()))
+    return ok
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0, help="seconds per contestant in all (default 60)")
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds (default 3)")
+    ap.add_argument("--devices", nargs="+", choices=DEVICES, default=list(DEVICES))
+    ap.add_argument("--timing", choices=("ideal", "bitrate", "both"), default="both")
+    ap.add_argument("--realtime", choices=("auto", "off"), default="auto",
+                    help="SCHED_FIFO etc. for every loop, as rig run does (default auto)")
+    ap.add_argument("--short", action="store_true", help="10 s per contestant in 2 rounds")
+    args = ap.parse_args(argv)
+    seconds, rounds = (10.0, 2) if args.short else (args.seconds, args.rounds)
+    if seconds <= 0 or rounds < 1:
+        ap.error("--seconds must be positive and --rounds at least 1")
+    per = seconds / rounds
+    n = max(200, int(per * 1000))
+    realtime = args.realtime == "auto"
+    tmp = Path(tempfile.mkdtemp(prefix="hilrig-bench-rig-"))
+    os.environ["HILRIG_RUNTIME_DIR"] = str(tmp)  # private bus servers, inherited by every child
+    ctx = mp.get_context("spawn")
+    names = ["floor", "naive"] + [f"rig {d}" for d in args.devices]
+    ok = True
+    print(f"rig benchmark: 1 kHz, {rounds} rounds of {per:g} s per contestant; realtime {args.realtime}")
+    for timing in (("ideal", "bitrate") if args.timing == "both" else (args.timing,)):
+        print(f"[{timing}] start: {bc.load_text()}")
+        results: dict[str, list[dict[str, float]]] = {name: [] for name in names}
+        for r in range(rounds):
+            for name in bc.rotated(names, r):
+                steal0 = bc.steal_seconds()
+                if name.startswith("rig "):
+                    row = run_rig(name[4:], per, realtime, timing, tmp)
+                else:
+                    row = (run_floor if name == "floor" else run_naive)(ctx, n, realtime, timing)
+                row["steal_ms"] = (bc.steal_seconds() - steal0) * 1e3
+                results[name].append(row)
+        print(f"[{timing}] end: {bc.load_text()}")
+        ok &= report(timing, results, check=timing == "ideal")
+        steal = {name: bc.medians(rows)["steal_ms"] for name, rows in results.items()}
+        print("  steal (CPU time the hypervisor took, ms per run): "
+              + ", ".join(f"{k} {v:.0f}" for k, v in steal.items()))
+    print(f"\ngoals (ideal timing): {'met' if ok else 'NOT all met'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,72 @@
+"""Every benchmark runs in its quick mode and prints its figures; ``rig bench`` finds and runs them."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from rig.cli import bench as rig_bench
+
+REPO = Path(__file__).resolve().parents[1]
+BENCH = REPO / "bench"
+# name -> (extra arguments beyond the quick mode, a figure line its output must hold)
+CASES: dict[str, tuple[tuple[str, ...], str]] = {
+    "bus": ((), r"round trip\s+p50\s+[\d.]+"),
+    "codec": ((), r"HYD_Sensors\s+0x181\s+7\s+[\d.]+"),
+    "recorder": ((), r"recorder write rate.*\s\d+"),
+    "hydraulic": ((), r"hydraulic device step\+sense:\s+[\d.]+ us/tick"),
+    "gyro": ((), r"Device\.step\(\)\+sense\(\)\s+[\d.]+"),
+    "electrostatic": ((), r"device step\+sense\s+[\d.]+"),
+    "clock": (("--seconds", "0.4", "--rounds", "1"), r"clock SCHED_OTHER \(wake-ups\)\s+[\d.]+\s+[\d.]+"),
+    "rig": (("--seconds", "2", "--rounds", "1", "--devices", "hydraulic", "--timing", "ideal"),
+            r"rig hydraulic\s+\d+\s+[\d.]+\s+[\d.]+\s+[\d.]+\s+0"),
+}
+
+
+def _env() -> dict[str, str]:
+    return dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
+
+
+def test_every_bench_script_has_a_case() -> None:
+    assert set(rig_bench.available(BENCH)) == set(CASES)
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_quick_mode_prints_its_figures(name: str) -> None:
+    extra, figure = CASES[name]
+    argv = rig_bench.command(BENCH, name, short=True)
+    if extra:  # the clock and rig benchmarks: shorter still than --short
+        argv = [a for a in argv if a != "--short"] + list(extra)
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=45, env=_env(), cwd=REPO)
+    assert proc.returncode == 0, proc.stdout[-1500:] + proc.stderr[-1500:]
+    assert re.search(figure, proc.stdout), proc.stdout[-2000:]
+
+
+def test_rig_bench_runs_a_named_benchmark_through_the_cli() -> None:
+    proc = subprocess.run([sys.executable, "-m", "rig.cli.main", "bench", "codec", "--short"],
+                          capture_output=True, text=True, timeout=45, env=_env(), cwd=REPO)
+    assert proc.returncode == 0, proc.stderr
+    assert "=== codec: " in proc.stdout and "--number 100" in proc.stdout
+    assert re.search(CASES["codec"][1], proc.stdout)
+
+
+@pytest.mark.parametrize("argv, code, text", [
+    (["bench", "--list"], 0, "clock"),
+    (["bench", "nosuch"], 2, "unknown benchmark(s) nosuch"),
+])
+def test_rig_bench_lists_and_refuses_unknown_names(argv: list[str], code: int, text: str) -> None:
+    proc = subprocess.run([sys.executable, "-m", "rig.cli.main", *argv], capture_output=True,
+                          text=True, timeout=30, env=_env(), cwd=REPO)
+    assert proc.returncode == code
+    assert text in proc.stdout + proc.stderr
+
+
+def test_bench_dir_missing_says_where_it_looked(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.setenv("HILRIG_BENCH_DIR", str(tmp_path / "none"))
+    with pytest.raises(rig_bench.ConfigError, match="none"):
+        rig_bench.bench_dir()
