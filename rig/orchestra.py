@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -28,6 +29,9 @@ class RigSettings:
     faults: tuple[str, ...] = ()
     fault_file: Path | None = None
     verbose: bool = False
+    view: bool = False                 # stream live to a Rerun viewer (rig.live)
+    view_url: str | None = None        # ... to this one (default: 127.0.0.1:9876, started if absent)
+    view_save: Path | None = None      # ... to this .rrd file instead of a viewer
 
     @property
     def embedded(self) -> bool:
@@ -117,6 +121,8 @@ class Rig:
                                       "duration_s": s.duration_s, "seed": s.seed,
                                       "watchdog_ms": s.watchdog_ms, "bus": self.bus_flags,
                                       "faults": list(s.faults)}})
+            if s.view or s.view_url or s.view_save:
+                self._start_live()
             device = self._child("device", rig_argv(
                 "device", s.device, *self.bus_flags, "--scenario", s.scenario, "--seed", str(s.seed),
                 "--watchdog-ms", str(s.watchdog_ms), "--report", str(self.tmp / "device.json"),
@@ -140,6 +146,34 @@ class Rig:
             self._finish(outcome, recorder)
         outcome.wall_s = time.monotonic() - t0
         return outcome
+
+    def _start_live(self) -> None:
+        """The live viewer node on the run's bus, streaming to a viewer or a file."""
+        from rig.live import ensure_viewer
+        s = self.s
+        if s.view_save is not None:
+            sink = ["--save", str(s.view_save)]
+        else:
+            try:
+                url = s.view_url or ensure_viewer()[0]
+            except RigError as exc:
+                raise ChildDied(str(exc)) from exc
+            sink = ["--connect", url]
+        ready = self.tmp / "live.ready"
+        live = self._child("live", [
+            sys.executable, "-m", "rig.live", s.device, *self.bus_flags, *sink,
+            "--controller", s.law, "--scenario", s.scenario, "--recording-id", f"{s.path.stem}-live",
+            "--ready", str(ready), "--report", str(self.tmp / "live.json")])
+        live.expected_exit = True  # a dead viewer must not stop the run; _finish says so
+        self._wait_file(live, ready)
+
+    def _stop_live(self, live: Child, outcome: RunOutcome) -> None:
+        live.stop(10.0)
+        report = _read_json(self.tmp / "live.json")
+        if report is not None:
+            outcome.reports["live"] = report
+        else:
+            outcome.problems.append(f"live viewer node wrote no report: {live.why()}\n{live.tail()}")
 
     def _progress(self, t0: float):
         if not os.isatty(2):
@@ -189,6 +223,8 @@ class Rig:
                     outcome.problems.append(f"{name} wrote no report: {by_name[name].why()}\n"
                                             f"{by_name[name].tail()}")
         time.sleep(0.1)  # frames in flight reach the recorder
+        if "live" in by_name:
+            self._stop_live(by_name["live"], outcome)
         if self.s.embedded and "bus" in by_name and by_name["bus"].alive():
             try:
                 outcome.bus_stats = _stats(self.bus_flags)

@@ -38,11 +38,14 @@ _BUS_FIELDS = ("bus_load", "bus_load_worst", "frames")
 
 
 @dataclass
-class _Series:
+class Series:
+    """Columns of one entity origin: bus times (ns) and a value list per key."""
+
     times: list[int] = field(default_factory=list)
     values: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
 
     def add(self, t: int, row: Mapping[str, float]) -> None:
+        """Append one row; a key missing from earlier rows is NaN there."""
         n = len(self.times)
         self.times.append(t)
         for key, value in row.items():
@@ -53,7 +56,7 @@ class _Series:
 
 @dataclass
 class _Loaded:
-    series: dict[str, _Series] = field(default_factory=lambda: defaultdict(_Series))
+    series: dict[str, Series] = field(default_factory=lambda: defaultdict(Series))
     roles: dict[str, dict[str, str]] = field(default_factory=lambda: defaultdict(dict))
     events: list[tuple[int, str, str]] = field(default_factory=list)
     run_rows: list[dict] = field(default_factory=list)
@@ -68,7 +71,7 @@ def _load(mcap_path: str | os.PathLike, monitor: MonitorSeries | None) -> _Loade
         dev_msg = split_signal_topic(rec.topic)
         if dev_msg is not None:
             device, message = dev_msg
-            out.roles[device][message.rsplit("_", 1)[-1].lower()] = message
+            out.roles[device][role_of(message)] = message
             msg = rec.decode()
             out.series[f"/signals/{device}/{message}"].add(
                 t, _zeros(msg))
@@ -78,16 +81,12 @@ def _load(mcap_path: str | os.PathLike, monitor: MonitorSeries | None) -> _Loade
             detail = "" if ev.detail_json in ("", "{}") else f"  {ev.detail_json}"
             out.events.append((ev.time_ns or t, ev.kind, f"{source}{ev.kind}: {ev.text}{detail}"))
         elif rec.topic == TIMING_TOPIC:
-            row = rec.decode()
-            if row.scope == "run":
-                out.run_rows.append({f.name: v for f, v in row.ListFields()})
+            row = {f.name: v for f, v in rec.decode().ListFields()}
+            if row.get("scope") == "run":
+                out.run_rows.append(row)
                 continue
-            numbers = {f.name: v for f, v in row.ListFields()
-                       if isinstance(v, (int, float)) and not f.name.endswith("_ns")}
-            if row.device:
-                out.series[f"/timing/{row.device}"].add(t, numbers)
-            else:
-                out.series["/bus"].add(t, {k: numbers.get(k, 0.0) for k in _BUS_FIELDS})
+            origin, numbers = timing_series(row)
+            out.series[origin].add(t, numbers)
     if out.t0 is None:
         raise RecordingError(f"recording {mcap_path} holds no messages")
     for t, device, values in monitor or ():
@@ -98,30 +97,52 @@ def _load(mcap_path: str | os.PathLike, monitor: MonitorSeries | None) -> _Loade
     return out
 
 
+def role_of(message: str) -> str:
+    """The role of a message from its name: ``HYD_Sensors`` -> ``sensors``."""
+    return message.rsplit("_", 1)[-1].lower()
+
+
+def timing_series(row: Mapping[str, object]) -> tuple[str, dict[str, float]]:
+    """A ``/rig/timing`` window row as ``(origin, numbers)``: ``/timing/<device>`` or ``/bus``."""
+    numbers = {k: float(v) for k, v in row.items()
+               if isinstance(v, (int, float)) and not k.endswith("_ns")}
+    device = row.get("device")
+    if device:
+        return f"/timing/{device}", numbers
+    return "/bus", {k: numbers.get(k, 0.0) for k in _BUS_FIELDS}
+
+
 def _zeros(msg) -> dict[str, float]:
     """proto3 leaves fields equal to 0 out of ``ListFields``: put them back."""
     return {f.name: 0.0 for f in msg.DESCRIPTOR.fields} | {
         f.name: v for f, v in msg.ListFields()}
 
 
-def _blueprint(loaded: _Loaded):
+def blueprint(roles: Mapping[str, Mapping[str, str]], tracked: Iterable[str] = ()):
+    """The prepared layout: a tab per device (``roles``: device -> role -> message name).
+
+    ``tracked``: the devices with ``/tracking/<device>`` series (reference vs
+    measured and tracking error views); the others show the measured output.
+    """
     import rerun.blueprint as rrb
+
+    tracked = set(tracked)
 
     def plot(origin: str, name: str, hide: bool = True) -> "rrb.TimeSeriesView":
         lines = [f"+ {origin}/**"] + ([f"- {origin}/{s}" for s in HIDDEN_SIGNALS] if hide else [])
         return rrb.TimeSeriesView(origin=origin, contents=lines, name=name)
 
     tabs = []
-    for device, roles in sorted(loaded.roles.items()):
+    for device, device_roles in sorted(roles.items()):
         sig = f"/signals/{device}"
-        tracked = f"/tracking/{device}" in loaded.series
-        views = [plot(f"/tracking/{device}" if tracked else f"{sig}/{roles.get('sensors', '')}",
-                      "reference vs measured" if tracked else "measured output")]
-        if tracked:
+        track = device in tracked
+        views = [plot(f"/tracking/{device}" if track else f"{sig}/{device_roles.get('sensors', '')}",
+                      "reference vs measured" if track else "measured output")]
+        if track:
             views.append(rrb.TimeSeriesView(origin=f"/tracking/{device}", name="tracking error",
                                             contents=[f"+ /tracking/{device}/error*"]))
-        views.append(plot(f"{sig}/{roles.get('command', '')}", "control inputs"))
-        views.append(plot(f"{sig}/{roles.get('status', '')}", "device state"))
+        views.append(plot(f"{sig}/{device_roles.get('command', '')}", "control inputs"))
+        views.append(plot(f"{sig}/{device_roles.get('status', '')}", "device state"))
         views.append(plot(f"/timing/{device}", "loop timing", hide=False))
         tabs.append(rrb.Vertical(*views, name=device))
     side = rrb.Vertical(plot("/bus", "bus load", hide=False),
@@ -132,28 +153,57 @@ def _blueprint(loaded: _Loaded):
                          collapse_panels=False)
 
 
+def _blueprint(loaded: _Loaded):
+    return blueprint(loaded.roles, {o.rsplit("/", 1)[-1] for o in loaded.series
+                                    if o.startswith("/tracking/")})
+
+
+def _time_index(times_ns: Iterable[int], t0: int) -> list:
+    """The two timelines: ``time`` (seconds since ``t0``) and ``log_time`` (the bus timestamp)."""
+    import rerun as rr
+
+    times = np.asarray(times_ns, dtype=np.int64)
+    return [rr.TimeColumn("time", duration=(times - t0) / 1e9),
+            rr.TimeColumn("log_time", timestamp=times.astype("datetime64[ns]"))]
+
+
+def send_series(rec, origin: str, series: Series, t0: int) -> dict[str, int]:
+    """One ``send_columns`` per key of ``series``, as ``<origin>/<key>``; rows per entity."""
+    import rerun as rr
+
+    rows: dict[str, int] = {}
+    n = len(series.times)
+    if n == 0:
+        return rows
+    index = _time_index(series.times, t0)
+    for key, values in series.values.items():
+        column = np.asarray(values + [np.nan] * (n - len(values)), dtype=np.float64)
+        entity = f"{origin}/{key}"
+        rec.send_columns(entity, indexes=index, columns=rr.Scalars.columns(scalars=column))
+        rows[entity] = n
+    return rows
+
+
+def send_events(rec, events: list[tuple[int, str, str]], t0: int) -> int:
+    """``(time_ns, kind, text)`` rows to ``/events`` as a text log; returns the row count."""
+    import rerun as rr
+
+    if events:
+        rec.send_columns("/events", indexes=_time_index([t for t, _, _ in events], t0),
+                         columns=rr.TextLog.columns(text=[text for _, _, text in events],
+                                                    level=[_LEVELS.get(k, "INFO") for _, k, _ in events]))
+    return len(events)
+
+
 def _send(rec, loaded: _Loaded) -> dict[str, int]:
     import rerun as rr
 
     rows: dict[str, int] = {}
     t0 = loaded.t0 or 0
     for origin, series in loaded.series.items():
-        times = np.asarray(series.times, dtype=np.int64)
-        index = [rr.TimeColumn("time", duration=(times - t0) / 1e9),
-                 rr.TimeColumn("log_time", timestamp=times.astype("datetime64[ns]"))]
-        for key, values in series.values.items():
-            column = np.asarray(values + [np.nan] * (len(times) - len(values)), dtype=np.float64)
-            entity = f"{origin}/{key}"
-            rec.send_columns(entity, indexes=index, columns=rr.Scalars.columns(scalars=column))
-            rows[entity] = len(column)
+        rows.update(send_series(rec, origin, series, t0))
     if loaded.events:
-        times = np.asarray([t for t, _, _ in loaded.events], dtype=np.int64)
-        rec.send_columns("/events", indexes=[
-            rr.TimeColumn("time", duration=(times - t0) / 1e9),
-            rr.TimeColumn("log_time", timestamp=times.astype("datetime64[ns]"))],
-            columns=rr.TextLog.columns(text=[text for _, _, text in loaded.events],
-                                       level=[_LEVELS.get(k, "INFO") for _, k, _ in loaded.events]))
-        rows["/events"] = len(loaded.events)
+        rows["/events"] = send_events(rec, loaded.events, t0)
     if loaded.run_rows:
         text = "\n".join(json.dumps(r, default=float) for r in loaded.run_rows)
         rec.log("/summary", rr.TextDocument(text), static=True)
@@ -187,10 +237,14 @@ def build_rrd(mcap_path: str | os.PathLike, rrd_path: str | os.PathLike, *,
     return rows
 
 
-def open_viewer(rrd_path: str | os.PathLike) -> subprocess.Popen:
-    """Open an ``.rrd`` in the Rerun viewer (its server bound to 127.0.0.1 only)."""
+def open_viewer(*targets: str | os.PathLike, port: int | None = None) -> subprocess.Popen:
+    """Start the Rerun viewer on ``targets`` (``.rrd`` files, URLs), its server bound to 127.0.0.1 only.
+
+    ``port``: the port of the viewer's gRPC server (SDKs stream to it); default Rerun's.
+    """
     exe = shutil.which("rerun")
     if exe is None:
         raise RecordingError("the Rerun viewer (`rerun`, from rerun-sdk) is not on PATH")
-    return subprocess.Popen([exe, "--bind", "127.0.0.1", os.fspath(rrd_path)],
+    extra = [] if port is None else ["--port", str(port)]
+    return subprocess.Popen([exe, "--bind", "127.0.0.1", *extra, *map(os.fspath, targets)],
                             start_new_session=True)

@@ -35,7 +35,12 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="inject a fault, e.g. drop:ids=0x181,rate=0.01 (repeatable; see docs/faults.md)")
     p.add_argument("--faults", type=Path, default=None, help="a TOML file of [[fault]] tables")
-    p.add_argument("--view", action="store_true", help="open the recording in the Rerun viewer at the end")
+    p.add_argument("--view", action="store_true",
+                   help="stream the run live to the Rerun viewer (127.0.0.1:9876; started if none runs)")
+    p.add_argument("--view-url", default=None, metavar="URL",
+                   help="stream live to this viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
+    p.add_argument("--view-save", type=Path, default=None, metavar="RRD",
+                   help="stream live to this .rrd file instead of a viewer")
     p.add_argument("--verbose", action="store_true", help="show the processes' logs")
     p.add_argument("--report", type=Path, default=None,
                    help="write the processes' reports, bus statistics and problems (JSON) to this file")
@@ -76,7 +81,8 @@ def run(args: argparse.Namespace) -> int:
     settings = RigSettings(device=args.device, law=law, scenario=scenario, duration_s=args.duration,
                            seed=args.seed, watchdog_ms=args.watchdog_ms, path=path,
                            bus_flags=common.bus_flags_from_args(args), realtime=args.realtime,
-                           faults=tuple(args.fault), fault_file=args.faults, verbose=args.verbose)
+                           faults=tuple(args.fault), fault_file=args.faults, verbose=args.verbose,
+                           view=args.view, view_url=args.view_url, view_save=args.view_save)
     result = Rig(settings).run()
     print(format_summary(result))
     common.write_report(args.report, {
@@ -85,7 +91,4 @@ def run(args: argparse.Namespace) -> int:
                      "bus_flags": list(settings.bus_flags)},
         "reports": result.reports, "bus_stats": result.bus_stats, "problems": result.problems,
         "wall_s": result.wall_s})
-    if args.view:
-        from rig.cli import view
-        view.run(argparse.Namespace(mcap=path, save=None, debug=False))
     return 0 if result.ok else 1

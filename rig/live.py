@@ -1,0 +1,275 @@
+"""A running rig, live in the Rerun viewer: a passive bus node (never sends).
+
+It sleeps in ``bus.recv(timeout)`` (the timeout is the time to the next
+send), decodes the frames of one device with ``rig.protocol`` and streams
+them with the entity paths and the layout of :mod:`rig.view`, on the same two
+timelines (``time``: seconds since the first frame; ``log_time``: the bus
+timestamp).  To stay cheap on a small machine it batches and decimates:
+
+- each frame ID is kept at most ``rate_hz`` times a second (default 200 Hz;
+  the 10 Hz status and heartbeat frames are all kept); the MCAP recording keeps
+  the full rate; the E2E bookkeeping signals (``CRC``, ``Counter``), hidden in
+  the layout, are left out;
+- columns are sent with ``send_columns`` every ``flush_s`` (default 0.1 s).
+
+The reference and the tracking error are not on the bus: with ``law`` given,
+the node runs the same controller offline over every sensor frame it sees
+(as :func:`rig.replay.through_controller` does; its answers are dropped) and
+shows its monitor values under ``/tracking/<device>``.  Bus load and loop
+timing come from the recorder's :class:`PassiveTiming` once per ``window_s``;
+EMCY frames and NMT state changes go to ``/events``.
+
+Run it as ``python -m rig.live DEVICE [bus flags] (--connect URL | --save FILE.rrd)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import socket
+import subprocess
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import can
+
+from rig import registry
+from rig.control_node import ControllerNode
+from rig.errors import ConfigError, FrameError, RigError
+from rig.metrics import standard_tracking
+from rig.protocol import load_protocol
+from rig.recording.node import e2e_checker
+from rig.recording.signals import SignalDecoders
+from rig.recording.timing import PassiveTiming
+from rig.replay import side_ids
+from rig.states import FaultCode, NmtState
+from rig.view import (HIDDEN_SIGNALS, Series, blueprint, open_viewer, role_of, send_events,
+                      send_series, timing_series)
+
+DEFAULT_PORT = 9876  # Rerun's default gRPC port
+
+
+def viewer_url(port: int = DEFAULT_PORT) -> str:
+    """The URL an SDK streams to, of a viewer on 127.0.0.1."""
+    return f"rerun+http://127.0.0.1:{port}/proxy"
+
+
+def _listening(port: int) -> bool:
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+            return True
+    except OSError:
+        return False
+
+
+def ensure_viewer(port: int = DEFAULT_PORT, timeout: float = 15.0) -> tuple[str, subprocess.Popen | None]:
+    """A viewer on 127.0.0.1:``port``: the one already there, or a new one (left running).
+
+    Returns its URL and the process started (``None`` if one was running).
+    Raises :class:`RigError` if a new one exits or does not listen in time
+    (no display, say).
+    """
+    if _listening(port):
+        return viewer_url(port), None
+    proc = open_viewer(port=port)
+    deadline = time.monotonic() + timeout
+    while not _listening(port):
+        if proc.poll() is not None:
+            raise RigError(f"the Rerun viewer exited ({proc.returncode}) before listening on "
+                           f"127.0.0.1:{port}; no display? use --view-save FILE.rrd")
+        if time.monotonic() > deadline:
+            raise RigError(f"the Rerun viewer did not listen on 127.0.0.1:{port} within {timeout:.0f} s")
+        time.sleep(0.1)
+    return viewer_url(port), proc
+
+
+class LiveView:
+    """Decimated columns of one device's frames, sent to a Rerun stream in batches.
+
+    Args:
+        rec: a ``rerun.RecordingStream`` already saving or connected.
+        device, node_id: whose frames are shown.
+        law, scenario: the controller to run offline for ``/tracking`` (``None``: no tracking).
+        rate_hz: the most rows per second per frame ID.
+        window_s: bus-time period of the bus load and loop timing rows.
+        bitrate: for the bus load.
+    """
+
+    def __init__(self, rec: Any, device: str, *, node_id: int | None = None, law: str | None = None,
+                 scenario: str | None = None, rate_hz: float = 200.0, window_s: float = 1.0,
+                 bitrate: float = 1_000_000) -> None:
+        if not rate_hz > 0 or not window_s > 0:
+            raise ConfigError(f"live view: rate_hz and window_s must be > 0, got {rate_hz}, {window_s}")
+        self.rec, self.device = rec, device
+        self.proto = load_protocol(device, node_id=node_id)
+        decoders = SignalDecoders.for_devices({device: self.proto.node_id})
+        self.timing = PassiveTiming(decoders.ids("sensors"), decoders.ids("command"), bitrate=bitrate,
+                                    e2e_check=e2e_checker(decoders))
+        self.node: ControllerNode | None = None
+        self._device_ids: set[int] = set()  # what the offline controller takes, as in replay
+        if law is not None:
+            self._device_ids = side_ids(device, node_id)["device"]
+            law, scenario = registry.resolve(device, law, scenario)
+            self.node = ControllerNode(device, registry.make_controller(device, law, scenario))
+            self.node.enable = False  # it answers nothing anyway: no NMT restarts either
+        self.period_ns = int(1e9 / rate_hz)
+        self.window_ns = int(window_s * 1e9)
+        self._due: dict[int, int] = {}
+        self._series: dict[str, Series] = defaultdict(Series)
+        self._events: list[tuple[int, str, str]] = []
+        self._nmt: int | None = None
+        self._window_end = 0
+        self.t0: int | None = None
+        self.frames = self.kept = self.decode_errors = 0
+        self.rows: dict[str, int] = defaultdict(int)
+
+    def roles(self) -> dict[str, dict[str, str]]:
+        """device -> role -> message name, for the layout."""
+        return {self.device: {role_of(c.name): c.name for c in self.proto.codecs}}
+
+    def blueprint(self):
+        return blueprint(self.roles(), [self.device] if self.node is not None else [])
+
+    def observe(self, msg: can.Message) -> None:
+        """Take one frame seen on the bus."""
+        t = int(round(msg.timestamp * 1e9))
+        if self.t0 is None:
+            self.t0, self._window_end = t, t + self.window_ns
+        self.frames += 1
+        data, fid = bytes(msg.data), msg.arbitration_id
+        self.timing.observe(t, fid, data, dlc=msg.dlc, extended=msg.is_extended_id,
+                            remote=msg.is_remote_frame, fd=msg.is_fd, brs=msg.bitrate_switch)
+        if t >= self._window_end:
+            for row in self.timing.window(t):
+                origin, numbers = timing_series(row)
+                self._series[origin].add(t, numbers)
+            self._window_end = t + self.window_ns
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            return
+        due = t >= self._due.get(fid, 0)
+        if fid in self._device_ids:
+            k = self.node.k
+            self.node.on_message(msg, now=msg.timestamp)
+            if due and fid == self.proto.sensors.frame_id and self.node.k != k:
+                values = self.node.controller.monitor()
+                self._series[f"/tracking/{self.device}"].add(t, standard_tracking(self.device, values))
+        if due:
+            # phase-locked to the first kept frame, so 1 kHz frames give rate_hz rows exactly
+            nxt = self._due.get(fid, t) + self.period_ns
+            self._due[fid] = nxt if nxt > t else t + self.period_ns
+            self._decode(t, fid, data)
+
+    def _decode(self, t: int, fid: int, data: bytes) -> None:
+        try:
+            codec = self.proto.by_id(fid)
+            values = codec.decode(data)
+        except FrameError:
+            self.decode_errors += 1
+            return
+        self.kept += 1
+        self._series[f"/signals/{self.device}/{codec.name}"].add(
+            t, {k: v for k, v in values.items() if k not in HIDDEN_SIGNALS})
+        if codec is self.proto.emcy and values.get("FaultCode"):
+            code = int(values["FaultCode"])
+            name = FaultCode(code).name if code in FaultCode._value2member_map_ else str(code)
+            self._events.append((t, "fault", f"[{self.device}] EMCY {name}: value "
+                                             f"{values.get('FaultValue')}"))
+        elif codec is self.proto.heartbeat and values.get("NmtState") != self._nmt:
+            self._nmt = int(values["NmtState"])
+            name = NmtState(self._nmt).name if self._nmt in NmtState._value2member_map_ else str(self._nmt)
+            self._events.append((t, "nmt", f"[{self.device}] NMT state {name}"))
+
+    def flush(self) -> None:
+        """Send what accumulated since the last flush."""
+        if self.t0 is None:
+            return
+        for origin, series in self._series.items():
+            for entity, n in send_series(self.rec, origin, series, self.t0).items():
+                self.rows[entity] += n
+        self._series.clear()
+        if self._events:
+            self.rows["/events"] += send_events(self.rec, self._events, self.t0)
+            self._events = []
+
+    def report(self) -> dict[str, Any]:
+        return {"role": "live", "device": self.device, "frames_seen": self.frames,
+                "frames_shown": self.kept, "decode_errors": self.decode_errors,
+                "rows": dict(self.rows), "tracking": self.node is not None}
+
+
+def stream(bus: can.BusABC, view: LiveView, stop: threading.Event, *, flush_s: float = 0.1,
+           on_ready=None) -> None:
+    """Feed ``view`` from ``bus`` until ``stop`` is set; send every ``flush_s``."""
+    next_flush = time.monotonic() + flush_s
+    if on_ready is not None:
+        on_ready()
+    while not stop.is_set():
+        msg = bus.recv(timeout=max(next_flush - time.monotonic(), 0.001))
+        if msg is not None:
+            view.observe(msg)
+        if time.monotonic() >= next_flush:
+            view.flush()
+            next_flush = time.monotonic() + flush_s
+    view.flush()
+
+
+def _parser() -> argparse.ArgumentParser:
+    from rig.cli import common
+
+    p = argparse.ArgumentParser(prog="python -m rig.live", description=__doc__.split("\n\n")[0])
+    common.add_device_argument(p)
+    p.add_argument("--node-id", type=common.node_id, default=None)
+    common.add_bus_flags(p)
+    sink = p.add_mutually_exclusive_group(required=True)
+    sink.add_argument("--connect", metavar="URL", help="stream to this viewer, e.g. " + viewer_url())
+    sink.add_argument("--save", type=Path, metavar="RRD", help="stream to this .rrd file")
+    p.add_argument("--controller", default=None, help="run this law offline for /tracking")
+    p.add_argument("--scenario", default=None)
+    p.add_argument("--rate", type=common.positive_float, default=200.0,
+                   help="rows per second per frame ID at most (default 200)")
+    p.add_argument("--flush", type=common.positive_float, default=0.1,
+                   help="seconds between sends (default 0.1)")
+    p.add_argument("--recording-id", default=None, help="Rerun recording ID (default: a new one)")
+    p.add_argument("--ready", type=Path, default=None, help="touch this file once subscribed")
+    common.add_report_flag(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    import rerun as rr
+
+    from rig.cli import common
+
+    args = _parser().parse_args(argv)
+    stop = threading.Event()
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, lambda *_: stop.set())  # the loop ends within one flush period
+    rec = rr.RecordingStream("hilrig", recording_id=args.recording_id)
+    bus = common.open_bus_from_args(args)
+    view = LiveView(rec, args.device, node_id=args.node_id, law=args.controller,
+                    scenario=args.scenario, rate_hz=args.rate,
+                    bitrate=float(getattr(args, "bitrate", None) or 1_000_000))
+    if args.save is not None:
+        rec.save(str(args.save), default_blueprint=view.blueprint())
+    else:
+        rec.connect_grpc(args.connect, default_blueprint=view.blueprint())
+    cpu_before = time.process_time()  # CPU time of the whole process so far (imports, setup)
+    try:
+        stream(bus, view, stop, flush_s=args.flush,
+               on_ready=None if args.ready is None else args.ready.touch)
+    finally:
+        bus.shutdown()
+        rec.flush()
+        rec.disconnect()
+    cpu = time.process_time()
+    common.write_report(args.report, {**view.report(), "cpu_s": cpu, "cpu_stream_s": cpu - cpu_before})
+    print(json.dumps(view.report()["rows"]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
