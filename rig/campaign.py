@@ -263,14 +263,16 @@ class StudyResult:
     frames_sent: int
 
 
-def electrostatic_study(runs: int = 200, *, spread: float = 0.3, scenario: str = "hold",
+def electrostatic_study(runs: int = 200, *, spread: float = 0.3, scenario: str = "noise0.01",
                         noise_level: float = 0.01, loss: float = 0.01, duration: float | None = None,
                         seed0: int = 0) -> StudyResult:
     """Seeded lockstep runs with spread parameters, the paper's noise and frame loss.
 
-    The default task holds x1 = 1: the spread includes the gap g0 itself, and a
-    unit with g0 30 % short has its bottom electrode at about 1.27 nominal g0,
-    inside the range of the sine task (0.4..1.6), which no controller can track.
+    The default task is the paper's noise task: x1 = 1 + 0.6 sin(0.5 tau) with
+    measurement noise 0.01, the noise-robust law (low-pass filter, barrier
+    narrowed by a safety margin, eq. 54).  The spread covers the dynamics and the
+    input gain (``SPREAD_FIELDS``), not the gap geometry that defines the
+    constraint.
     """
     contacts, margin, worst, lost, sent = 0, math.inf, seed0, 0, 0
     for seed in range(seed0, seed0 + runs):

@@ -25,7 +25,10 @@ class UniformSource(Protocol):
 
 # The constants the paper calls uncertain (section II: m, eps, A, k, xi; g0 and d
 # vary from unit to unit too).  The time scale and the drive stage are not varied.
-SPREAD_FIELDS = ("eps", "area", "g0", "d", "k", "m", "xi")
+# The spread covers what the paper treats as unknown: the dynamics (stiffness, mass, damping) and
+# the electrostatic input gain.  The geometry (g0, d) is known by design: it defines the
+# constraint the controller is told to keep, as in the paper.
+SPREAD_FIELDS = ("eps", "area", "k", "m", "xi")
 
 
 @dataclass(frozen=True)

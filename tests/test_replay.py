@@ -1,0 +1,75 @@
+"""``rig replay``: offline through a controller (bit-identical or a diff), and onto a bus with timing."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from rig.cli.main import main
+from rig.lockstep import run_lockstep
+from rig.recording import McapRecorder, SignalDecoders
+from rig.recording.reader import read_messages
+from rig.replay import read_frames, side_ids
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    """A lockstep run of the servo valve board written as a recording, 1 ms per tick."""
+    path = tmp_path_factory.mktemp("rec") / "lockstep.mcap"
+    res = run_lockstep("hydraulic", "bc-td", "test2", duration=0.5, keep_frames=True)
+    with McapRecorder(path, decoders=SignalDecoders.for_devices({"hydraulic": 1})) as rec:
+        rec.write_event("settings", "run settings", source="test",
+                        detail={"device": "hydraulic", "controller": "bc-td", "scenario": "test2"})
+        for m in res.frames:
+            rec.write_frame(m, timestamp_ns=int(round((100.0 + m.timestamp) * 1e9)))
+    return path
+
+
+def test_through_the_same_controller_is_bit_identical(recording, capsys):
+    assert main(["replay", str(recording), "--through-controller"]) == 0
+    out = capsys.readouterr().out
+    assert "bit-identical to the recording" in out and "differing: 0" in out
+
+
+def test_through_another_controller_gives_a_diff_summary(recording, capsys):
+    assert main(["replay", str(recording), "--through-controller", "pi"]) == 0
+    out = capsys.readouterr().out
+    assert "bit-identical" not in out and "max |difference| SpoolCmd" in out
+
+
+def test_onto_a_bus_with_the_recorded_timing(recording, tmp_path):
+    channel = f"replay{os.getpid()}"
+    out = tmp_path / "again.mcap"
+    server = subprocess.Popen([sys.executable, "-m", "rig.cli.main", "bus", "serve", "--channel", channel,
+                               "--timing", "ideal"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    recorder = None
+    try:
+        time.sleep(1.0)
+        recorder = subprocess.Popen([sys.executable, "-m", "rig.cli.main", "record", "--channel", channel,
+                                     "--out", str(out), "--quiet"], stdout=subprocess.DEVNULL,
+                                    stderr=subprocess.DEVNULL)
+        while not out.exists():
+            time.sleep(0.05)
+        time.sleep(0.5)
+        assert main(["replay", str(recording), "--onto-bus", "--side", "device", "--channel", channel,
+                     "--timing", "ideal"]) == 0
+        time.sleep(0.3)
+    finally:
+        for proc in (recorder, server):
+            if proc is not None:
+                proc.send_signal(signal.SIGINT)
+                proc.wait(10)
+    ids = side_ids("hydraulic")["device"]
+    original = [m for m in read_frames(recording) if m.arbitration_id in ids]
+    again = list(read_messages(out))
+    assert [bytes(m.data) for m in again] == [bytes(m.data) for m in original]
+    gaps_then = np.diff([m.timestamp for m in original])
+    gaps_now = np.diff([m.timestamp for m in again])
+    # relative timing kept: the 1 ms cadence holds to well under a tick at the median
+    assert abs(np.median(gaps_now) - np.median(gaps_then)) < 2e-4
