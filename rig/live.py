@@ -66,13 +66,14 @@ def _listening(port: int) -> bool:
         return False
 
 
-def ensure_viewer(port: int = DEFAULT_PORT, timeout: float = 15.0) -> tuple[str, subprocess.Popen | None]:
-    """A viewer on 127.0.0.1:``port``: the one already there, or a new one (left running).
+def ensure_viewer(port: int | None = None, timeout: float = 15.0) -> tuple[str, subprocess.Popen | None]:
+    """A viewer on 127.0.0.1:``port`` (default :data:`DEFAULT_PORT`): the one there, or a new one.
 
     Returns its URL and the process started (``None`` if one was running).
     Raises :class:`RigError` if a new one exits or does not listen in time
-    (no display, say).
+    (no display, say).  A new viewer is left running after the run, to look at.
     """
+    port = DEFAULT_PORT if port is None else port
     if _listening(port):
         return viewer_url(port), None
     proc = open_viewer(port=port)

@@ -110,10 +110,26 @@ def test_live_tracking_equals_the_offline_replay(saved):
 def test_live_node_cpu_is_small(saved):
     tmp, rrd, outcome = saved
     live = outcome.reports["live"]
-    share = live["cpu_stream_s"] / outcome.wall_s
-    print(f"live node: {live['cpu_s']:.2f} s CPU in all, {live['cpu_stream_s']:.2f} s streaming, "
-          f"{share:.1%} of one core over {outcome.wall_s:.1f} s wall, {live['frames_seen']} frames")
-    assert share < 0.25
+    frames = read_frames(outcome.settings.path)
+    traffic_s = frames[-1].timestamp - frames[0].timestamp
+    share = live["cpu_stream_s"] / traffic_s  # an upper bound: it also ran before and after
+    print(f"live node: {live['cpu_s']:.2f} s CPU in all (imports too), {live['cpu_stream_s']:.2f} s "
+          f"streaming = {share:.1%} of one core over {traffic_s:.1f} s of traffic, "
+          f"{live['cpu_stream_s'] / live['frames_seen'] * 1e6:.0f} us per frame "
+          f"({live['frames_seen']} frames)")
+    assert share < 0.35
+
+
+def test_view_without_a_display_stops_the_run_cleanly(tmp_path, monkeypatch):
+    for name in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"):
+        monkeypatch.delenv(name, raising=False)
+    port = _free_port()
+    monkeypatch.setattr("rig.live.DEFAULT_PORT", port)
+    outcome = _run(tmp_path, view=True)
+    if outcome.ok:  # a viewer came up after all (a headless-capable build): leave it be
+        pytest.skip("the Rerun viewer started without a display")
+    assert any("Rerun viewer" in p for p in outcome.problems), outcome.problems
+    assert "device" not in outcome.reports  # nothing was driven without the asked-for view
 
 
 def _free_port() -> int:
