@@ -19,6 +19,7 @@ from typing import Protocol as TypingProtocol, Mapping
 import can
 
 from rig.protocol import E2EReceiver, E2EStatus, load_protocol
+from firmware_sim.plausibility import SensorPlausibility
 from rig.states import (EMCY_ERROR_CODE, FAIL_SAFE_FAULTS, FaultCode, NmtCommand, NmtState,
                         fault_bits)
 from rig.control_node import is_stale
@@ -49,6 +50,8 @@ class FirmwareConfig:
     status_ticks: int = 100         # 10 Hz
     e2e_error_limit: int = 5        # consecutive invalid commands before an E2E EMCY
     auto_start: bool = False        # go operational at boot, without an NMT start
+    sensor_jump_fraction: float = 0.05  # a sample jumping more than this of its range: implausible
+    sensor_stuck_ticks: int | None = None  # frozen this long: implausible (None: 50 with noisy sensors)
 
     def __post_init__(self) -> None:
         for name in ("watchdog_ticks", "heartbeat_ticks", "status_ticks", "e2e_error_limit"):
@@ -82,6 +85,13 @@ class DeviceFirmware:
         self.node_id = self.proto.node_id
         self._cmd = self.proto.command
         self._rx = E2EReceiver()
+        ranges = {n: r for n, r in self.proto.sensors.ranges.items() if n not in ("CRC", "Counter")}
+        stuck = self.config.sensor_stuck_ticks
+        if stuck is None:
+            noisy = bool(getattr(getattr(device, "options", None), "noise", False))
+            stuck = 50 if noisy else None
+        self._plausibility = SensorPlausibility(ranges, jump_fraction=self.config.sensor_jump_fraction,
+                                                stuck_ticks=stuck)
         self.counters = FirmwareCounters()
         self.events: list[tuple[int, str]] = []  # (tick, text): state changes, for the log
         self._reset_node()
@@ -143,6 +153,7 @@ class DeviceFirmware:
             self._event(f"faults reset: {sorted(FaultCode(f).name for f in self.faults - still)}")
         self.faults &= still
         self._latched &= still
+        self._plausibility.reset()
         self.fail_safe = bool(self._latched)
         if not self.faults:
             self._emcy(FaultCode.NONE, 0.0)
@@ -250,7 +261,12 @@ class DeviceFirmware:
         self.device.step()
         self._check_limits()
         if self.nmt == NmtState.OPERATIONAL:
-            out.append(self._frame(self.proto.sensors, self.device.sense(), "sensors"))
+            samples = self.device.sense()
+            why = self._plausibility.check(samples)
+            if why:
+                self._event(f"sensor implausible: {why}")
+                self._trip(FaultCode.SENSOR)
+            out.append(self._frame(self.proto.sensors, samples, "sensors"))
             self._awaiting_command = self.enabled
         if k % self.config.heartbeat_ticks == 0:
             out.append(self._heartbeat(self.nmt))

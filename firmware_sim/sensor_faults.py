@@ -2,13 +2,11 @@
 
 :class:`FaultySensors` wraps any Device (the board without its bus) and
 changes what its ``sense()`` returns for one signal in a time window (seconds
-of device ticks, 1 ms each, counted by ``step()``).  It also carries the
-plausibility checks a real board runs on its ADC samples (the detector, which
-knows nothing of the injection): a value frozen for ``stuck_ticks`` samples in
-a row, or a jump between two samples larger than ``jump_fraction`` of the
-signal's range.  Either raises fault 7 (sensor fault) through
-``limit_faults()``, so the firmware sends its EMCY.  A bias is not detectable
-by one sensor alone; it shows as a tracking offset (docs/faults.md).
+of device ticks, 1 ms each, counted by ``step()``).  It only injects: the
+detection is the firmware's own plausibility check on every sample
+(:mod:`firmware_sim.plausibility`), which knows nothing of the injection.  A
+bias is not detectable by one sensor alone; it shows as a tracking offset
+(docs/faults.md).
 
 Flags: ``stuck:signal=Position,start=2,end=3``, ``bias:signal=Gap,value=1e-8``,
 ``noise:signal=PosX,value=0.05,start=1,end=1.2`` (value: bias or noise sd).
@@ -114,30 +112,22 @@ def load_sensor_faults(path: Path) -> list[SensorFault]:
 
 
 class FaultySensors:
-    """``device`` with sensor faults and plausibility checks; every other attribute is the device's.
+    """``device`` with sensor faults injected; every other attribute is the device's.
 
     Args:
         device: any Device.
         faults: the sensor faults; each ``signal`` must be one ``sense()`` returns.
-        ranges: signal -> (lo, hi), for the jump check (e.g. the sensors codec's ``ranges``).
         seed: of the noise bursts.
     """
 
     def __init__(self, device: Any, faults: Iterable[SensorFault], *,
-                 ranges: Mapping[str, tuple[float, float]] | None = None, seed: int = 0,
-                 stuck_ticks: int = 50, jump_fraction: float = 0.05) -> None:
+                 seed: int = 0) -> None:
         self._device = device
         self.faults = list(faults)
         self._rng = random.Random(seed ^ 0x5E45)
         self._steps = 0
         self._stuck: dict[int, float] = {}  # fault index -> the frozen value
-        self._jump = {name: jump_fraction * (hi - lo) for name, (lo, hi) in (ranges or {}).items()}
-        self._stuck_ticks = stuck_ticks
-        self._last: dict[str, float] = {}
-        self._same: dict[str, int] = {}
-        self._implausible = False
         self.injected: dict[str, int] = {k.value: 0 for k in SensorFaultKind}  # samples altered
-        self.detections: list[tuple[float, str]] = []  # (t, why) onsets of fault 7
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._device, name)
@@ -152,9 +142,6 @@ class FaultySensors:
 
     def reset(self) -> None:
         self._device.reset()
-        self._last.clear()
-        self._same.clear()
-        self._implausible = False
 
     def sense(self) -> dict[str, float]:
         values = self._device.sense()
@@ -173,30 +160,5 @@ class FaultySensors:
                 values[f.signal] += f.value
             else:
                 values[f.signal] += self._rng.gauss(0.0, f.value)
-        self._check(values, t)
         return values
 
-    def _check(self, values: Mapping[str, float], t: float) -> None:
-        """The board's plausibility checks on its samples: frozen or jumping values."""
-        why = ""
-        for name, v in values.items():
-            last = self._last.get(name)
-            if last is not None and v == last:
-                self._same[name] = self._same.get(name, 0) + 1
-                if self._same[name] == self._stuck_ticks:
-                    why = f"{name} frozen at {v:g} for {self._stuck_ticks} samples"
-            else:
-                self._same[name] = 0
-            limit = self._jump.get(name)
-            if last is not None and limit and abs(v - last) > limit:
-                why = f"{name} jumped by {v - last:g} in one sample"
-            self._last[name] = v
-        if why and not self._implausible:
-            self.detections.append((t, why))
-        self._implausible = self._implausible or bool(why)
-
-    def limit_faults(self) -> set[int]:
-        faults = set(self._device.limit_faults())
-        if self._implausible:
-            faults.add(FAULT_SENSOR)
-        return faults

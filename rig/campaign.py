@@ -39,6 +39,7 @@ class Case:
     bus: tuple[FaultSpec, ...] = ()
     sensor: tuple[SensorFault, ...] = ()
     counters: tuple[str, ...] = ()  # "fw.<field>" / "ctl.<field>" / "emcy.<code>" summed
+    device_options: tuple[tuple[str, object], ...] = ()  # e.g. sensor noise for the frozen check
 
 
 @dataclass
@@ -106,7 +107,8 @@ def cases(device: str, start: float = 0.2, end: float = 1.4) -> list[Case]:
              counters=(f"emcy.{int(FaultCode.WATCHDOG)}",)),
         Case(f"sensor stuck ({signal})", "device plausibility (frozen) -> EMCY 7",
              sensor=(SensorFault(SensorFaultKind.STUCK, signal, start + 0.3, start + 0.6),),
-             counters=(f"emcy.{int(FaultCode.SENSOR)}",)),
+             counters=(f"emcy.{int(FaultCode.SENSOR)}",),
+             device_options=(("noise", True),)),  # the frozen check needs a noisy sensor
         Case(f"sensor noise burst ({signal})", "device plausibility (jump) -> EMCY 7",
              sensor=(SensorFault(SensorFaultKind.NOISE, signal, start + 0.3, start + 0.35,
                                  0.05 * (p.sensors.ranges[signal][1] - p.sensors.ranges[signal][0])),),
@@ -192,7 +194,7 @@ def run_case(device: str, case: Case, *, seed: int = 0, seconds: float = 1.5,
 
     def on_tick(tick: int, fw, node) -> list:
         if case.sensor and not sensors:  # wrap the board's sensors before its first sample
-            fw.device = FaultySensors(fw.device, case.sensor, ranges=fw.proto.sensors.ranges, seed=seed)
+            fw.device = FaultySensors(fw.device, case.sensor, seed=seed)
             sensors.append(fw.device)
         now = sum(_value(n, fw, node) for n in case.counters if not n.startswith("rec."))
         det_times.extend([tick * TICK_S] * (now - last[0]))
@@ -200,7 +202,8 @@ def run_case(device: str, case: Case, *, seed: int = 0, seconds: float = 1.5,
         return []
 
     r = run_lockstep(device, seed=seed, ticks=int(seconds / TICK_S), faults=injector,
-                     keep_frames=True, on_tick=on_tick)
+                     keep_frames=True, on_tick=on_tick,
+                     device_options=dict(case.device_options) or None)
     injected = [(i.t, i.kind.value, i.frame_id, i.detail) for i in injector.log]
     inj_times = [i.t for i in injector.log]
     if sensors:

@@ -52,8 +52,10 @@ EMCY_ERROR_CODE = {
     FaultCode.SENSOR: 0x7300,           # sensor
 }
 
-# Faults that put the device into its fail-safe state (latched until reset).
-FAIL_SAFE_FAULTS = frozenset({FaultCode.WATCHDOG, FaultCode.ELECTRODE_CONTACT})
+# Faults that put the device into its fail-safe state (latched until reset): a board that
+# cannot trust its own sensor must not act on it (a stuck gap reading drove the plate into
+# the electrode in the fault campaign).
+FAIL_SAFE_FAULTS = frozenset({FaultCode.WATCHDOG, FaultCode.ELECTRODE_CONTACT, FaultCode.SENSOR})
 
 
 def fault_bits(faults: "set[int] | frozenset[int]") -> int:

@@ -47,9 +47,7 @@ def run(args: argparse.Namespace) -> int:
     args.fault = [f for f in args.fault if not is_sensor_fault(f)]
     dev = registry.make_device(args.device, args.scenario, seed=args.seed)
     if sensor_faults:
-        from rig.protocol import load_protocol
-        dev = FaultySensors(dev, sensor_faults, ranges=load_protocol(args.device).sensors.ranges,
-                            seed=args.seed)
+        dev = FaultySensors(dev, sensor_faults, seed=args.seed)
         log(f"sensor faults: " + ", ".join(f"{f.kind.value} {f.signal}" for f in sensor_faults))
     fw = DeviceFirmware(dev, FirmwareConfig(node_id=args.node_id, watchdog_ticks=args.watchdog_ms,
                                             auto_start=args.auto_start))
@@ -70,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     if sensor_faults:
         counts = report.setdefault("faults_injected", {})
         counts.update({f"sensor-{k}": n for k, n in dev.injected.items() if n})
-        report["sensor_fault_detections"] = dev.detections
+        report["sensor_fault_detections"] = [e for e in fw.events if "implausible" in e[1]]
     report["realtime"] = rt.summary() if rt else "off"
     t = report["timing"]
     log(f"stopped ({report['stopped_by']}): {t['ticks']} ticks, lateness p50 {t['late_p50_us']:.0f} us "

@@ -1,0 +1,54 @@
+"""The board's plausibility checks on its own sensor samples.
+
+A real board checks what its ADCs give it, whatever caused the fault: a sample
+that jumps by more than a physical signal can move in one tick, or a noisy
+sensor whose value stays exactly the same for ``stuck_ticks`` samples.  The
+frozen-value check needs sensor noise: a noise-free emulated sensor legitimately
+repeats its quantised value while the plant is at rest, so the firmware turns
+it on only for a board whose sensors have noise, and applies it only to a
+signal that has moved at least once (a signal the board does not measure in
+this configuration, such as the electrostatic velocity in output feedback,
+is sent as a constant).
+"""
+
+from __future__ import annotations
+
+from typing import Mapping
+
+
+class SensorPlausibility:
+    """Flags the first implausible sample; ``reset()`` rearms it."""
+
+    def __init__(self, ranges: Mapping[str, tuple[float, float]], *, jump_fraction: float = 0.05,
+                 stuck_ticks: int | None = None) -> None:
+        # the fastest physical signal of the three boards moves < 2 % of its range per tick
+        self._jump = {name: jump_fraction * (hi - lo) for name, (lo, hi) in ranges.items()}
+        self._stuck_ticks = stuck_ticks
+        self._last: dict[str, float] = {}
+        self._same: dict[str, int] = {}
+        self._moved: set[str] = set()
+
+    def reset(self) -> None:
+        self._last.clear()
+        self._same.clear()
+        self._moved.clear()
+
+    def check(self, values: Mapping[str, float]) -> str:
+        """The reason the samples are implausible, or ``""``."""
+        why = ""
+        for name, v in values.items():
+            last = self._last.get(name)
+            self._last[name] = v
+            if last is None:
+                continue
+            if v != last:
+                self._moved.add(name)
+            if self._stuck_ticks and name in self._moved:
+                same = self._same.get(name, 0) + 1 if v == last else 0
+                self._same[name] = same
+                if same == self._stuck_ticks:
+                    why = f"{name} frozen at {v:g} for {same} samples"
+            limit = self._jump.get(name)
+            if limit and abs(v - last) > limit:
+                why = f"{name} jumped by {v - last:g} in one sample"
+        return why
