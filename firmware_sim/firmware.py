@@ -18,11 +18,10 @@ from typing import Protocol as TypingProtocol, Mapping
 
 import can
 
-from rig.protocol import E2EReceiver, E2EStatus, load_protocol
+from rig.protocol import E2EReceiver, E2EStatus, is_stale, load_protocol
 from firmware_sim.plausibility import SensorPlausibility
 from rig.states import (EMCY_ERROR_CODE, FAIL_SAFE_FAULTS, FaultCode, NmtCommand, NmtState,
                         fault_bits)
-from rig.control_node import is_stale
 from rig.errors import ConfigError, FrameError
 
 

@@ -18,7 +18,7 @@ from typing import Mapping, Protocol as TypingProtocol
 import can
 
 from rig.errors import FrameError
-from rig.protocol import E2EReceiver, E2EStatus, load_protocol
+from rig.protocol import E2EReceiver, E2EStatus, is_stale, load_protocol
 from rig.states import FaultCode, NmtCommand, NmtState, faults_from_bits
 
 
@@ -35,18 +35,6 @@ class ControllerConfig:
 
 
 TICK_S = 1e-3       # the device's sensor frame period
-STALE_LOST = 7      # a counter jump this far (or more) may be a late frame rather than losses
-
-
-def is_stale(lost: int, elapsed_ticks: float) -> bool:
-    """A counter jump of ``lost`` + 1 that arrived too soon for that many frames: a late frame.
-
-    A 4-bit counter cannot tell "7..13 frames lost" from "1..7 frames late";
-    the time since the last good frame can (a loss of L frames takes L + 1 periods).
-    """
-    return lost >= STALE_LOST and elapsed_ticks < (lost + 1) / 2
-
-
 @dataclass
 class ControllerCounters:
     sensor_ok: int = 0

@@ -22,11 +22,11 @@ import cantools
 from rig.errors import ConfigError, UnknownFrameError
 from rig.protocol.codec import Codec
 from rig.protocol.e2e import (COUNTER_MODULUS, E2EReceiver, E2EResult, E2EStatus,
-                              crc8_sae_j1850, e2e_crc, protect)
+                              crc8_sae_j1850, e2e_crc, is_stale, protect)
 
 __all__ = ["Budget", "COUNTER_MODULUS", "DEFAULT_NODE_IDS", "DEVICES", "Codec", "E2EReceiver",
            "E2EResult", "E2EStatus", "Protocol", "bus_budget", "compile_protocol", "crc8_sae_j1850",
-           "dbc_path", "e2e_crc", "load_database", "load_protocol", "protect"]
+           "dbc_path", "e2e_crc", "is_stale", "load_database", "load_protocol", "protect"]
 
 DEVICES = ("hydraulic", "gyro", "electrostatic")
 DEFAULT_NODE_IDS = {"hydraulic": 1, "gyro": 2, "electrostatic": 3}

@@ -229,3 +229,15 @@ class E2EReceiver:
             self._tracks.clear()
         else:
             self._tracks.pop(frame_id, None)
+
+
+STALE_LOST = 7      # a counter jump this far (or more) may be a late frame rather than losses
+
+
+def is_stale(lost: int, elapsed_ticks: float) -> bool:
+    """A counter jump of ``lost`` + 1 that arrived too soon for that many frames: a late frame.
+
+    A 4-bit counter cannot tell "7..13 frames lost" from "1..7 frames late";
+    the time since the last good frame can (a loss of L frames takes L + 1 periods).
+    """
+    return lost >= STALE_LOST and elapsed_ticks < (lost + 1) / 2
