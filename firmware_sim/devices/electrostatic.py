@@ -16,12 +16,13 @@ from __future__ import annotations
 
 import math
 import random
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any, Mapping
 
 from firmware_sim.params.electrostatic import NOMINAL, ElectrostaticParams
 from firmware_sim.plants.electrostatic import Coefficients, Stepper
 from rig.errors import ConfigError
+from firmware_sim.options import check_keys
 
 FAULT_CONTACT = 2        # docs/ARCHITECTURE.md fault codes
 FAULT_COMMAND_RANGE = 5
@@ -58,13 +59,9 @@ class DeviceOptions:
 
     @classmethod
     def from_mapping(cls, m: Mapping[str, Any]) -> "DeviceOptions":
-        """From a Scenario's ``device_options``; unknown keys raise ConfigError naming the key."""
-        known = {f.name for f in fields(cls)}
-        for key in m:
-            if key not in known:
-                raise ConfigError(f"electrostatic device option {key!r} unknown; "
-                                  f"expected one of {sorted(known)}")
-        return cls(**dict(m))
+        """Build from a Scenario's ``device_options``; an unknown key raises ConfigError naming it."""
+        values = check_keys(cls, m, "electrostatic")
+        return cls(**values)
 
 
 class Device:

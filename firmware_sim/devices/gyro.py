@@ -14,12 +14,13 @@ from __future__ import annotations
 
 import math
 import random
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any, Mapping
 
 from firmware_sim.params.gyro import NOMINAL, GyroParams
 from firmware_sim.plants.gyro import State, make_stepper, saturate
 from rig.errors import ConfigError, FrameError
+from firmware_sim.options import check_keys
 
 FAULT_COMMAND_RANGE = 5  # docs/ARCHITECTURE.md fault codes
 DISTURBANCES = ("none", "sine", "random")
@@ -59,12 +60,8 @@ class DeviceOptions:
 
     @classmethod
     def from_mapping(cls, m: Mapping[str, Any]) -> "DeviceOptions":
-        """Build from a Scenario's ``device_options``; unknown keys raise ConfigError."""
-        known = {f.name for f in fields(cls)}
-        for key in m:
-            if key not in known:
-                raise ConfigError(f"unknown gyro device option {key!r}; known: {sorted(known)}")
-        values = dict(m)
+        """Build from a Scenario's ``device_options``; an unknown key raises ConfigError naming it."""
+        values = check_keys(cls, m, "gyro")
         if "x0" in values:
             values["x0"] = tuple(float(v) for v in values["x0"])
         return cls(**values)

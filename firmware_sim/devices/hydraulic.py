@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import math
 import random
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from typing import Any, Mapping
 
 from firmware_sim.params.hydraulic import NOMINAL, HydraulicParams
 from firmware_sim.plants.hydraulic import HydraulicPlant, initial_state
 from rig.errors import ConfigError, FrameError
+from firmware_sim.options import check_keys
 
 FAULT_END_STOP = 3
 FAULT_OVER_PRESSURE = 4
@@ -81,11 +82,8 @@ class DeviceOptions:
     @classmethod
     def from_mapping(cls, m: Mapping[str, Any]) -> "DeviceOptions":
         """Build from a Scenario's ``device_options``; an unknown key raises ConfigError naming it."""
-        known = {f.name for f in fields(cls)}
-        for key in m:
-            if key not in known:
-                raise ConfigError(f"unknown hydraulic device option {key!r}; known: {sorted(known)}")
-        return cls(**dict(m))
+        values = check_keys(cls, m, "hydraulic")
+        return cls(**values)
 
 
 class Device:
