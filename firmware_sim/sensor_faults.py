@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 from rig.errors import ConfigError
+from rig.faults import flag_mapping
 
 FAULT_SENSOR = 7  # docs/ARCHITECTURE.md fault codes
 TICK_S = 1e-3
@@ -86,14 +87,7 @@ def sensor_fault_from_mapping(m: Mapping[str, Any]) -> SensorFault:
 
 def parse_sensor_fault(text: str) -> SensorFault:
     """``KIND:signal=NAME[,start=S,end=E,value=V]``."""
-    kind, _, rest = text.partition(":")
-    m: dict[str, Any] = {"kind": kind.strip()}
-    for item in filter(None, (x.strip() for x in rest.split(","))):
-        key, eq, value = item.partition("=")
-        if not eq:
-            raise ConfigError(f"sensor fault option {item!r} in {text!r} is not key=value")
-        m[key.strip()] = value.strip()
-    return sensor_fault_from_mapping(m)
+    return sensor_fault_from_mapping(flag_mapping(text, "sensor fault"))
 
 
 def load_sensor_faults(path: Path) -> list[SensorFault]:

@@ -123,16 +123,21 @@ def spec_from_mapping(m: Mapping[str, object], device_ids: Mapping[str, Iterable
     return FaultSpec(kind=kind, ids=frozenset(ids), **kwargs)
 
 
-def parse_fault_flag(text: str, device_ids: Mapping[str, Iterable[int]] | None = None) -> FaultSpec:
-    """``KIND[:key=value,key=value]``, e.g. ``drop:ids=0x181,rate=0.01,start=2``."""
+def flag_mapping(text: str, what: str = "fault") -> dict[str, object]:
+    """``KIND[:key=value,...]`` as ``{"kind": KIND, key: value, ...}`` (values as strings)."""
     kind, _, rest = text.partition(":")
     m: dict[str, object] = {"kind": kind.strip()}
     for item in filter(None, (x.strip() for x in rest.split(","))):
         key, eq, value = item.partition("=")
         if not eq:
-            raise ConfigError(f"fault option {item!r} in {text!r} is not key=value")
+            raise ConfigError(f"{what} option {item!r} in {text!r} is not key=value")
         m[key.strip().replace("-", "_")] = value.strip()
-    return spec_from_mapping(m, device_ids)
+    return m
+
+
+def parse_fault_flag(text: str, device_ids: Mapping[str, Iterable[int]] | None = None) -> FaultSpec:
+    """``KIND[:key=value,key=value]``, e.g. ``drop:ids=0x181,rate=0.01,start=2``."""
+    return spec_from_mapping(flag_mapping(text), device_ids)
 
 
 def load_fault_file(path: Path, device_ids: Mapping[str, Iterable[int]] | None = None) -> list[FaultSpec]:
