@@ -23,6 +23,7 @@ CASES: dict[str, tuple[tuple[str, ...], str]] = {
     "gyro": ((), r"Device\.step\(\)\+sense\(\)\s+[\d.]+"),
     "electrostatic": ((), r"device step\+sense\s+[\d.]+"),
     "clock": (("--seconds", "0.4", "--rounds", "1"), r"clock SCHED_OTHER \(wake-ups\)\s+[\d.]+\s+[\d.]+"),
+    "soak": ((), r"frames on the bus \d+, recorded \d+"),
     "rig": (("--seconds", "2", "--rounds", "1", "--devices", "hydraulic", "--timing", "ideal"),
             r"rig hydraulic\s+\d+\s+[\d.]+\s+[\d.]+\s+[\d.]+\s+0"),
 }

@@ -20,6 +20,7 @@ from rig.errors import ConfigError
 SHORT_ARGS: dict[str, tuple[str, ...]] = {
     "codec": ("--number", "100", "--repeat", "10"),
     "recorder": ("--frames", "10000", "--seconds", "1"),
+    "soak": ("--seconds", "5"),
 }
 
 
