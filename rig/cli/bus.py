@@ -26,6 +26,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     _add_rate_flags(s)
     s.add_argument("--timing", choices=("bitrate", "ideal"), default="bitrate",
                    help="frames hold the bus for their bit time (default) or arrive at once")
+    from rig.cli.common import add_realtime_flags
+    # the bus relays every frame of the loop: it outranks the device (60) and the controller (59)
+    add_realtime_flags(s, default_priority=61)
 
     t = sub.add_parser("stats", help="bus load, frame counts and errors of a running bus",
                        description="Bus load (recent window and since start), frame counts "
@@ -64,6 +67,8 @@ def _serve(args: argparse.Namespace) -> int:
           f"{f' (FD data {server.data_bitrate} bit/s)' if server.fd else ''}, {args.timing} "
           f"timing, on {wire.socket_path(server.channel)}; Ctrl-C to stop", file=sys.stderr,
           flush=True)
+    from rig.cli.common import Log, apply_realtime_from_args
+    apply_realtime_from_args(args, Log("bus"))
     try:
         run_server(server)
     except KeyboardInterrupt:
