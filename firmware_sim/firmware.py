@@ -49,7 +49,6 @@ class FirmwareConfig:
     status_ticks: int = 100         # 10 Hz
     e2e_error_limit: int = 5        # consecutive invalid commands before an E2E EMCY
     auto_start: bool = False        # go operational at boot, without an NMT start
-    sensor_jump_fraction: float = 0.05  # a sample jumping more than this of its range: implausible
     sensor_stuck_ticks: int | None = None  # frozen this long: implausible (None: 50 with noisy sensors)
 
     def __post_init__(self) -> None:
@@ -84,12 +83,11 @@ class DeviceFirmware:
         self.node_id = self.proto.node_id
         self._cmd = self.proto.command
         self._rx = E2EReceiver()
-        ranges = {n: r for n, r in self.proto.sensors.ranges.items() if n not in ("CRC", "Counter")}
         stuck = self.config.sensor_stuck_ticks
         if stuck is None:
             noisy = bool(getattr(getattr(device, "options", None), "noise", False))
             stuck = 50 if noisy else None
-        self._plausibility = SensorPlausibility(ranges, jump_fraction=self.config.sensor_jump_fraction,
+        self._plausibility = SensorPlausibility(getattr(device, "sensor_step_limits", {}),
                                                 stuck_ticks=stuck)
         self.counters = FirmwareCounters()
         self.events: list[tuple[int, str]] = []  # (tick, text): state changes, for the log

@@ -1,7 +1,8 @@
 """The board's plausibility checks on its own sensor samples.
 
 A real board checks what its ADCs give it, whatever caused the fault: a sample
-that jumps by more than a physical signal can move in one tick, or a noisy
+that jumps by more than the physical signal can move in one tick (each board
+states its limits, ``Device.sensor_step_limits``), or a noisy
 sensor whose value stays exactly the same for ``stuck_ticks`` samples.  The
 frozen-value check needs sensor noise: a noise-free emulated sensor legitimately
 repeats its quantised value while the plant is at rest, so the firmware turns
@@ -19,10 +20,8 @@ from typing import Mapping
 class SensorPlausibility:
     """Flags the first implausible sample; ``reset()`` rearms it."""
 
-    def __init__(self, ranges: Mapping[str, tuple[float, float]], *, jump_fraction: float = 0.05,
-                 stuck_ticks: int | None = None) -> None:
-        # the fastest physical signal of the three boards moves < 2 % of its range per tick
-        self._jump = {name: jump_fraction * (hi - lo) for name, (lo, hi) in ranges.items()}
+    def __init__(self, step_limits: Mapping[str, float], *, stuck_ticks: int | None = None) -> None:
+        self._jump = dict(step_limits)
         self._stuck_ticks = stuck_ticks
         self._last: dict[str, float] = {}
         self._same: dict[str, int] = {}

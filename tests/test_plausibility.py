@@ -13,7 +13,7 @@ from test_firmware import Master  # tests/ is on sys.path under pytest
 
 
 def test_jump_and_frozen_values_are_flagged_once_moving():
-    p = SensorPlausibility({"x": (0.0, 1.0)}, jump_fraction=0.05, stuck_ticks=3)
+    p = SensorPlausibility({"x": 0.05}, stuck_ticks=3)
     assert p.check({"x": 0.5}) == "" and p.check({"x": 0.5}) == ""  # never moved: not stuck
     assert p.check({"x": 0.51}) == ""
     assert [p.check({"x": 0.51}) for _ in range(3)][-1].startswith("x frozen")

@@ -41,5 +41,6 @@ def test_three_devices_and_controllers_on_one_bus(tmp_path):
         assert ctl["counters"]["sensor_ok"] > 1000, dev
         # every controller took only its own board's frames: no E2E errors from the others
         assert ctl["counters"]["sensor_crc_errors"] == 0 and ctl["counters"]["bad_frames"] == 0
-        assert device["counters"]["commands_ok"] > 1000 and device["counters"]["e2e_errors"] == 0
+        assert device["counters"]["commands_ok"] > 1000 and device["counters"]["e2e_errors"] == 0, \
+            (dev, device["counters"], device["events"])
         assert "NMT PRE_OPERATIONAL -> OPERATIONAL" in " ".join(device["events"])

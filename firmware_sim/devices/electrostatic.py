@@ -68,6 +68,9 @@ class Device:
     """The electrostatic driver board: plant + drive stage + pick-off + limit checks."""
 
     name = "electrostatic"
+    # plausibility: the most the gap can move in one tick (dtau = 1e-2, |x1'| < ~5 -> 0.05 g0);
+    # the velocity is a derivative signal and changes too fast at this time scale to check
+    sensor_step_limits = {"Gap": 4e-7}
 
     def __init__(self, params: ElectrostaticParams | None = None, *, seed: int = 0,
                  options: DeviceOptions | None = None) -> None:

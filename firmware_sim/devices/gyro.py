@@ -71,6 +71,8 @@ class Device:
     """The gyroscope board: see :mod:`firmware_sim.devices.gyro` and docs/ARCHITECTURE.md."""
 
     name = "gyro"
+    # plausibility: the most a sample can move in one tick (dtau = 1e-3); |q'| stays below ~10
+    sensor_step_limits = {"PosX": 0.1, "PosY": 0.1}
 
     def __init__(self, params: GyroParams | None = None, *, seed: int = 0,
                  options: DeviceOptions | None = None) -> None:

@@ -90,6 +90,9 @@ class Device:
     """The servo valve board: valve drive, cylinder, LVDT and pressure transducers, limit checks."""
 
     name = "hydraulic"
+    # plausibility: the most a sample can move in one 1 ms tick (firmware_sim.plausibility);
+    # the piston reaches ~0.25 m/s, a chamber ~0.4 MPa per ms at full flow
+    sensor_step_limits = {"Position": 0.005, "P1": 1.5e6, "P2": 1.5e6}
     dt = 1e-3
 
     def __init__(self, params: HydraulicParams | None = None, *, seed: int = 0,
