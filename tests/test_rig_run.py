@@ -118,3 +118,30 @@ def test_rerun_mcap_convert_yields_the_decoded_fields(run, tmp_path):
                 if name.endswith(":message"):
                     fields |= {f.name for f in batch.schema.field(name).type.value_type}
     assert set(sensors.signal_names) <= fields
+
+
+def test_a_process_that_dies_stops_the_run_and_is_named(tmp_path):
+    """kill -9 of the device mid-run: the others are stopped, the summary says which and why."""
+    import os
+    import signal
+    import threading
+    import time
+
+    settings = RigSettings(device="gyro", law="rbf-bs", scenario="sine", duration_s=20.0, seed=0,
+                           watchdog_ms=20, path=tmp_path / "died.mcap", bus_flags=())
+    rig = Rig(settings)
+    box: dict = {}
+    runner = threading.Thread(target=lambda: box.update(outcome=rig.run()))
+    t0 = time.monotonic()
+    runner.start()
+    while not any(c.name == "controller" for c in rig.children) and time.monotonic() - t0 < 30:
+        time.sleep(0.05)
+    time.sleep(1.5)
+    device = next(c for c in rig.children if c.name == "device")
+    os.kill(device.pid, signal.SIGKILL)
+    runner.join(60)
+    outcome = box["outcome"]
+    assert time.monotonic() - t0 < 20, "the run did not stop when the device died"
+    assert any("device" in p and "SIGKILL" in p for p in outcome.problems), outcome.problems
+    assert all(not c.alive() for c in rig.children)
+    assert len(list(read_messages(settings.path))) > 1000  # what was recorded stays readable
