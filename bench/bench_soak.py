@@ -49,10 +49,10 @@ def main() -> int:
                     stdin=True)
         time.sleep(1.5)
         for d in DEVICES:
-            start(f"device-{d}", "device", d, *flags, "--realtime", "off", "--quiet",
+            start(f"device-{d}", "device", d, *flags, "--quiet",
                   "--report", str(tmp / f"device-{d}.json"))
         for d in DEVICES:
-            start(f"control-{d}", "control", d, *flags, "--realtime", "off", "--quiet",
+            start(f"control-{d}", "control", d, *flags, "--quiet",
                   "--duration", str(a.seconds), "--report", str(tmp / f"control-{d}.json"))
         time.sleep(min(5.0, a.seconds / 4))
         rss0 = {c.name: rss_mb(c) for c in kids}

@@ -51,8 +51,11 @@ class StatsRing:
     def __len__(self) -> int:
         return self._n
 
+    def values_ns(self) -> np.ndarray:
+        return self._buf[: min(self._n, len(self._buf))]
+
     def values_us(self) -> np.ndarray:
-        return self._buf[: min(self._n, len(self._buf))] / 1000.0
+        return self.values_ns() / 1000.0
 
 
 def percentiles_us(values_us: np.ndarray, qs: tuple[float, ...]) -> list[float]:

@@ -10,7 +10,6 @@ a recorder meant to keep up with a full bus.
 
 from __future__ import annotations
 
-from array import array
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any, Callable, Mapping
@@ -18,6 +17,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from rig.bus.bitlen import frame_bits, worst_case_bits
+from rig.clock import StatsRing
 
 
 @lru_cache(maxsize=512)
@@ -33,14 +33,17 @@ def frame_bit_bounds(dlc_bytes: int, extended: bool, remote: bool, fd: bool,
     return exact.total - exact.stuff, worst.total
 
 
-def percentiles_us(values_ns: "array | list[int]", prefix: str) -> dict[str, float]:
+def percentiles_us(values_ns: "np.ndarray | list[int]", prefix: str) -> dict[str, float]:
     """``<prefix>_p50_us``, ``_p99_us``, ``_max_us`` of ns values (empty: nothing)."""
-    if not values_ns:
+    if len(values_ns) == 0:
         return {}
     a = np.asarray(values_ns, dtype=float) / 1e3
     p50, p99 = np.percentile(a, [50, 99])
     return {f"{prefix}_p50_us": float(p50), f"{prefix}_p99_us": float(p99),
             f"{prefix}_max_us": float(a.max())}
+
+
+SAMPLES = 1 << 18
 
 
 @dataclass
@@ -51,21 +54,22 @@ class _Device:
     lost_frames: int = 0
     last_sensor_ns: int | None = None
     awaiting_command: bool = False
-    # compact int64 arrays: a run-long recording keeps every period
-    periods: array = field(default_factory=lambda: array("q"))
-    round_trips: array = field(default_factory=lambda: array("q"))
+    # bounded rings: a run's percentiles cover its last SAMPLES periods (~4.4 min at 1 kHz), so a
+    # recording of hours does not grow the recorder (the soak measured +37 MB in 10 min before)
+    periods: StatsRing = field(default_factory=lambda: StatsRing(SAMPLES))
+    round_trips: StatsRing = field(default_factory=lambda: StatsRing(SAMPLES))
 
     def stats(self) -> dict[str, Any]:
         out: dict[str, Any] = {"sensor_frames": self.sensor_frames,
                                "command_frames": self.command_frames,
                                "e2e_errors": self.e2e_errors, "lost_frames": self.lost_frames}
-        out.update(percentiles_us(self.periods, "period"))
-        if self.periods:
-            p = np.asarray(self.periods, dtype=float)
+        out.update(percentiles_us(self.periods.values_ns(), "period"))
+        if len(self.periods):
+            p = self.periods.values_ns().astype(float)
             dev = np.abs(p - np.median(p)) / 1e3
             out["jitter_p99_us"] = float(np.percentile(dev, 99))
             out["jitter_max_us"] = float(dev.max())
-        out.update(percentiles_us(self.round_trips, "round_trip"))
+        out.update(percentiles_us(self.round_trips.values_ns(), "round_trip"))
         return out
 
 
@@ -121,14 +125,14 @@ class PassiveTiming:
                 d = acc["devices"][sensor_dev]
                 d.sensor_frames += 1
                 if d.last_sensor_ns is not None:
-                    d.periods.append(t_ns - d.last_sensor_ns)
+                    d.periods.add(t_ns - d.last_sensor_ns)
                 d.last_sensor_ns = t_ns
                 d.awaiting_command = True
             elif command_dev is not None:
                 d = acc["devices"][command_dev]
                 d.command_frames += 1
                 if d.awaiting_command and d.last_sensor_ns is not None:
-                    d.round_trips.append(t_ns - d.last_sensor_ns)
+                    d.round_trips.add(t_ns - d.last_sensor_ns)
                 d.awaiting_command = False
             else:
                 continue
