@@ -42,17 +42,20 @@ def main() -> int:
         kids.append(Child(name, rig_argv(*args), tmp / f"{name}.log", stdin_pipe=stdin).start())
         return kids[-1]
     try:
-        start("bus", "bus", "serve", *flags)
+        # Three boards at 1 kHz ask for about 2.2 cores here (measured: load 5-9 on 2 cores): with
+        # SCHED_FIFO the loop's processes starved the recorder (1.57 of 3.64 M frames recorded);
+        # under the fair scheduler everything degrades together and the recorder keeps up.
+        start("bus", "bus", "serve", *flags, "--realtime", "off")
         time.sleep(1.5)
         rec = start("recorder", "record", *flags, "--out", str(tmp / "soak.mcap"), "--devices",
                     ",".join(DEVICES), "--report", str(tmp / "recorder.json"), "--quiet", "--events-stdin",
                     stdin=True)
         time.sleep(1.5)
         for d in DEVICES:
-            start(f"device-{d}", "device", d, *flags, "--quiet",
+            start(f"device-{d}", "device", d, *flags, "--quiet", "--realtime", "off",
                   "--report", str(tmp / f"device-{d}.json"))
         for d in DEVICES:
-            start(f"control-{d}", "control", d, *flags, "--quiet",
+            start(f"control-{d}", "control", d, *flags, "--quiet", "--realtime", "off",
                   "--duration", str(a.seconds), "--report", str(tmp / f"control-{d}.json"))
         time.sleep(min(5.0, a.seconds / 4))
         rss0 = {c.name: rss_mb(c) for c in kids}

@@ -43,7 +43,7 @@ def percentiles_us(values_ns: "np.ndarray | list[int]", prefix: str) -> dict[str
             f"{prefix}_max_us": float(a.max())}
 
 
-SAMPLES = 1 << 18
+SAMPLES = 1 << 16
 
 
 @dataclass
@@ -54,7 +54,7 @@ class _Device:
     lost_frames: int = 0
     last_sensor_ns: int | None = None
     awaiting_command: bool = False
-    # bounded rings: a run's percentiles cover its last SAMPLES periods (~4.4 min at 1 kHz), so a
+    # bounded rings: a run's percentiles cover its last SAMPLES periods (65 s at 1 kHz), so a
     # recording of hours does not grow the recorder (the soak measured +37 MB in 10 min before)
     periods: StatsRing = field(default_factory=lambda: StatsRing(SAMPLES))
     round_trips: StatsRing = field(default_factory=lambda: StatsRing(SAMPLES))
