@@ -27,9 +27,15 @@ def test_three_devices_and_controllers_on_one_bus(tmp_path):
             # the test is about sharing the bus, not timing: a watchdog that a busy CI host won't trip
             start(f"device-{dev}", "device", dev, *flags, "--report", str(tmp_path / f"d-{dev}.json"),
                   "--watchdog-ms", "500")
-        controllers = [start(f"control-{dev}", "control", dev, *flags, "--duration", "2",
-                             "--report", str(tmp_path / f"c-{dev}.json"))
-                       for dev in DEVICES]
+        # start the controllers one at a time: seven Python processes importing at once on two
+        # cores make the first ticks miss their commands (the electrostatic plate, at 100 tau/s,
+        # does not forgive a 10 % miss rate: see the closing notes)
+        time.sleep(2.0)
+        controllers = []
+        for dev in DEVICES:
+            controllers.append(start(f"control-{dev}", "control", dev, *flags, "--duration", "3",
+                                     "--report", str(tmp_path / f"c-{dev}.json")))
+            time.sleep(1.0)
         for c in controllers:
             assert c.wait(60) == 0, c.tail()
     finally:
