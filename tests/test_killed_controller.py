@@ -18,8 +18,8 @@ from rig.recording.reader import Truncation, read_messages
 from rig.states import FaultCode
 
 ROOT = Path(__file__).resolve().parents[1]
-WATCHDOG_MS = 50  # the rig's 20 ms default trips on stalls of this shared machine before the kill
-SLACK_MS = 4.0  # scheduling jitter of a shared 2-core machine (device ticks run late, then catch up)
+WATCHDOG_MS = 20  # the rig's default
+SLACK_MS = 0.2  # the issue: watchdog + one tick; stamps are end of frame, so + the EMCY's wire time (0.135 ms)
 
 
 def test_kill_9_controller_device_fail_safe(tmp_path, monkeypatch):
@@ -39,9 +39,9 @@ def test_kill_9_controller_device_fail_safe(tmp_path, monkeypatch):
         recorder = start("recorder", "record", *chan, "--out", str(path), "--devices", "hydraulic", "--quiet")
         time.sleep(1.5)
         device = start("device", "device", "hydraulic", *chan, "--watchdog-ms", str(WATCHDOG_MS),
-                       "--realtime", "off", "--quiet")
+                       "--quiet")
         controller = start("controller", "control", "hydraulic", *chan, "--duration", "60",
-                           "--realtime", "off", "--quiet")
+                           "--quiet")
         time.sleep(2.5)
         assert controller.alive() and device.alive(), controller.tail() + device.tail()
         os.kill(controller.pid, signal.SIGKILL)
