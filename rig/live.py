@@ -264,10 +264,11 @@ def main(argv: list[str] | None = None) -> int:
                on_ready=None if args.ready is None else args.ready.touch)
     finally:
         bus.shutdown()
-        rec.flush()
+        cpu = time.process_time()
+        # the report first: a viewer that went away must not cost it (flush waits for the viewer)
+        common.write_report(args.report, {**view.report(), "cpu_s": cpu, "cpu_stream_s": cpu - cpu_before})
+        rec.flush(timeout_sec=2.0)
         rec.disconnect()
-    cpu = time.process_time()
-    common.write_report(args.report, {**view.report(), "cpu_s": cpu, "cpu_stream_s": cpu - cpu_before})
     print(json.dumps(view.report()["rows"]))
     return 0
 
