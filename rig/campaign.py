@@ -304,7 +304,7 @@ def realtime_row(device: str, seconds: float, out: Path, *, seed: int = 0) -> Ro
     faults = (f"drop:ids={ids},rate=0.01", f"corrupt:ids={ids},rate=0.01",
               f"duplicate:ids={ids},rate=0.01")
     settings = RigSettings(device=device, law=law, scenario=scenario, duration_s=seconds, seed=seed,
-                           watchdog_ms=20, path=out, bus_flags=(), realtime="off", faults=faults)
+                           watchdog_ms=20, path=out, bus_flags=(), realtime="auto", faults=faults)
     o = Rig(settings).run()
     dev, ctl = o.reports.get("device", {}), o.reports.get("controller", {})
     inj = sum((dev.get("faults_injected") or {}).values()) + sum((ctl.get("faults_injected") or {}).values())
@@ -312,8 +312,14 @@ def realtime_row(device: str, seconds: float, out: Path, *, seed: int = 0) -> Ro
     detected = sum(cc.get(k, 0) for k in ("sensor_lost", "sensor_crc_errors", "sensor_repeated")) \
         + sum(dc.get(k, 0) for k in ("e2e_lost", "e2e_errors"))
     rec = o.reports.get("recorder", {})
-    return Row(f"real time {seconds:g} s: drop+corrupt+dup 1 % each", inj, detected, "E2E at both nodes",
+    from rig.recording.reader import Truncation, iter_recorded
+    from rig.recording.topics import EVENTS_TOPIC
+    fault_events = sum(1 for m in iter_recorded(out, topics=(EVENTS_TOPIC,), truncation=Truncation.STOP)
+                       if m.decode().kind == "fault")
+    # a corrupted frame is counted twice: its CRC error, then the counter gap it leaves
+    return Row(f"real time {seconds:g} s: drop+corrupt+dup 1 % each", inj, detected,
+               "E2E at both nodes (a corrupted frame counts twice: CRC, then the counter gap)",
                None, f"holds {cc.get('holds', 0)}, device deadline misses {dc.get('deadline_misses', 0)}"
                + ("; problems: " + "; ".join(o.problems) if o.problems else ""),
-               int((o.bus_stats or {}).get("frames", -1)), int(rec.get("frames_written", -1)), 0,
+               int((o.bus_stats or {}).get("frames", -1)), int(rec.get("frames_written", -1)), fault_events,
                detail={"reports": {k: v for k, v in o.reports.items()}})
