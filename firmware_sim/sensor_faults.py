@@ -16,14 +16,13 @@ from __future__ import annotations
 
 import math
 import random
-import tomllib
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 from rig.errors import ConfigError
-from rig.faults import flag_mapping
+from rig.faults import flag_mapping, read_fault_tables
 
 FAULT_SENSOR = 7  # docs/ARCHITECTURE.md fault codes
 TICK_S = 1e-3
@@ -92,16 +91,7 @@ def parse_sensor_fault(text: str) -> SensorFault:
 
 def load_sensor_faults(path: Path) -> list[SensorFault]:
     """The sensor-fault ``[[fault]]`` tables of a fault file (bus faults are rig.faults')."""
-    try:
-        doc = tomllib.loads(Path(path).read_text())
-    except OSError as exc:
-        raise ConfigError(f"cannot read fault file {path}: {exc.strerror}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"fault file {path} is not valid TOML: {exc}") from exc
-    tables = doc.get("fault", [])
-    if not isinstance(tables, list):
-        raise ConfigError(f"fault file {path}: use [[fault]] tables")
-    return [sensor_fault_from_mapping(t) for t in tables
+    return [sensor_fault_from_mapping(t) for t in read_fault_tables(path)
             if isinstance(t, dict) and t.get("kind") in SENSOR_KINDS]
 
 

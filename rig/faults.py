@@ -140,8 +140,8 @@ def parse_fault_flag(text: str, device_ids: Mapping[str, Iterable[int]] | None =
     return spec_from_mapping(flag_mapping(text), device_ids)
 
 
-def load_fault_file(path: Path, device_ids: Mapping[str, Iterable[int]] | None = None) -> list[FaultSpec]:
-    """A TOML file of ``[[fault]]`` tables."""
+def read_fault_tables(path: Path) -> list:
+    """The ``[[fault]]`` tables of a TOML fault file (bus and sensor faults alike)."""
     try:
         doc = tomllib.loads(Path(path).read_text())
     except OSError as exc:
@@ -154,6 +154,12 @@ def load_fault_file(path: Path, device_ids: Mapping[str, Iterable[int]] | None =
     tables = doc.get("fault", [])
     if not isinstance(tables, list):
         raise ConfigError(f"fault file {path}: use [[fault]] tables")
+    return tables
+
+
+def load_fault_file(path: Path, device_ids: Mapping[str, Iterable[int]] | None = None) -> list[FaultSpec]:
+    """The bus faults of a TOML file of ``[[fault]]`` tables."""
+    tables = read_fault_tables(path)
     from firmware_sim.sensor_faults import SENSOR_KINDS  # the device's faults, read by load_sensor_faults
     return [spec_from_mapping(t, device_ids) for t in tables
             if not (isinstance(t, dict) and t.get("kind") in SENSOR_KINDS)]
