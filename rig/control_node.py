@@ -46,6 +46,7 @@ class ControllerCounters:
     commands_sent: int = 0
     holds: int = 0
     heartbeat_timeouts: int = 0
+    status_e2e_errors: int = 0  # status frames with a bad CRC or counter: not believed
     emcy: list[tuple[int, float]] = field(default_factory=list)  # (fault code, value)
 
 
@@ -101,7 +102,11 @@ class ControllerNode:
             if fid == self.proto.heartbeat.frame_id:
                 return self._on_heartbeat(bytes(msg.data), now)
             elif fid == self.proto.status.frame_id:
-                self.device_state = self.proto.status.decode(bytes(msg.data))
+                data = bytes(msg.data)
+                if self._rx.check(fid, data).valid:
+                    self.device_state = self.proto.status.decode(data)
+                else:  # a corrupt or repeated status must not change what we believe of the board
+                    self.counters.status_e2e_errors += 1
             elif fid == self.proto.emcy.frame_id:
                 v = self.proto.emcy.decode(bytes(msg.data))
                 self.counters.emcy.append((int(v["FaultCode"]), float(v["FaultValue"])))

@@ -201,3 +201,17 @@ def test_garbage_frames_never_raise(device):
         if rng.random() < 0.1:
             fw.tick()
     assert fw.counters.bad_frames + fw.counters.e2e_errors > 0
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_controller_believes_only_intact_status_frames(device):
+    from rig.control_node import ControllerNode
+    fw, _, _ = started(device)
+    node = ControllerNode(device, registry.make_controller(device))
+    status = [f for _ in range(200) for f in fw.tick() if f.arbitration_id == fw.proto.status.frame_id]
+    good, corrupt = status[0], bytearray(status[1].data)
+    corrupt[2] ^= 0x01  # NmtState's low bit: the CRC catches it
+    node.on_message(good)
+    believed = dict(node.device_state)
+    node.on_message(can.Message(arbitration_id=good.arbitration_id, data=bytes(corrupt), is_extended_id=False))
+    assert node.device_state == believed and node.counters.status_e2e_errors == 1
