@@ -8,11 +8,26 @@ from typing import Any, Mapping
 from rig.errors import ConfigError
 
 
+class FromMapping:
+    """Mixin for a device's options dataclass: ``from_mapping`` rejects unknown keys.
 
-def check_keys(cls: type, m: Mapping[str, Any], device: str) -> dict[str, Any]:
-    """``m`` as a dict, or ConfigError naming the first key ``cls`` has no field for."""
-    known = {f.name for f in fields(cls)}
-    for key in m:
-        if key not in known:
-            raise ConfigError(f"unknown {device} device option {key!r}; known: {', '.join(sorted(known))}")
-    return dict(m)
+    ``DEVICE`` names the board in the error message; ``TUPLES`` lists fields that
+    a scenario or TOML file may give as a list.
+    """
+
+    DEVICE = "device"
+    TUPLES: tuple[str, ...] = ()
+
+    @classmethod
+    def from_mapping(cls, m: Mapping[str, Any]):
+        """Build from a Scenario's ``device_options``; an unknown key raises ConfigError naming it."""
+        known = {f.name for f in fields(cls)}
+        for key in m:
+            if key not in known:
+                raise ConfigError(f"unknown {cls.DEVICE} device option {key!r}; "
+                                  f"known: {', '.join(sorted(known))}")
+        values = dict(m)
+        for key in cls.TUPLES:
+            if key in values:
+                values[key] = tuple(float(v) for v in values[key])
+        return cls(**values)

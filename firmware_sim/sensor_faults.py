@@ -21,11 +21,11 @@ from enum import Enum
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
+from rig.clock import TICK_S
 from rig.errors import ConfigError
 from rig.faults import flag_mapping, read_fault_tables
 
 FAULT_SENSOR = 7  # docs/ARCHITECTURE.md fault codes
-TICK_S = 1e-3
 
 
 class SensorFaultKind(str, Enum):

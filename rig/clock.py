@@ -20,6 +20,10 @@ from typing import Callable
 import numpy as np
 
 
+TICK_NS = 1_000_000  # the rig's tick: the device firmware's 1 kHz timer
+TICK_S = TICK_NS / 1e9
+
+
 @dataclass(frozen=True)
 class TimingStats:
     """Lateness and work per tick, in microseconds."""

@@ -17,6 +17,7 @@ from typing import Mapping, Protocol as TypingProtocol
 
 import can
 
+from rig.clock import TICK_S  # the device's sensor frame period
 from rig.errors import FrameError
 from rig.protocol import E2EReceiver, E2EStatus, is_stale, load_protocol
 from rig.states import FaultCode, NmtCommand, NmtState, faults_from_bits
@@ -34,7 +35,6 @@ class ControllerConfig:
     heartbeat_timeout_s: float = 0.35   # 3.5 heartbeat periods of 100 ms
 
 
-TICK_S = 1e-3       # the device's sensor frame period
 @dataclass
 class ControllerCounters:
     sensor_ok: int = 0
@@ -187,12 +187,10 @@ class ControllerNode:
             return []
         return [self._command(self.last_command, enable=self.enable)]
 
-    def _command(self, values: Mapping[str, float], *, enable: bool,
+    def _command(self, values: dict[str, float], *, enable: bool,
                  reset_fault: bool = False) -> can.Message:
-        self.last_command = dict(values)
-        payload = dict(values)
-        payload["Enable"] = 1 if enable else 0
-        payload["ResetFault"] = 1 if reset_fault else 0
+        self.last_command = values  # not mutated: a hold re-sends it, the series keep it
+        payload = {**values, "Enable": 1 if enable else 0, "ResetFault": 1 if reset_fault else 0}
         codec = self.proto.command
         data = codec.encode(payload, counter=self._cmd_seq)
         self._cmd_seq = (self._cmd_seq + 1) % 15

@@ -17,11 +17,11 @@ import numpy as np
 
 from firmware_sim.firmware import DeviceFirmware, FirmwareConfig
 from rig import registry
+from rig.clock import TICK_S
 from rig.control_node import ControllerConfig, ControllerNode
 from rig.faults import FaultInjector
 from rig.metrics import stack_rows
 
-TICK_S = 1e-3
 BOOT_TICKS = 2  # boot-up heartbeat and NMT start, then the first sensor frame
 
 
@@ -121,7 +121,7 @@ def run_lockstep(device: str, law: str | None = None, scenario: str | None = Non
                 if msg.arbitration_id == sensors_id and node.k != k_before and answer:
                     ks.append(node.k)
                     monitor_rows.append(node.controller.monitor())
-                    cmd_rows.append(dict(node.last_command or {}))
+                    cmd_rows.append(node.last_command or {})
                     truth_rows.append(dev.truth())
         return replies
 

@@ -120,7 +120,7 @@ def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float 
                 if keep_series and node.k != k_before:
                     series_k.append(node.k)
                     series.append(node.controller.monitor())
-                    commands.append(dict(node.last_command or {}))
+                    commands.append(node.last_command or {})
         node.poll(time.perf_counter())
         if on_event is not None and len(node.events) > seen_events:
             for _t, text in node.events[seen_events:]:

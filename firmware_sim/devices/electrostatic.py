@@ -22,7 +22,7 @@ from typing import Any, Mapping
 from firmware_sim.params.electrostatic import NOMINAL, ElectrostaticParams
 from firmware_sim.plants.electrostatic import Coefficients, Stepper
 from rig.errors import ConfigError
-from firmware_sim.options import check_keys
+from firmware_sim.options import FromMapping
 
 FAULT_CONTACT = 2        # docs/ARCHITECTURE.md fault codes
 FAULT_COMMAND_RANGE = 5
@@ -30,12 +30,14 @@ DISTURBANCES = ("none", "sine", "step")
 
 
 @dataclass(frozen=True)
-class DeviceOptions:
+class DeviceOptions(FromMapping):
     """What the emulated board does besides obeying its model (defaults: the paper's case).
 
     The paper's simulations have no disturbance and, except section VI-C, no noise;
     the plate starts at rest at g0 (x1 = 1).
     """
+
+    DEVICE = "electrostatic"
 
     sense_velocity: bool = True      # full-state configuration: the board sends Velocity
     noise: bool = False              # n * uniform(-1, 1) on x1
@@ -56,12 +58,6 @@ class DeviceOptions:
                 raise ConfigError(f"electrostatic device option {name}={value!r}: expected >= 0")
         if not self.spread < 1.0:
             raise ConfigError(f"electrostatic device option spread={self.spread!r}: expected < 1")
-
-    @classmethod
-    def from_mapping(cls, m: Mapping[str, Any]) -> "DeviceOptions":
-        """Build from a Scenario's ``device_options``; an unknown key raises ConfigError naming it."""
-        values = check_keys(cls, m, "electrostatic")
-        return cls(**values)
 
 
 class Device:

@@ -20,7 +20,7 @@ from typing import Any, Mapping
 from firmware_sim.params.gyro import NOMINAL, GyroParams
 from firmware_sim.plants.gyro import State, make_stepper, saturate
 from rig.errors import ConfigError, FrameError
-from firmware_sim.options import check_keys
+from firmware_sim.options import FromMapping
 
 FAULT_COMMAND_RANGE = 5  # docs/ARCHITECTURE.md fault codes
 DISTURBANCES = ("none", "sine", "random")
@@ -28,12 +28,15 @@ _SQRT3 = math.sqrt(3.0)  # uniform(-sqrt3, sqrt3): zero mean, unit variance
 
 
 @dataclass(frozen=True)
-class DeviceOptions:
+class DeviceOptions(FromMapping):
     """What the emulated gyroscope board does besides obeying its model.
 
     Defaults are the paper's first simulation case: sinusoidal disturbance of
     amplitude 10, no sensor noise, nominal parameters, X0 = 0.
     """
+
+    DEVICE = "gyro"
+    TUPLES = ("x0",)
 
     noise: bool = False              # Gaussian pick-off noise on PosX/PosY
     noise_std: float = 1e-4          # its standard deviation, normalised position (1 LSB)
@@ -57,14 +60,6 @@ class DeviceOptions:
             raise ConfigError(f"gyro device option substeps={self.substeps!r} must be >= 1")
         if len(self.x0) != 4:
             raise ConfigError(f"gyro device option x0={self.x0!r} needs 4 values [x, y, x', y']")
-
-    @classmethod
-    def from_mapping(cls, m: Mapping[str, Any]) -> "DeviceOptions":
-        """Build from a Scenario's ``device_options``; an unknown key raises ConfigError naming it."""
-        values = check_keys(cls, m, "gyro")
-        if "x0" in values:
-            values["x0"] = tuple(float(v) for v in values["x0"])
-        return cls(**values)
 
 
 class Device:

@@ -17,7 +17,7 @@ from typing import Any, Mapping
 from firmware_sim.params.hydraulic import NOMINAL, HydraulicParams
 from firmware_sim.plants.hydraulic import HydraulicPlant, initial_state
 from rig.errors import ConfigError, FrameError
-from firmware_sim.options import check_keys
+from firmware_sim.options import FromMapping
 
 FAULT_END_STOP = 3
 FAULT_OVER_PRESSURE = 4
@@ -25,7 +25,7 @@ DISTURBANCES = ("none", "sine", "step")
 
 
 @dataclass(frozen=True)
-class DeviceOptions:
+class DeviceOptions(FromMapping):
     """What the emulated board does besides the nominal plant (defaults: the paper's rig).
 
     Attributes:
@@ -47,6 +47,8 @@ class DeviceOptions:
         overpressure_fraction: over-pressure fault when a chamber reaches this fraction of Ps.
         substeps: RK4 sub-steps per tick (10 = 1e-4 s; fewer is not accurate enough).
     """
+
+    DEVICE = "hydraulic"
 
     beta: float | None = None
     noise: bool = False
@@ -78,12 +80,6 @@ class DeviceOptions:
                               "outside (0, 1]")
         if self.substeps < 1:
             raise ConfigError(f"hydraulic option substeps={self.substeps!r}: must be >= 1")
-
-    @classmethod
-    def from_mapping(cls, m: Mapping[str, Any]) -> "DeviceOptions":
-        """Build from a Scenario's ``device_options``; an unknown key raises ConfigError naming it."""
-        values = check_keys(cls, m, "hydraulic")
-        return cls(**values)
 
 
 class Device:

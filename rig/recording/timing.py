@@ -17,7 +17,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from rig.bus.bitlen import frame_bits, worst_case_bits
-from rig.clock import StatsRing
+from rig.clock import StatsRing, percentiles_us
 
 
 @lru_cache(maxsize=512)
@@ -33,14 +33,12 @@ def frame_bit_bounds(dlc_bytes: int, extended: bool, remote: bool, fd: bool,
     return exact.total - exact.stuff, worst.total
 
 
-def percentiles_us(values_ns: "np.ndarray | list[int]", prefix: str) -> dict[str, float]:
+def percentile_fields(values_ns: np.ndarray, prefix: str) -> dict[str, float]:
     """``<prefix>_p50_us``, ``_p99_us``, ``_max_us`` of ns values (empty: nothing)."""
     if len(values_ns) == 0:
         return {}
-    a = np.asarray(values_ns, dtype=float) / 1e3
-    p50, p99 = np.percentile(a, [50, 99])
-    return {f"{prefix}_p50_us": float(p50), f"{prefix}_p99_us": float(p99),
-            f"{prefix}_max_us": float(a.max())}
+    p50, p99, pmax = percentiles_us(np.asarray(values_ns) / 1e3, (50, 99, 100))
+    return {f"{prefix}_p50_us": p50, f"{prefix}_p99_us": p99, f"{prefix}_max_us": pmax}
 
 
 SAMPLES = 1 << 16
@@ -63,13 +61,13 @@ class _Device:
         out: dict[str, Any] = {"sensor_frames": self.sensor_frames,
                                "command_frames": self.command_frames,
                                "e2e_errors": self.e2e_errors, "lost_frames": self.lost_frames}
-        out.update(percentiles_us(self.periods.values_ns(), "period"))
+        out.update(percentile_fields(self.periods.values_ns(), "period"))
         if len(self.periods):
             p = self.periods.values_ns().astype(float)
             dev = np.abs(p - np.median(p)) / 1e3
             out["jitter_p99_us"] = float(np.percentile(dev, 99))
             out["jitter_max_us"] = float(dev.max())
-        out.update(percentiles_us(self.round_trips.values_ns(), "round_trip"))
+        out.update(percentile_fields(self.round_trips.values_ns(), "round_trip"))
         return out
 
 
