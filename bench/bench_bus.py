@@ -253,8 +253,11 @@ def pct(values) -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--short", action="store_true", help="a quick run (CI)")
+    parser.add_argument("--rounds", type=int, default=5, help="interleaved latency rounds")
     args = parser.parse_args()
-    pings = 300 if args.short else 2000
+    pings = 300 if args.short else 5000
+    if args.rounds < 1:
+        parser.error("--rounds must be at least 1")
     n_ideal = 10_000 if args.short else 60_000
     n_bitrate = 2_000 if args.short else 8_000
     ctx = mp.get_context("spawn")
@@ -263,21 +266,29 @@ def main() -> int:
 
     lat: dict[str, tuple[list, list]] = {k: ([], []) for k in ("raw", "relay", "ideal",
                                                                "bitrate")}
-    for rnd in range(2):  # interleaved halves
+    p99s: dict[str, list[float]] = {k: [] for k in lat}  # round trip p99 of each round
+    for rnd in range(args.rounds):  # interleaved rounds: drifting noise hits every contestant
         for name in lat:
-            ow, rtt = latency_raw(ctx, pings // 2, tmp, name == "relay") \
+            ow, rtt = latency_raw(ctx, pings // args.rounds, tmp, name == "relay") \
                 if name in ("raw", "relay") else \
-                latency_bus(ctx, name, pings // 2, f"lat-{name}-{rnd}")
+                latency_bus(ctx, name, pings // args.rounds, f"lat-{name}-{rnd}")
             lat[name][0].extend(ow)
             lat[name][1].extend(rtt)
-    print(f"latency, 2 processes, {pings} pings {PING_GAP_S * 1e3:g} ms apart")
-    floor99 = np.percentile(lat["raw"][1], 99)
+            p99s[name].append(float(np.percentile(rtt, 99)))
+    print(f"latency, 2 processes, {pings} pings {PING_GAP_S * 1e3:g} ms apart, "
+          f"{args.rounds} interleaved rounds (pooled percentiles)")
     for name, (ow, rtt) in lat.items():
         label = {"raw": "raw Unix-socket echo", "relay": "raw echo via a relay process"}.get(
             name, f"embedded bus, {name}")
         print(f"  {label:<26} one-way   {pct(ow)}")
-        ratio = "" if name == "raw" else f"   p99 = {np.percentile(rtt, 99) / floor99:.2f}x floor"
+        ratio = "" if name == "raw" else \
+            f"   p99 = {np.median(np.divide(p99s[name], p99s['raw'])):.2f}x floor (median of rounds)"
         print(f"  {'':<26} round trip {pct(rtt)}{ratio}")
+    print("  round trip p99 per round, us: " + "; ".join(
+        f"{name} " + " ".join(f"{v * 1e6:.0f}" for v in vals) for name, vals in p99s.items()))
+    goal = np.median(np.divide(p99s["ideal"], p99s["raw"]))
+    print(f"  goal: ideal round trip p99 <= 3x the raw echo's: {goal:.2f}x, "
+          f"{'met' if goal <= 3 else 'NOT met'}")
 
     raw_rate = throughput_raw(ctx, n_ideal, tmp)
     ideal = throughput_bus(ctx, "ideal", n_ideal, "thr-ideal")

@@ -2,13 +2,8 @@
 
 from __future__ import annotations
 
-import json
-import os
 import socket
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import can
 import pytest
@@ -18,116 +13,7 @@ from rig.bus.embedded import wire
 from rig.bus.embedded.client import EmbeddedBus, stats
 from rig.errors import BusError, ConfigError, FrameError
 
-ROOT = Path(__file__).resolve().parents[1]
-
-# One node: opens the bus, says "ready", then follows commands from stdin
-# ("send <json frames>", "periodic <json frame> <period> <count>", "recv <n> <timeout>",
-# "quit"), printing every received frame as a JSON line.
-NODE = r'''
-import json, sys, time
-import can
-from rig.bus.embedded.client import EmbeddedBus
-
-def frame(f):
-    ident, ext, rtr, fd, brs, data = f
-    return can.Message(arbitration_id=ident, is_extended_id=ext, is_remote_frame=rtr,
-                       is_fd=fd, bitrate_switch=brs, data=bytes.fromhex(data),
-                       dlc=8 if rtr else None)
-
-bus = EmbeddedBus(**json.loads(sys.argv[1]))
-print(json.dumps({"ready": True}), flush=True)
-for line in sys.stdin:
-    cmd, _, arg = line.strip().partition(" ")
-    if cmd == "send":
-        for f in json.loads(arg):
-            bus.send(frame(f))
-    elif cmd == "periodic":
-        f, period, count = json.loads(arg)
-        msg, t = frame(f), time.monotonic()
-        for k in range(count):
-            t += period
-            time.sleep(max(0.0, t - time.monotonic()))
-            bus.send(msg)
-    elif cmd == "recv":
-        n, timeout = json.loads(arg)
-        for _ in range(n):
-            m = bus.recv(timeout)
-            if m is None:
-                break
-            print(json.dumps({"rx": [m.arbitration_id, m.is_extended_id, m.is_remote_frame,
-                                     m.is_fd, m.bitrate_switch, bytes(m.data).hex(), m.dlc,
-                                     m.timestamp, m.sof_timestamp, m.is_rx]}), flush=True)
-    elif cmd == "quit":
-        break
-    print(json.dumps({"done": cmd}), flush=True)
-bus.shutdown()
-'''
-
-
-class Node:
-    """A bus node in its own process."""
-
-    def __init__(self, script: Path, **bus: object) -> None:
-        env = dict(os.environ, PYTHONPATH=str(ROOT))
-        self.proc = subprocess.Popen([sys.executable, str(script), json.dumps(bus)],
-                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-                                     env=env)
-        self.rx: list[list] = []
-
-    def wait(self, key: str) -> None:
-        for line in self.proc.stdout:  # type: ignore[union-attr]
-            event = json.loads(line)
-            if "rx" in event:
-                self.rx.append(event["rx"])
-            elif key in event:
-                return
-        raise AssertionError(f"node exited early (code {self.proc.wait()})")
-
-    def do(self, cmd: str, arg: object = None, wait: bool = True) -> None:
-        self.proc.stdin.write(f"{cmd} {json.dumps(arg)}\n")  # type: ignore[union-attr]
-        self.proc.stdin.flush()  # type: ignore[union-attr]
-        if wait:
-            self.wait("done")
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.do("quit", wait=False)
-            self.proc.communicate(timeout=20)
-
-
-@pytest.fixture
-def nodes(tmp_path, monkeypatch):
-    run_dir = tmp_path / "rt"
-    assert len(str(run_dir / "t.sock")) < 100  # AF_UNIX path limit
-    monkeypatch.setenv("HILRIG_RUNTIME_DIR", str(run_dir))
-    script = tmp_path / "node.py"
-    script.write_text(NODE)
-    started: list[Node] = []
-
-    def start(**bus: object) -> Node:
-        bus.setdefault("linger", 0.3)
-        node = Node(script, **bus)
-        started.append(node)
-        return node
-
-    def ready(*ns: Node) -> None:
-        for n in ns:
-            n.wait("ready")
-
-    start.ready = ready  # type: ignore[attr-defined]
-    yield start
-    for n in started:
-        n.close()
-    sock = run_dir / "t.sock"
-    deadline = time.monotonic() + 5
-    while sock.exists() and time.monotonic() < deadline:
-        time.sleep(0.05)  # test teardown only: the server lingers 0.3 s then removes it
-    assert not sock.exists(), "the auto-started server did not exit after its last node"
-
-
-def std(ident: int, data: bytes = b"\x00" * 8) -> list:
-    return [ident, False, False, False, False, data.hex()]
-
+from conftest import std
 
 @pytest.mark.parametrize("timing", ["ideal", "bitrate"])
 def test_three_nodes_see_one_global_order(nodes, timing):
@@ -197,8 +83,9 @@ def test_back_to_back_frames_are_spaced_by_their_bit_time(nodes, fd):
     assert back_to_back >= 50  # the sender outruns the bus: nearly all queue
 
 
-def test_bus_load_at_a_known_offered_load(nodes):
-    tx, rx = nodes(channel="t"), nodes(channel="t")
+@pytest.mark.parametrize("timing", ["bitrate", "ideal"])  # ideal: counted by the server aside
+def test_bus_load_at_a_known_offered_load(nodes, timing):
+    tx, rx = nodes(channel="t", timing=timing), nodes(channel="t", timing=timing)
     nodes.ready(tx, rx)
     frame = std(0x181, bytes(range(8)))
     bits = message_bits(can.Message(arbitration_id=0x181, is_extended_id=False,

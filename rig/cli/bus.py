@@ -26,8 +26,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     _add_rate_flags(s)
     s.add_argument("--timing", choices=("bitrate", "ideal"), default="bitrate",
                    help="frames hold the bus for their bit time (default) or arrive at once")
+    s.add_argument("--relay", action="store_true",
+                   help="ideal timing: pass every frame through the server instead of node to "
+                        "node (slower: two more process wake-ups per frame; for comparison)")
     from rig.cli.common import add_realtime_flags
-    # the bus relays every frame of the loop: it outranks the device (60) and the controller (59)
+    # in bitrate timing the server relays every frame of the loop: it outranks the device (60)
+    # and the controller (59); in ideal timing it is off the loop's path and stays normal
     add_realtime_flags(s, default_priority=61)
 
     t = sub.add_parser("stats", help="bus load, frame counts and errors of a running bus",
@@ -62,13 +66,17 @@ def _serve(args: argparse.Namespace) -> int:
     if args.data_bitrate and not args.fd:
         raise ConfigError(f"--data-bitrate {args.data_bitrate} needs --fd")
     server = BusServer(args.channel, bitrate=args.bitrate, data_bitrate=args.data_bitrate,
-                       fd=args.fd, timing=args.timing)
+                       fd=args.fd, timing=args.timing, direct_delivery=not args.relay)
     print(f"serving embedded bus {server.channel!r} at {server.bitrate} bit/s"
           f"{f' (FD data {server.data_bitrate} bit/s)' if server.fd else ''}, {args.timing} "
           f"timing, on {wire.socket_path(server.channel)}; Ctrl-C to stop", file=sys.stderr,
           flush=True)
     from rig.cli.common import Log, apply_realtime_from_args
-    apply_realtime_from_args(args, Log("bus"))
+    if server.direct:  # the nodes deliver to each other; the server only counts, in batches
+        Log("bus")("ideal timing: nodes deliver frames directly; the server counts them at "
+                   "normal priority")
+    else:
+        apply_realtime_from_args(args, Log("bus"))
     try:
         run_server(server)
     except KeyboardInterrupt:

@@ -1,8 +1,10 @@
 """The passive recorder node: like candump, it records every frame it sees and never sends.
 
 It sleeps in ``bus.recv(timeout)``; the timeout is the time to the next due
-flush or statistics window, so an idle recorder wakes ~10 times a second and
-a busy one never waits.  Rig events arrive as JSON lines (from the process
+flush or statistics window, so an idle recorder wakes ~10 times a second.  A
+busy one takes every frame waiting, then sleeps ``batch_s`` (10 ms) while the
+bus's receive queue fills: it wakes ~100 times a second, not once per frame,
+and leaves the CPU to the loop it watches.  Rig events arrive as JSON lines (from the process
 that started it, on its stdin) through a reader thread that blocks in
 ``readline``.
 """
@@ -25,6 +27,7 @@ from rig.recording.signals import SignalDecoders, parse_devices
 from rig.recording.timing import PassiveTiming
 from rig.recording.writer import Compression, McapRecorder
 
+MAX_BATCH = 20_000  # frames taken in one go before the loop looks at flushes and events
 STOP_KIND = "stop"  # an event of this kind ends the recording after it is written
 
 
@@ -93,7 +96,8 @@ def record(bus: can.BusABC, path: str | os.PathLike, *,
            bitrate: float = 1_000_000, data_bitrate: float | None = None,
            window_s: float = 1.0, compression: Compression = Compression.ZSTD,
            flush_interval_ns: int = 100_000_000, settings: Mapping[str, Any] | None = None,
-           on_window: Callable[[RecordSummary], None] | None = None) -> RecordSummary:
+           on_window: Callable[[RecordSummary], None] | None = None,
+           batch_s: float = 0.01) -> RecordSummary:
     """Record every frame on ``bus`` to ``path`` until stopped.
 
     Args:
@@ -108,6 +112,9 @@ def record(bus: can.BusABC, path: str | os.PathLike, *,
         window_s: period of the ``/rig/timing`` window statistics.
         settings: written as MCAP metadata and as the ``start`` event's detail.
         on_window: called after each statistics window (for progress display).
+        batch_s: sleep between batches of frames (0: wake for each frame); the
+            bus's receive queue must hold this long's frames (the embedded bus:
+            1 MiB, ~30,000 frames; SocketCAN: its socket buffer).
     """
     if decoders is None:
         decoders = SignalDecoders.for_devices(parse_devices(devices))
@@ -154,17 +161,22 @@ def record(bus: can.BusABC, path: str | os.PathLike, *,
                 timeout = min(timeout, (deadline - now) / 1e9)
             try:
                 msg = bus.recv(timeout=max(timeout, 0.001))
+                got = 0
+                while msg is not None:
+                    seen += 1
+                    got += 1
+                    rec.write_frame(msg)
+                    timing.observe(rec.last_timestamp_ns, msg.arbitration_id, bytes(msg.data),
+                                   dlc=msg.dlc, extended=msg.is_extended_id,
+                                   remote=msg.is_remote_frame, fd=msg.is_fd,
+                                   brs=msg.bitrate_switch)
+                    msg = bus.recv(timeout=0.0) if got < MAX_BATCH else None
             except can.CanError as exc:
                 rec.write_event("fault", f"bus receive failed: {exc}", source="recorder")
                 raise BusError(f"recorder: receiving from the bus failed: {exc}") from exc
-            if msg is not None:
-                seen += 1
-                rec.write_frame(msg)
-                timing.observe(rec.last_timestamp_ns, msg.arbitration_id, bytes(msg.data),
-                               dlc=msg.dlc, extended=msg.is_extended_id,
-                               remote=msg.is_remote_frame, fd=msg.is_fd, brs=msg.bitrate_switch)
-            else:
-                rec.flush_if_due()
+            rec.flush_if_due()
+            if got and batch_s > 0 and got < MAX_BATCH:
+                stop.wait(min(batch_s, timeout))  # frames gather: a wake-up per batch, not per frame
             while not events.empty():
                 event = events.get_nowait()
                 if event is None:

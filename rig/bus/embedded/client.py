@@ -10,7 +10,9 @@ every process on the host; ``timestamp - sof_timestamp`` is the frame's
 
 ``send`` returns once the frame is written to the server's socket (checked,
 in arbitration; not yet on the wire); it blocks, up to ``timeout``, only
-while this node already has 256 frames waiting (a full TX FIFO).
+while this node already has 256 frames waiting (a full TX FIFO).  In
+``ideal`` timing the node writes the frame straight to every other node
+(:mod:`rig.bus.embedded.direct`): ``send`` returns once all have it.
 """
 
 from __future__ import annotations
@@ -88,7 +90,7 @@ def _hello(sock: socket.socket, buf: bytearray, channel: str, *, bitrate: int | 
     if kind != wire.WELCOME:
         raise BusError(f"embedded bus channel {channel!r}: unexpected answer {kind}")
     return bool(flags & wire.H_FD), "ideal" if flags & wire.H_IDEAL else "bitrate", rate, \
-        int(data_rate)
+        int(data_rate), bool(flags & wire.H_DIRECT)
 
 
 def _start_server(channel: str, bitrate: int, data_bitrate: int | None, fd: bool, timing: str,
@@ -176,11 +178,16 @@ class EmbeddedBus(can.BusABC):
         if data_bitrate and fd is False:
             raise ConfigError(f"data bitrate {data_bitrate} needs a CAN FD bus (fd=True)")
         self._send_lock = threading.Lock()
+        self._rx_lock = threading.Lock()  # one reader of the direct FIFO at a time
         self._rx: deque[EmbeddedMessage] = deque()
         self._buf = bytearray()
+        self._fbuf = bytearray()  # the direct FIFO's partial record
         self._own = bool(receive_own_messages)
+        self._direct = None
         self._sock = self._connect(bitrate, data_bitrate, fd, timing, linger, start_server,
                                    connect_timeout)
+        if self._offered_direct:
+            self._join_direct()
         self._sock.settimeout(0.0)  # sends and receives try first, then select()
         self._can_protocol = can.CanProtocol.CAN_FD if self.fd else can.CanProtocol.CAN_20
         self.channel_info = (f"hilrig embedded bus {self.channel!r} ({self.bitrate} bit/s"
@@ -211,8 +218,8 @@ class EmbeddedBus(can.BusABC):
                             raise BusError(f"embedded bus server for channel {ch!r} started "
                                            f"but cannot be reached: {exc}") from exc
             try:
-                self.fd, self.timing, self.bitrate, self.data_bitrate = _hello(
-                    sock, self._buf, ch, bitrate=bitrate, data_bitrate=data_bitrate, fd=fd,
+                self.fd, self.timing, self.bitrate, self.data_bitrate, \
+                    self._offered_direct = _hello(sock, self._buf, ch, bitrate=bitrate, data_bitrate=data_bitrate, fd=fd,
                     timing=timing, own=self._own, monitor=False)
                 return sock
             except (ConnectionError, BrokenPipeError):
@@ -224,6 +231,22 @@ class EmbeddedBus(can.BusABC):
         raise BusError(f"embedded bus channel {ch!r}: the server kept closing connections; "
                        f"see {wire.runtime_dir() / (ch + '.log')}")
 
+    def _join_direct(self) -> None:
+        from rig.bus.embedded.direct import DirectPort  # POSIX only
+        try:
+            self._direct = DirectPort(self.channel)
+            self._sock.sendall(wire.HEADER.pack(wire.JOIN, 0, 0, 8, 0, 0.0, 0.0)
+                               + self._direct.token.to_bytes(8, "little"))
+        except BaseException:
+            if self._direct is not None:
+                self._direct.close()
+            self._sock.close()
+            raise
+
+    def _take_own(self, waiting: bytes, own_record: bytes) -> None:
+        with self._rx_lock:
+            self._parse(self._fbuf, waiting + own_record)
+
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Hand ``msg`` to the bus; :class:`FrameError` if it is not a valid frame."""
         flags = (wire.EXT if msg.is_extended_id else 0) | (wire.RTR if msg.is_remote_frame else 0) \
@@ -234,6 +257,15 @@ class EmbeddedBus(can.BusABC):
             raise FrameError(f"frame 0x{msg.arbitration_id:X}: error frames cannot be sent",
                              msg.arbitration_id)
         wire.check_frame(msg.arbitration_id, flags, msg.dlc, len(data), self.fd)
+        if self._direct is not None:
+            with self._send_lock:
+                try:
+                    self._direct.send(flags, msg.dlc, msg.arbitration_id, data, timeout,
+                                      self._take_own if self._own else None)
+                except (OSError, ValueError) as exc:
+                    raise BusError(f"embedded bus channel {self.channel!r}: send failed: "
+                                   f"{exc}") from exc
+            return
         rec = wire.HEADER.pack(wire.FRAME, flags, msg.dlc, len(data), msg.arbitration_id,
                                time.monotonic(), 0.0) + data
         with self._send_lock:
@@ -260,6 +292,8 @@ class EmbeddedBus(can.BusABC):
         if rx:
             return rx.popleft(), False
         deadline = None if timeout is None else time.monotonic() + timeout
+        if self._direct is not None:
+            return self._recv_direct(deadline)
         while True:
             try:
                 data = self._sock.recv(1 << 16)
@@ -273,12 +307,38 @@ class EmbeddedBus(can.BusABC):
                 raise BusError(f"embedded bus channel {self.channel!r}: {exc}") from exc
             if not data:
                 raise BusError(f"embedded bus channel {self.channel!r}: the server went away")
-            self._parse(data)
+            self._parse(self._buf, data)
             if rx:
                 return rx.popleft(), False
 
-    def _parse(self, data: bytes) -> None:
-        buf = self._buf
+    def _recv_direct(self, deadline: float | None) -> tuple[can.Message | None, bool]:
+        rx, port, sock = self._rx, self._direct, self._sock
+        while True:
+            with self._rx_lock:
+                try:
+                    data = port.drain()
+                except OSError as exc:
+                    raise BusError(f"embedded bus channel {self.channel!r}: {exc}") from exc
+                if data:
+                    self._parse(self._fbuf, data)
+            if rx:
+                return rx.popleft(), False
+            left = None if deadline is None else deadline - time.monotonic()
+            if left is not None and left <= 0:
+                return None, False
+            ready = select.select([port, sock], [], [], left)[0]
+            if sock in ready:  # the server speaks only to say it went away
+                try:
+                    gone = not sock.recv(1 << 16)
+                except BlockingIOError:
+                    gone = False
+                except OSError:
+                    gone = True
+                if gone:
+                    raise BusError(f"embedded bus channel {self.channel!r}: "
+                                   f"the server went away")
+
+    def _parse(self, buf: bytearray, data: bytes) -> None:
         buf += data
         off, n, channel, append = 0, len(buf), self.channel, self._rx.append
         unpack = wire.HEADER.unpack_from
@@ -306,6 +366,8 @@ class EmbeddedBus(can.BusABC):
 
     def shutdown(self) -> None:
         if not self._is_shutdown:
+            if self._direct is not None:
+                self._direct.close()
             self._sock.close()
         super().shutdown()
 

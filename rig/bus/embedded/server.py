@@ -12,7 +12,9 @@ falls idle, every frame ready by then contends and the lowest arbitration
 key wins; it starts (SOF) at ``max(bus free, its send time)`` and ends its
 slot ``bitlen.message_bits`` bit times later (EOF + 3-bit intermission),
 when it is delivered to every node.  In ``ideal`` timing a frame is
-delivered on arrival with ``sof == eof ==`` the server's receive time.
+delivered on arrival with ``sof == eof ==`` the send time; nodes then write
+frames straight to each other (:mod:`rig.bus.embedded.direct`) and the
+server only counts them, and relays for nodes that do not join that way.
 """
 
 from __future__ import annotations
@@ -31,17 +33,19 @@ from collections import Counter, deque
 from typing import Sequence
 
 from rig.bus.bitlen import frame_bits
-from rig.bus.embedded import wire
+from rig.bus.embedded import direct, wire
 from rig.bus.embedded.pipeline import Frame, Stage
 from rig.errors import FrameError, RigError
 
 TX_QUEUE_LIMIT = 256  # frames a node may have waiting; beyond, its sends block
 OUT_LIMIT = 4 << 20  # bytes buffered for a node that does not read; beyond, it overruns
 _HSIZE = wire.HEADER.size
+DIRECT_BATCH_S = 0.02  # direct delivery: how often the server reads its copy to count it
 
 
 class _Client:
-    __slots__ = ("sock", "inbuf", "out", "greeted", "node", "own", "pending", "paused")
+    __slots__ = ("sock", "inbuf", "out", "greeted", "node", "own", "pending", "paused",
+                 "token")
 
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
@@ -52,6 +56,7 @@ class _Client:
         self.own = False
         self.pending = 0
         self.paused = False
+        self.token = 0  # a direct node's FIFO token (0: it receives through this socket)
 
 
 class BusServer:
@@ -60,7 +65,7 @@ class BusServer:
     def __init__(self, channel: str, *, bitrate: int = 1_000_000,
                  data_bitrate: int | None = None, fd: bool = False, timing: str = "bitrate",
                  auto_exit: bool = False, linger: float = 2.0, window: float = 1.0,
-                 stages: Sequence[Stage] | None = None) -> None:
+                 stages: Sequence[Stage] | None = None, direct_delivery: bool = True) -> None:
         if timing not in wire.TIMINGS:
             raise RigError(f"timing {timing!r} is not one of {', '.join(wire.TIMINGS)}")
         self.channel = wire.check_channel(channel)
@@ -70,6 +75,10 @@ class BusServer:
         self.fd, self.ideal = bool(fd), timing == "ideal"
         self.auto_exit, self.linger, self.window = auto_exit, linger, window
         self.stages: Sequence[Stage] = tuple(stages) if stages else (Stage(),)
+        # direct delivery bypasses the stages, so only with the pass-through one
+        self.direct = self.ideal and direct_delivery and not stages and direct.available()
+        self._port: direct.DirectPort | None = None
+        self._fbuf = bytearray()
         self._clients: dict[socket.socket, _Client] = {}
         self._nodes: list[_Client] = []
         self._listener: socket.socket | None = None
@@ -104,12 +113,19 @@ class BusServer:
         sock.listen(64)
         sock.setblocking(False)
         self._listener = sock
+        if self.direct:
+            direct.create(self.channel)
+            self._port = direct.DirectPort(self.channel)  # a member: it counts every frame
 
     def close(self) -> None:
         if self._listener is not None:
             self._listener.close()
             self._listener = None
             wire.socket_path(self.channel).unlink(missing_ok=True)
+        if self._port is not None:
+            self._port.close()
+            self._port = None
+            direct.remove(self.channel)
         for sock in list(self._clients):
             sock.close()
         self._clients.clear()
@@ -127,6 +143,12 @@ class BusServer:
             if self._exit_at is not None and now >= self._exit_at:
                 return
             readers = [self._listener] + [c.sock for c in self._clients.values() if not c.paused]
+            if self._port is not None:
+                if any(not c.token for c in self._nodes):
+                    readers.append(self._port)  # a socket node waits for the frames
+                elif self._nodes:  # only counting: read in batches, not a wake-up per frame
+                    wake = now + DIRECT_BATCH_S if wake is None else wake
+                    deadline = wake if deadline is None else min(deadline, wake)
             writers = [c.sock for c in self._nodes if c.out]
             r, w, _ = select.select(readers, writers, [],
                                     None if deadline is None else max(0.0, deadline - now))
@@ -136,7 +158,12 @@ class BusServer:
                     self._accept()
                 elif sock in self._clients:
                     self._read(self._clients[sock], now)
-            wake = None if self.ideal else self._advance(now)
+            if self._port is not None:
+                if wake is not None and now >= wake or self._port in r:
+                    self._read_direct()
+                    wake = None
+            elif not self.ideal:
+                wake = self._advance(now)
             self._flush()
 
     def _accept(self) -> None:
@@ -151,6 +178,8 @@ class BusServer:
         if error:
             self.errors[error] += 1
         self._clients.pop(client.sock, None)
+        if client.token and self._port is not None:
+            self._port.free_slot(client.token)
         if client in self._nodes:
             self._nodes.remove(client)
             if not self._nodes and self.auto_exit:
@@ -202,11 +231,33 @@ class BusServer:
             elif kind == wire.HELLO and not client.greeted:
                 if not self._hello(client, flags, aid, t1, t2):
                     return
+            elif kind == wire.JOIN and client.node and self._port is not None \
+                    and len(payload) == 8 and not client.token:
+                client.token = int.from_bytes(payload, "little")  # frames reach it directly
             elif kind == wire.STATS and client.greeted:
+                if self._port is not None:
+                    self._read_direct()  # the counts up to now
                 self._send(client, wire.STATS, payload=json.dumps(self.stats(now)).encode())
             else:
                 self._drop(client, "protocol_errors")
                 return
+        del buf[:off]
+
+    def _read_direct(self) -> None:
+        """Frames the direct nodes wrote: count them, pass them to socket nodes."""
+        buf = self._fbuf
+        buf += self._port.drain()  # type: ignore[union-attr]
+        off, n = 0, len(buf)
+        while n - off >= _HSIZE:
+            kind, flags, dlc, length, aid, sof, eof = wire.HEADER.unpack_from(buf, off)
+            end = off + _HSIZE + length
+            if end > n:
+                break
+            f = Frame(aid, flags, dlc, bytes(buf[off + _HSIZE:end]), sof, None, 0,
+                      wire.arbitration_key(aid, flags))
+            f.sof, f.eof = sof, eof
+            self._finish(f)
+            off = end
         del buf[:off]
 
     def _flush_one(self, client: _Client) -> None:
@@ -242,7 +293,8 @@ class BusServer:
             self._nodes.append(client)
             self._exit_at = None
         self._send(client, wire.WELCOME, (wire.H_FD if self.fd else 0) |
-                   (wire.H_IDEAL if self.ideal else 0), self.bitrate, self.data_bitrate,
+                   (wire.H_IDEAL if self.ideal else 0) |
+                   (wire.H_DIRECT if self._port is not None else 0), self.bitrate, self.data_bitrate,
                    self.started)
         return True
 
@@ -262,6 +314,9 @@ class BusServer:
             for f in stage.submit(frame, now):
                 if self.ideal:
                     f.sof = f.eof = now
+                    if self._port is not None:  # into the direct nodes' order too
+                        f.sof = f.eof = self._port.send(f.flags, f.dlc, f.arbitration_id,
+                                                        f.data, None)
                     self._finish(f)
                 else:
                     client.pending += 1
@@ -328,6 +383,8 @@ class BusServer:
         head = (f.flags, f.dlc, len(f.data), f.arbitration_id, f.sof, f.eof)
         rec = wire.HEADER.pack(wire.FRAME, *head) + f.data
         for c in self._nodes:
+            if c.token:
+                continue  # a direct node: the sender wrote to it
             if c is f.sender:
                 if not c.own:
                     continue
@@ -342,15 +399,18 @@ class BusServer:
         lo = now - self.window
         recent = sum(min(e, now) - max(s, lo) for s, e in self._recent if e > lo and s < now)
         uptime = max(now - self.started, 1e-9)
+        frames, overruns = self._port.counters() if self._port is not None else (self.frames, 0)
         return {"channel": self.channel, "bitrate": self.bitrate,
                 "data_bitrate": self.data_bitrate, "fd": self.fd,
                 "timing": "ideal" if self.ideal else "bitrate", "nodes": len(self._nodes),
-                "uptime_s": uptime, "frames": self.frames, "busy_s": self.busy,
+                "delivery": "direct" if self._port is not None else "server",
+                "uptime_s": uptime, "frames": frames, "busy_s": self.busy,
                 "load_total": self.busy / uptime, "window_s": self.window,
                 "load_window": recent / self.window,
                 "pending": len(self._arrivals) + len(self._contending),
-                "errors": {k: self.errors[k] for k in
-                           ("invalid_frames", "protocol_errors", "rx_overruns")},
+                "errors": {"invalid_frames": self.errors["invalid_frames"],
+                           "protocol_errors": self.errors["protocol_errors"],
+                           "rx_overruns": self.errors["rx_overruns"] + overruns},
                 "per_id": dict(sorted(self.per_id.most_common(2000)))}
 
 
@@ -373,6 +433,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--auto", action="store_true",
                    help="exit --linger seconds after the last node leaves")
     p.add_argument("--linger", type=float, default=2.0)
+    p.add_argument("--relay", action="store_true",
+                   help="ideal timing: relay every frame instead of node-to-node delivery")
     p.add_argument("--ready-fd", type=int, default=None,
                    help="write 'ok' or the error to this fd once listening (starter holds the lock)")
     p.add_argument("--detach", action="store_true", help="fork into a new session first")
@@ -422,7 +484,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             server = BusServer(args.channel, bitrate=args.bitrate,
                                data_bitrate=args.data_bitrate, fd=args.fd, timing=args.timing,
-                               auto_exit=args.auto, linger=args.linger)
+                               auto_exit=args.auto, linger=args.linger,
+                               direct_delivery=not args.relay)
         except RigError as exc:
             if args.ready_fd is not None:
                 os.write(args.ready_fd, f"error: {exc}\n".encode())

@@ -10,7 +10,10 @@ Every record on a connection is one fixed header, :data:`HEADER`, followed by
 - ``HELLO`` client -> server: ``arbitration_id`` = bitrate (0: any), ``t1`` =
   data bitrate (0: any), ``t2`` = protocol version, flags ``H_*``.
 - ``WELCOME`` server -> client: the bus settings, same fields; ``REFUSE``:
-  payload is the reason (UTF-8). ``STATS``: request (empty) / reply (JSON).
+  payload is the reason (UTF-8); flag ``H_DIRECT``: frames go node to node
+  (:mod:`rig.bus.embedded.direct`). ``JOIN`` client -> server: payload = the
+  node's 8-byte FIFO token, after it joined the direct table. ``STATS``:
+  request (empty) / reply (JSON).
 
 Times are CLOCK_MONOTONIC seconds (``time.monotonic()``, the same clock as
 ``time.perf_counter()`` on Linux), shared by every process on the host.
@@ -41,14 +44,14 @@ MAX_PAYLOAD = 64
 MAX_CONTROL_PAYLOAD = 60000
 
 # record kinds
-FRAME, HELLO, WELCOME, REFUSE, STATS = 1, 2, 3, 4, 5
+FRAME, HELLO, WELCOME, REFUSE, STATS, JOIN = 1, 2, 3, 4, 5, 6
 
 # frame flags
 EXT, RTR, FD, BRS, ESI, OWN = 1, 2, 4, 8, 16, 32
 FRAME_FLAGS = EXT | RTR | FD | BRS | ESI
 
 # hello / welcome flags
-H_FD, H_FD_GIVEN, H_IDEAL, H_TIMING_GIVEN, H_OWN, H_MONITOR = 1, 2, 4, 8, 16, 32
+H_FD, H_FD_GIVEN, H_IDEAL, H_TIMING_GIVEN, H_OWN, H_MONITOR, H_DIRECT = 1, 2, 4, 8, 16, 32, 64
 
 TIMINGS = ("bitrate", "ideal")
 _CHANNEL = re.compile(r"[A-Za-z0-9_.-]{1,64}\Z")

@@ -1,0 +1,157 @@
+"""Direct delivery in ideal timing: node to node under one lock, the server counting aside."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import can
+import pytest
+
+from rig.bus.embedded import direct, wire
+from rig.bus.embedded.client import EmbeddedBus, stats
+
+from conftest import ROOT, std
+
+pytestmark = pytest.mark.skipif(not direct.available(), reason="no named pipes here")
+
+
+def _serve(*extra: str) -> subprocess.Popen:
+    """A server of channel ``t`` in the foreground, once it listens."""
+    proc = subprocess.Popen([sys.executable, "-m", "rig.bus.embedded.server", "--channel", "t",
+                             "--timing", "ideal", "--auto", "--linger", "0.3", *extra],
+                            env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    deadline = time.monotonic() + 15
+    while not wire.socket_path("t").exists():
+        assert proc.poll() is None and time.monotonic() < deadline, "server did not start"
+        time.sleep(0.02)
+    return proc
+
+
+@pytest.mark.parametrize("relay", [False, True])
+def test_three_nodes_one_order_direct_and_relayed(nodes, relay):
+    server = _serve("--relay") if relay else None
+    ns = [nodes(channel="t", timing="ideal", receive_own_messages=True) for _ in range(3)]
+    nodes.ready(*ns)
+    for i, n in enumerate(ns):
+        n.do("send", [std(0x200 + i, bytes([i, k % 256]) + bytes(6)) for k in range(300)],
+             wait=False)
+    for n in ns:
+        n.wait("done")
+        n.do("recv", [900, 10])
+    orders = [[(r[0], r[5]) for r in n.rx] for n in ns]
+    assert len(orders[0]) == 900 and orders[0] == orders[1] == orders[2]
+    stamps = [r[7] for r in ns[0].rx]
+    assert stamps == sorted(stamps)  # stamped under the lock: they rise along the order
+    st = stats("t")
+    assert st["delivery"] == ("server" if relay else "direct")
+    assert st["frames"] == 900
+    assert st["per_id"] == {"0x200": 300, "0x201": 300, "0x202": 300}
+    if server is not None:
+        for n in ns:
+            n.close()
+        assert server.wait(15) == 0
+
+
+def test_a_socket_node_and_direct_nodes_share_the_order(nodes):
+    """A node speaking only the socket protocol (no FIFO) is relayed by the server."""
+    a = nodes(channel="t", timing="ideal")
+    nodes.ready(a)
+    raw = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    raw.connect(str(wire.socket_path("t")))
+    raw.sendall(wire.HEADER.pack(wire.HELLO, 0, 0, 0, 0, 0.0, float(wire.VERSION)))
+    raw.settimeout(10)
+    buf = b""
+    while len(buf) < wire.HEADER.size:
+        buf += raw.recv(4096)
+    assert wire.HEADER.unpack_from(buf)[0] == wire.WELCOME
+    buf = buf[wire.HEADER.size:]
+    raw.sendall(wire.HEADER.pack(wire.FRAME, 0, 2, 2, 0x33, time.monotonic(), 0.0) + b"\x01\x02")
+    a.do("recv", [1, 10])
+    assert [(r[0], r[5]) for r in a.rx] == [(0x33, "0102")]
+    a.do("send", [std(0x44, b"\x09")])
+    while len(buf) < wire.HEADER.size + 1:
+        buf += raw.recv(4096)
+    kind, _flags, dlc, length, aid, sof, eof = wire.HEADER.unpack_from(buf)
+    assert (kind, aid, dlc, buf[wire.HEADER.size:wire.HEADER.size + length]) == \
+        (wire.FRAME, 0x44, 1, b"\x09")
+    assert sof == eof
+    raw.close()
+    assert stats("t")["frames"] == 2
+
+
+def test_a_killed_node_leaves_the_bus_working(nodes):
+    a, b, victim = (nodes(channel="t", timing="ideal") for _ in range(3))
+    nodes.ready(a, b, victim)
+    fifos = set((direct.fifo_dir("t")).iterdir())
+    assert len(fifos) == 4  # three nodes and the server
+    os.kill(victim.proc.pid, signal.SIGKILL)
+    victim.proc.wait(10)
+    a.do("send", [std(0x10 + k) for k in range(20)])
+    b.do("recv", [20, 10])
+    assert [r[0] for r in b.rx] == [0x10 + k for k in range(20)]
+    deadline = time.monotonic() + 5
+    while len(set(direct.fifo_dir("t").iterdir())) != 3 and time.monotonic() < deadline:
+        time.sleep(0.05)  # the server frees the slot when the victim's connection closes
+    assert len(set(direct.fifo_dir("t").iterdir())) == 3
+    st = stats("t")
+    assert st["nodes"] == 2 and st["frames"] == 20 and st["errors"]["rx_overruns"] == 0
+
+
+def test_a_node_that_does_not_read_loses_frames_alone(nodes, monkeypatch):
+    monkeypatch.setattr(direct, "FULL_WAIT_S", 0.05)
+    timed_out = []
+    wait_room = direct.DirectPort._wait_room
+
+    def counting(self, tok, fd, rec, timeout):
+        fresh = tok not in self._lagging
+        ok = wait_room(self, tok, fd, rec, timeout)
+        if fresh and not ok:
+            timed_out.append(tok)
+        return ok
+
+    monkeypatch.setattr(direct.DirectPort, "_wait_room", counting)
+    tx = EmbeddedBus("t", timing="ideal", linger=0.3)
+    reader = EmbeddedBus("t", timing="ideal", linger=0.3)
+    sleeper = EmbeddedBus("t", timing="ideal", linger=0.3)  # never reads
+    n = direct.PIPE_SIZE // (wire.HEADER.size + 8) + 2000  # more than its FIFO holds
+    got: list[int] = []
+
+    def read() -> None:
+        while len(got) < n:
+            m = reader.recv(5)
+            if m is None:
+                return
+            got.append(int.from_bytes(m.data[:4], "little"))
+
+    t = threading.Thread(target=read)
+    t.start()
+    try:
+        for k in range(n):
+            tx.send(can.Message(arbitration_id=0x99, is_extended_id=False,
+                                data=k.to_bytes(4, "little") + bytes(4)))
+        t.join(30)
+        assert got == list(range(n))  # the reader lost nothing
+        lost = stats("t")["errors"]["rx_overruns"]
+        assert 0 < lost <= n  # the sleeper's FIFO filled; it alone lost frames
+        assert timed_out == [sleeper._direct.token]  # one wait for it, not one per frame
+    finally:
+        for bus in (tx, reader, sleeper):
+            bus.shutdown()
+
+
+def test_the_server_going_away_is_an_error(nodes):
+    server = _serve()
+    node = EmbeddedBus("t", timing="ideal", start_server=False)
+    try:
+        server.send_signal(signal.SIGTERM)
+        server.wait(10)
+        with pytest.raises(Exception, match="server went away"):
+            node.recv(5)
+    finally:
+        node.shutdown()
