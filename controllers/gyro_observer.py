@@ -20,6 +20,10 @@ Choices where the text lost the equations (documented, not the paper's digits):
   1.5-2.5 %.  Smaller phi buys accuracy with drive jitter (g x 1 LSB = 45 per LSB
   of pick-off) and is unstable at 1 ms below phi = 5e-4.
 - The Gaussians are exp(-|X^ - c|^2 / (2 b^2)) (the Fei group's convention).
+- The paper gives every node the same centre (c = 0.1 * ones) and W^(0) = 0, so
+  all nodes have the same output, filter state and weight row at every step:
+  the observer keeps one of each and multiplies by the node count (W^T sigma =
+  n w sigma), the same numbers as n copies at a fraction of the 1 ms budget.
 
 Discretisation (a predictor over the tick h): u, v, W^T sigma and y~ are held, so
 the exact zero-order-hold solution is X^+ = Phi X^ + G (u + W^T sigma + v) + GK y~,
@@ -112,7 +116,7 @@ class RbfObserver:
                       for i in range(4)]
         self._rows_half = [tuple(float(v) for v in np.concatenate([self._phi_half[i], g_half[i]]))
                            for i in range(4)]
-        self._centres = np.full((gains.nodes, 4), gains.centre)
+        self._centre = gains.centre  # every node's centre (see the module doc)
         self._inv2b2 = 1.0 / (2.0 * gains.width ** 2)
         self._lag = math.exp(-gains.filter_pole * h)
         self._lag_in = (1.0 - self._lag) / gains.filter_pole
@@ -121,16 +125,23 @@ class RbfObserver:
     def reset(self) -> None:
         """X^ = 0 (the paper's X0), W^ = 0, filter state 0."""
         self.xhat = [0.0, 0.0, 0.0, 0.0]
-        self.weights = np.zeros((self.gains.nodes, 2))
-        self._sbar = np.zeros(self.gains.nodes)
+        self._w = (0.0, 0.0)  # the weight row every node shares
+        self._sigma = 0.0
+        self._sbar = 0.0
         self.innov = (0.0, 0.0)
         self.robust = (0.0, 0.0)
         self.fhat = (0.0, 0.0)
 
+    @property
+    def weights(self) -> np.ndarray:
+        """W^, nodes x 2 (its rows are all the same)."""
+        return np.tile(self._w, (self.gains.nodes, 1))
+
     def correct(self, y: tuple[float, float]) -> None:
         """Take the measured positions: innovation, robust term, network output."""
         g = self.gains
-        ex, ey = y[0] - self.xhat[0], y[1] - self.xhat[1]
+        x = self.xhat
+        ex, ey = y[0] - x[0], y[1] - x[1]
         self.innov = (ex, ey)
         if g.phi > 0:
             self.robust = (g.robust * max(-1.0, min(1.0, ex / g.phi)),
@@ -138,10 +149,11 @@ class RbfObserver:
         else:
             self.robust = (math.copysign(g.robust, ex) if ex else 0.0,
                            math.copysign(g.robust, ey) if ey else 0.0)
-        d = np.asarray(self.xhat) - self._centres
-        self._sigma = np.exp(-(d * d).sum(axis=1) * self._inv2b2)
-        fx, fy = self.weights.T @ self._sigma
-        self.fhat = (float(fx), float(fy))
+        c = self._centre
+        dist2 = (x[0] - c) ** 2 + (x[1] - c) ** 2 + (x[2] - c) ** 2 + (x[3] - c) ** 2
+        self._sigma = math.exp(-dist2 * self._inv2b2)
+        scale = g.nodes * self._sigma
+        self.fhat = (scale * self._w[0], scale * self._w[1])
 
     def _propagate(self, rows: list, u: tuple[float, float], innov: tuple[float, float]) -> list[float]:
         ix, iy = u[0] + self.fhat[0] + self.robust[0], u[1] + self.fhat[1] + self.robust[1]
@@ -157,8 +169,8 @@ class RbfObserver:
         """Advance X^ over the tick with the held drive; adapt W^ (eq. (29))."""
         self.xhat = self._propagate(self._rows, u, self.innov)
         if self.gains.f:
-            step = self.h * self.gains.f
-            self.weights += step * np.outer(self._sbar, self.innov)
+            step = self.h * self.gains.f * self._sbar
+            self._w = (self._w[0] + step * self.innov[0], self._w[1] + step * self.innov[1])
         self._sbar = self._lag * self._sbar + self._lag_in * self._sigma
 
     def coast(self, u: tuple[float, float]) -> None:
