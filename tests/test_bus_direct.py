@@ -155,3 +155,18 @@ def test_the_server_going_away_is_an_error(nodes):
             node.recv(5)
     finally:
         node.shutdown()
+
+
+def test_an_own_frame_wakes_a_receiver_blocked_in_another_thread(nodes):
+    bus = EmbeddedBus("t", timing="ideal", receive_own_messages=True, linger=0.3)
+    got: list = []
+    t = threading.Thread(target=lambda: got.append(bus.recv(10)))
+    try:
+        t.start()
+        time.sleep(0.2)  # let it block in select
+        bus.send(can.Message(arbitration_id=0x66, is_extended_id=False, data=b"\x05"))
+        t.join(15)
+        assert got and got[0] is not None and got[0].arbitration_id == 0x66
+        assert not got[0].is_rx
+    finally:
+        bus.shutdown()

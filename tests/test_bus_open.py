@@ -141,11 +141,13 @@ def _rig(*argv: str, env: dict) -> subprocess.CompletedProcess:
                           text=True, env=env, timeout=60)
 
 
-def test_rig_bus_serve_and_stats(tmp_path):
+@pytest.mark.parametrize("extra,delivery", [((), "server"), (("--timing", "ideal"), "direct"),
+                                            (("--timing", "ideal", "--relay"), "server")])
+def test_rig_bus_serve_and_stats(tmp_path, extra, delivery):
     env = dict(os.environ, PYTHONPATH=str(ROOT), HILRIG_RUNTIME_DIR=str(tmp_path / "rt"))
     assert _rig("bus", "stats", "--channel", "cli", env=env).returncode == 1
     server = subprocess.Popen([sys.executable, "-m", "rig.cli.main", "bus", "serve",
-                               "--channel", "cli", "--bitrate", "500000"],
+                               "--channel", "cli", "--bitrate", "500000", *extra],
                               stderr=subprocess.PIPE, text=True, env=env)
     try:
         assert "serving embedded bus 'cli'" in server.stderr.readline()
@@ -160,12 +162,15 @@ def test_rig_bus_serve_and_stats(tmp_path):
         out = _rig("bus", "stats", "--channel", "cli", "--json", env=env)
         st = json.loads(out.stdout)
         assert (st["bitrate"], st["frames"], st["per_id"]) == (500_000, 5, {"0x181": 5})
+        assert st["delivery"] == delivery
         table = _rig("bus", "stats", "--channel", "cli", env=env).stdout
         assert "0x181" in table and "bus load" in table
+        assert ("node to node" in table) == (delivery == "direct")
     finally:
         server.terminate()
         server.wait(10)
     assert not (tmp_path / "rt" / "cli.sock").exists()
+    assert not (tmp_path / "rt" / "cli.bus").exists()  # direct delivery's files go with it
 
 
 def test_budget_calls_the_protocol_budget(monkeypatch, capsys):

@@ -88,7 +88,8 @@ def _serve(args: argparse.Namespace) -> int:
 def format_stats(st: dict) -> str:
     """A readable table of :func:`rig.bus.stats` output."""
     fd = f", FD data {st['data_bitrate']} bit/s" if st["fd"] else ""
-    lines = [f"channel {st['channel']}: {st['bitrate']} bit/s{fd}, {st['timing']} timing, "
+    how = " (node to node)" if st.get("delivery") == "direct" else ""
+    lines = [f"channel {st['channel']}: {st['bitrate']} bit/s{fd}, {st['timing']} timing{how}, "
              f"{st['nodes']} node(s), up {st['uptime_s']:.1f} s",
              f"  bus load  last {st['window_s']:g} s: {100 * st['load_window']:6.2f} %   "
              f"since start: {100 * st['load_total']:6.2f} %",

@@ -178,7 +178,7 @@ class EmbeddedBus(can.BusABC):
         if data_bitrate and fd is False:
             raise ConfigError(f"data bitrate {data_bitrate} needs a CAN FD bus (fd=True)")
         self._send_lock = threading.Lock()
-        self._rx_lock = threading.Lock()  # one reader of the direct FIFO at a time
+        self._rx_lock = threading.Lock()  # one reader of the direct FIFO's records at a time
         self._rx: deque[EmbeddedMessage] = deque()
         self._buf = bytearray()
         self._fbuf = bytearray()  # the direct FIFO's partial record
@@ -243,10 +243,6 @@ class EmbeddedBus(can.BusABC):
             self._sock.close()
             raise
 
-    def _take_own(self, waiting: bytes, own_record: bytes) -> None:
-        with self._rx_lock:
-            self._parse(self._fbuf, waiting + own_record)
-
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Hand ``msg`` to the bus; :class:`FrameError` if it is not a valid frame."""
         flags = (wire.EXT if msg.is_extended_id else 0) | (wire.RTR if msg.is_remote_frame else 0) \
@@ -261,7 +257,7 @@ class EmbeddedBus(can.BusABC):
             with self._send_lock:
                 try:
                     self._direct.send(flags, msg.dlc, msg.arbitration_id, data, timeout,
-                                      self._take_own if self._own else None)
+                                      self._own)
                 except (OSError, ValueError) as exc:
                     raise BusError(f"embedded bus channel {self.channel!r}: send failed: "
                                    f"{exc}") from exc
@@ -314,19 +310,18 @@ class EmbeddedBus(can.BusABC):
     def _recv_direct(self, deadline: float | None) -> tuple[can.Message | None, bool]:
         rx, port, sock = self._rx, self._direct, self._sock
         while True:
-            with self._rx_lock:
-                try:
-                    data = port.drain()
-                except OSError as exc:
-                    raise BusError(f"embedded bus channel {self.channel!r}: {exc}") from exc
-                if data:
-                    self._parse(self._fbuf, data)
-            if rx:
-                return rx.popleft(), False
-            left = None if deadline is None else deadline - time.monotonic()
-            if left is not None and left <= 0:
-                return None, False
-            ready = select.select([port, sock], [], [], left)[0]
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            ready = select.select([port, sock], [], [], left)[0]  # select first: no read in vain
+            if port in ready:
+                with self._rx_lock:
+                    try:
+                        data = port.drain()
+                    except OSError as exc:
+                        raise BusError(f"embedded bus channel {self.channel!r}: {exc}") from exc
+                    if data:
+                        self._parse(self._fbuf, data)
+                if rx:
+                    return rx.popleft(), False
             if sock in ready:  # the server speaks only to say it went away
                 try:
                     gone = not sock.recv(1 << 16)
@@ -337,6 +332,8 @@ class EmbeddedBus(can.BusABC):
                 if gone:
                     raise BusError(f"embedded bus channel {self.channel!r}: "
                                    f"the server went away")
+            if not ready and left is not None and deadline - time.monotonic() <= 0:
+                return None, False
 
     def _parse(self, buf: bytearray, data: bytes) -> None:
         buf += data

@@ -38,7 +38,6 @@ import stat
 import struct
 import time
 from pathlib import Path
-from typing import Callable
 
 from rig.bus.embedded import wire
 from rig.errors import BusError
@@ -193,12 +192,11 @@ class DirectPort:
 
     # -- the per-frame path -------------------------------------------------------
     def send(self, flags: int, dlc: int, aid: int, data: bytes, timeout: float | None,
-             own: Callable[[bytes, bytes], None] | None = None) -> float:
+             own: bool = False) -> float:
         """Write one frame to every other member, in the global order; its bus time.
 
-        ``own(waiting, own_record)`` is called under the lock for a node that
-        receives its own frames: it gets what this node's FIFO held before the
-        frame, then the frame itself, so its order is the bus's.
+        ``own``: also into this node's FIFO, marked as its own (python-can's
+        ``receive_own_messages``), in its place in the order.
         """
         with self._locked():
             m = self._map
@@ -219,11 +217,14 @@ class DirectPort:
                     dead.append(tok)
             for tok in dead:
                 self._free(tok)
+            if own:
+                try:
+                    os.write(self._fd, wire.HEADER.pack(wire.FRAME, flags | wire.OWN, dlc,
+                                                        len(data), aid, now, now) + data)
+                except BlockingIOError:
+                    lost += 1  # this node does not read its own FIFO
             magic, gen, _, overruns = HEAD.unpack_from(m)
             HEAD.pack_into(m, 0, magic, gen, frames + 1, overruns + lost)
-            if own is not None:
-                own(self.drain(), wire.HEADER.pack(wire.FRAME, flags | wire.OWN, dlc, len(data),
-                                                   aid, now, now) + data)
         return now
 
     def _wait_room(self, tok: int, fd: int, rec: bytes, timeout: float | None) -> bool:
