@@ -73,8 +73,8 @@ def _serve(args: argparse.Namespace) -> int:
           flush=True)
     from rig.cli.common import Log, apply_realtime_from_args
     if server.direct:  # the nodes deliver to each other; the server only counts, in batches
-        Log("bus")("ideal timing: nodes deliver frames directly; the server counts them at "
-                   "normal priority")
+        Log("bus")("ideal timing: nodes deliver frames directly; the server counts them "
+                   "in idle time (SCHED_IDLE)")
     else:
         apply_realtime_from_args(args, Log("bus"))
     try:

@@ -115,7 +115,7 @@ class BusServer:
         self._listener = sock
         if self.direct:
             direct.create(self.channel)
-            self._port = direct.DirectPort(self.channel)  # a member: it counts every frame
+            self._port = direct.DirectPort(self.channel, bell=False)  # a member: it counts every frame
 
     def close(self) -> None:
         if self._listener is not None:
@@ -422,6 +422,21 @@ def _low_timer_slack() -> None:
         pass
 
 
+def _idle_priority() -> None:
+    """Direct delivery: the server only counts, so it takes only CPU no node wants.
+
+    SCHED_IDLE where Linux has it (else nice 19); its 1 MiB FIFO holds ~10 s
+    of a loaded bus while it waits.
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    except (AttributeError, OSError):
+        try:
+            os.nice(19)
+        except (AttributeError, OSError):
+            pass
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m rig.bus.embedded.server",
                                 description="Serve one channel of the embedded CAN bus.")
@@ -468,6 +483,8 @@ def run_server(server: BusServer, ready_fd: int | None = None) -> None:
     if ready_fd is not None:
         os.write(ready_fd, b"ok\n")
         os.close(ready_fd)
+    if server.direct:
+        _idle_priority()
     try:
         server.serve()
     finally:
