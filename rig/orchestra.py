@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -13,6 +15,14 @@ from pathlib import Path
 from rig.bus import EMBEDDED
 from rig.errors import BusError, RigError
 from rig.processes import Child, ChildDied, rig_argv, watch
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM reached ``rig run``: stop as for Ctrl-C."""
+
+
+def _terminated(signum: int, _frame: object) -> None:
+    raise Terminated()
 
 
 @dataclass(frozen=True)
@@ -103,6 +113,16 @@ class Rig:
         return out
 
     def run(self) -> RunOutcome:
+        """Run every part until the duration, a death, Ctrl-C or SIGTERM; always stop them all."""
+        if threading.current_thread() is not threading.main_thread():
+            return self._run()
+        previous = signal.signal(signal.SIGTERM, _terminated)  # `kill PID` stops the parts too
+        try:
+            return self._run()
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+
+    def _run(self) -> RunOutcome:
         s = self.s
         outcome = RunOutcome(settings=s)
         t0 = time.monotonic()
@@ -140,6 +160,8 @@ class Rig:
             outcome.problems.append(str(exc))
             if recorder is not None:
                 recorder.tell({"kind": "fault", "source": "rig run", "text": str(exc).splitlines()[0]})
+        except Terminated:
+            outcome.problems.append("terminated (SIGTERM): stopped every process")
         except KeyboardInterrupt:
             outcome.problems.append("interrupted (Ctrl-C): stopped every process")
         finally:

@@ -88,13 +88,10 @@ def test_a_socket_node_and_direct_nodes_share_the_order(nodes):
 def test_a_killed_node_leaves_the_bus_working(nodes):
     a, b, victim = (nodes(channel="t", timing="ideal") for _ in range(3))
     nodes.ready(a, b, victim)
-    def members() -> int:  # data FIFOs (doorbells end in .b)
-        return sum(1 for f in direct.fifo_dir("t").iterdir() if f.suffix != ".b")
+    def members() -> int:
+        return len(list(direct.fifo_dir("t").iterdir()))
 
-    def bells() -> int:
-        return sum(1 for f in direct.fifo_dir("t").iterdir() if f.suffix == ".b")
-
-    assert (members(), bells()) == (4, 3)  # three nodes and the server (no doorbell)
+    assert members() == 4  # three nodes and the server
     os.kill(victim.proc.pid, signal.SIGKILL)
     victim.proc.wait(10)
     a.do("send", [std(0x10 + k) for k in range(20)])
@@ -103,7 +100,7 @@ def test_a_killed_node_leaves_the_bus_working(nodes):
     deadline = time.monotonic() + 5
     while members() != 3 and time.monotonic() < deadline:
         time.sleep(0.05)  # the server frees the slot when the victim's connection closes
-    assert (members(), bells()) == (3, 2)
+    assert members() == 3
     st = stats("t")
     assert st["nodes"] == 2 and st["frames"] == 20 and st["errors"]["rx_overruns"] == 0
 

@@ -145,3 +145,33 @@ def test_a_process_that_dies_stops_the_run_and_is_named(tmp_path):
     assert any("device" in p and "SIGKILL" in p for p in outcome.problems), outcome.problems
     assert all(not c.alive() for c in rig.children)
     assert len(list(read_messages(settings.path))) > 1000  # what was recorded stays readable
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_a_signal_to_rig_run_stops_every_part(tmp_path, sig):
+    import os
+    import signal
+    import sys
+    import time
+
+    import psutil
+
+    env = dict(os.environ, HILRIG_RUNTIME_DIR=str(tmp_path / "rt"))
+    proc = subprocess.Popen([sys.executable, "-m", "rig.cli.main", "run", "hydraulic",
+                             "--duration", "60", "--out", str(tmp_path)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    parent = psutil.Process(proc.pid)
+    deadline = time.monotonic() + 60
+    kids: list = []
+    while len(kids) < 4 and time.monotonic() < deadline:  # bus, recorder, device, controller
+        time.sleep(0.2)
+        kids = parent.children(recursive=True)
+    assert len(kids) >= 4, "the parts did not start"
+    time.sleep(1.0)
+    proc.send_signal(getattr(signal, sig))
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode != 0
+    assert ("SIGTERM" if sig == "SIGTERM" else "Ctrl-C") in out
+    gone, alive = psutil.wait_procs(kids, timeout=10)
+    assert not alive, f"left running: {[p.pid for p in alive]}"
+    assert list(tmp_path.glob("*.mcap")), "no recording"

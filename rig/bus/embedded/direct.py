@@ -9,11 +9,6 @@ FIFO receives the frames in one global order, and the timestamp taken under
 the lock rises along it.  A node blocked on the lock sleeps in the kernel;
 nothing spins.
 
-A waiting node sleeps on a second FIFO, its doorbell, which senders ring
-(one byte) after they release the lock.  Linux often runs the woken reader
-on the sender's CPU as soon as the sender sleeps; ringing under the lock made
-a reader that answered at once sleep again on the lock behind its sender.
-
 The bus file (``<channel>.bus`` beside the server's socket) is a small shared
 table::
 
@@ -22,8 +17,8 @@ table::
 A node takes a free slot under the lock and bumps ``generation``; senders
 reopen their FIFO list when it changed.  A FIFO whose reader died gives EPIPE
 (its reader held the only read end) and its slot is freed; the server frees
-the slot of a node whose connection closed.  The server is a member without a
-doorbell: it reads its copy in batches to count every frame for ``rig bus
+the slot of a node whose connection closed.  The server is a member too: it
+reads its copy in batches to count every frame for ``rig bus
 stats``, and relays between direct nodes and nodes on its socket (none, with
 this package's client).
 
@@ -56,11 +51,7 @@ MAX_NODES = 64
 SIZE = HEAD.size + MAX_NODES * SLOT.size
 PIPE_SIZE = 1 << 20
 FULL_WAIT_S = 0.2
-_FREE, _USED, _BELL = 0, 1, 2  # slot states: free, a member, a member with a doorbell
-
-
-def _bell_path(fifo: Path) -> Path:
-    return fifo.with_name(fifo.name + ".b")
+_FREE, _USED = 0, 1
 
 
 def available() -> bool:
@@ -110,19 +101,14 @@ def _alive(pid: int) -> bool:
 
 
 class DirectPort:
-    """One node's membership: its FIFOs to read, the others' FIFOs to write.
+    """One node's membership: its FIFO to read, the others' FIFOs to write."""
 
-    ``bell``: the node waits for frames (``fileno()`` is its doorbell);
-    without, it reads in its own time (the server) and nobody rings it.
-    """
-
-    def __init__(self, channel: str, *, bell: bool = True) -> None:
+    def __init__(self, channel: str) -> None:
         self.channel = channel
         self.token = int.from_bytes(os.urandom(8), "little") or 1
         self._fifo = fifo_dir(channel) / f"{self.token:016x}"
-        self._fd = self._bell = -1
-        self._peers: dict[int, int] = {}  # token -> write fd of its data FIFO
-        self._bells: dict[int, int] = {}  # token -> write fd of its doorbell
+        self._fd = -1
+        self._peers: dict[int, int] = {}  # token -> write fd of its FIFO
         self._lagging: set[int] = set()
         self._generation = -1
         try:
@@ -143,11 +129,8 @@ class DirectPort:
                 fcntl.fcntl(self._fd, fcntl.F_SETPIPE_SZ, PIPE_SIZE)
             except OSError:
                 pass  # the default 64 KiB still works; a slow reader overruns sooner
-            if bell:
-                os.mkfifo(_bell_path(self._fifo), 0o600)
-                self._bell = os.open(_bell_path(self._fifo), os.O_RDWR | os.O_NONBLOCK)
             with self._locked():
-                self.slot = self._take_slot(_BELL if bell else _USED)
+                self.slot = self._take_slot()
         except BaseException:
             self.close()
             raise
@@ -156,13 +139,13 @@ class DirectPort:
     def _locked(self) -> "_Flock":
         return _Flock(self._busfd)
 
-    def _take_slot(self, state_used: int) -> int:
+    def _take_slot(self) -> int:
         m, pid = self._map, os.getpid()
         for i in range(MAX_NODES):
             off = HEAD.size + i * SLOT.size
             state, owner, _ = SLOT.unpack_from(m, off)
             if state == _FREE or not _alive(owner):
-                SLOT.pack_into(m, off, state_used, pid, self.token)
+                SLOT.pack_into(m, off, _USED, pid, self.token)
                 self._bump()
                 return i
         raise BusError(f"embedded bus channel {self.channel!r}: {MAX_NODES} nodes already")
@@ -182,36 +165,31 @@ class DirectPort:
         self._forget(token)
 
     def _forget(self, token: int) -> None:
-        for fds in (self._peers, self._bells):
-            fd = fds.pop(token, None)
-            if fd is not None:
-                os.close(fd)
+        fd = self._peers.pop(token, None)
+        if fd is not None:
+            os.close(fd)
         self._lagging.discard(token)
 
     def free_slot(self, token: int) -> None:
         """Free a node's slot from outside it (the server, when its connection closed)."""
         with self._locked():
             self._free(token)
-        path = fifo_dir(self.channel) / f"{token:016x}"
-        path.unlink(missing_ok=True)
-        _bell_path(path).unlink(missing_ok=True)
+        (fifo_dir(self.channel) / f"{token:016x}").unlink(missing_ok=True)
 
     def _refresh(self) -> None:
         live = {}
         for i in range(MAX_NODES):
             state, _pid, tok = SLOT.unpack_from(self._map, HEAD.size + i * SLOT.size)
             if state != _FREE and tok != self.token:
-                live[tok] = state
+                live[tok] = None
         for tok in [t for t in self._peers if t not in live]:
             self._forget(tok)
-        for tok, state in live.items():
+        for tok in live:
             if tok in self._peers:
                 continue
-            path = fifo_dir(self.channel) / f"{tok:016x}"
             try:
-                self._peers[tok] = os.open(path, os.O_WRONLY | os.O_NONBLOCK)
-                if state == _BELL:
-                    self._bells[tok] = os.open(_bell_path(path), os.O_WRONLY | os.O_NONBLOCK)
+                self._peers[tok] = os.open(fifo_dir(self.channel) / f"{tok:016x}",
+                                           os.O_WRONLY | os.O_NONBLOCK)
             except OSError:  # ENXIO: no reader; ENOENT: gone: a dead node's slot
                 self._free(tok)
         self._generation = HEAD.unpack_from(self._map)[1]
@@ -257,18 +235,6 @@ class DirectPort:
             _COUNTS.pack_into(m, 16, frames + 1, overruns + lost)
         finally:
             fcntl.flock(busfd, fcntl.LOCK_UN)
-        # ring after the lock: a woken reader that runs at once (often on this CPU) and
-        # answers finds the lock free, instead of sleeping on it behind this sender
-        for fd in self._bells.values():
-            try:
-                os.write(fd, b"\0")
-            except (BlockingIOError, BrokenPipeError):
-                pass  # rung already and not yet read / gone: the data write said so
-        if own and self._bell >= 0:
-            try:
-                os.write(self._bell, b"\0")
-            except BlockingIOError:
-                pass
         return now
 
     def _wait_room(self, tok: int, fd: int, rec: bytes, timeout: float | None) -> bool:
@@ -291,20 +257,10 @@ class DirectPort:
                 return False
 
     def fileno(self) -> int:
-        """What to wait on: the doorbell (or, without one, the data FIFO)."""
-        return self._bell if self._bell >= 0 else self._fd
+        return self._fd
 
     def drain(self) -> bytes:
-        """Everything waiting in this node's FIFO (b"" if nothing).
-
-        The doorbell is emptied first: a frame written after the data read
-        rings again, so no frame waits unseen.
-        """
-        if self._bell >= 0:
-            try:
-                os.read(self._bell, 4096)
-            except BlockingIOError:
-                pass
+        """Everything waiting in this node's FIFO (b"" if nothing)."""
         chunks = []
         while True:
             try:
@@ -333,19 +289,14 @@ class DirectPort:
         for fd in self._peers.values():
             os.close(fd)
         self._peers.clear()
-        for fd in self._bells.values():
-            os.close(fd)
-        self._bells.clear()
-        for attr in ("_fd", "_bell"):
-            if getattr(self, attr) >= 0:
-                os.close(getattr(self, attr))
-                setattr(self, attr, -1)
-        for path in (self._fifo, _bell_path(self._fifo)):
-            try:
-                if stat.S_ISFIFO(os.stat(path).st_mode):
-                    os.unlink(path)
-            except OSError:
-                pass
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+        try:
+            if stat.S_ISFIFO(os.stat(self._fifo).st_mode):
+                os.unlink(self._fifo)
+        except OSError:
+            pass
         if getattr(self, "_map", None) is not None and not self._map.closed:
             self._map.close()
         if self._busfd >= 0:
