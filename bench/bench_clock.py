@@ -7,7 +7,10 @@ rounds; every round runs all of them one after the other (order rotated per
 round), each in a fresh process, so drifting noise hits all alike. Figures are
 medians over rounds; the ratio is the median of the per-round ratios.
 
-- ``clock``: :class:`rig.clock.TickClock` (absolute deadlines, sleep to each);
+- ``clock``: :class:`rig.clock.TickClock` (absolute deadlines, sleep to each,
+  the wake-up advanced by the least wake-up latency it measured; its
+  ``|wake-ups|`` view counts early starts as much as late ones);
+- ``clock-plain``: the same clock with ``wake_advance=False``;
 - ``naive``: ``time.sleep(0.001)`` in a loop; its lateness is each interval's
   excess over 1 ms (it has no deadlines: it drifts, so its rate is shown);
 - ``cyclictest -m -p 90 -i 1000`` (rt-tests), the C floor of a sleeping thread.
@@ -41,9 +44,9 @@ FIFO_PRIORITY = 90  # cyclictest's -p 90: the same footing
 HIST_US = 20_000  # cyclictest histogram range; beyond it counts as overflow at its max
 
 
-def _clock_worker(n: int, fifo: bool, out) -> None:
+def _clock_worker(n: int, fifo: bool, out, advance: bool = True) -> None:
     rt = apply_realtime(priority=FIFO_PRIORITY if fifo else None)
-    clock = TickClock(PERIOD_NS)
+    clock = TickClock(PERIOD_NS, wake_advance=advance)
     slept = np.zeros(n, dtype=bool)  # ticks reached by a sleep, not by catching up after a stall
     clock.start()
     t0 = time.perf_counter()
@@ -53,8 +56,12 @@ def _clock_worker(n: int, fifo: bool, out) -> None:
         clock.begin_tick()
         clock.end_tick()
     late = clock.lateness.values_us()
-    out.put(({"every tick": late, "wake-ups": late[slept]}, n / (time.perf_counter() - t0),
-             rt.summary()))
+    views = {"every tick": late, "wake-ups": late[slept]}
+    if advance:
+        views["|wake-ups|"] = np.abs(late[slept])
+    summary = rt.summary() + (f"; wake-up advance {clock.advance_ns / 1000:.1f} us at the end, "
+                              f"{clock.early} of {n} ticks begun early" if advance else "")
+    out.put((views, n / (time.perf_counter() - t0), summary))
 
 
 def _naive_worker(n: int, fifo: bool, out) -> None:
@@ -72,8 +79,10 @@ def _naive_worker(n: int, fifo: bool, out) -> None:
 def run_python(ctx, kind: str, n: int, fifo: bool) -> tuple[dict[str, dict[str, float]], str]:
     """One run in a fresh process: a row of figures per way of counting, and what it was granted."""
     out = ctx.Queue()
-    target = _clock_worker if kind == "clock" else _naive_worker
-    proc = ctx.Process(target=target, args=(n, fifo, out))
+    if kind == "naive":
+        proc = ctx.Process(target=_naive_worker, args=(n, fifo, out))
+    else:
+        proc = ctx.Process(target=_clock_worker, args=(n, fifo, out, kind == "clock"))
     proc.start()
     lates, rate, rt = out.get(timeout=n / 1000 * 3 + 30)
     proc.join(10)
@@ -128,7 +137,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         ap.error("--seconds must be positive and --rounds at least 1")
     n = max(100, int(seconds * 1000 / rounds))
     exe = shutil.which("cyclictest")
-    runs: list[tuple[str, bool]] = [] if args.no_fifo else [("clock", True), ("naive", True)]
+    runs: list[tuple[str, bool]] = [] if args.no_fifo else [("clock", True), ("clock-plain", True),
+                                                           ("naive", True)]
     runs += [("clock", False), ("naive", False)]
     order = (["cyclictest"] if exe else []) + [f"{k} {_policy(f)}" for k, f in runs]
     ctx = mp.get_context("spawn")

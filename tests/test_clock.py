@@ -161,3 +161,40 @@ def test_stats_ring_is_bounded(capacity: int, n: int) -> None:
     values = sorted(ring.values_us().tolist())
     assert len(values) == min(n, capacity)
     assert values == [float(i) for i in range(n - min(n, capacity), n)]  # the newest kept
+
+
+@pytest.mark.parametrize("delay_ns,advance_ns", [(30_000, 30_000), (0, 0),
+                                                 (500_000, clock_mod.ADVANCE_MAX_NS)])
+def test_wake_advance_learns_the_least_wake_up_latency(fake: FakeTime, delay_ns: int,
+                                                       advance_ns: int) -> None:
+    c = TickClock(MS, now=fake.now)
+    c.start()
+    w = clock_mod.ADVANCE_WINDOW
+    run_ticks(c, fake, [50_000] * w, [delay_ns] * w)
+    assert c.advance_ns == advance_ns
+    assert list(c.lateness.values_ns()) == [delay_ns] * w  # learnt from the first window
+    run_ticks(c, fake, [50_000] * 10, [delay_ns] * 10)
+    assert list(c.lateness.values_ns()[w:]) == [delay_ns - advance_ns] * 10  # now on time
+    assert c.early == 0 and c.stats().advance_us == advance_ns / 1000
+
+
+def test_a_quicker_wake_up_begins_early_and_lowers_the_advance(fake: FakeTime) -> None:
+    c = TickClock(MS, now=fake.now)
+    c.start()
+    w = clock_mod.ADVANCE_WINDOW
+    run_ticks(c, fake, [0] * w, [30_000] * w)
+    assert c.advance_ns == 30_000
+    delays = [30_000] * w
+    delays[5] = 10_000  # one wake-up 20 us quicker than the rest
+    run_ticks(c, fake, [0] * w, delays)
+    assert c.early == 1 and c.lateness.values_ns()[w + 5] == -20_000
+    assert c.advance_ns == 10_000  # the least of that window
+    assert c.deadline_ns == c.t0_ns + 2 * w * MS  # deadlines stay absolute
+
+
+def test_wake_advance_off_keeps_the_plain_deadline(fake: FakeTime) -> None:
+    c = TickClock(MS, now=fake.now, wake_advance=False)
+    c.start()
+    n = clock_mod.ADVANCE_WINDOW + 10
+    run_ticks(c, fake, [0] * n, [30_000] * n)
+    assert c.advance_ns == 0 and set(c.lateness.values_ns()) == {30_000}
