@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 import tempfile
 import time
@@ -33,6 +34,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seconds", type=float, default=20.0)
     a = ap.parse_args()
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))  # `kill PID`: the finally stops the parts
     tmp = Path(tempfile.mkdtemp(prefix="hilrig-soak-"))
     chan = f"soak{os.getpid()}"
     flags = ["--channel", chan]
