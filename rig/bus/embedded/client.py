@@ -178,7 +178,6 @@ class EmbeddedBus(can.BusABC):
         if data_bitrate and fd is False:
             raise ConfigError(f"data bitrate {data_bitrate} needs a CAN FD bus (fd=True)")
         self._send_lock = threading.Lock()
-        self._rx_lock = threading.Lock()  # one reader of the direct FIFO's records at a time
         self._rx: deque[EmbeddedMessage] = deque()
         self._buf = bytearray()
         self._fbuf = bytearray()  # the direct FIFO's partial record
@@ -219,8 +218,9 @@ class EmbeddedBus(can.BusABC):
                                            f"but cannot be reached: {exc}") from exc
             try:
                 self.fd, self.timing, self.bitrate, self.data_bitrate, \
-                    self._offered_direct = _hello(sock, self._buf, ch, bitrate=bitrate, data_bitrate=data_bitrate, fd=fd,
-                    timing=timing, own=self._own, monitor=False)
+                    self._offered_direct = _hello(sock, self._buf, ch, bitrate=bitrate,
+                                                  data_bitrate=data_bitrate, fd=fd,
+                                                  timing=timing, own=self._own, monitor=False)
                 return sock
             except (ConnectionError, BrokenPipeError):
                 sock.close()
@@ -313,13 +313,12 @@ class EmbeddedBus(can.BusABC):
             left = None if deadline is None else max(0.0, deadline - time.monotonic())
             ready = select.select([port, sock], [], [], left)[0]  # select first: no read in vain
             if port in ready:
-                with self._rx_lock:
-                    try:
-                        data = port.drain()
-                    except OSError as exc:
-                        raise BusError(f"embedded bus channel {self.channel!r}: {exc}") from exc
-                    if data:
-                        self._parse(self._fbuf, data)
+                try:
+                    data = port.drain()
+                except OSError as exc:
+                    raise BusError(f"embedded bus channel {self.channel!r}: {exc}") from exc
+                if data:
+                    self._parse(self._fbuf, data)
                 if rx:
                     return rx.popleft(), False
             if sock in ready:  # the server speaks only to say it went away
@@ -337,25 +336,19 @@ class EmbeddedBus(can.BusABC):
 
     def _parse(self, buf: bytearray, data: bytes) -> None:
         buf += data
-        off, n, channel, append = 0, len(buf), self.channel, self._rx.append
-        unpack = wire.HEADER.unpack_from
-        while n - off >= _HSIZE:
-            kind, flags, dlc, length, aid, sof, eof = unpack(buf, off)
-            end = off + _HSIZE + length
-            if end > n:
-                break
+        records, used = wire.split_records(buf)
+        del buf[:used]
+        channel, append = self.channel, self._rx.append
+        for kind, flags, dlc, aid, sof, eof, payload in records:
             if kind == wire.FRAME:
                 msg = EmbeddedMessage(
                     timestamp=eof, arbitration_id=aid, is_extended_id=bool(flags & wire.EXT),
                     is_remote_frame=bool(flags & wire.RTR), is_fd=bool(flags & wire.FD),
                     bitrate_switch=bool(flags & wire.BRS),
-                    error_state_indicator=bool(flags & wire.ESI), dlc=dlc,
-                    data=buf[off + _HSIZE:end], channel=channel,
-                    is_rx=not flags & wire.OWN, check=False)
+                    error_state_indicator=bool(flags & wire.ESI), dlc=dlc, data=payload,
+                    channel=channel, is_rx=not flags & wire.OWN, check=False)
                 msg.sof_timestamp = sof
                 append(msg)
-            off = end
-        del buf[:off]
 
     def stats(self) -> dict:
         """The bus's counters and load (see :func:`stats`)."""

@@ -30,6 +30,7 @@ overrun; it does not wait for that receiver again until a write succeeds.
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import mmap
 import os
@@ -38,6 +39,7 @@ import stat
 import struct
 import time
 from pathlib import Path
+from typing import Iterator
 
 from rig.bus.embedded import wire
 from rig.errors import BusError
@@ -136,8 +138,14 @@ class DirectPort:
             raise
 
     # -- membership ------------------------------------------------------------
-    def _locked(self) -> "_Flock":
-        return _Flock(self._busfd)
+    @contextlib.contextmanager
+    def _locked(self) -> Iterator[None]:
+        """Hold the bus file's lock (membership changes); it sleeps while another holds it."""
+        fcntl.flock(self._busfd, fcntl.LOCK_EX)  # EINTR is retried by Python (PEP 475)
+        try:
+            yield
+        finally:
+            fcntl.flock(self._busfd, fcntl.LOCK_UN)
 
     def _take_slot(self) -> int:
         m, pid = self._map, os.getpid()
@@ -203,13 +211,13 @@ class DirectPort:
         ``receive_own_messages``), in its place in the order.
         """
         m, busfd = self._map, self._busfd
-        _flock(busfd, fcntl.LOCK_EX)
+        fcntl.flock(busfd, fcntl.LOCK_EX)
         try:
             if _GEN.unpack_from(m, 8)[0] != self._generation:
                 self._refresh()
             now = time.monotonic()
             rec = wire.HEADER.pack(wire.FRAME, flags, dlc, len(data), aid, now, now) + data
-            lost, dead = 0, None
+            lost, dead = 0, []
             for tok, fd in self._peers.items():
                 try:
                     os.write(fd, rec)
@@ -218,13 +226,12 @@ class DirectPort:
                         lost += 1
                     continue
                 except BrokenPipeError:
-                    dead = [tok] if dead is None else dead + [tok]
+                    dead.append(tok)  # freed after the loop: it changes the peer table
                     continue
                 if self._lagging:
                     self._lagging.discard(tok)
-            if dead:
-                for tok in dead:
-                    self._free(tok)
+            for tok in dead:
+                self._free(tok)
             if own:
                 try:
                     os.write(self._fd, wire.HEADER.pack(wire.FRAME, flags | wire.OWN, dlc,
@@ -302,28 +309,3 @@ class DirectPort:
         if self._busfd >= 0:
             os.close(self._busfd)
             self._busfd = -1
-
-
-def _flock(fd: int, op: int) -> None:
-    """``flock`` that sleeps while another holds it, through signals."""
-    while True:
-        try:
-            fcntl.flock(fd, op)
-            return
-        except InterruptedError:
-            continue
-
-
-class _Flock:
-    """``with``: hold the bus file's exclusive lock (membership changes)."""
-
-    __slots__ = ("fd",)
-
-    def __init__(self, fd: int) -> None:
-        self.fd = fd
-
-    def __enter__(self) -> None:
-        _flock(self.fd, fcntl.LOCK_EX)
-
-    def __exit__(self, *exc: object) -> None:
-        fcntl.flock(self.fd, fcntl.LOCK_UN)

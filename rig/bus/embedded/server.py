@@ -247,18 +247,12 @@ class BusServer:
         """Frames the direct nodes wrote: count them, pass them to socket nodes."""
         buf = self._fbuf
         buf += self._port.drain()  # type: ignore[union-attr]
-        off, n = 0, len(buf)
-        while n - off >= _HSIZE:
-            kind, flags, dlc, length, aid, sof, eof = wire.HEADER.unpack_from(buf, off)
-            end = off + _HSIZE + length
-            if end > n:
-                break
-            f = Frame(aid, flags, dlc, bytes(buf[off + _HSIZE:end]), sof, None, 0,
-                      wire.arbitration_key(aid, flags))
+        records, used = wire.split_records(buf)
+        del buf[:used]
+        for _kind, flags, dlc, aid, sof, eof, data in records:
+            f = Frame(aid, flags, dlc, data, sof, None, 0, 0)  # already ordered: no arbitration
             f.sof, f.eof = sof, eof
             self._finish(f)
-            off = end
-        del buf[:off]
 
     def _flush_one(self, client: _Client) -> None:
         try:
@@ -313,10 +307,9 @@ class BusServer:
         for stage in self.stages:
             for f in stage.submit(frame, now):
                 if self.ideal:
-                    f.sof = f.eof = now
-                    if self._port is not None:  # into the direct nodes' order too
-                        f.sof = f.eof = self._port.send(f.flags, f.dlc, f.arbitration_id,
-                                                        f.data, None)
+                    # a socket node's frame goes into the direct nodes' order too
+                    f.sof = f.eof = now if self._port is None else \
+                        self._port.send(f.flags, f.dlc, f.arbitration_id, f.data, None)
                     self._finish(f)
                 else:
                     client.pending += 1
@@ -381,7 +374,7 @@ class BusServer:
         while recent[0][1] < f.eof - self.window:
             recent.popleft()
         head = (f.flags, f.dlc, len(f.data), f.arbitration_id, f.sof, f.eof)
-        rec = wire.HEADER.pack(wire.FRAME, *head) + f.data
+        rec = None  # packed only for a node that reads through its socket
         for c in self._nodes:
             if c.token:
                 continue  # a direct node: the sender wrote to it
@@ -390,6 +383,8 @@ class BusServer:
                     continue
                 c.out += wire.HEADER.pack(wire.FRAME, f.flags | wire.OWN, *head[1:]) + f.data
             elif len(c.out) < OUT_LIMIT:
+                if rec is None:
+                    rec = wire.HEADER.pack(wire.FRAME, *head) + f.data
                 c.out += rec
             else:
                 self.errors["rx_overruns"] += 1  # that node is not reading: it loses frames

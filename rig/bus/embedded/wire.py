@@ -40,6 +40,7 @@ from rig.errors import BusError, ConfigError, FrameError
 
 VERSION = 1
 HEADER = struct.Struct("<BBBHIdd")
+_HSIZE = HEADER.size
 MAX_PAYLOAD = 64
 MAX_CONTROL_PAYLOAD = 60000
 
@@ -128,6 +129,24 @@ def connect(channel: str, timeout: float) -> socket.socket:
         sock.close()
         raise
     return sock
+
+
+def split_records(buf: bytearray) -> tuple[list[tuple], int]:
+    """The whole records at the start of ``buf`` and how many bytes they take.
+
+    Each is ``(kind, flags, dlc, arbitration_id, t1, t2, payload)``; a record
+    cut at the end stays for the next read.  (The server's reader of client
+    connections checks each length first: it drops a peer that lies.)
+    """
+    out, off, n, unpack = [], 0, len(buf), HEADER.unpack_from
+    while n - off >= _HSIZE:
+        kind, flags, dlc, length, aid, t1, t2 = unpack(buf, off)
+        end = off + _HSIZE + length
+        if end > n:
+            break
+        out.append((kind, flags, dlc, aid, t1, t2, bytes(buf[off + _HSIZE:end])))
+        off = end
+    return out, off
 
 
 def check_frame(arbitration_id: int, flags: int, dlc: int, length: int, fd_bus: bool) -> None:
