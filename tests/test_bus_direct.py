@@ -172,3 +172,46 @@ def test_an_own_frame_wakes_a_receiver_blocked_in_another_thread(nodes):
         assert not got[0].is_rx
     finally:
         bus.shutdown()
+
+
+# -- the receive path's record parsing, without a bus -------------------------------
+def _record(aid: int, flags: int, data: bytes, t: float) -> bytes:
+    return wire.HEADER.pack(wire.FRAME, flags, len(data), len(data), aid, t, t + 1e-4) + data
+
+
+@pytest.mark.parametrize("cut", [None, 3, 25, 30, 40])
+def test_records_parse_whole_or_cut_anywhere(cut):
+    """One record, several, or a read that ends inside a record: the same messages."""
+    from collections import deque
+    from types import SimpleNamespace
+
+    stream = (_record(0x123, 0, b"\x01\x02", 1.0)
+              + _record(0x1ABCDE, wire.EXT | wire.OWN, bytes(range(8)), 2.0)
+              + _record(0x7FF, wire.FD | wire.BRS | wire.ESI, bytes(12), 3.0))
+    node = SimpleNamespace(channel="t", _rx=deque())
+    buf = bytearray()
+    pieces = [stream] if cut is None else [stream[:cut], stream[cut:]]
+    for piece in pieces:
+        EmbeddedBus._parse(node, buf, piece)
+    got = list(node._rx)
+    assert not buf
+    assert [(m.arbitration_id, m.is_extended_id, m.is_fd, m.bitrate_switch,
+             m.error_state_indicator, m.is_rx, bytes(m.data), m.dlc, m.channel) for m in got] == [
+        (0x123, False, False, False, False, True, b"\x01\x02", 2, "t"),
+        (0x1ABCDE, True, False, False, False, False, bytes(range(8)), 8, "t"),
+        (0x7FF, False, True, True, True, True, bytes(12), 12, "t")]
+    assert [(m.sof_timestamp, m.timestamp) for m in got] == [
+        (1.0, 1.0001), (2.0, 2.0001), (3.0, 3.0001)]
+
+
+def test_message_factory_matches_keyword_construction(monkeypatch):
+    """Positional construction (python-can 4's order) builds what the keywords build."""
+    from rig.bus.embedded import client
+
+    assert client._new_message is client.EmbeddedMessage  # this python-can's order matches
+    args = (1.5, 0x42, True, False, False, "t", 3, b"abc", False, True, False, False)
+    fast = client._new_message(*args)
+    monkeypatch.setattr(client.inspect, "signature", lambda f: __import__("inspect").Signature())
+    slow = client._message_factory()(*args)  # the fallback: keywords by name
+    assert slow.equals(fast, timestamp_delta=None) and slow.timestamp == 1.5
+    assert slow.channel == "t" and bytes(slow.data) == b"abc" and slow.dlc == 3

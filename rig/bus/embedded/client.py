@@ -17,6 +17,7 @@ while this node already has 256 frames waiting (a full TX FIFO).  In
 
 from __future__ import annotations
 
+import inspect
 import json
 import os
 import select
@@ -35,6 +36,7 @@ from rig.bus.embedded import wire
 from rig.errors import BusError, ConfigError, FrameError
 
 _HSIZE = wire.HEADER.size
+_HEADER_UNPACK = wire.HEADER.unpack_from
 _PACKAGE_ROOT = str(Path(__file__).resolve().parents[3])  # holds the ``rig`` package
 DEFAULT_CHANNEL = "rig0"
 DEFAULT_BITRATE = 1_000_000
@@ -44,6 +46,37 @@ class EmbeddedMessage(can.Message):
     """A received frame with its start-of-frame bus time as well."""
 
     __slots__ = ("sof_timestamp",)
+
+
+# can.Message's parameters in python-can 4's order.  Twelve keywords cost four times
+# what positional arguments do, on every received frame; if a python-can release
+# reorders them, the keywords are used instead.
+_MESSAGE_ARGS = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame",
+                 "is_error_frame", "channel", "dlc", "data", "is_fd", "is_rx", "bitrate_switch",
+                 "error_state_indicator")
+
+
+def _message_factory() -> Any:
+    if tuple(inspect.signature(can.Message.__init__).parameters)[1:13] == _MESSAGE_ARGS:
+        return EmbeddedMessage
+    return lambda *args: EmbeddedMessage(**dict(zip(_MESSAGE_ARGS, args)))
+
+
+_new_message = _message_factory()
+
+
+def _message(channel: Any, flags: int, dlc: int, aid: int, sof: float, eof: float,
+             payload: bytes) -> EmbeddedMessage:
+    """The received frame of a FRAME record."""
+    if flags:
+        msg = _new_message(eof, aid, bool(flags & wire.EXT), bool(flags & wire.RTR), False,
+                           channel, dlc, payload, bool(flags & wire.FD), not flags & wire.OWN,
+                           bool(flags & wire.BRS), bool(flags & wire.ESI))
+    else:  # a received classic data frame with an 11-bit ID: the most common by far
+        msg = _new_message(eof, aid, False, False, False, channel, dlc, payload, False, True,
+                           False, False)
+    msg.sof_timestamp = sof
+    return msg
 
 
 def _handshake_flags(fd: bool | None, timing: str | None, own: bool, monitor: bool) -> int:
@@ -187,6 +220,7 @@ class EmbeddedBus(can.BusABC):
                                    connect_timeout)
         if self._offered_direct:
             self._join_direct()
+            self._direct_fds = (self._direct.fileno(), self._sock.fileno())
         self._sock.settimeout(0.0)  # sends and receives try first, then select()
         self._can_protocol = can.CanProtocol.CAN_FD if self.fd else can.CanProtocol.CAN_20
         self.channel_info = (f"hilrig embedded bus {self.channel!r} ({self.bitrate} bit/s"
@@ -252,18 +286,19 @@ class EmbeddedBus(can.BusABC):
         if msg.is_error_frame:
             raise FrameError(f"frame 0x{msg.arbitration_id:X}: error frames cannot be sent",
                              msg.arbitration_id)
-        wire.check_frame(msg.arbitration_id, flags, msg.dlc, len(data), self.fd)
+        aid, dlc = msg.arbitration_id, msg.dlc
+        if flags or not 0 <= aid <= 0x7FF or dlc != len(data) or dlc > 8:
+            wire.check_frame(aid, flags, dlc, len(data), self.fd)  # else: a valid classic frame
         if self._direct is not None:
             with self._send_lock:
                 try:
-                    self._direct.send(flags, msg.dlc, msg.arbitration_id, data, timeout,
-                                      self._own)
+                    self._direct.send(flags, dlc, aid, data, timeout, self._own)
                 except (OSError, ValueError) as exc:
                     raise BusError(f"embedded bus channel {self.channel!r}: send failed: "
                                    f"{exc}") from exc
             return
-        rec = wire.HEADER.pack(wire.FRAME, flags, msg.dlc, len(data), msg.arbitration_id,
-                               time.monotonic(), 0.0) + data
+        rec = wire.HEADER.pack(wire.FRAME, flags, dlc, len(data), aid, time.monotonic(),
+                               0.0) + data
         with self._send_lock:
             view = memoryview(rec)
             deadline = None if timeout is None else time.monotonic() + timeout
@@ -308,13 +343,20 @@ class EmbeddedBus(can.BusABC):
                 return rx.popleft(), False
 
     def _recv_direct(self, deadline: float | None) -> tuple[can.Message | None, bool]:
-        rx, port, sock = self._rx, self._direct, self._sock
+        rx, fds = self._rx, self._direct_fds
+        fifo, sock = fds
         while True:
             left = None if deadline is None else max(0.0, deadline - time.monotonic())
-            ready = select.select([port, sock], [], [], left)[0]  # select first: no read in vain
-            if port in ready:
+            ready = select.select(fds, (), (), left)[0]  # select first: no read in vain
+            if not ready:
+                if left is not None and deadline - time.monotonic() <= 0:
+                    return None, False
+                continue
+            if fifo in ready:
                 try:
-                    data = port.drain()
+                    data = os.read(fifo, 1 << 16)  # more waits for the next call
+                except BlockingIOError:
+                    data = b""
                 except OSError as exc:
                     raise BusError(f"embedded bus channel {self.channel!r}: {exc}") from exc
                 if data:
@@ -323,7 +365,7 @@ class EmbeddedBus(can.BusABC):
                     return rx.popleft(), False
             if sock in ready:  # the server speaks only to say it went away
                 try:
-                    gone = not sock.recv(1 << 16)
+                    gone = not self._sock.recv(1 << 16)
                 except BlockingIOError:
                     gone = False
                 except OSError:
@@ -331,24 +373,27 @@ class EmbeddedBus(can.BusABC):
                 if gone:
                     raise BusError(f"embedded bus channel {self.channel!r}: "
                                    f"the server went away")
-            if not ready and left is not None and deadline - time.monotonic() <= 0:
-                return None, False
 
     def _parse(self, buf: bytearray, data: bytes) -> None:
-        buf += data
-        records, used = wire.split_records(buf)
-        del buf[:used]
+        if not buf and len(data) >= _HSIZE:  # the common case: one whole record
+            kind, flags, dlc, length, aid, sof, eof = _HEADER_UNPACK(data)
+            if len(data) == _HSIZE + length:
+                if kind == wire.FRAME:
+                    self._rx.append(_message(self.channel, flags, dlc, aid, sof, eof,
+                                             data[_HSIZE:]))
+                return
+        if buf:  # the rest of a record cut by the last read
+            buf += data
+            records, used = wire.split_records(buf)
+            del buf[:used]
+        else:
+            records, used = wire.split_records(data)
+            if used < len(data):
+                buf += data[used:]
         channel, append = self.channel, self._rx.append
         for kind, flags, dlc, aid, sof, eof, payload in records:
             if kind == wire.FRAME:
-                msg = EmbeddedMessage(
-                    timestamp=eof, arbitration_id=aid, is_extended_id=bool(flags & wire.EXT),
-                    is_remote_frame=bool(flags & wire.RTR), is_fd=bool(flags & wire.FD),
-                    bitrate_switch=bool(flags & wire.BRS),
-                    error_state_indicator=bool(flags & wire.ESI), dlc=dlc, data=payload,
-                    channel=channel, is_rx=not flags & wire.OWN, check=False)
-                msg.sof_timestamp = sof
-                append(msg)
+                append(_message(channel, flags, dlc, aid, sof, eof, payload))
 
     def stats(self) -> dict:
         """The bus's counters and load (see :func:`stats`)."""

@@ -217,25 +217,26 @@ class DirectPort:
                 self._refresh()
             now = time.monotonic()
             rec = wire.HEADER.pack(wire.FRAME, flags, dlc, len(data), aid, now, now) + data
-            lost, dead = 0, []
+            lost, dead, write = 0, None, os.write
             for tok, fd in self._peers.items():
                 try:
-                    os.write(fd, rec)
+                    write(fd, rec)
                 except BlockingIOError:
                     if not self._wait_room(tok, fd, rec, timeout):
                         lost += 1
                     continue
                 except BrokenPipeError:
-                    dead.append(tok)  # freed after the loop: it changes the peer table
+                    dead = (dead or []) + [tok]  # freed after the loop: it changes the table
                     continue
                 if self._lagging:
                     self._lagging.discard(tok)
-            for tok in dead:
-                self._free(tok)
+            if dead:
+                for tok in dead:
+                    self._free(tok)
             if own:
                 try:
-                    os.write(self._fd, wire.HEADER.pack(wire.FRAME, flags | wire.OWN, dlc,
-                                                        len(data), aid, now, now) + data)
+                    write(self._fd, wire.HEADER.pack(wire.FRAME, flags | wire.OWN, dlc,
+                                                     len(data), aid, now, now) + data)
                 except BlockingIOError:
                     lost += 1  # this node does not read its own FIFO
             frames, overruns = _COUNTS.unpack_from(m, 16)

@@ -131,7 +131,7 @@ def connect(channel: str, timeout: float) -> socket.socket:
     return sock
 
 
-def split_records(buf: bytearray) -> tuple[list[tuple], int]:
+def split_records(buf: bytes | bytearray) -> tuple[list[tuple], int]:
     """The whole records at the start of ``buf`` and how many bytes they take.
 
     Each is ``(kind, flags, dlc, arbitration_id, t1, t2, payload)``; a record
@@ -151,40 +151,41 @@ def split_records(buf: bytearray) -> tuple[list[tuple], int]:
 
 def check_frame(arbitration_id: int, flags: int, dlc: int, length: int, fd_bus: bool) -> None:
     """Raise :class:`FrameError` unless the frame can go on this bus."""
-    ext = flags & EXT
     if flags & ~FRAME_FLAGS:
         raise FrameError(f"frame 0x{arbitration_id:X}: unknown flag bits 0x{flags:02X}",
                          arbitration_id)
-    if not 0 <= arbitration_id <= (0x1FFFFFFF if ext else 0x7FF):
-        kind = "29-bit limit 0x1FFFFFFF" if ext else \
+    if not 0 <= arbitration_id <= (0x1FFFFFFF if flags & EXT else 0x7FF):
+        kind = "29-bit limit 0x1FFFFFFF" if flags & EXT else \
             "11-bit limit 0x7FF (set is_extended_id for a 29-bit ID)"
         raise FrameError(f"arbitration ID 0x{arbitration_id:X} exceeds the {kind}",
                          arbitration_id)
-    name = f"frame 0x{arbitration_id:X}"
     if flags & FD:
         if not fd_bus:
-            raise FrameError(f"{name} is a CAN FD frame but the bus is classic CAN "
-                             f"(open it with fd=True)", arbitration_id)
-        if flags & RTR:
-            raise FrameError(f"{name}: CAN FD has no remote frames", arbitration_id)
-        if length not in _FD_LENGTH_SET:
-            raise FrameError(f"{name}: CAN FD payload of {length} bytes is not one of "
-                             f"{', '.join(map(str, FD_LENGTHS))}", arbitration_id)
-        if dlc != length:
-            raise FrameError(f"{name}: DLC {dlc} does not match its {length} data bytes",
-                             arbitration_id)
-        return
-    if flags & (BRS | ESI):
-        raise FrameError(f"{name}: bitrate switch / ESI need a CAN FD frame", arbitration_id)
-    if dlc > 8:
-        raise FrameError(f"{name}: DLC {dlc} exceeds 8 on classic CAN", arbitration_id)
-    if flags & RTR:
-        if length:
-            raise FrameError(f"{name}: a remote frame carries no data ({length} bytes given)",
-                             arbitration_id)
+            problem = "is a CAN FD frame but the bus is classic CAN (open it with fd=True)"
+        elif flags & RTR:
+            problem = ": CAN FD has no remote frames"
+        elif length not in _FD_LENGTH_SET:
+            problem = (f": CAN FD payload of {length} bytes is not one of "
+                       f"{', '.join(map(str, FD_LENGTHS))}")
+        elif dlc != length:
+            problem = f": DLC {dlc} does not match its {length} data bytes"
+        else:
+            return
+    elif flags & (BRS | ESI):
+        problem = ": bitrate switch / ESI need a CAN FD frame"
+    elif dlc > 8:
+        problem = f": DLC {dlc} exceeds 8 on classic CAN"
+    elif flags & RTR:
+        if not length:
+            return
+        problem = f": a remote frame carries no data ({length} bytes given)"
     elif length != dlc:
-        raise FrameError(f"{name}: DLC {dlc} does not match its {length} data bytes",
-                         arbitration_id)
+        problem = f": DLC {dlc} does not match its {length} data bytes"
+    else:
+        return
+    # the message is only built for a frame that fails: the per-frame path stays short
+    raise FrameError(f"frame 0x{arbitration_id:X}{'' if problem[0] == ':' else ' '}{problem}",
+                     arbitration_id)
 
 
 def arbitration_key(arbitration_id: int, flags: int) -> int:
