@@ -14,10 +14,15 @@ medians over rounds; the ratio is the median of the per-round ratios.
 - ``naive``: ``time.sleep(0.001)`` in a loop; its lateness is each interval's
   excess over 1 ms (it has no deadlines: it drifts, so its rate is shown);
 - ``cyclictest -m -p 90 -i 1000`` (rt-tests), the C floor of a sleeping thread.
+  It also holds a PM QoS CPU latency target of 0 us while it runs
+  (``/dev/cpu_dma_latency``): idle CPUs poll rather than halt, so its timer
+  wakes it at once.  ``cyclictest --laptop`` runs it without that request.
 
 The Python loops run with :func:`rig.realtime.apply_realtime` at SCHED_FIFO
 priority 90 (cyclictest's) and again without SCHED_FIFO (timer slack, locked
-memory and frozen GC kept). A miss is a tick a whole period or more late.
+memory and frozen GC kept); ``+QoS`` rows also hold cyclictest's 0 us latency
+target, so they stand on its footing and are compared with it, the others
+with ``cyclictest --laptop``.  A miss is a tick a whole period or more late.
 """
 
 from __future__ import annotations
@@ -44,8 +49,8 @@ FIFO_PRIORITY = 90  # cyclictest's -p 90: the same footing
 HIST_US = 20_000  # cyclictest histogram range; beyond it counts as overflow at its max
 
 
-def _clock_worker(n: int, fifo: bool, out, advance: bool = True) -> None:
-    rt = apply_realtime(priority=FIFO_PRIORITY if fifo else None)
+def _clock_worker(n: int, fifo: bool, qos: bool, out, advance: bool = True) -> None:
+    rt = apply_realtime(priority=FIFO_PRIORITY if fifo else None, cpu_latency_us=0 if qos else None)
     clock = TickClock(PERIOD_NS, wake_advance=advance)
     slept = np.zeros(n, dtype=bool)  # ticks reached by a sleep, not by catching up after a stall
     clock.start()
@@ -64,8 +69,8 @@ def _clock_worker(n: int, fifo: bool, out, advance: bool = True) -> None:
     out.put((views, n / (time.perf_counter() - t0), summary))
 
 
-def _naive_worker(n: int, fifo: bool, out) -> None:
-    rt = apply_realtime(priority=FIFO_PRIORITY if fifo else None)
+def _naive_worker(n: int, fifo: bool, qos: bool, out) -> None:
+    rt = apply_realtime(priority=FIFO_PRIORITY if fifo else None, cpu_latency_us=0 if qos else None)
     late = np.zeros(n, dtype=np.int64)
     t0 = prev = time.perf_counter_ns()
     for i in range(n):
@@ -76,13 +81,14 @@ def _naive_worker(n: int, fifo: bool, out) -> None:
     out.put(({"": late / 1000.0}, n / ((prev - t0) / 1e9), rt.summary()))
 
 
-def run_python(ctx, kind: str, n: int, fifo: bool) -> tuple[dict[str, dict[str, float]], str]:
+def run_python(ctx, kind: str, n: int, fifo: bool,
+               qos: bool) -> tuple[dict[str, dict[str, float]], str]:
     """One run in a fresh process: a row of figures per way of counting, and what it was granted."""
     out = ctx.Queue()
     if kind == "naive":
-        proc = ctx.Process(target=_naive_worker, args=(n, fifo, out))
+        proc = ctx.Process(target=_naive_worker, args=(n, fifo, qos, out))
     else:
-        proc = ctx.Process(target=_clock_worker, args=(n, fifo, out, kind == "clock"))
+        proc = ctx.Process(target=_clock_worker, args=(n, fifo, qos, out, kind == "clock"))
     proc.start()
     lates, rate, rt = out.get(timeout=n / 1000 * 3 + 30)
     proc.join(10)
@@ -115,8 +121,10 @@ def parse_histogram(text: str) -> np.ndarray:
     return np.concatenate(samples)
 
 
-def run_cyclictest(exe: str, n: int) -> dict[str, float]:
+def run_cyclictest(exe: str, n: int, laptop: bool = False) -> dict[str, float]:
     argv = [exe, "-m", "-p", str(FIFO_PRIORITY), "-i", "1000", "-l", str(n), "-q", "-h", str(HIST_US)]
+    if laptop:
+        argv.append("--laptop")  # no PM QoS latency target
     proc = subprocess.run(argv, capture_output=True, text=True, timeout=n / 1000 * 3 + 30)
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(argv)} failed ({proc.returncode}): {proc.stderr.strip()}")
@@ -137,10 +145,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         ap.error("--seconds must be positive and --rounds at least 1")
     n = max(100, int(seconds * 1000 / rounds))
     exe = shutil.which("cyclictest")
-    runs: list[tuple[str, bool]] = [] if args.no_fifo else [("clock", True), ("clock-plain", True),
-                                                           ("naive", True)]
-    runs += [("clock", False), ("naive", False)]
-    order = (["cyclictest"] if exe else []) + [f"{k} {_policy(f)}" for k, f in runs]
+    runs: dict[str, tuple[str, bool, bool]] = {}  # name -> (loop, SCHED_FIFO, PM QoS 0 us)
+    if not args.no_fifo:
+        runs.update({"clock SCHED_FIFO +QoS": ("clock", True, True),
+                     "clock SCHED_FIFO": ("clock", True, False),
+                     "clock-plain SCHED_FIFO": ("clock-plain", True, False),
+                     "naive SCHED_FIFO +QoS": ("naive", True, True),
+                     "naive SCHED_FIFO": ("naive", True, False)})
+    runs.update({"clock SCHED_OTHER": ("clock", False, False),
+                 "naive SCHED_OTHER": ("naive", False, False)})
+    c_runs = {"cyclictest": False, "cyclictest --laptop": True} if exe else {}
+    order = list(c_runs) + list(runs)
     ctx = mp.get_context("spawn")
     results: dict[str, list[dict[str, float]]] = {}
     granted: dict[str, str] = {}
@@ -151,11 +166,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     for r in range(rounds):
         for name in bc.rotated(order, r):
             steal0 = bc.steal_seconds()
-            if name == "cyclictest":
-                rows = {"": run_cyclictest(exe, n)}
+            if name in c_runs:
+                rows = {"": run_cyclictest(exe, n, laptop=c_runs[name])}
             else:
-                kind, fifo = runs[order.index(name) - (1 if exe else 0)]
-                rows, granted[name] = run_python(ctx, kind, n, fifo)
+                rows, granted[name] = run_python(ctx, *runs[name][:1], n, *runs[name][1:])
             steal_ms = (bc.steal_seconds() - steal0) * 1e3
             for view, row in rows.items():
                 row["steal_ms"] = steal_ms
@@ -175,16 +189,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     for name, text in granted.items():
         print(f"  {name}: {text}")
     if exe:
-        base = results["cyclictest"]
         for name in results:
-            if name != "cyclictest":
-                print(f"{name}: p99 = {bc.median_ratio(results[name], base, 'p99'):.2f}x cyclictest's "
-                      f"(median of per-round ratios)")
+            if name in c_runs:
+                continue
+            base = "cyclictest" if "+QoS" in name else "cyclictest --laptop"
+            print(f"{name}: p99 = {bc.median_ratio(results[name], results[base], 'p99'):.2f}x "
+                  f"{base}'s (median of per-round ratios)")
         if not args.no_fifo:
-            ratio = bc.median_ratio(results["clock SCHED_FIFO (wake-ups)"], base, "p99")
-            verdict = "met" if ratio <= 2.0 else "NOT met"
-            print(f"goal: clock p99 (wake-ups) within 2x of cyclictest's under SCHED_FIFO: {verdict} "
-                  f"({ratio:.2f}x)")
+            for clock, base, footing in (
+                    ("clock SCHED_FIFO +QoS", "cyclictest", "on cyclictest's footing (SCHED_FIFO "
+                     "90, memory locked, PM QoS 0 us: what `cyclictest -m -p 90 -i 1000` holds)"),
+                    ("clock SCHED_FIFO", "cyclictest --laptop", "both without PM QoS")):
+                ratio = bc.median_ratio(results[f"{clock} (wake-ups)"], results[base], "p99")
+                print(f"goal: clock p99 (wake-ups) within 2x of {base}'s, {footing}: "
+                      f"{'met' if ratio <= 2.0 else 'NOT met'} ({ratio:.2f}x)")
     return 0
 
 

@@ -36,6 +36,7 @@ class RigSettings:
     path: Path
     bus_flags: tuple[str, ...]
     realtime: str = "auto"
+    cpu_latency_us: int | None = None  # device's and controller's PM QoS request (None: none)
     faults: tuple[str, ...] = ()
     fault_file: Path | None = None
     verbose: bool = False
@@ -104,6 +105,10 @@ class Rig:
         self.children.append(child)
         return child.start()
 
+    def _realtime_flags(self) -> list[str]:
+        latency = self.s.cpu_latency_us
+        return [] if latency is None else ["--cpu-latency", str(latency)]
+
     def _fault_flags(self) -> list[str]:
         out: list[str] = []
         for f in self.s.faults:
@@ -146,11 +151,11 @@ class Rig:
             device = self._child("device", rig_argv(
                 "device", s.device, *self.bus_flags, "--scenario", s.scenario, "--seed", str(s.seed),
                 "--watchdog-ms", str(s.watchdog_ms), "--report", str(self.tmp / "device.json"),
-                "--realtime", s.realtime, *self._fault_flags()))
+                "--realtime", s.realtime, *self._realtime_flags(), *self._fault_flags()))
             controller = self._child("controller", rig_argv(
                 "control", s.device, *self.bus_flags, "--controller", s.law, "--scenario", s.scenario,
                 "--duration", str(s.duration_s), "--report", str(self.tmp / "controller.json"),
-                "--realtime", s.realtime, *self._fault_flags()))
+                "--realtime", s.realtime, *self._realtime_flags(), *self._fault_flags()))
             recorder.tell({"kind": "start", "source": "rig run",
                            "text": f"device pid {device.pid}, controller pid {controller.pid}"})
             watch(self.children, until=controller, timeout=s.duration_s + 30.0,

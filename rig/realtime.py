@@ -2,6 +2,15 @@
 
 Each is asked for where the OS permits it; what was granted is reported once,
 so a user knows what the timing figures stand on.
+
+One more is only asked for on request: a CPU wake-up latency target
+(``cpu_latency_us``, Linux's PM QoS ``/dev/cpu_dma_latency``, held while the
+process lives).  ``cyclictest`` sets it to 0 us by default; then idle CPUs do
+not halt but poll in the kernel's idle loop, so a timer wakes its task at once.
+On this VM that is the difference between a sleeping loop's p99 lateness of
+about 45 us and several hundred (measured: ``bench/bench_clock.py``), but an
+idle CPU that polls is a CPU the host sees busy, so the rig leaves it off
+unless asked (``--cpu-latency 0``).
 """
 
 from __future__ import annotations
@@ -10,10 +19,12 @@ import ctypes
 import ctypes.util
 import gc
 import os
+import struct
 from dataclasses import dataclass, field
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 _PR_SET_TIMERSLACK = 29
+PM_QOS_DEVICE = "/dev/cpu_dma_latency"
 
 
 @dataclass
@@ -25,7 +36,9 @@ class RealtimeReport:
     memory_locked: bool = False
     gc_frozen: bool = False
     timer_slack_ns: int | None = None
+    cpu_latency_us: int | None = None
     notes: list[str] = field(default_factory=list)
+    _pm_qos_fd: int = field(default=-1, repr=False, compare=False)
 
     def summary(self) -> str:
         parts = [f"SCHED_FIFO {self.fifo_priority}" if self.fifo_priority else "SCHED_OTHER",
@@ -34,6 +47,8 @@ class RealtimeReport:
                  "GC frozen" if self.gc_frozen else "GC on"]
         if self.timer_slack_ns is not None:
             parts.append(f"timer slack {self.timer_slack_ns} ns")
+        if self.cpu_latency_us is not None:
+            parts.append(f"CPU latency target {self.cpu_latency_us} us")
         text = ", ".join(parts)
         return text + (f" ({'; '.join(self.notes)})" if self.notes else "")
 
@@ -46,14 +61,35 @@ def _libc() -> ctypes.CDLL | None:
         return None
 
 
+def _request_cpu_latency(report: RealtimeReport, latency_us: int) -> None:
+    """Hold a PM QoS request: no CPU idle state slower to leave than ``latency_us``."""
+    try:
+        fd = os.open(PM_QOS_DEVICE, os.O_WRONLY)
+    except OSError as exc:
+        report.notes.append(f"CPU latency target not permitted: {exc}")
+        return
+    try:
+        os.write(fd, struct.pack("=i", latency_us))  # the kernel's ABI: a native s32
+    except OSError as exc:
+        os.close(fd)
+        report.notes.append(f"CPU latency target refused: {exc}")
+        return
+    report.cpu_latency_us, report._pm_qos_fd = latency_us, fd  # closing it ends the request
+
+
 def apply_realtime(priority: int | None = 50, cpus: tuple[int, ...] | None = None,
-                   lock_memory: bool = True, freeze_gc: bool = True) -> RealtimeReport:
+                   lock_memory: bool = True, freeze_gc: bool = True,
+                   cpu_latency_us: int | None = None) -> RealtimeReport:
     """Ask for real-time scheduling; never fail, report what was granted.
 
     ``priority=None`` keeps the normal scheduler.  A SCHED_FIFO process that
     sleeps between ticks costs the others nothing; one that spun would starve
     them on a 2-core machine, so the rig's loops only ever sleep.
+    ``cpu_latency_us``: also hold a CPU wake-up latency target (see the module
+    docstring; None: none).
     """
+    if cpu_latency_us is not None and cpu_latency_us < 0:
+        raise ValueError(f"CPU latency target must be >= 0 us, got {cpu_latency_us}")
     report = RealtimeReport()
     libc = _libc()
     if libc is not None and hasattr(libc, "prctl"):
@@ -77,6 +113,8 @@ def apply_realtime(priority: int | None = 50, cpus: tuple[int, ...] | None = Non
             report.memory_locked = True
         else:
             report.notes.append(f"mlockall failed: {os.strerror(ctypes.get_errno())}")
+    if cpu_latency_us is not None:
+        _request_cpu_latency(report, cpu_latency_us)
     if freeze_gc:
         gc.collect()
         gc.freeze()  # objects alive now are never scanned again
@@ -86,7 +124,11 @@ def apply_realtime(priority: int | None = 50, cpus: tuple[int, ...] | None = Non
 
 
 def release_realtime(report: RealtimeReport) -> None:
-    """Undo the GC part (scheduling ends with the process)."""
+    """Undo the GC part and end the latency request (scheduling ends with the process)."""
     if report.gc_frozen:
         gc.enable()
         gc.unfreeze()
+        report.gc_frozen = False
+    if report._pm_qos_fd >= 0:
+        os.close(report._pm_qos_fd)
+        report._pm_qos_fd, report.cpu_latency_us = -1, None

@@ -175,3 +175,13 @@ def test_a_signal_to_rig_run_stops_every_part(tmp_path, sig):
     gone, alive = psutil.wait_procs(kids, timeout=10)
     assert not alive, f"left running: {[p.pid for p in alive]}"
     assert list(tmp_path.glob("*.mcap")), "no recording"
+
+
+def test_cpu_latency_reaches_device_and_controller(tmp_path):
+    """``rig run --cpu-latency 0`` asks for the PM QoS target in both real-time processes."""
+    outcome = run_rig(tmp_path, "hydraulic", seconds=0.5, cpu_latency_us=0)
+    assert outcome.ok, outcome.problems
+    for name in ("device", "controller"):
+        granted = outcome.reports[name]["realtime"]
+        assert "CPU latency target 0 us" in granted or \
+            "CPU latency target not permitted" in granted, granted

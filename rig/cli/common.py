@@ -58,6 +58,14 @@ def add_realtime_flags(parser: argparse.ArgumentParser, default_priority: int) -
                        help=f"SCHED_FIFO priority 1..99 (default {default_priority})")
     group.add_argument("--cpu", type=int, action="append", default=None,
                        help="pin to this CPU (repeatable)")
+    add_cpu_latency_flag(group)
+
+
+def add_cpu_latency_flag(parser: Any) -> None:
+    parser.add_argument("--cpu-latency", type=int, default=None, metavar="US",
+                        help="hold a CPU wake-up latency target (PM QoS, as cyclictest does "
+                             "with 0): idle CPUs then poll instead of halting, so ticks wake "
+                             "sooner but the host sees those CPUs busy (default: none)")
 
 
 def apply_realtime_from_args(args: argparse.Namespace, log) -> Any:
@@ -66,7 +74,10 @@ def apply_realtime_from_args(args: argparse.Namespace, log) -> Any:
         return None
     if not 1 <= args.priority <= 99:
         raise ConfigError(f"--priority must be 1..99, got {args.priority}")
-    report = apply_realtime(priority=args.priority, cpus=tuple(args.cpu) if args.cpu else None)
+    if args.cpu_latency is not None and args.cpu_latency < 0:
+        raise ConfigError(f"--cpu-latency must be >= 0 us, got {args.cpu_latency}")
+    report = apply_realtime(priority=args.priority, cpus=tuple(args.cpu) if args.cpu else None,
+                            cpu_latency_us=args.cpu_latency)
     log(f"real-time: {report.summary()}")
     return report
 

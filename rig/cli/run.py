@@ -47,6 +47,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     common.add_bus_flags(p)
     p.add_argument("--realtime", choices=("auto", "off"), default="auto",
                    help="SCHED_FIFO and locked memory for device and controller where permitted")
+    common.add_cpu_latency_flag(p)
     return p
 
 
@@ -67,6 +68,8 @@ def run(args: argparse.Namespace) -> int:
     law, scenario = registry.resolve(args.device, args.controller, args.scenario)
     if args.watchdog_ms < 1:
         raise common.ConfigError(f"--watchdog-ms must be >= 1, got {args.watchdog_ms}")
+    if args.cpu_latency is not None and args.cpu_latency < 0:
+        raise common.ConfigError(f"--cpu-latency must be >= 0 us, got {args.cpu_latency}")
     # validate fault specs here, so a typo fails before anything starts
     from firmware_sim.sensor_faults import is_sensor_fault, load_sensor_faults, parse_sensor_fault
     for text in args.fault:
@@ -81,6 +84,7 @@ def run(args: argparse.Namespace) -> int:
     settings = RigSettings(device=args.device, law=law, scenario=scenario, duration_s=args.duration,
                            seed=args.seed, watchdog_ms=args.watchdog_ms, path=path,
                            bus_flags=common.bus_flags_from_args(args), realtime=args.realtime,
+                           cpu_latency_us=args.cpu_latency,
                            faults=tuple(args.fault), fault_file=args.faults, verbose=args.verbose,
                            view=args.view, view_url=args.view_url, view_save=args.view_save)
     result = Rig(settings).run()
