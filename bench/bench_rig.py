@@ -12,7 +12,10 @@ runs, in an order rotated per round, each contestant for ``--seconds/--rounds``:
   ``encode_message``/``decode_message`` per frame (the hydraulic DBC), the
   "device" paced by ``time.sleep(0.001)``, the "controller" a P law;
 - ``rig DEVICE``: ``rig run DEVICE`` itself (bus server, recorder, device,
-  controller as processes), its figures read from ``rig run --report``.
+  controller as processes), its figures read from ``rig run --report``;
+- ``rig DEVICE +QoS`` (with ``--cpu-latency US``): the same with ``rig run
+  --cpu-latency US``, device and controller holding that CPU wake-up latency
+  target (PM QoS; 0 us is what cyclictest holds), interleaved with the rest.
 
 Figures: deadline misses per 1e5 ticks (a tick whose previous sensor frame got
 no command), round trip p50/p99 (rig and naive: sensor end of frame to command
@@ -258,11 +261,14 @@ class CpuSampler(threading.Thread):
         return out
 
 
-def run_rig(device: str, seconds: float, realtime: bool, timing: str, tmp: Path) -> dict[str, float]:
+def run_rig(device: str, seconds: float, realtime: bool, timing: str, tmp: Path,
+            cpu_latency_us: int | None = None) -> dict[str, float]:
     report = tmp / f"rig-{device}-{time.monotonic_ns()}.json"
     argv = [sys.executable, "-m", "rig.cli.main", "run", device, "--duration", f"{seconds:g}",
             "--out", str(tmp / "logs"), "--report", str(report), "--timing", timing,
             "--bitrate", str(BITRATE), "--realtime", "auto" if realtime else "off"]
+    if cpu_latency_us is not None:
+        argv += ["--cpu-latency", str(cpu_latency_us)]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, cwd=REPO)
     sampler = CpuSampler(proc.pid)
@@ -321,7 +327,7 @@ def report(timing: str, results: dict[str, list[dict[str, float]]], check: bool)
     if timing == "bitrate":
         for name in med:
             if name.startswith("rig "):
-                s, c = wire_us(name[4:])
+                s, c = wire_us(name[4:].removesuffix(" +QoS"))
                 print(f"  wire time {name[4:]}: sensor frame {s:.0f} us, command frame {c:.0f} us "
                       f"(the bus round trip includes the command's)")
     if not check:
@@ -348,6 +354,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--realtime", choices=("auto", "off"), default="auto",
                     help="SCHED_FIFO etc. for every loop, as rig run does (default auto)")
     ap.add_argument("--short", action="store_true", help="10 s per contestant in 2 rounds")
+    ap.add_argument("--cpu-latency", type=int, default=None, metavar="US",
+                    help="also run each rig DEVICE with rig run --cpu-latency US (+QoS rows)")
     args = ap.parse_args(argv)
     seconds, rounds = (10.0, 2) if args.short else (args.seconds, args.rounds)
     if seconds <= 0 or rounds < 1:
@@ -359,6 +367,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     os.environ["HILRIG_RUNTIME_DIR"] = str(tmp)  # private bus servers, inherited by every child
     ctx = mp.get_context("spawn")
     names = ["floor", "naive"] + [f"rig {d}" for d in args.devices]
+    if args.cpu_latency is not None:
+        names += [f"rig {d} +QoS" for d in args.devices]
     ok = True
     print(f"rig benchmark: 1 kHz, {rounds} rounds of {per:g} s per contestant; realtime {args.realtime}")
     for timing in (("ideal", "bitrate") if args.timing == "both" else (args.timing,)):
@@ -368,7 +378,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             for name in bc.rotated(names, r):
                 steal0 = bc.steal_seconds()
                 if name.startswith("rig "):
-                    row = run_rig(name[4:], per, realtime, timing, tmp)
+                    qos = name.endswith(" +QoS")
+                    row = run_rig(name[4:].removesuffix(" +QoS"), per, realtime, timing, tmp,
+                                  args.cpu_latency if qos else None)
                 else:
                     row = (run_floor if name == "floor" else run_naive)(ctx, n, realtime, timing)
                 row["steal_ms"] = (bc.steal_seconds() - steal0) * 1e3
