@@ -62,19 +62,25 @@ def run(args: argparse.Namespace) -> int:
 def _serve(args: argparse.Namespace) -> int:
     from rig.bus.embedded import wire
     from rig.bus.embedded.server import BusServer, run_server
+    from rig.cli.common import Log, apply_realtime_from_args, check_realtime_args
     from rig.errors import ConfigError
     if args.data_bitrate and not args.fd:
         raise ConfigError(f"--data-bitrate {args.data_bitrate} needs --fd")
+    check_realtime_args(args)  # before the server takes the channel
     server = BusServer(args.channel, bitrate=args.bitrate, data_bitrate=args.data_bitrate,
                        fd=args.fd, timing=args.timing, direct_delivery=not args.relay)
     print(f"serving embedded bus {server.channel!r} at {server.bitrate} bit/s"
           f"{f' (FD data {server.data_bitrate} bit/s)' if server.fd else ''}, {args.timing} "
           f"timing, on {wire.socket_path(server.channel)}; Ctrl-C to stop", file=sys.stderr,
           flush=True)
-    from rig.cli.common import Log, apply_realtime_from_args
     if server.direct:  # the nodes deliver to each other; the server only counts, in batches
         Log("bus")("ideal timing: nodes deliver frames directly; the server counts them "
                    "in idle time (SCHED_IDLE)")
+        if args.cpu_latency is not None:  # system-wide: it helps the nodes, whoever holds it
+            from rig.realtime import apply_realtime
+            report = apply_realtime(priority=None, lock_memory=False, freeze_gc=False,
+                                    cpu_latency_us=args.cpu_latency)
+            Log("bus")(f"real-time: {report.summary()}")
     else:
         apply_realtime_from_args(args, Log("bus"))
     try:

@@ -68,14 +68,19 @@ def add_cpu_latency_flag(parser: Any) -> None:
                              "sooner but the host sees those CPUs busy (default: none)")
 
 
-def apply_realtime_from_args(args: argparse.Namespace, log) -> Any:
-    from rig.realtime import apply_realtime
-    if args.realtime == "off":
-        return None
-    if not 1 <= args.priority <= 99:
+def check_realtime_args(args: argparse.Namespace) -> None:
+    """ConfigError for a real-time flag out of range (checked before anything starts)."""
+    if args.realtime != "off" and not 1 <= args.priority <= 99:
         raise ConfigError(f"--priority must be 1..99, got {args.priority}")
     if args.cpu_latency is not None and args.cpu_latency < 0:
         raise ConfigError(f"--cpu-latency must be >= 0 us, got {args.cpu_latency}")
+
+
+def apply_realtime_from_args(args: argparse.Namespace, log) -> Any:
+    from rig.realtime import apply_realtime
+    check_realtime_args(args)
+    if args.realtime == "off":
+        return None
     report = apply_realtime(priority=args.priority, cpus=tuple(args.cpu) if args.cpu else None,
                             cpu_latency_us=args.cpu_latency)
     log(f"real-time: {report.summary()}")
