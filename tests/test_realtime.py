@@ -63,10 +63,15 @@ def test_negative_cpu_latency_is_an_error() -> None:
 @pytest.mark.parametrize("command", [["device", "hydraulic"], ["control", "hydraulic"],
                                      ["run", "hydraulic", "--duration", "0.1"],
                                      ["bus", "serve", "--timing", "ideal"], ["bus", "serve"]])
-def test_cli_refuses_a_negative_cpu_latency(command: list[str], tmp_path, capsys) -> None:
+def test_cli_refuses_a_negative_cpu_latency(command: list[str], tmp_path, capsys,
+                                            monkeypatch) -> None:
     from rig.cli.main import main
+
+    monkeypatch.setenv("HILRIG_RUNTIME_DIR", str(tmp_path / "rt"))  # a private bus, if any
 
     code = main([*command, "--cpu-latency", "-5", "--channel", "rt-neg",
                  *(["--out", str(tmp_path)] if command[0] == "run" else [])])
     assert code != 0
     assert "error: --cpu-latency must be >= 0 us, got -5" in capsys.readouterr().err
+    from rig.bus.embedded import wire
+    assert not wire.socket_path("rt-neg").exists()  # refused before any bus was opened

@@ -43,6 +43,7 @@ def run(args: argparse.Namespace) -> int:
     from firmware_sim.sensor_faults import is_sensor_fault
     args.fault = [f for f in args.fault if not is_sensor_fault(f)]  # sensor faults are the device's
     specs = common.fault_specs_from_args(args)
+    common.check_realtime_args(args)  # before the bus is opened
     stop = StopFlag().install()
     raw_bus = common.open_bus_from_args(args)
     bus, injector = common.wrap_faults(raw_bus, specs, 1, log)

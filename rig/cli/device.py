@@ -52,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
     fw = DeviceFirmware(dev, FirmwareConfig(node_id=args.node_id, watchdog_ticks=args.watchdog_ms,
                                             auto_start=args.auto_start))
     specs = common.fault_specs_from_args(args)
+    common.check_realtime_args(args)  # before the bus is opened
     stop = StopFlag().install()
     raw_bus = common.open_bus_from_args(args)
     bus, injector = common.wrap_faults(raw_bus, specs, args.seed, log)
