@@ -49,8 +49,14 @@ FIFO_PRIORITY = 90  # cyclictest's -p 90: the same footing
 HIST_US = 20_000  # cyclictest histogram range; beyond it counts as overflow at its max
 
 
+def _realtime(fifo: bool, qos: bool):
+    """cyclictest's priority if ``fifo``; its 0 us CPU latency target if ``qos``."""
+    return apply_realtime(priority=FIFO_PRIORITY if fifo else None,
+                          cpu_latency_us=0 if qos else None)
+
+
 def _clock_worker(n: int, fifo: bool, qos: bool, out, advance: bool = True) -> None:
-    rt = apply_realtime(priority=FIFO_PRIORITY if fifo else None, cpu_latency_us=0 if qos else None)
+    rt = _realtime(fifo, qos)
     clock = TickClock(PERIOD_NS, wake_advance=advance)
     slept = np.zeros(n, dtype=bool)  # ticks reached by a sleep, not by catching up after a stall
     clock.start()
@@ -70,7 +76,7 @@ def _clock_worker(n: int, fifo: bool, qos: bool, out, advance: bool = True) -> N
 
 
 def _naive_worker(n: int, fifo: bool, qos: bool, out) -> None:
-    rt = apply_realtime(priority=FIFO_PRIORITY if fifo else None, cpu_latency_us=0 if qos else None)
+    rt = _realtime(fifo, qos)
     late = np.zeros(n, dtype=np.int64)
     t0 = prev = time.perf_counter_ns()
     for i in range(n):
@@ -169,7 +175,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             if name in c_runs:
                 rows = {"": run_cyclictest(exe, n, laptop=c_runs[name])}
             else:
-                rows, granted[name] = run_python(ctx, *runs[name][:1], n, *runs[name][1:])
+                kind, fifo, qos = runs[name]
+                rows, granted[name] = run_python(ctx, kind, n, fifo, qos)
             steal_ms = (bc.steal_seconds() - steal0) * 1e3
             for view, row in rows.items():
                 row["steal_ms"] = steal_ms

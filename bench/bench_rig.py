@@ -50,6 +50,7 @@ from rig.clock import StatsRing, TickClock, percentiles_us  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 DEVICES = ("hydraulic", "gyro", "electrostatic")
 BITRATE = 1_000_000
+QOS = " +QoS"  # the suffix of a rig contestant run with --cpu-latency
 SETTLE_S = 2.0  # CPU is counted from this long after a process appears (imports, start-up)
 
 
@@ -261,6 +262,12 @@ class CpuSampler(threading.Thread):
         return out
 
 
+def _rig_contestant(name: str) -> tuple[str, bool]:
+    """``rig DEVICE [+QoS]`` -> (DEVICE, whether it holds the CPU latency target)."""
+    device = name[4:]
+    return device.removesuffix(QOS), device.endswith(QOS)
+
+
 def run_rig(device: str, seconds: float, realtime: bool, timing: str, tmp: Path,
             cpu_latency_us: int | None = None) -> dict[str, float]:
     report = tmp / f"rig-{device}-{time.monotonic_ns()}.json"
@@ -327,7 +334,7 @@ def report(timing: str, results: dict[str, list[dict[str, float]]], check: bool)
     if timing == "bitrate":
         for name in med:
             if name.startswith("rig "):
-                s, c = wire_us(name[4:].removesuffix(" +QoS"))
+                s, c = wire_us(_rig_contestant(name)[0])
                 print(f"  wire time {name[4:]}: sensor frame {s:.0f} us, command frame {c:.0f} us "
                       f"(the bus round trip includes the command's)")
     if not check:
@@ -368,7 +375,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ctx = mp.get_context("spawn")
     names = ["floor", "naive"] + [f"rig {d}" for d in args.devices]
     if args.cpu_latency is not None:
-        names += [f"rig {d} +QoS" for d in args.devices]
+        names += [f"rig {d}{QOS}" for d in args.devices]
     ok = True
     print(f"rig benchmark: 1 kHz, {rounds} rounds of {per:g} s per contestant; realtime {args.realtime}")
     for timing in (("ideal", "bitrate") if args.timing == "both" else (args.timing,)):
@@ -378,8 +385,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             for name in bc.rotated(names, r):
                 steal0 = bc.steal_seconds()
                 if name.startswith("rig "):
-                    qos = name.endswith(" +QoS")
-                    row = run_rig(name[4:].removesuffix(" +QoS"), per, realtime, timing, tmp,
+                    device, qos = _rig_contestant(name)
+                    row = run_rig(device, per, realtime, timing, tmp,
                                   args.cpu_latency if qos else None)
                 else:
                     row = (run_floor if name == "floor" else run_naive)(ctx, n, realtime, timing)

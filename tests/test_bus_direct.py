@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import os
 import signal
 import socket
@@ -211,7 +212,7 @@ def test_message_factory_matches_keyword_construction(monkeypatch):
     assert client._new_message is client.EmbeddedMessage  # this python-can's order matches
     args = (1.5, 0x42, True, False, False, "t", 3, b"abc", False, True, False, False)
     fast = client._new_message(*args)
-    monkeypatch.setattr(client.inspect, "signature", lambda f: __import__("inspect").Signature())
+    monkeypatch.setattr(client.inspect, "signature", lambda f: inspect.Signature())  # no order
     slow = client._message_factory()(*args)  # the fallback: keywords by name
     assert slow.equals(fast, timestamp_delta=None) and slow.timestamp == 1.5
     assert slow.channel == "t" and bytes(slow.data) == b"abc" and slow.dlc == 3

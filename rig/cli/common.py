@@ -68,12 +68,16 @@ def add_cpu_latency_flag(parser: Any) -> None:
                              "sooner but the host sees those CPUs busy (default: none)")
 
 
+def check_cpu_latency(value: int | None) -> None:
+    if value is not None and value < 0:
+        raise ConfigError(f"--cpu-latency must be >= 0 us, got {value}")
+
+
 def check_realtime_args(args: argparse.Namespace) -> None:
     """ConfigError for a real-time flag out of range (checked before anything starts)."""
     if args.realtime != "off" and not 1 <= args.priority <= 99:
         raise ConfigError(f"--priority must be 1..99, got {args.priority}")
-    if args.cpu_latency is not None and args.cpu_latency < 0:
-        raise ConfigError(f"--cpu-latency must be >= 0 us, got {args.cpu_latency}")
+    check_cpu_latency(args.cpu_latency)
 
 
 def apply_realtime_from_args(args: argparse.Namespace, log) -> Any:

@@ -68,8 +68,7 @@ def run(args: argparse.Namespace) -> int:
     law, scenario = registry.resolve(args.device, args.controller, args.scenario)
     if args.watchdog_ms < 1:
         raise common.ConfigError(f"--watchdog-ms must be >= 1, got {args.watchdog_ms}")
-    if args.cpu_latency is not None and args.cpu_latency < 0:
-        raise common.ConfigError(f"--cpu-latency must be >= 0 us, got {args.cpu_latency}")
+    common.check_cpu_latency(args.cpu_latency)
     # validate fault specs here, so a typo fails before anything starts
     from firmware_sim.sensor_faults import is_sensor_fault, load_sensor_faults, parse_sensor_fault
     for text in args.fault:

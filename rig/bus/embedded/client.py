@@ -69,10 +69,11 @@ def _message(channel: Any, flags: int, dlc: int, aid: int, sof: float, eof: floa
              payload: bytes) -> EmbeddedMessage:
     """The received frame of a FRAME record."""
     if flags:
-        msg = _new_message(eof, aid, bool(flags & wire.EXT), bool(flags & wire.RTR), False,
-                           channel, dlc, payload, bool(flags & wire.FD), not flags & wire.OWN,
-                           bool(flags & wire.BRS), bool(flags & wire.ESI))
-    else:  # a received classic data frame with an 11-bit ID: the most common by far
+        msg = _new_message(eof, aid, flags & wire.EXT != 0, flags & wire.RTR != 0, False,
+                           channel, dlc, payload, flags & wire.FD != 0, not flags & wire.OWN,
+                           flags & wire.BRS != 0, flags & wire.ESI != 0)
+    else:  # a classic data frame with an 11-bit ID, most frames: constants save 2,000
+        # of a send+receive's ~50,000 instructions (callgrind)
         msg = _new_message(eof, aid, False, False, False, channel, dlc, payload, False, True,
                            False, False)
     msg.sof_timestamp = sof
@@ -287,8 +288,7 @@ class EmbeddedBus(can.BusABC):
             raise FrameError(f"frame 0x{msg.arbitration_id:X}: error frames cannot be sent",
                              msg.arbitration_id)
         aid, dlc = msg.arbitration_id, msg.dlc
-        if flags or not 0 <= aid <= 0x7FF or dlc != len(data) or dlc > 8:
-            wire.check_frame(aid, flags, dlc, len(data), self.fd)  # else: a valid classic frame
+        wire.check_frame(aid, flags, dlc, len(data), self.fd)
         if self._direct is not None:
             with self._send_lock:
                 try:

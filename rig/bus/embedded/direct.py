@@ -217,7 +217,7 @@ class DirectPort:
                 self._refresh()
             now = time.monotonic()
             rec = wire.HEADER.pack(wire.FRAME, flags, dlc, len(data), aid, now, now) + data
-            lost, dead, write = 0, None, os.write
+            lost, dead, write = 0, [], os.write
             for tok, fd in self._peers.items():
                 try:
                     write(fd, rec)
@@ -226,13 +226,12 @@ class DirectPort:
                         lost += 1
                     continue
                 except BrokenPipeError:
-                    dead = (dead or []) + [tok]  # freed after the loop: it changes the table
+                    dead.append(tok)  # freed after the loop: it changes the peer table
                     continue
                 if self._lagging:
                     self._lagging.discard(tok)
-            if dead:
-                for tok in dead:
-                    self._free(tok)
+            for tok in dead:
+                self._free(tok)
             if own:
                 try:
                     write(self._fd, wire.HEADER.pack(wire.FRAME, flags | wire.OWN, dlc,

@@ -151,6 +151,8 @@ def split_records(buf: bytes | bytearray) -> tuple[list[tuple], int]:
 
 def check_frame(arbitration_id: int, flags: int, dlc: int, length: int, fd_bus: bool) -> None:
     """Raise :class:`FrameError` unless the frame can go on this bus."""
+    if not flags and 0 <= arbitration_id <= 0x7FF and dlc == length <= 8:
+        return  # a classic data frame with an 11-bit ID: most frames, decided at once
     if flags & ~FRAME_FLAGS:
         raise FrameError(f"frame 0x{arbitration_id:X}: unknown flag bits 0x{flags:02X}",
                          arbitration_id)
