@@ -216,3 +216,29 @@ def test_message_factory_matches_keyword_construction(monkeypatch):
     slow = client._message_factory()(*args)  # the fallback: keywords by name
     assert slow.equals(fast, timestamp_delta=None) and slow.timestamp == 1.5
     assert slow.channel == "t" and bytes(slow.data) == b"abc" and slow.dlc == 3
+
+
+@pytest.mark.parametrize("log_level", [None, 9])
+def test_recv_filters_and_logs_as_python_can_does(nodes, caplog, log_level):
+    """``recv`` skips BusABC's wrapper only when it has neither filters nor a log to feed."""
+    tx = EmbeddedBus("t", timing="ideal", linger=0.3)
+    rx = EmbeddedBus("t", timing="ideal", linger=0.3,
+                     can_filters=[{"can_id": 0x100, "can_mask": 0x7F0}])
+    if log_level is not None:
+        caplog.set_level(log_level, logger="can.bus")
+    try:
+        for ident in (0x200, 0x105, 0x106):
+            tx.send(can.Message(arbitration_id=ident, is_extended_id=False, data=b"\x01"))
+        got = [rx.recv(2) for _ in range(2)]
+        assert [m.arbitration_id for m in got] == [0x105, 0x106]  # 0x200 filtered out
+        assert rx.recv(0.05) is None
+        rx.set_filters(None)
+        tx.send(can.Message(arbitration_id=0x200, is_extended_id=False, data=b"\x02"))
+        last = rx.recv(2)
+        assert last is not None and last.arbitration_id == 0x200 and bytes(last.data) == b"\x02"
+        assert rx.recv(0.05) is None  # a timeout still gives None
+        logged = [r for r in caplog.records if r.name == "can.bus" and "Received" in r.msg]
+        assert len(logged) == (3 if log_level else 0)
+    finally:
+        rx.shutdown()
+        tx.shutdown()

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import inspect
 import json
+import logging
 import os
 import select
 import socket
@@ -36,6 +37,7 @@ from rig.bus.embedded import wire
 from rig.errors import BusError, ConfigError, FrameError
 
 _HSIZE = wire.HEADER.size
+_RECV_LOG = logging.getLogger("can.bus")  # where BusABC.recv logs each received frame
 _HEADER_UNPACK = wire.HEADER.unpack_from
 _PACKAGE_ROOT = str(Path(__file__).resolve().parents[3])  # holds the ``rig`` package
 DEFAULT_CHANNEL = "rig0"
@@ -317,6 +319,12 @@ class EmbeddedBus(can.BusABC):
                     raise can.CanOperationError(
                         f"send of frame 0x{msg.arbitration_id:X} timed out after {timeout} s "
                         f"(the bus is saturated)")
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """python-can's ``recv``; without filters, straight from this bus (the 1 ms path)."""
+        if self._filters is not None or _RECV_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):
+            return super().recv(timeout)  # filtering and python-can's receive log
+        return self._recv_internal(timeout)[0]
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         rx = self._rx
