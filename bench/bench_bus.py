@@ -5,6 +5,8 @@
 1. latency between two processes (one-way and round trip, p50/p99/max), the
    bus in ``ideal`` and ``bitrate`` timing beside a raw Unix-socket echo;
    the runs alternate (raw, ideal, bitrate, raw, ...) so drifting noise hits all;
+   ``ideal-python`` is the bus with its per-frame path in Python
+   (``HILRIG_PURE_PYTHON=1``), beside the C path that pip builds;
 2. sustained throughput, 1 sender and 3 receivers, no frame lost: ``ideal``
    beside a raw Unix-socket stream of the same records; ``bitrate`` at
    1 Mbit/s beside the analytic frame rate of the frames sent;
@@ -32,6 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import can  # noqa: E402
 
 from rig.bus.bitlen import message_bits  # noqa: E402
+from rig.bus.embedded import wire  # noqa: E402
 from rig.bus.embedded.client import EmbeddedBus  # noqa: E402
 
 STAMP = struct.Struct("<d")  # send time
@@ -77,11 +80,18 @@ def _raw_echo(path: str, ready, out) -> None:
         sock.sendall(buf)
 
 
-def latency_bus(ctx, timing: str, n: int, channel: str) -> tuple[list, list]:
+def latency_bus(ctx, timing: str, n: int, channel: str, pure: bool = False
+                ) -> tuple[list, list]:
+    """Round trips between this process and an echo; ``pure``: the Python per-frame path."""
     ready, out = ctx.Event(), ctx.Queue()
-    bus = EmbeddedBus(channel, timing=timing, linger=0.3)
-    echo = ctx.Process(target=_bus_echo, args=(channel, timing, ready, out), daemon=True)
-    echo.start()
+    if pure:
+        os.environ[wire.PURE_ENV] = "1"  # this node, its echo and their server
+    try:
+        bus = EmbeddedBus(channel, timing=timing, linger=0.3)
+        echo = ctx.Process(target=_bus_echo, args=(channel, timing, ready, out), daemon=True)
+        echo.start()
+    finally:
+        os.environ.pop(wire.PURE_ENV, None)
     ready.wait()
     rtt = []
     for i in range(n):
@@ -265,13 +275,14 @@ def main() -> int:
     os.environ["HILRIG_RUNTIME_DIR"] = tmp  # private servers, inherited by the children
 
     lat: dict[str, tuple[list, list]] = {k: ([], []) for k in ("raw", "relay", "ideal",
-                                                               "bitrate")}
+                                                               "ideal-python", "bitrate")}
     p99s: dict[str, list[float]] = {k: [] for k in lat}  # round trip p99 of each round
     for rnd in range(args.rounds):  # interleaved rounds: drifting noise hits every contestant
         for name in lat:
             ow, rtt = latency_raw(ctx, pings // args.rounds, tmp, name == "relay") \
                 if name in ("raw", "relay") else \
-                latency_bus(ctx, name, pings // args.rounds, f"lat-{name}-{rnd}")
+                latency_bus(ctx, name.split("-")[0], pings // args.rounds, f"lat-{name}-{rnd}",
+                            pure=name.endswith("-python"))
             lat[name][0].extend(ow)
             lat[name][1].extend(rtt)
             p99s[name].append(float(np.percentile(rtt, 99)))

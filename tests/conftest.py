@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+PURE_ENV = "HILRIG_PURE_PYTHON"  # rig.bus.embedded.wire.PURE_ENV
 
 # One node: opens the bus, says "ready", then follows commands from stdin
 # ("send <json frames>", "periodic <json frame> <period> <count>", "recv <n> <timeout>",
@@ -86,6 +87,21 @@ class Node:
         if self.proc.poll() is None:
             self.do("quit", wait=False)
             self.proc.communicate(timeout=20)
+
+
+@pytest.fixture(params=["c", "python"])
+def per_frame_path(request, monkeypatch):
+    """The embedded bus's per-frame path: its C module, or the Python one it falls back to.
+
+    Set in the environment, so the nodes' processes and their server take it too.
+    """
+    if request.param == "c":
+        pytest.importorskip("rig.bus.embedded._fast",
+                            reason="the C per-frame path is not built (no compiler at install)")
+        monkeypatch.delenv(PURE_ENV, raising=False)
+    else:
+        monkeypatch.setenv(PURE_ENV, "1")
+    return request.param
 
 
 @pytest.fixture

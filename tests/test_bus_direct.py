@@ -19,7 +19,9 @@ from rig.bus.embedded.client import EmbeddedBus, stats
 
 from conftest import ROOT, std
 
-pytestmark = pytest.mark.skipif(not direct.available(), reason="no named pipes here")
+# every test here runs on both per-frame paths: the C module and the Python fallback
+pytestmark = [pytest.mark.skipif(not direct.available(), reason="no named pipes here"),
+              pytest.mark.usefixtures("per_frame_path")]
 
 
 def _serve(*extra: str) -> subprocess.Popen:
@@ -180,16 +182,20 @@ def _record(aid: int, flags: int, data: bytes, t: float) -> bytes:
     return wire.HEADER.pack(wire.FRAME, flags, len(data), len(data), aid, t, t + 1e-4) + data
 
 
-@pytest.mark.parametrize("cut", [None, 3, 25, 30, 40])
-def test_records_parse_whole_or_cut_anywhere(cut):
+@pytest.mark.parametrize("cut", [None, 3, 25, 30, 40, 70])
+def test_records_parse_whole_or_cut_anywhere(per_frame_path, cut):
     """One record, several, or a read that ends inside a record: the same messages."""
     from collections import deque
     from types import SimpleNamespace
 
+    from rig.bus.embedded import client
+
     stream = (_record(0x123, 0, b"\x01\x02", 1.0)
               + _record(0x1ABCDE, wire.EXT | wire.OWN, bytes(range(8)), 2.0)
+              + wire.HEADER.pack(wire.STATS, 0, 0, 3, 0, 0.0, 0.0) + b"{}\n"  # not a frame
               + _record(0x7FF, wire.FD | wire.BRS | wire.ESI, bytes(12), 3.0))
-    node = SimpleNamespace(channel="t", _rx=deque())
+    node = SimpleNamespace(channel="t", _rx=deque(),
+                           _frames=client._c_parser() if per_frame_path == "c" else None)
     buf = bytearray()
     pieces = [stream] if cut is None else [stream[:cut], stream[cut:]]
     for piece in pieces:

@@ -16,7 +16,7 @@ from rig.errors import BusError, ConfigError, FrameError
 from conftest import std
 
 @pytest.mark.parametrize("timing", ["ideal", "bitrate"])
-def test_three_nodes_see_one_global_order(nodes, timing):
+def test_three_nodes_see_one_global_order(per_frame_path, nodes, timing):
     ns = [nodes(channel="t", timing=timing, receive_own_messages=True) for _ in range(3)]
     nodes.ready(*ns)
     for i, n in enumerate(ns):  # all three send at once, interleaving
@@ -35,7 +35,7 @@ def test_three_nodes_see_one_global_order(nodes, timing):
         assert all(r[9] == (r[0] & 0xF0 != 0x10 * i) for r in n.rx if r[0] >> 8 == 1)
 
 
-def test_contending_frames_go_out_in_arbitration_order(nodes):
+def test_contending_frames_go_out_in_arbitration_order(per_frame_path, nodes):
     # 1000 bit/s: the blocker holds the bus ~0.13 s, long enough for the others to queue
     blocker, a, c, rx = (nodes(channel="t", bitrate=1000) for _ in range(4))
     nodes.ready(blocker, a, c, rx)
@@ -84,7 +84,7 @@ def test_back_to_back_frames_are_spaced_by_their_bit_time(nodes, fd):
 
 
 @pytest.mark.parametrize("timing", ["bitrate", "ideal"])  # ideal: counted by the server aside
-def test_bus_load_at_a_known_offered_load(nodes, timing):
+def test_bus_load_at_a_known_offered_load(per_frame_path, nodes, timing):
     tx, rx = nodes(channel="t", timing=timing), nodes(channel="t", timing=timing)
     nodes.ready(tx, rx)
     frame = std(0x181, bytes(range(8)))
@@ -99,7 +99,7 @@ def test_bus_load_at_a_known_offered_load(nodes, timing):
     assert st["errors"] == {"invalid_frames": 0, "protocol_errors": 0, "rx_overruns": 0}
 
 
-def test_filters_and_own_messages(nodes, monkeypatch):
+def test_filters_and_own_messages(per_frame_path, nodes, monkeypatch):
     tx = nodes(channel="t")
     nodes.ready(tx)
     filtered = EmbeddedBus("t", can_filters=[{"can_id": 0x120, "can_mask": 0x7F0,
@@ -128,7 +128,7 @@ INVALID = [
 
 
 @pytest.mark.parametrize("fields,words", INVALID)
-def test_invalid_frames_raise_in_the_sender(nodes, fields, words):
+def test_invalid_frames_raise_in_the_sender(per_frame_path, nodes, fields, words):
     node = EmbeddedBus("t", timing="ideal", linger=0.3)
     try:
         with pytest.raises(FrameError, match=words) as err:
@@ -212,7 +212,7 @@ def test_racing_starters_share_one_server(nodes):
     assert stats("t")["nodes"] == 4
 
 
-def test_ideal_timing_delivers_at_once(nodes):
+def test_ideal_timing_delivers_at_once(per_frame_path, nodes):
     a, b = nodes(channel="t", timing="ideal"), nodes(channel="t", timing="ideal")
     nodes.ready(a, b)
     sent = time.monotonic()

@@ -17,6 +17,7 @@ while this node already has 256 frames waiting (a full TX FIFO).  In
 
 from __future__ import annotations
 
+import functools
 import inspect
 import json
 import logging
@@ -65,6 +66,23 @@ def _message_factory() -> Any:
 
 
 _new_message = _message_factory()
+
+
+@functools.cache
+def _c_parser() -> Any:
+    """The C parser of FRAME records (rig.bus.embedded._fast), or None.
+
+    None where it was not built, or where this python-can's Message has other
+    fields than the ones it fills.
+    """
+    try:
+        from rig.bus.embedded import _fast
+    except ImportError:
+        return None
+    try:
+        return _fast.Parser(EmbeddedMessage)
+    except ValueError:  # a python-can whose Message has other fields
+        return None
 
 
 def _message(channel: Any, flags: int, dlc: int, aid: int, sof: float, eof: float,
@@ -219,11 +237,17 @@ class EmbeddedBus(can.BusABC):
         self._fbuf = bytearray()  # the direct FIFO's partial record
         self._own = bool(receive_own_messages)
         self._direct = None
+        self._sender = self._receiver = None  # the C path's, in ideal timing
+        self._frames = None if os.environ.get(wire.PURE_ENV) else _c_parser()
         self._sock = self._connect(bitrate, data_bitrate, fd, timing, linger, start_server,
                                    connect_timeout)
         if self._offered_direct:
             self._join_direct()
             self._direct_fds = (self._direct.fileno(), self._sock.fileno())
+            fast = self._direct.fast
+            if fast is not None and self._frames is not None:
+                self._receiver = fast.Receiver(*self._direct_fds, self._frames, self.channel)
+            self._sender = self._direct.sender(self._own, self._frames)
         self._sock.settimeout(0.0)  # sends and receives try first, then select()
         self._can_protocol = can.CanProtocol.CAN_FD if self.fd else can.CanProtocol.CAN_20
         self.channel_info = (f"hilrig embedded bus {self.channel!r} ({self.bitrate} bit/s"
@@ -282,15 +306,21 @@ class EmbeddedBus(can.BusABC):
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Hand ``msg`` to the bus; :class:`FrameError` if it is not a valid frame."""
-        flags = (wire.EXT if msg.is_extended_id else 0) | (wire.RTR if msg.is_remote_frame else 0) \
-            | (wire.FD if msg.is_fd else 0) | (wire.BRS if msg.bitrate_switch else 0) \
-            | (wire.ESI if msg.error_state_indicator else 0)
-        data = bytes(msg.data) if msg.data else b""
-        if msg.is_error_frame:
-            raise FrameError(f"frame 0x{msg.arbitration_id:X}: error frames cannot be sent",
-                             msg.arbitration_id)
-        aid, dlc = msg.arbitration_id, msg.dlc
-        wire.check_frame(aid, flags, dlc, len(data), self.fd)
+        sender = self._sender
+        if sender is not None:  # ideal timing, the C path: plain classic frames in one call
+            with self._send_lock:
+                try:
+                    got = sender(msg)
+                    if got is True:
+                        return
+                    if got is not False:  # some members' writes failed; the lock is held
+                        self._direct.finish(got, 0, msg.dlc, msg.arbitration_id,
+                                            bytes(msg.data), timeout, self._own)
+                        return
+                except (OSError, ValueError) as exc:
+                    raise BusError(f"embedded bus channel {self.channel!r}: send failed: "
+                                   f"{exc}") from exc
+        flags, dlc, aid, data = self._frame_of(msg)
         if self._direct is not None:
             with self._send_lock:
                 try:
@@ -319,6 +349,19 @@ class EmbeddedBus(can.BusABC):
                     raise can.CanOperationError(
                         f"send of frame 0x{msg.arbitration_id:X} timed out after {timeout} s "
                         f"(the bus is saturated)")
+
+    def _frame_of(self, msg: can.Message) -> tuple[int, int, int, bytes]:
+        """(flags, dlc, arbitration_id, data) of ``msg``; :class:`FrameError` if invalid."""
+        flags = (wire.EXT if msg.is_extended_id else 0) | (wire.RTR if msg.is_remote_frame else 0) \
+            | (wire.FD if msg.is_fd else 0) | (wire.BRS if msg.bitrate_switch else 0) \
+            | (wire.ESI if msg.error_state_indicator else 0)
+        data = bytes(msg.data) if msg.data else b""
+        if msg.is_error_frame:
+            raise FrameError(f"frame 0x{msg.arbitration_id:X}: error frames cannot be sent",
+                             msg.arbitration_id)
+        aid, dlc = msg.arbitration_id, msg.dlc
+        wire.check_frame(aid, flags, dlc, len(data), self.fd)
+        return flags, dlc, aid, data
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         """python-can's ``recv``; without filters, straight from this bus (the 1 ms path)."""
@@ -351,27 +394,40 @@ class EmbeddedBus(can.BusABC):
                 return rx.popleft(), False
 
     def _recv_direct(self, deadline: float | None) -> tuple[can.Message | None, bool]:
-        rx, fds = self._rx, self._direct_fds
+        rx, fds, receive = self._rx, self._direct_fds, self._receiver
         fifo, sock = fds
         while True:
-            left = None if deadline is None else max(0.0, deadline - time.monotonic())
-            ready = select.select(fds, (), (), left)[0]  # select first: no read in vain
-            if not ready:
-                if left is not None and deadline - time.monotonic() <= 0:
-                    return None, False
-                continue
-            if fifo in ready:
+            left = None if deadline is None else deadline - time.monotonic()
+            if receive is not None:  # the C path: wait, read, parse in one call
                 try:
-                    data = os.read(fifo, 1 << 16)  # more waits for the next call
-                except BlockingIOError:
-                    data = b""
+                    got = receive(left)
                 except OSError as exc:
                     raise BusError(f"embedded bus channel {self.channel!r}: {exc}") from exc
-                if data:
-                    self._parse(self._fbuf, data)
-                if rx:
+                if got:
+                    rx.extend(got)
                     return rx.popleft(), False
-            if sock in ready:  # the server speaks only to say it went away
+                if got is None:
+                    return None, False
+                readable = got is False
+            else:
+                ready = select.select(fds, (), (), None if left is None else max(0.0, left))[0]
+                if not ready:
+                    if left is not None and deadline - time.monotonic() <= 0:
+                        return None, False
+                    continue
+                if fifo in ready:  # select first: no read in vain
+                    try:
+                        data = os.read(fifo, 1 << 16)  # more waits for the next call
+                    except BlockingIOError:
+                        data = b""
+                    except OSError as exc:
+                        raise BusError(f"embedded bus channel {self.channel!r}: {exc}") from exc
+                    if data:
+                        self._parse(self._fbuf, data)
+                    if rx:
+                        return rx.popleft(), False
+                readable = sock in ready
+            if readable:  # the server speaks only to say it went away
                 try:
                     gone = not self._sock.recv(1 << 16)
                 except BlockingIOError:
@@ -383,6 +439,18 @@ class EmbeddedBus(can.BusABC):
                                    f"the server went away")
 
     def _parse(self, buf: bytearray, data: bytes) -> None:
+        frames = self._frames
+        if frames is not None:  # the C parser: records to messages in one call
+            if buf:  # the rest of a record cut by the last read
+                buf += data
+                msgs, used = frames(self.channel, buf)
+                del buf[:used]
+            else:
+                msgs, used = frames(self.channel, data)
+                if used < len(data):
+                    buf += data[used:]
+            self._rx.extend(msgs)
+            return
         if not buf and len(data) >= _HSIZE:  # the common case: one whole record
             kind, flags, dlc, length, aid, sof, eof = _HEADER_UNPACK(data)
             if len(data) == _HSIZE + length:

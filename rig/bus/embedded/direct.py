@@ -31,6 +31,7 @@ overrun; it does not wait for that receiver again until a write succeeds.
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import mmap
 import os
@@ -39,10 +40,15 @@ import stat
 import struct
 import time
 from pathlib import Path
-from typing import Iterator
+from typing import Any, Iterator
 
 from rig.bus.embedded import wire
 from rig.errors import BusError
+
+try:  # the per-frame path in C, built by pip install where a compiler is
+    from rig.bus.embedded import _fast
+except ImportError:
+    _fast = None
 
 MAGIC = b"hilrigD1"
 HEAD = struct.Struct("<8sQQQ")  # magic, generation, frames, rx_overruns
@@ -111,6 +117,9 @@ class DirectPort:
         self._fifo = fifo_dir(channel) / f"{self.token:016x}"
         self._fd = -1
         self._peers: dict[int, int] = {}  # token -> write fd of its FIFO
+        self._peer_fds: tuple[int, ...] = ()  # its values, for the C path
+        self.fast = None if os.environ.get(wire.PURE_ENV) else _fast
+        self._sender: Any = None  # the C path's sender, told of each new member table
         self._lagging: set[int] = set()
         self._generation = -1
         try:
@@ -176,6 +185,7 @@ class DirectPort:
         fd = self._peers.pop(token, None)
         if fd is not None:
             os.close(fd)
+            self._peers_changed()
         self._lagging.discard(token)
 
     def free_slot(self, token: int) -> None:
@@ -201,6 +211,12 @@ class DirectPort:
             except OSError:  # ENXIO: no reader; ENOENT: gone: a dead node's slot
                 self._free(tok)
         self._generation = HEAD.unpack_from(self._map)[1]
+        self._peers_changed()
+
+    def _peers_changed(self) -> None:
+        self._peer_fds = tuple(self._peers.values())
+        if self._sender is not None:
+            self._sender.set_peers(self._peer_fds, self._generation)
 
     # -- the per-frame path -------------------------------------------------------
     def send(self, flags: int, dlc: int, aid: int, data: bytes, timeout: float | None,
@@ -210,39 +226,84 @@ class DirectPort:
         ``own``: also into this node's FIFO, marked as its own (python-can's
         ``receive_own_messages``), in its place in the order.
         """
-        m, busfd = self._map, self._busfd
+        busfd = self._busfd
         fcntl.flock(busfd, fcntl.LOCK_EX)
         try:
-            if _GEN.unpack_from(m, 8)[0] != self._generation:
+            if _GEN.unpack_from(self._map, 8)[0] != self._generation:
                 self._refresh()
             now = time.monotonic()
-            rec = wire.HEADER.pack(wire.FRAME, flags, dlc, len(data), aid, now, now) + data
-            lost, dead, write = 0, [], os.write
-            for tok, fd in self._peers.items():
-                try:
-                    write(fd, rec)
-                except BlockingIOError:
-                    if not self._wait_room(tok, fd, rec, timeout):
-                        lost += 1
-                    continue
-                except BrokenPipeError:
-                    dead.append(tok)  # freed after the loop: it changes the peer table
-                    continue
-                if self._lagging:
-                    self._lagging.discard(tok)
-            for tok in dead:
-                self._free(tok)
-            if own:
-                try:
-                    write(self._fd, wire.HEADER.pack(wire.FRAME, flags | wire.OWN, dlc,
-                                                     len(data), aid, now, now) + data)
-                except BlockingIOError:
-                    lost += 1  # this node does not read its own FIFO
-            frames, overruns = _COUNTS.unpack_from(m, 16)
-            _COUNTS.pack_into(m, 16, frames + 1, overruns + lost)
+            self._deliver(now, flags, dlc, aid, data, timeout, own, None)
         finally:
             fcntl.flock(busfd, fcntl.LOCK_UN)
         return now
+
+    def sender(self, own: bool, parser: Any) -> Any:
+        """The C path for this node's plain classic frames (``_fast.Sender``), or None.
+
+        ``parser``: the client's ``_fast.Parser`` (or None); the sender reads
+        the fields of messages of its classes straight from their slots.
+
+        It writes as :meth:`send` does, and keeps to this port's member table
+        (the port tells it of every change); it leaves every other frame, and
+        every send while a member lags, to :meth:`send`.
+        """
+        if self.fast is None:
+            return None
+        if self._sender is None:
+            self._sender = self.fast.Sender(self._busfd, self._map, self._lagging,
+                                            self._fd if own else -1, parser)
+            self._sender.set_peers(self._peer_fds, self._generation)
+        return self._sender
+
+    def finish(self, got: tuple[float, list[tuple[int, int]]], flags: int, dlc: int,
+               aid: int, data: bytes, timeout: float | None, own: bool) -> float:
+        """The rest of a C send that could not write to some members; it holds the lock."""
+        now, failed = got
+        try:
+            tokens = tuple(self._peers)
+            self._deliver(now, flags, dlc, aid, data, timeout, own,
+                          [(tokens[i], self._peer_fds[i], err) for i, err in failed])
+        finally:
+            fcntl.flock(self._busfd, fcntl.LOCK_UN)
+        return now
+
+    def _deliver(self, now: float, flags: int, dlc: int, aid: int, data: bytes,
+                 timeout: float | None, own: bool,
+                 failed: list[tuple[int, int, int]] | None) -> None:
+        """Under the lock: the record to every member, own copy, counters.
+
+        ``failed``: None to write to every member here; else the C path wrote
+        the rest and these (token, fd, errno) are what it could not.
+        """
+        rec = wire.HEADER.pack(wire.FRAME, flags, dlc, len(data), aid, now, now) + data
+        if failed is None:
+            failed, write = [], os.write
+            for tok, fd in self._peers.items():
+                try:
+                    write(fd, rec)
+                except (BlockingIOError, BrokenPipeError) as exc:
+                    failed.append((tok, fd, exc.errno))
+                    continue
+                if self._lagging:
+                    self._lagging.discard(tok)
+        lost, dead = 0, []
+        for tok, fd, err in failed:
+            if err == errno.EPIPE:
+                dead.append(tok)  # freed after the loop: it changes the peer table
+            elif err != errno.EAGAIN:
+                raise OSError(err, os.strerror(err))
+            elif not self._wait_room(tok, fd, rec, timeout):
+                lost += 1
+        for tok in dead:
+            self._free(tok)
+        if own:
+            try:
+                os.write(self._fd, wire.HEADER.pack(wire.FRAME, flags | wire.OWN, dlc,
+                                                    len(data), aid, now, now) + data)
+            except BlockingIOError:
+                lost += 1  # this node does not read its own FIFO
+        frames, overruns = _COUNTS.unpack_from(self._map, 16)
+        _COUNTS.pack_into(self._map, 16, frames + 1, overruns + lost)
 
     def _wait_room(self, tok: int, fd: int, rec: bytes, timeout: float | None) -> bool:
         """Wait (bounded) for a full FIFO to take ``rec``; False: dropped for that node."""
@@ -296,6 +357,10 @@ class DirectPort:
         for fd in self._peers.values():
             os.close(fd)
         self._peers.clear()
+        self._peer_fds = ()
+        if self._sender is not None:
+            self._sender.close()  # it holds the map: release it before the map closes
+            self._sender = None
         if self._fd >= 0:
             os.close(self._fd)
             self._fd = -1

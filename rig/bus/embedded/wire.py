@@ -55,6 +55,9 @@ FRAME_FLAGS = EXT | RTR | FD | BRS | ESI
 H_FD, H_FD_GIVEN, H_IDEAL, H_TIMING_GIVEN, H_OWN, H_MONITOR, H_DIRECT = 1, 2, 4, 8, 16, 32, 64
 
 TIMINGS = ("bitrate", "ideal")
+# set (non-empty): the per-frame path in Python even where its C module is built
+# (rig.bus.embedded._fast), to compare the two or to test the Python one
+PURE_ENV = "HILRIG_PURE_PYTHON"
 _CHANNEL = re.compile(r"[A-Za-z0-9_.-]{1,64}\Z")
 _FD_LENGTH_SET = frozenset(FD_LENGTHS)
 

@@ -1,0 +1,719 @@
+/* The embedded bus's per-frame path in C: the steps of direct.py's and
+ * client.py's Python path, without the interpreter's cost per step.  Every
+ * part is optional: where this module is not built, or declines a frame, the
+ * Python path does the same work.
+ *
+ * Parser(cls)(channel, buf) -> (messages, used)
+ *     The FRAME records at the start of `buf` as `cls` (client.EmbeddedMessage)
+ *     objects, filled as can.Message.__init__ fills them (data a bytearray,
+ *     empty for a remote frame), and the bytes the whole records take; other
+ *     record kinds are skipped, a record cut at the end is left.  Parser(cls)
+ *     raises ValueError unless the fields of `cls` are exactly the slots it
+ *     fills, python-can 4's twelve and sof_timestamp: the caller then builds
+ *     messages through can.Message.__init__.
+ *
+ * Receiver(fifo, sock, parser, channel)(timeout) -> list | None | False
+ *     Sleep in ppoll() until this node's FIFO or the server's socket is
+ *     readable or `timeout` s (None: no limit) have passed; read the FIFO and
+ *     parse it.  The messages (an empty list if another reader took the
+ *     bytes; a record cut by the read waits inside for the rest), None on
+ *     timeout, False when only the socket is readable.
+ *
+ * Sender(busfd, map, lagging, own_fd, parser)(msg) -> True | False | tuple
+ *     One node's send of a plain classic frame (11-bit ID, data, DLC <= 8):
+ *     flock(busfd) ... write the record to every member's FIFO ... count it
+ *     ... unlock, as DirectPort.send does.  True when every write went
+ *     through; False when it does not take the frame (any other kind, a member
+ *     lagging, or the member table changed since set_peers()): nothing
+ *     written, nothing held, and the caller takes the Python path; or
+ *     (time, [(index, errno), ...]) with the lock STILL HELD when some writes
+ *     failed (EAGAIN: a full FIFO; EPIPE: a dead reader): the caller deals
+ *     with those and unlocks.
+ *
+ * The record layout is wire.HEADER, "<BBBHIdd" (25 bytes, little endian);
+ * tests/test_bus_fast.py compares both paths' records byte for byte.
+ */
+#define _GNU_SOURCE
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <structmember.h>
+
+#include <errno.h>
+#include <poll.h>
+#include <stdint.h>
+#include <string.h>
+#include <sys/file.h>
+#include <time.h>
+#include <unistd.h>
+
+#if !defined(__BYTE_ORDER__) || __BYTE_ORDER__ != __ORDER_LITTLE_ENDIAN__
+#error "the record layout is little endian; the Python path serves other hosts"
+#endif
+
+#define HSIZE 25
+#define MAX_PAYLOAD 64
+#define MAX_RECORD (HSIZE + 65535)
+#define KIND_FRAME 1
+#define FLAG_EXT 1
+#define FLAG_RTR 2
+#define FLAG_FD 4
+#define FLAG_BRS 8
+#define FLAG_ESI 16
+#define FLAG_OWN 32
+#define OFF_GENERATION 8
+#define OFF_FRAMES 16
+#define OFF_OVERRUNS 24
+#define MAP_MIN 32
+#define READ_SIZE (1 << 16)
+
+/* a read lands after the previous read's cut record; used with the GIL held only */
+static char read_buf[MAX_RECORD + READ_SIZE];
+
+/* -- common ------------------------------------------------------------------ */
+static int64_t monotonic_ns(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (int64_t)ts.tv_sec * 1000000000 + ts.tv_nsec;
+}
+
+/* time.monotonic()'s value for the same instant: CPython divides the ns count */
+static double ns_to_s(int64_t ns)
+{
+    if (ns % 1000000000 == 0)
+        return (double)(ns / 1000000000);
+    return (double)ns / 1e9;
+}
+
+/* flock; when another node holds it, sleep without the GIL; EINTR runs the
+ * signal handlers (PEP 475) */
+static int lock_bus(int fd)
+{
+    if (flock(fd, LOCK_EX | LOCK_NB) == 0)
+        return 0; /* free: most sends, and releasing the GIL costs more than the lock */
+    for (;;) {
+        int r;
+        Py_BEGIN_ALLOW_THREADS
+        r = flock(fd, LOCK_EX);
+        Py_END_ALLOW_THREADS
+        if (r == 0)
+            return 0;
+        if (errno != EINTR) {
+            PyErr_SetFromErrno(PyExc_OSError);
+            return -1;
+        }
+        if (PyErr_CheckSignals() < 0)
+            return -1;
+    }
+}
+
+static void unlock_bus(int fd)
+{
+    while (flock(fd, LOCK_UN) != 0 && errno == EINTR)
+        ;
+}
+
+static int write_record(int fd, const char *rec, size_t n)
+{
+    for (;;) {
+        if (write(fd, rec, n) >= 0)
+            return 0;
+        if (errno != EINTR)
+            return errno;
+    }
+}
+
+/* -- messages ---------------------------------------------------------------- */
+enum { F_TIMESTAMP, F_ID, F_EXT, F_REMOTE, F_ERROR, F_CHANNEL, F_DLC, F_DATA, F_FD, F_RX,
+       F_BRS, F_ESI, F_SOF, N_FIELDS };
+#define N_CAN_FIELDS F_SOF /* can.Message's own; sof_timestamp is EmbeddedMessage's */
+static const char *field_names[N_FIELDS] = {
+    "timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame",
+    "channel", "dlc", "data", "is_fd", "is_rx", "bitrate_switch", "error_state_indicator",
+    "sof_timestamp"};
+static PyObject *field_str[N_FIELDS]; /* the names, interned */
+
+typedef struct {
+    PyObject_HEAD
+    PyTypeObject *cls;           /* the received messages' class */
+    PyTypeObject *base;          /* its base holding can.Message's slots, or NULL */
+    Py_ssize_t offset[N_FIELDS]; /* of each field's slot in a `cls` object */
+} Parser;
+
+/* the number of slot names the classes of `cls`'s MRO declare, or -1 if one has a
+ * __dict__ or a slot this file does not know */
+static Py_ssize_t count_slots(PyTypeObject *cls)
+{
+    PyObject *mro = cls->tp_mro;
+    Py_ssize_t count = 0;
+    for (Py_ssize_t i = 0; i < PyTuple_GET_SIZE(mro); i++) {
+        PyTypeObject *t = (PyTypeObject *)PyTuple_GET_ITEM(mro, i);
+        if (t == &PyBaseObject_Type)
+            continue;
+        PyObject *slots = PyDict_GetItemString(t->tp_dict, "__slots__");
+        if (slots == NULL || PyUnicode_Check(slots))
+            return -1; /* no __slots__: its objects have a __dict__ */
+        PyObject *seq = PySequence_Fast(slots, "__slots__");
+        if (seq == NULL) {
+            PyErr_Clear();
+            return -1;
+        }
+        for (Py_ssize_t k = 0; k < PySequence_Fast_GET_SIZE(seq); k++) {
+            PyObject *name = PySequence_Fast_GET_ITEM(seq, k);
+            int known = 0;
+            if (!PyUnicode_Check(name))
+                known = -1;
+            else if (PyUnicode_CompareWithASCIIString(name, "__weakref__") == 0)
+                continue;
+            for (int f = 0; f < N_FIELDS && known == 0; f++)
+                known = PyUnicode_CompareWithASCIIString(name, field_names[f]) == 0;
+            if (known != 1) {
+                Py_DECREF(seq);
+                return -1;
+            }
+            count++;
+        }
+        Py_DECREF(seq);
+    }
+    return count;
+}
+
+static int parser_init(Parser *self, PyObject *args, PyObject *kwds)
+{
+    PyObject *cls;
+    static char *kw[] = {"cls", NULL};
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "O!:Parser", kw, &PyType_Type, &cls))
+        return -1;
+    PyTypeObject *t = (PyTypeObject *)cls, *base = t->tp_base;
+    if (count_slots(t) != N_FIELDS) {
+        PyErr_Format(PyExc_ValueError, "%R has other fields than can.Message's and "
+                     "sof_timestamp", cls);
+        return -1;
+    }
+    for (int f = 0; f < N_FIELDS; f++) {
+        PyObject *d = PyObject_GetAttr(cls, field_str[f]);
+        if (d == NULL)
+            return -1;
+        int ok = Py_IS_TYPE(d, &PyMemberDescr_Type)
+            && ((PyMemberDescrObject *)d)->d_member->type == T_OBJECT_EX
+            && !(((PyMemberDescrObject *)d)->d_member->flags & READONLY);
+        if (ok)
+            self->offset[f] = ((PyMemberDescrObject *)d)->d_member->offset;
+        /* a can.Message of the base class has these slots where `cls` has them */
+        if (f < N_CAN_FIELDS && base != NULL
+                && PyDict_GetItemWithError(base->tp_dict, field_str[f]) != d)
+            base = NULL;
+        Py_DECREF(d);
+        if (!ok) {
+            PyErr_Format(PyExc_ValueError, "%R.%s is not a plain slot", cls, field_names[f]);
+            return -1;
+        }
+    }
+    if (PyErr_Occurred())
+        return -1;
+    Py_XSETREF(self->cls, (PyTypeObject *)Py_NewRef(cls));
+    Py_XSETREF(self->base, (PyTypeObject *)Py_XNewRef(base));
+    return 0;
+}
+
+static void parser_dealloc(Parser *self)
+{
+    Py_XDECREF(self->cls);
+    Py_XDECREF(self->base);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static PyObject *new_message(Parser *self, PyObject *channel, const unsigned char *r)
+{
+    unsigned flags = r[1];
+    uint16_t length;
+    uint32_t aid;
+    double sof, eof;
+    memcpy(&length, r + 3, 2);
+    memcpy(&aid, r + 5, 4);
+    memcpy(&sof, r + 9, 8);
+    memcpy(&eof, r + 17, 8);
+    PyObject *m = self->cls->tp_alloc(self->cls, 0);
+    if (m == NULL)
+        return NULL;
+    PyObject *v[N_FIELDS];
+    v[F_TIMESTAMP] = PyFloat_FromDouble(eof);
+    v[F_ID] = PyLong_FromUnsignedLong(aid);
+    v[F_EXT] = PyBool_FromLong(flags & FLAG_EXT);
+    v[F_REMOTE] = PyBool_FromLong(flags & FLAG_RTR);
+    v[F_ERROR] = Py_NewRef(Py_False);
+    v[F_CHANNEL] = Py_NewRef(channel);
+    v[F_DLC] = PyLong_FromLong(r[2]);
+    /* can.Message.__init__: a remote frame's data is an empty bytearray */
+    v[F_DATA] = PyByteArray_FromStringAndSize((const char *)r + HSIZE,
+                                              flags & FLAG_RTR ? 0 : length);
+    v[F_FD] = PyBool_FromLong(flags & FLAG_FD);
+    v[F_RX] = PyBool_FromLong(!(flags & FLAG_OWN));
+    v[F_BRS] = PyBool_FromLong(flags & FLAG_BRS);
+    v[F_ESI] = PyBool_FromLong(flags & FLAG_ESI);
+    v[F_SOF] = PyFloat_FromDouble(sof);
+    int failed = 0;
+    for (int f = 0; f < N_FIELDS; f++) {
+        PyObject **slot = (PyObject **)((char *)m + self->offset[f]);
+        failed |= v[f] == NULL;
+        Py_XSETREF(*slot, v[f]);
+    }
+    if (failed) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}
+
+/* the messages of the whole records in b[0:n]; *used: the bytes they take */
+static PyObject *parse_records(Parser *self, PyObject *channel, const unsigned char *b,
+                               Py_ssize_t n, Py_ssize_t *used)
+{
+    PyObject *out = PyList_New(0);
+    Py_ssize_t off = 0;
+    if (out == NULL)
+        return NULL;
+    while (n - off >= HSIZE) {
+        uint16_t length;
+        memcpy(&length, b + off + 3, 2);
+        if (off + HSIZE + length > n)
+            break;
+        if (b[off] == KIND_FRAME) {
+            PyObject *m = new_message(self, channel, b + off);
+            if (m == NULL || PyList_Append(out, m) < 0) {
+                Py_XDECREF(m);
+                Py_DECREF(out);
+                return NULL;
+            }
+            Py_DECREF(m);
+        }
+        off += HSIZE + length;
+    }
+    *used = off;
+    return out;
+}
+
+static PyObject *parser_call(Parser *self, PyObject *args, PyObject *kwds)
+{
+    PyObject *channel, *bufobj, *result = NULL;
+    if (kwds != NULL || !PyArg_UnpackTuple(args, "Parser", 2, 2, &channel, &bufobj))
+        return NULL;
+    if (self->cls == NULL) {
+        PyErr_SetString(PyExc_RuntimeError, "_fast.Parser was not initialised");
+        return NULL;
+    }
+    Py_buffer buf;
+    if (PyObject_GetBuffer(bufobj, &buf, PyBUF_SIMPLE) < 0)
+        return NULL;
+    Py_ssize_t used;
+    PyObject *out = parse_records(self, channel, buf.buf, buf.len, &used);
+    if (out != NULL) {
+        PyObject *n = PyLong_FromSsize_t(used);
+        if (n != NULL)
+            result = PyTuple_Pack(2, out, n);
+        Py_XDECREF(n);
+        Py_DECREF(out);
+    }
+    PyBuffer_Release(&buf);
+    return result;
+}
+
+static PyTypeObject ParserType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "rig.bus.embedded._fast.Parser",
+    .tp_basicsize = sizeof(Parser),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "Parser(cls)(channel, buf) -> (messages, used)",
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)parser_init,
+    .tp_dealloc = (destructor)parser_dealloc,
+    .tp_call = (ternaryfunc)parser_call,
+};
+
+/* -- receiving --------------------------------------------------------------- */
+typedef struct {
+    PyObject_HEAD
+    int fifo, sock;
+    Parser *parser;
+    PyObject *channel;
+    char *cut;          /* the start of a record the last read cut, MAX_RECORD bytes */
+    Py_ssize_t ncut;
+} Receiver;
+
+static int receiver_init(Receiver *self, PyObject *args, PyObject *kwds)
+{
+    PyObject *parser, *channel;
+    static char *kw[] = {"fifo", "sock", "parser", "channel", NULL};
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "iiO!O:Receiver", kw, &self->fifo,
+                                     &self->sock, &ParserType, &parser, &channel))
+        return -1;
+    if (((Parser *)parser)->cls == NULL) {
+        PyErr_SetString(PyExc_ValueError, "_fast.Receiver: the parser was not initialised");
+        return -1;
+    }
+    if (self->cut == NULL && (self->cut = PyMem_Malloc(MAX_RECORD)) == NULL) {
+        PyErr_NoMemory();
+        return -1;
+    }
+    self->ncut = 0;
+    Py_XSETREF(self->parser, (Parser *)Py_NewRef(parser));
+    Py_XSETREF(self->channel, Py_NewRef(channel));
+    return 0;
+}
+
+static void receiver_dealloc(Receiver *self)
+{
+    Py_XDECREF(self->parser);
+    Py_XDECREF(self->channel);
+    PyMem_Free(self->cut);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static PyObject *receiver_call(Receiver *self, PyObject *args, PyObject *kwds)
+{
+    PyObject *timeout;
+    int64_t deadline = -1;
+    if (kwds != NULL || !PyArg_UnpackTuple(args, "Receiver", 1, 1, &timeout))
+        return NULL;
+    if (self->parser == NULL) {
+        PyErr_SetString(PyExc_RuntimeError, "_fast.Receiver was not initialised");
+        return NULL;
+    }
+    if (timeout != Py_None) {
+        double t = PyFloat_AsDouble(timeout);
+        if (t == -1.0 && PyErr_Occurred())
+            return NULL;
+        deadline = monotonic_ns() + (t > 0 ? (int64_t)(t * 1e9) : 0);
+    }
+    struct pollfd p[2] = {{self->fifo, POLLIN, 0}, {self->sock, POLLIN, 0}};
+    for (;;) {
+        struct timespec ts, *tsp = NULL;
+        if (deadline >= 0) {
+            int64_t left = deadline - monotonic_ns();
+            if (left < 0)
+                left = 0;
+            ts.tv_sec = (time_t)(left / 1000000000);
+            ts.tv_nsec = (long)(left % 1000000000);
+            tsp = &ts;
+        }
+        int r;
+        Py_BEGIN_ALLOW_THREADS
+        r = ppoll(p, 2, tsp, NULL);
+        Py_END_ALLOW_THREADS
+        if (r > 0)
+            break;
+        if (r == 0)
+            Py_RETURN_NONE;
+        if (errno != EINTR)
+            return PyErr_SetFromErrno(PyExc_OSError);
+        if (PyErr_CheckSignals() < 0)
+            return NULL;
+    }
+    if (!p[0].revents)
+        Py_RETURN_FALSE; /* only the server's socket: the caller looks at it */
+    ssize_t got;
+    memcpy(read_buf, self->cut, (size_t)self->ncut);
+    while ((got = read(self->fifo, read_buf + self->ncut, READ_SIZE)) < 0) {
+        if (errno == EAGAIN)
+            return PyList_New(0); /* another thread of this node took them */
+        if (errno != EINTR)
+            return PyErr_SetFromErrno(PyExc_OSError);
+        if (PyErr_CheckSignals() < 0)
+            return NULL;
+    }
+    Py_ssize_t n = self->ncut + got, used;
+    PyObject *out = parse_records(self->parser, self->channel,
+                                  (const unsigned char *)read_buf, n, &used);
+    if (out != NULL) { /* a cut record is shorter than MAX_RECORD: it fits */
+        self->ncut = n - used;
+        memcpy(self->cut, read_buf + used, (size_t)self->ncut);
+    }
+    return out;
+}
+
+static PyTypeObject ReceiverType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "rig.bus.embedded._fast.Receiver",
+    .tp_basicsize = sizeof(Receiver),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "Receiver(fifo, sock, parser, channel)(timeout) -> list | None | False",
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)receiver_init,
+    .tp_dealloc = (destructor)receiver_dealloc,
+    .tp_call = (ternaryfunc)receiver_call,
+};
+
+/* -- sending ----------------------------------------------------------------- */
+typedef struct {
+    PyObject_HEAD
+    int busfd;
+    int own_fd;           /* this node's FIFO (receive_own_messages), else -1 */
+    int has_map;
+    Py_buffer map;        /* the bus file's table, held until close() */
+    PyObject *fds;        /* tuple: the other members' FIFOs */
+    long long generation; /* the table's generation `fds` was read at; -1: none */
+    PyObject *lagging;    /* DirectPort._lagging: while not empty, Python sends */
+    Parser *parser;       /* its slot offsets read a message's fields; or NULL */
+} Sender;
+
+static int sender_init(Sender *self, PyObject *args, PyObject *kwds)
+{
+    PyObject *map, *lagging, *parser;
+    static char *kw[] = {"busfd", "map", "lagging", "own_fd", "parser", NULL};
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "iOO!iO:Sender", kw, &self->busfd, &map,
+                                     &PySet_Type, &lagging, &self->own_fd, &parser))
+        return -1;
+    if (parser != Py_None && !Py_IS_TYPE(parser, &ParserType)) {
+        PyErr_SetString(PyExc_TypeError, "_fast.Sender: parser must be a Parser or None");
+        return -1;
+    }
+    if (self->has_map) {
+        PyBuffer_Release(&self->map);
+        self->has_map = 0;
+    }
+    if (PyObject_GetBuffer(map, &self->map, PyBUF_WRITABLE) < 0)
+        return -1;
+    self->has_map = 1;
+    if (self->map.len < MAP_MIN) {
+        PyErr_SetString(PyExc_ValueError, "_fast.Sender: the bus map is too short");
+        return -1;
+    }
+    Py_XSETREF(self->lagging, Py_NewRef(lagging));
+    Py_XSETREF(self->parser, parser == Py_None ? NULL : (Parser *)Py_NewRef(parser));
+    Py_XSETREF(self->fds, PyTuple_New(0));
+    self->generation = -1;
+    return self->fds == NULL ? -1 : 0;
+}
+
+static void sender_dealloc(Sender *self)
+{
+    if (self->has_map)
+        PyBuffer_Release(&self->map);
+    Py_XDECREF(self->fds);
+    Py_XDECREF(self->lagging);
+    Py_XDECREF(self->parser);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static PyObject *sender_set_peers(Sender *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 2 || !PyTuple_Check(args[0])) {
+        PyErr_SetString(PyExc_TypeError, "set_peers(fds: tuple, generation: int)");
+        return NULL;
+    }
+    long long generation = PyLong_AsLongLong(args[1]);
+    if (generation == -1 && PyErr_Occurred())
+        return NULL;
+    Py_XSETREF(self->fds, Py_NewRef(args[0]));
+    self->generation = generation;
+    Py_RETURN_NONE;
+}
+
+static PyObject *sender_close(Sender *self, PyObject *unused)
+{
+    if (self->has_map) {
+        PyBuffer_Release(&self->map);
+        self->has_map = 0;
+    }
+    Py_RETURN_NONE;
+}
+
+/* a field of `msg` (new reference), or NULL, no exception set, if it has none:
+ * straight from its slot for the parser's classes, else by attribute */
+static PyObject *field(Sender *self, PyObject *msg, int f)
+{
+    Parser *p = self->parser;
+    if (p != NULL && (Py_TYPE(msg) == p->cls || Py_TYPE(msg) == p->base))
+        return Py_XNewRef(*(PyObject **)((char *)msg + p->offset[f]));
+    PyObject *v = PyObject_GetAttr(msg, field_str[f]);
+    if (v == NULL)
+        PyErr_Clear(); /* the Python path raises it where the user expects it */
+    return v;
+}
+
+/* an int field in 0..limit, else -1 */
+static long small_int(Sender *self, PyObject *msg, int f, long limit)
+{
+    PyObject *v = field(self, msg, f);
+    long out = -1;
+    if (v != NULL && PyLong_CheckExact(v)) {
+        out = PyLong_AsLong(v);
+        if (out == -1 && PyErr_Occurred())
+            PyErr_Clear();
+    }
+    Py_XDECREF(v);
+    return out <= limit ? out : -1;
+}
+
+/* 1 and `data` filled if `msg` is a classic data frame with an 11-bit ID and
+ * `dlc` <= 8 data bytes; 0 for anything else (the Python path checks it and
+ * says what is wrong); -1 on an error */
+static int plain_frame(Sender *self, PyObject *msg, long *aid, long *dlc, Py_buffer *data)
+{
+    static const int flags[] = {F_EXT, F_REMOTE, F_ERROR, F_FD, F_BRS, F_ESI};
+    for (size_t i = 0; i < sizeof flags / sizeof flags[0]; i++) {
+        PyObject *v = field(self, msg, flags[i]);
+        Py_XDECREF(v); /* only the pointer is compared from here */
+        if (v != Py_False)
+            return 0;
+    }
+    if ((*aid = small_int(self, msg, F_ID, 0x7FF)) < 0
+            || (*dlc = small_int(self, msg, F_DLC, 8)) < 0)
+        return 0;
+    PyObject *v = field(self, msg, F_DATA);
+    if (v == NULL || !(PyByteArray_CheckExact(v) || PyBytes_CheckExact(v))) {
+        Py_XDECREF(v);
+        return 0;
+    }
+    int got = PyObject_GetBuffer(v, data, PyBUF_SIMPLE);
+    Py_DECREF(v); /* the buffer holds its own reference */
+    if (got < 0)
+        return -1;
+    if (data->len != *dlc) {
+        PyBuffer_Release(data);
+        return 0;
+    }
+    return 1;
+}
+
+static PyObject *sender_call(Sender *self, PyObject *args, PyObject *kwds)
+{
+    PyObject *msg, *failed = NULL, *result = NULL;
+    long aid, dlc;
+    Py_buffer data;
+    char rec[HSIZE + MAX_PAYLOAD];
+
+    if (kwds != NULL || !PyArg_UnpackTuple(args, "Sender", 1, 1, &msg))
+        return NULL;
+    if (!self->has_map || PySet_GET_SIZE(self->lagging))
+        Py_RETURN_FALSE;
+    int plain = plain_frame(self, msg, &aid, &dlc, &data);
+    if (plain <= 0)
+        return plain < 0 ? NULL : Py_NewRef(Py_False);
+
+    char *m = (char *)self->map.buf;
+    PyObject *fds = Py_NewRef(self->fds); /* set_peers may run while the lock is awaited */
+    Py_ssize_t n = PyTuple_GET_SIZE(fds);
+    size_t size = HSIZE + (size_t)data.len;
+    uint16_t length = (uint16_t)data.len;
+    uint32_t id32 = (uint32_t)aid;
+
+    if (lock_bus(self->busfd) < 0)
+        goto done;
+    uint64_t gen;
+    memcpy(&gen, m + OFF_GENERATION, 8);
+    if (gen != (uint64_t)self->generation) { /* the Python path refreshes the table */
+        unlock_bus(self->busfd);
+        result = Py_NewRef(Py_False);
+        goto done;
+    }
+    double now = ns_to_s(monotonic_ns());
+    rec[0] = KIND_FRAME;
+    rec[1] = 0;
+    rec[2] = (char)dlc;
+    memcpy(rec + 3, &length, 2);
+    memcpy(rec + 5, &id32, 4);
+    memcpy(rec + 9, &now, 8);
+    memcpy(rec + 17, &now, 8);
+    memcpy(rec + HSIZE, data.buf, (size_t)data.len);
+
+    for (Py_ssize_t i = 0; i < n; i++) {
+        long fd = PyLong_AsLong(PyTuple_GET_ITEM(fds, i));
+        if (fd == -1 && PyErr_Occurred())
+            goto fail_locked;
+        int err = fd < 0 ? EBADF : write_record((int)fd, rec, size);
+        if (!err)
+            continue;
+        if (failed == NULL && (failed = PyList_New(0)) == NULL)
+            goto fail_locked;
+        PyObject *item = Py_BuildValue("(ni)", i, err);
+        if (item == NULL || PyList_Append(failed, item) < 0) {
+            Py_XDECREF(item);
+            goto fail_locked;
+        }
+        Py_DECREF(item);
+    }
+    if (failed != NULL) { /* the lock stays held: the caller finishes and unlocks */
+        result = Py_BuildValue("(dO)", now, failed);
+        if (result == NULL)
+            goto fail_locked;
+        goto done;
+    }
+    uint64_t lost = 0;
+    if (self->own_fd >= 0) {
+        rec[1] = FLAG_OWN;
+        int err = write_record(self->own_fd, rec, size);
+        if (err == EAGAIN)
+            lost = 1; /* this node does not read its own FIFO */
+        else if (err) {
+            errno = err;
+            PyErr_SetFromErrno(PyExc_OSError);
+            goto fail_locked;
+        }
+    }
+    uint64_t frames, overruns;
+    memcpy(&frames, m + OFF_FRAMES, 8);
+    memcpy(&overruns, m + OFF_OVERRUNS, 8);
+    frames += 1;
+    overruns += lost;
+    memcpy(m + OFF_FRAMES, &frames, 8);
+    memcpy(m + OFF_OVERRUNS, &overruns, 8);
+    unlock_bus(self->busfd);
+    result = Py_NewRef(Py_True);
+    goto done;
+
+fail_locked:
+    unlock_bus(self->busfd);
+done:
+    Py_DECREF(fds);
+    Py_XDECREF(failed);
+    PyBuffer_Release(&data);
+    return result;
+}
+
+static PyMethodDef sender_methods[] = {
+    {"set_peers", (PyCFunction)(void (*)(void))sender_set_peers, METH_FASTCALL,
+     "set_peers(fds, generation): the members' FIFOs as of that table generation"},
+    {"close", (PyCFunction)sender_close, METH_NOARGS, "release the bus map"},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject SenderType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "rig.bus.embedded._fast.Sender",
+    .tp_basicsize = sizeof(Sender),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "Sender(busfd, map, lagging, own_fd, parser)(msg) -> True | False | tuple",
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)sender_init,
+    .tp_dealloc = (destructor)sender_dealloc,
+    .tp_call = (ternaryfunc)sender_call,
+    .tp_methods = sender_methods,
+};
+
+/* -- the module -------------------------------------------------------------- */
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "rig.bus.embedded._fast",
+    "The embedded bus's per-frame path in C (see _fast.c).", -1, NULL, NULL, NULL, NULL, NULL,
+};
+
+PyMODINIT_FUNC PyInit__fast(void)
+{
+    for (int f = 0; f < N_FIELDS; f++)
+        if ((field_str[f] = PyUnicode_InternFromString(field_names[f])) == NULL)
+            return NULL;
+    PyTypeObject *types[] = {&ParserType, &ReceiverType, &SenderType};
+    for (size_t i = 0; i < sizeof types / sizeof types[0]; i++)
+        if (PyType_Ready(types[i]) < 0)
+            return NULL;
+    PyObject *m = PyModule_Create(&module);
+    if (m == NULL)
+        return NULL;
+    if (PyModule_AddObjectRef(m, "Parser", (PyObject *)&ParserType) < 0
+            || PyModule_AddObjectRef(m, "Receiver", (PyObject *)&ReceiverType) < 0
+            || PyModule_AddObjectRef(m, "Sender", (PyObject *)&SenderType) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}
