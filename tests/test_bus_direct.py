@@ -248,3 +248,27 @@ def test_recv_filters_and_logs_as_python_can_does(nodes, caplog, log_level):
     finally:
         rx.shutdown()
         tx.shutdown()
+
+
+def test_nodes_are_written_before_the_counting_server(nodes):
+    """A waiting receiver's FIFO comes before the server's, also for a node that joins late."""
+    buses = [EmbeddedBus("t", timing="ideal", linger=0.3) for _ in range(2)]
+    msg = can.Message(arbitration_id=0x5, is_extended_id=False, data=b"\x01")
+    try:
+        port = buses[0]._direct
+
+        def states() -> list[int]:
+            slots = [direct.SLOT.unpack_from(port._map, direct.HEAD.size + i * direct.SLOT.size)
+                     for i in range(direct.MAX_NODES)]
+            by_token = {tok: state for state, _pid, tok in slots if state}
+            return [by_token[tok] for tok in port._peers]
+
+        buses[0].send(msg)
+        assert states() == [direct._USED, direct._COUNTER]
+        buses.append(EmbeddedBus("t", timing="ideal", linger=0.3))
+        buses[0].send(msg)
+        assert states() == [direct._USED, direct._USED, direct._COUNTER]
+        assert [b.recv(1).data for b in buses[1:]] == [bytearray(b"\x01")] * 2
+    finally:
+        for bus in buses:
+            bus.shutdown()

@@ -367,6 +367,20 @@ class EmbeddedBus(can.BusABC):
         """python-can's ``recv``; without filters, straight from this bus (the 1 ms path)."""
         if self._filters is not None or _RECV_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):
             return super().recv(timeout)  # filtering and python-can's receive log
+        rx, receive = self._rx, self._receiver
+        if receive is not None and not rx:  # ideal timing, the C path: most calls end here
+            t0 = 0.0 if timeout is None else time.monotonic()
+            try:
+                got = receive(timeout)
+            except OSError as exc:
+                raise BusError(f"embedded bus channel {self.channel!r}: {exc}") from exc
+            if got:
+                rx.extend(got)
+                return rx.popleft()
+            if got is None:
+                return None
+            if timeout is not None:  # the socket spoke, or the bytes went: wait on
+                timeout = max(0.0, t0 + timeout - time.monotonic())
         return self._recv_internal(timeout)[0]
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:

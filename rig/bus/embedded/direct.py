@@ -22,6 +22,14 @@ reads its copy in batches to count every frame for ``rig bus
 stats``, and relays between direct nodes and nodes on its socket (none, with
 this package's client).
 
+The per-frame steps (lock, write to each FIFO, count; wait, read, parse) also
+exist in C, :mod:`rig.bus.embedded._fast`, which pip builds where there is a
+compiler: a node's plain classic frames go through its ``Sender`` and its
+receives through a ``Receiver`` (see ``client.py``).  They follow this file's
+rules; anything unusual (another kind of frame, a full FIFO, a dead reader, a
+new member) comes back here.  ``HILRIG_PURE_PYTHON=1`` keeps all of it in
+Python.
+
 A receiver that does not read fills its FIFO (1 MiB, about 30,000 frames); a
 sender waits up to :data:`FULL_WAIT_S` for room, as a node waits on a
 saturated bus, then drops the frame for that receiver only and counts an rx
@@ -59,7 +67,7 @@ MAX_NODES = 64
 SIZE = HEAD.size + MAX_NODES * SLOT.size
 PIPE_SIZE = 1 << 20
 FULL_WAIT_S = 0.2
-_FREE, _USED = 0, 1
+_FREE, _USED, _COUNTER = 0, 1, 2  # slot states; _COUNTER: the server, written last
 
 
 def available() -> bool:
@@ -111,8 +119,10 @@ def _alive(pid: int) -> bool:
 class DirectPort:
     """One node's membership: its FIFO to read, the others' FIFOs to write."""
 
-    def __init__(self, channel: str) -> None:
+    def __init__(self, channel: str, counter: bool = False) -> None:
+        """``counter``: the server's membership, only counting: others write to it last."""
         self.channel = channel
+        self._state = _COUNTER if counter else _USED
         self.token = int.from_bytes(os.urandom(8), "little") or 1
         self._fifo = fifo_dir(channel) / f"{self.token:016x}"
         self._fd = -1
@@ -162,7 +172,7 @@ class DirectPort:
             off = HEAD.size + i * SLOT.size
             state, owner, _ = SLOT.unpack_from(m, off)
             if state == _FREE or not _alive(owner):
-                SLOT.pack_into(m, off, _USED, pid, self.token)
+                SLOT.pack_into(m, off, self._state, pid, self.token)
                 self._bump()
                 return i
         raise BusError(f"embedded bus channel {self.channel!r}: {MAX_NODES} nodes already")
@@ -195,11 +205,12 @@ class DirectPort:
         (fifo_dir(self.channel) / f"{token:016x}").unlink(missing_ok=True)
 
     def _refresh(self) -> None:
-        live = {}
+        nodes, counters = {}, {}
         for i in range(MAX_NODES):
             state, _pid, tok = SLOT.unpack_from(self._map, HEAD.size + i * SLOT.size)
             if state != _FREE and tok != self.token:
-                live[tok] = None
+                (counters if state == _COUNTER else nodes)[tok] = None
+        live = nodes | counters  # nodes first: a waiting receiver wakes one write sooner
         for tok in [t for t in self._peers if t not in live]:
             self._forget(tok)
         for tok in live:
@@ -210,6 +221,7 @@ class DirectPort:
                                            os.O_WRONLY | os.O_NONBLOCK)
             except OSError:  # ENXIO: no reader; ENOENT: gone: a dead node's slot
                 self._free(tok)
+        self._peers = {tok: self._peers[tok] for tok in live if tok in self._peers}
         self._generation = HEAD.unpack_from(self._map)[1]
         self._peers_changed()
 

@@ -115,7 +115,7 @@ class BusServer:
         self._listener = sock
         if self.direct:
             direct.create(self.channel)
-            self._port = direct.DirectPort(self.channel)  # a member: it counts every frame
+            self._port = direct.DirectPort(self.channel, counter=True)  # it counts every frame
 
     def close(self) -> None:
         if self._listener is not None:
