@@ -370,10 +370,7 @@ class EmbeddedBus(can.BusABC):
         rx, receive = self._rx, self._receiver
         if receive is not None and not rx:  # ideal timing, the C path: most calls end here
             t0 = 0.0 if timeout is None else time.monotonic()
-            try:
-                got = receive(timeout)
-            except OSError as exc:
-                raise BusError(f"embedded bus channel {self.channel!r}: {exc}") from exc
+            got = self._receive_c(timeout)
             if got:
                 rx.extend(got)
                 return rx.popleft()
@@ -407,16 +404,20 @@ class EmbeddedBus(can.BusABC):
             if rx:
                 return rx.popleft(), False
 
+    def _receive_c(self, timeout: float | None) -> list | None | bool:
+        """One wait of the C receiver: messages, None (timed out), False (the socket spoke)."""
+        try:
+            return self._receiver(timeout)  # type: ignore[misc]
+        except OSError as exc:
+            raise BusError(f"embedded bus channel {self.channel!r}: {exc}") from exc
+
     def _recv_direct(self, deadline: float | None) -> tuple[can.Message | None, bool]:
         rx, fds, receive = self._rx, self._direct_fds, self._receiver
         fifo, sock = fds
         while True:
             left = None if deadline is None else deadline - time.monotonic()
             if receive is not None:  # the C path: wait, read, parse in one call
-                try:
-                    got = receive(left)
-                except OSError as exc:
-                    raise BusError(f"embedded bus channel {self.channel!r}: {exc}") from exc
+                got = self._receive_c(left)
                 if got:
                     rx.extend(got)
                     return rx.popleft(), False
