@@ -6,7 +6,10 @@
    bus in ``ideal`` and ``bitrate`` timing beside a raw Unix-socket echo;
    the runs alternate (raw, ideal, bitrate, raw, ...) so drifting noise hits all;
    ``ideal-python`` is the bus with its per-frame path in Python
-   (``HILRIG_PURE_PYTHON=1``), beside the C path that pip builds;
+   (``HILRIG_PURE_PYTHON=1``), beside the C path that pip builds; both build a
+   new can.Message per frame, as the rig's nodes do; ``ideal-reused`` builds
+   none in the timed path (the echo sends back the message it received, as the
+   raw echo sends back its bytes): the transport alone;
 2. sustained throughput, 1 sender and 3 receivers, no frame lost: ``ideal``
    beside a raw Unix-socket stream of the same records; ``bitrate`` at
    1 Mbit/s beside the analytic frame rate of the frames sent;
@@ -48,7 +51,7 @@ def _msg(ident: int, payload: bytes) -> can.Message:
 
 
 # -- latency -------------------------------------------------------------------
-def _bus_echo(channel: str, timing: str, ready, out) -> None:
+def _bus_echo(channel: str, timing: str, reuse: bool, ready, out) -> None:
     bus = EmbeddedBus(channel, timing=timing, linger=0.3)
     oneway = []
     ready.set()
@@ -58,7 +61,11 @@ def _bus_echo(channel: str, timing: str, ready, out) -> None:
         if m.arbitration_id == 0x7FF:
             break
         oneway.append(now - STAMP.unpack_from(m.data)[0])
-        bus.send(_msg(0x101, bytes(m.data)))
+        if reuse:  # back what it received, as the raw echo does with its bytes
+            m.arbitration_id = 0x101
+            bus.send(m)
+        else:  # a new can.Message per frame, as the rig's nodes build theirs
+            bus.send(_msg(0x101, bytes(m.data)))
     bus.shutdown()
     out.put(oneway)
 
@@ -80,24 +87,35 @@ def _raw_echo(path: str, ready, out) -> None:
         sock.sendall(buf)
 
 
-def latency_bus(ctx, timing: str, n: int, channel: str, pure: bool = False
-                ) -> tuple[list, list]:
-    """Round trips between this process and an echo; ``pure``: the Python per-frame path."""
+def latency_bus(ctx, timing: str, n: int, channel: str, pure: bool = False,
+                reuse: bool = False) -> tuple[list, list]:
+    """Round trips between this process and an echo.
+
+    ``pure``: the Python per-frame path.  ``reuse``: no can.Message built in
+    the timed path (the ping's is built before the clock starts, the echo sends
+    back the one it received): the transport alone, as the raw echo measures it.
+    """
     ready, out = ctx.Event(), ctx.Queue()
     if pure:
         os.environ[wire.PURE_ENV] = "1"  # this node, its echo and their server
     try:
         bus = EmbeddedBus(channel, timing=timing, linger=0.3)
-        echo = ctx.Process(target=_bus_echo, args=(channel, timing, ready, out), daemon=True)
+        echo = ctx.Process(target=_bus_echo, args=(channel, timing, reuse, ready, out),
+                           daemon=True)
         echo.start()
     finally:
         os.environ.pop(wire.PURE_ENV, None)
     ready.wait()
     rtt = []
+    ping = _msg(0x100, b"")
     for i in range(n):
         time.sleep(PING_GAP_S)
         t0 = time.monotonic()
-        bus.send(_msg(0x100, STAMP.pack(t0)))
+        if reuse:
+            ping.data[:8] = STAMP.pack(t0)
+            bus.send(ping)
+        else:
+            bus.send(_msg(0x100, STAMP.pack(t0)))
         m = bus.recv(5)
         assert m is not None and m.arbitration_id == 0x101, "echo lost"
         rtt.append(time.monotonic() - t0)
@@ -265,7 +283,7 @@ def main() -> int:
     parser.add_argument("--short", action="store_true", help="a quick run (CI)")
     parser.add_argument("--rounds", type=int, default=5, help="interleaved latency rounds")
     args = parser.parse_args()
-    pings = 300 if args.short else 5000
+    pings = 300 if args.short else 10_000
     if args.rounds < 1:
         parser.error("--rounds must be at least 1")
     n_ideal = 10_000 if args.short else 60_000
@@ -275,14 +293,15 @@ def main() -> int:
     os.environ["HILRIG_RUNTIME_DIR"] = tmp  # private servers, inherited by the children
 
     lat: dict[str, tuple[list, list]] = {k: ([], []) for k in ("raw", "relay", "ideal",
-                                                               "ideal-python", "bitrate")}
+                                                               "ideal-python", "ideal-reused",
+                                                               "bitrate")}
     p99s: dict[str, list[float]] = {k: [] for k in lat}  # round trip p99 of each round
     for rnd in range(args.rounds):  # interleaved rounds: drifting noise hits every contestant
         for name in lat:
             ow, rtt = latency_raw(ctx, pings // args.rounds, tmp, name == "relay") \
                 if name in ("raw", "relay") else \
                 latency_bus(ctx, name.split("-")[0], pings // args.rounds, f"lat-{name}-{rnd}",
-                            pure=name.endswith("-python"))
+                            pure=name.endswith("-python"), reuse=name.endswith("-reused"))
             lat[name][0].extend(ow)
             lat[name][1].extend(rtt)
             p99s[name].append(float(np.percentile(rtt, 99)))
