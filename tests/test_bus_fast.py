@@ -10,6 +10,7 @@ import time
 
 import can
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from rig.bus.embedded import client, direct, wire
 from rig.bus.embedded.client import EmbeddedBus
@@ -341,3 +342,38 @@ def test_the_sender_reads_a_message_of_either_class_from_its_slots(nodes, cls):
     finally:
         tx.shutdown()
         rx.shutdown()
+
+
+_records = st.lists(st.tuples(
+    st.sampled_from([wire.FRAME, wire.FRAME, wire.FRAME, wire.STATS, 99]),
+    st.integers(0, 63), st.integers(0, 255), st.integers(0, 0xFFFFFFFF),
+    st.floats(allow_nan=False), st.floats(allow_nan=False), st.binary(max_size=80)),
+    max_size=6)
+
+
+@settings(max_examples=300, deadline=None)
+@given(records=_records, cuts=st.lists(st.integers(0, 600), max_size=4), junk=st.binary(max_size=40))
+def test_the_c_parser_reads_any_stream_as_the_python_one(records, cuts, junk):
+    """Any records (any kind, flags, DLC, ID, times, payload), cut anywhere, junk at the end."""
+    parse = _fast().Parser(client.EmbeddedMessage)
+    stream = b"".join(wire.HEADER.pack(kind, flags, dlc, len(p), aid, t1, t2) + p
+                      for kind, flags, dlc, aid, t1, t2, p in records) + junk
+    pieces, last = [], 0
+    for cut in sorted(c % (len(stream) + 1) for c in cuts) + [len(stream)]:
+        pieces.append(stream[last:cut])
+        last = cut
+    c_buf, c_msgs = bytearray(), []
+    py_buf, py_msgs = bytearray(), []
+    for piece in pieces:
+        c_buf += piece
+        msgs, used = parse("t", c_buf)
+        del c_buf[:used]
+        c_msgs += msgs
+        py_buf += piece
+        recs, used = wire.split_records(py_buf)
+        del py_buf[:used]
+        py_msgs += [client._message("t", fl, dlc, aid, t1, t2, p)
+                    for kind, fl, dlc, aid, t1, t2, p in recs if kind == wire.FRAME]
+    assert c_buf == py_buf
+    assert [[getattr(m, f) for f in FIELDS] for m in c_msgs] == \
+        [[getattr(m, f) for f in FIELDS] for m in py_msgs]
