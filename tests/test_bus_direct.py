@@ -188,14 +188,14 @@ def test_records_parse_whole_or_cut_anywhere(per_frame_path, cut):
     from collections import deque
     from types import SimpleNamespace
 
-    from rig.bus.embedded import client
+    from rig.bus.embedded import messages
 
     stream = (_record(0x123, 0, b"\x01\x02", 1.0)
               + _record(0x1ABCDE, wire.EXT | wire.OWN, bytes(range(8)), 2.0)
               + wire.HEADER.pack(wire.STATS, 0, 0, 3, 0, 0.0, 0.0) + b"{}\n"  # not a frame
               + _record(0x7FF, wire.FD | wire.BRS | wire.ESI, bytes(12), 3.0))
     node = SimpleNamespace(channel="t", _rx=deque(),
-                           _frames=client._c_parser() if per_frame_path == "c" else None)
+                           _frames=messages.c_parser() if per_frame_path == "c" else None)
     buf = bytearray()
     pieces = [stream] if cut is None else [stream[:cut], stream[cut:]]
     for piece in pieces:
@@ -213,13 +213,13 @@ def test_records_parse_whole_or_cut_anywhere(per_frame_path, cut):
 
 def test_message_factory_matches_keyword_construction(monkeypatch):
     """Positional construction (python-can 4's order) builds what the keywords build."""
-    from rig.bus.embedded import client
+    from rig.bus.embedded import messages
 
-    assert client._new_message is client.EmbeddedMessage  # this python-can's order matches
+    assert messages.new_message is messages.EmbeddedMessage  # this python-can's order matches
     args = (1.5, 0x42, True, False, False, "t", 3, b"abc", False, True, False, False)
-    fast = client._new_message(*args)
-    monkeypatch.setattr(client.inspect, "signature", lambda f: inspect.Signature())  # no order
-    slow = client._message_factory()(*args)  # the fallback: keywords by name
+    fast = messages.new_message(*args)
+    monkeypatch.setattr(messages.inspect, "signature", lambda f: inspect.Signature())  # no order
+    slow = messages.message_factory()(*args)  # the fallback: keywords by name
     assert slow.equals(fast, timestamp_delta=None) and slow.timestamp == 1.5
     assert slow.channel == "t" and bytes(slow.data) == b"abc" and slow.dlc == 3
 

@@ -12,7 +12,7 @@ import can
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from rig.bus.embedded import client, direct, wire
+from rig.bus.embedded import direct, messages, wire
 from rig.bus.embedded.client import EmbeddedBus
 from rig.errors import FrameError
 
@@ -30,7 +30,7 @@ def test_the_c_path_is_built_where_a_compiler_is():
         pytest.skip("no C compiler here: the Python path serves")
     from rig.bus.embedded import _fast  # noqa: F401  (ImportError: not built)
 
-    assert client._c_parser() is not None  # and it accepts this python-can's Message
+    assert messages.c_parser() is not None  # and it accepts this python-can's Message
 
 
 RECORDS = [  # (flags, dlc, arbitration_id, payload)
@@ -51,20 +51,20 @@ FIELDS = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "i
 
 @pytest.mark.parametrize("flags,dlc,aid,payload", RECORDS)
 def test_c_messages_are_what_can_message_builds(flags, dlc, aid, payload):
-    parse = _fast().Parser(client.EmbeddedMessage)
+    parse = _fast().Parser(messages.EmbeddedMessage)
     rec = wire.HEADER.pack(wire.FRAME, flags, dlc, len(payload), aid, 12.5, 12.75) + payload
     msgs, used = parse("rig0", rec)
-    want = client._message("rig0", flags, dlc, aid, 12.5, 12.75, payload)  # via __init__
+    want = messages.from_record("rig0", flags, dlc, aid, 12.5, 12.75, payload)  # via __init__
     assert used == len(rec) and len(msgs) == 1
     got = msgs[0]
-    assert type(got) is client.EmbeddedMessage
+    assert type(got) is messages.EmbeddedMessage
     assert [(f, getattr(got, f)) for f in FIELDS] == [(f, getattr(want, f)) for f in FIELDS]
     assert [type(getattr(got, f)) for f in FIELDS] == [type(getattr(want, f)) for f in FIELDS]
     assert got.equals(want, timestamp_delta=0)
 
 
 def test_the_parser_leaves_a_cut_record_and_skips_other_kinds():
-    parse = _fast().Parser(client.EmbeddedMessage)
+    parse = _fast().Parser(messages.EmbeddedMessage)
     one = wire.HEADER.pack(wire.FRAME, 0, 2, 2, 0x10, 1.0, 1.0) + b"\x01\x02"
     other = wire.HEADER.pack(wire.STATS, 0, 0, 2, 0, 0.0, 0.0) + b"{}"
     stream = one + other + one
@@ -75,11 +75,11 @@ def test_the_parser_leaves_a_cut_record_and_skips_other_kinds():
         assert len(msgs) == (cut >= len(one)) + (cut == len(stream))
 
 
-class _ExtraField(client.EmbeddedMessage):
+class _ExtraField(messages.EmbeddedMessage):
     __slots__ = ("extra",)
 
 
-class _WithDict(client.EmbeddedMessage):
+class _WithDict(messages.EmbeddedMessage):
     pass
 
 
@@ -101,11 +101,11 @@ def test_the_parser_is_not_used_for_a_message_class_it_cannot_fill(monkeypatch):
         raise ValueError("other fields")
 
     monkeypatch.setattr(fast, "Parser", refuse)
-    client._c_parser.cache_clear()
+    messages.c_parser.cache_clear()
     try:
-        assert client._c_parser() is None
+        assert messages.c_parser() is None
     finally:
-        client._c_parser.cache_clear()
+        messages.c_parser.cache_clear()
 
 
 def _pair(**rx_args):
@@ -248,7 +248,7 @@ def test_the_sender_reports_a_full_fifo_and_keeps_the_lock(nodes, monkeypatch):
 def _receiver(fast):
     r, w = os.pipe()
     a, b = socket.socketpair()
-    parse = fast.Parser(client.EmbeddedMessage)
+    parse = fast.Parser(messages.EmbeddedMessage)
     return fast.Receiver(r, a.fileno(), parse, "t"), (r, w, a, b)
 
 
@@ -320,7 +320,7 @@ def test_the_receiver_runs_signal_handlers_and_lets_their_exception_out():
         _close(ends)
 
 
-@pytest.mark.parametrize("cls", [client.EmbeddedMessage, can.Message])
+@pytest.mark.parametrize("cls", [messages.EmbeddedMessage, can.Message])
 def test_the_sender_reads_a_message_of_either_class_from_its_slots(nodes, cls):
     """can.Message and EmbeddedMessage objects (a received one sent on) go the C way."""
     _fast()
@@ -328,8 +328,8 @@ def test_the_sender_reads_a_message_of_either_class_from_its_slots(nodes, cls):
     try:
         tx.send(can.Message(arbitration_id=1, is_extended_id=False))  # the table is read
         rx.recv(1)
-        msg = client._message("t", 0, 2, 0x33, 0.0, 0.0, b"\x05\x06") \
-            if cls is client.EmbeddedMessage else \
+        msg = messages.from_record("t", 0, 2, 0x33, 0.0, 0.0, b"\x05\x06") \
+            if cls is messages.EmbeddedMessage else \
             can.Message(arbitration_id=0x33, is_extended_id=False, data=b"\x05\x06")
         assert type(msg) is cls
         assert tx._sender(msg) is True
@@ -355,7 +355,7 @@ _records = st.lists(st.tuples(
 @given(records=_records, cuts=st.lists(st.integers(0, 600), max_size=4), junk=st.binary(max_size=40))
 def test_the_c_parser_reads_any_stream_as_the_python_one(records, cuts, junk):
     """Any records (any kind, flags, DLC, ID, times, payload), cut anywhere, junk at the end."""
-    parse = _fast().Parser(client.EmbeddedMessage)
+    parse = _fast().Parser(messages.EmbeddedMessage)
     stream = b"".join(wire.HEADER.pack(kind, flags, dlc, len(p), aid, t1, t2) + p
                       for kind, flags, dlc, aid, t1, t2, p in records) + junk
     pieces, last = [], 0
@@ -372,7 +372,7 @@ def test_the_c_parser_reads_any_stream_as_the_python_one(records, cuts, junk):
         py_buf += piece
         recs, used = wire.split_records(py_buf)
         del py_buf[:used]
-        py_msgs += [client._message("t", fl, dlc, aid, t1, t2, p)
+        py_msgs += [messages.from_record("t", fl, dlc, aid, t1, t2, p)
                     for kind, fl, dlc, aid, t1, t2, p in recs if kind == wire.FRAME]
     assert c_buf == py_buf
     assert [[getattr(m, f) for f in FIELDS] for m in c_msgs] == \

@@ -17,178 +17,27 @@ while this node already has 256 frames waiting (a full TX FIFO).  In
 
 from __future__ import annotations
 
-import functools
-import inspect
 import json
 import logging
 import os
 import select
 import socket
-import subprocess
-import sys
 import threading
 import time
 from collections import deque
-from pathlib import Path
 from typing import Any
 
 import can
 
-from rig.bus.embedded import wire
+from rig.bus.embedded import connect, messages, wire
+from rig.bus.embedded.messages import EmbeddedMessage
 from rig.errors import BusError, ConfigError, FrameError
 
 _HSIZE = wire.HEADER.size
 _RECV_LOG = logging.getLogger("can.bus")  # where BusABC.recv logs each received frame
 _HEADER_UNPACK = wire.HEADER.unpack_from
-_PACKAGE_ROOT = str(Path(__file__).resolve().parents[3])  # holds the ``rig`` package
 DEFAULT_CHANNEL = "rig0"
 DEFAULT_BITRATE = 1_000_000
-
-
-class EmbeddedMessage(can.Message):
-    """A received frame with its start-of-frame bus time as well."""
-
-    __slots__ = ("sof_timestamp",)
-
-
-# can.Message's parameters in python-can 4's order.  Twelve keywords cost four times
-# what positional arguments do, on every received frame; if a python-can release
-# reorders them, the keywords are used instead.
-_MESSAGE_ARGS = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame",
-                 "is_error_frame", "channel", "dlc", "data", "is_fd", "is_rx", "bitrate_switch",
-                 "error_state_indicator")
-
-
-def _message_factory() -> Any:
-    if tuple(inspect.signature(can.Message.__init__).parameters)[1:13] == _MESSAGE_ARGS:
-        return EmbeddedMessage
-    return lambda *args: EmbeddedMessage(**dict(zip(_MESSAGE_ARGS, args)))
-
-
-_new_message = _message_factory()
-
-
-@functools.cache
-def _c_parser() -> Any:
-    """The C parser of FRAME records (rig.bus.embedded._fast), or None.
-
-    None where it was not built, or where this python-can's Message has other
-    fields than the ones it fills.
-    """
-    try:
-        from rig.bus.embedded import _fast
-    except ImportError:
-        return None
-    try:
-        return _fast.Parser(EmbeddedMessage)
-    except ValueError:  # a python-can whose Message has other fields
-        return None
-
-
-def _message(channel: Any, flags: int, dlc: int, aid: int, sof: float, eof: float,
-             payload: bytes) -> EmbeddedMessage:
-    """The received frame of a FRAME record."""
-    if flags:
-        msg = _new_message(eof, aid, flags & wire.EXT != 0, flags & wire.RTR != 0, False,
-                           channel, dlc, payload, flags & wire.FD != 0, not flags & wire.OWN,
-                           flags & wire.BRS != 0, flags & wire.ESI != 0)
-    else:  # a classic data frame with an 11-bit ID, most frames: constants save 2,000
-        # of a send+receive's ~50,000 instructions (callgrind)
-        msg = _new_message(eof, aid, False, False, False, channel, dlc, payload, False, True,
-                           False, False)
-    msg.sof_timestamp = sof
-    return msg
-
-
-def _handshake_flags(fd: bool | None, timing: str | None, own: bool, monitor: bool) -> int:
-    flags = wire.H_MONITOR if monitor else 0
-    if own:
-        flags |= wire.H_OWN
-    if fd is not None:
-        flags |= wire.H_FD_GIVEN | (wire.H_FD if fd else 0)
-    if timing is not None:
-        flags |= wire.H_TIMING_GIVEN | (wire.H_IDEAL if timing == "ideal" else 0)
-    return flags
-
-
-def _recv_record(sock: socket.socket, buf: bytearray, what: str) -> tuple:
-    """One control record (blocking, with the socket's timeout); rest stays in ``buf``."""
-    while True:
-        if len(buf) >= _HSIZE:
-            head = wire.HEADER.unpack_from(buf)
-            end = _HSIZE + head[3]
-            if len(buf) >= end:
-                payload = bytes(buf[_HSIZE:end])
-                del buf[:end]
-                return head + (payload,)
-        try:
-            data = sock.recv(1 << 16)
-        except socket.timeout:
-            raise BusError(f"{what}: the server did not answer") from None
-        if not data:
-            raise ConnectionResetError(f"{what}: the server closed the connection")
-        buf += data
-
-
-def _hello(sock: socket.socket, buf: bytearray, channel: str, *, bitrate: int | None,
-           data_bitrate: int | None, fd: bool | None, timing: str | None, own: bool,
-           monitor: bool) -> tuple:
-    sock.sendall(wire.HEADER.pack(wire.HELLO, _handshake_flags(fd, timing, own, monitor), 0, 0,
-                                  bitrate or 0, float(data_bitrate or 0), float(wire.VERSION)))
-    kind, flags, _, _, rate, data_rate, _, payload = _recv_record(
-        sock, buf, f"embedded bus channel {channel!r}")
-    if kind == wire.REFUSE:
-        raise BusError(f"embedded bus channel {channel!r} refused the connection: "
-                       f"{payload.decode(errors='replace')}; open it with the bus's settings "
-                       f"(see `rig bus stats --channel {channel}`) or stop its server")
-    if kind != wire.WELCOME:
-        raise BusError(f"embedded bus channel {channel!r}: unexpected answer {kind}")
-    return bool(flags & wire.H_FD), "ideal" if flags & wire.H_IDEAL else "bitrate", rate, \
-        int(data_rate), bool(flags & wire.H_DIRECT)
-
-
-def _start_server(channel: str, bitrate: int, data_bitrate: int | None, fd: bool, timing: str,
-                  linger: float, timeout: float) -> None:
-    """Start a detached server for ``channel`` and wait until it listens."""
-    cmd = [sys.executable, "-m", "rig.bus.embedded.server", "--channel", channel,
-           "--bitrate", str(bitrate), "--timing", timing, "--auto", "--linger", str(linger)]
-    if fd:
-        cmd.append("--fd")
-    if data_bitrate:
-        cmd += ["--data-bitrate", str(data_bitrate)]
-    if hasattr(os, "fork"):
-        cmd.append("--detach")
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (_PACKAGE_ROOT, env.get("PYTHONPATH")) if p)
-    log_path = wire.runtime_dir() / f"{channel}.log"
-    r, w = os.pipe()
-    try:
-        with open(log_path, "ab") as log:
-            proc = subprocess.Popen(cmd + ["--ready-fd", str(w)], pass_fds=(w,), env=env,
-                                    stdin=subprocess.DEVNULL, stdout=log, stderr=log)
-        os.close(w)
-        w = -1
-        answer = b""
-        deadline = time.monotonic() + timeout
-        while not answer.endswith(b"\n"):
-            ready, _, _ = select.select([r], [], [], max(0.0, deadline - time.monotonic()))
-            chunk = os.read(r, 512) if ready else b""
-            if not chunk:
-                break
-            answer += chunk
-        if hasattr(os, "fork"):
-            proc.wait(timeout)  # the forking parent, gone at once (else: the server itself)
-    except (OSError, subprocess.SubprocessError) as exc:
-        raise BusError(f"cannot start the embedded bus server for channel {channel!r}: "
-                       f"{exc}") from exc
-    finally:
-        os.close(r)
-        if w >= 0:
-            os.close(w)
-    if answer.strip() != b"ok":
-        why = answer.decode(errors="replace").strip() or "it exited without a word"
-        raise BusError(f"the embedded bus server for channel {channel!r} did not start ({why}); "
-                       f"see {log_path}")
 
 
 class EmbeddedBus(can.BusABC):
@@ -238,7 +87,7 @@ class EmbeddedBus(can.BusABC):
         self._own = bool(receive_own_messages)
         self._direct = None
         self._sender = self._receiver = None  # the C path's, in ideal timing
-        self._frames = None if os.environ.get(wire.PURE_ENV) else _c_parser()
+        self._frames = None if os.environ.get(wire.PURE_ENV) else messages.c_parser()
         self._sock = self._connect(bitrate, data_bitrate, fd, timing, linger, start_server,
                                    connect_timeout)
         if self._offered_direct:
@@ -270,7 +119,7 @@ class EmbeddedBus(can.BusABC):
                     try:
                         sock = wire.connect(ch, timeout)
                     except (OSError, ValueError):
-                        _start_server(ch, bitrate or DEFAULT_BITRATE, data_bitrate, bool(fd),
+                        connect.start_server(ch, bitrate or DEFAULT_BITRATE, data_bitrate, bool(fd),
                                       timing or "bitrate", linger, timeout)
                         try:
                             sock = wire.connect(ch, timeout)
@@ -279,7 +128,7 @@ class EmbeddedBus(can.BusABC):
                                            f"but cannot be reached: {exc}") from exc
             try:
                 self.fd, self.timing, self.bitrate, self.data_bitrate, \
-                    self._offered_direct = _hello(sock, self._buf, ch, bitrate=bitrate,
+                    self._offered_direct = connect.hello(sock, self._buf, ch, bitrate=bitrate,
                                                   data_bitrate=data_bitrate, fd=fd,
                                                   timing=timing, own=self._own, monitor=False)
                 return sock
@@ -470,7 +319,7 @@ class EmbeddedBus(can.BusABC):
             kind, flags, dlc, length, aid, sof, eof = _HEADER_UNPACK(data)
             if len(data) == _HSIZE + length:
                 if kind == wire.FRAME:
-                    self._rx.append(_message(self.channel, flags, dlc, aid, sof, eof,
+                    self._rx.append(messages.from_record(self.channel, flags, dlc, aid, sof, eof,
                                              data[_HSIZE:]))
                 return
         if buf:  # the rest of a record cut by the last read
@@ -484,7 +333,7 @@ class EmbeddedBus(can.BusABC):
         channel, append = self.channel, self._rx.append
         for kind, flags, dlc, aid, sof, eof, payload in records:
             if kind == wire.FRAME:
-                append(_message(channel, flags, dlc, aid, sof, eof, payload))
+                append(messages.from_record(channel, flags, dlc, aid, sof, eof, payload))
 
     def stats(self) -> dict:
         """The bus's counters and load (see :func:`stats`)."""
@@ -524,10 +373,10 @@ def stats(channel: Any = DEFAULT_CHANNEL, timeout: float = 5.0) -> dict:
     with sock:
         buf = bytearray()
         try:
-            _hello(sock, buf, ch, bitrate=None, data_bitrate=None, fd=None, timing=None,
+            connect.hello(sock, buf, ch, bitrate=None, data_bitrate=None, fd=None, timing=None,
                    own=False, monitor=True)
             sock.sendall(wire.HEADER.pack(wire.STATS, 0, 0, 0, 0, 0.0, 0.0))
-            reply = _recv_record(sock, buf, f"stats of channel {ch!r}")
+            reply = connect.recv_record(sock, buf, f"stats of channel {ch!r}")
         except OSError as exc:
             raise BusError(f"embedded bus channel {ch!r}: stats failed: {exc}") from exc
     return json.loads(reply[-1])
