@@ -13,6 +13,8 @@ runs, in an order rotated per round, each contestant for ``--seconds/--rounds``:
   "device" paced by ``time.sleep(0.001)``, the "controller" a P law;
 - ``rig DEVICE``: ``rig run DEVICE`` itself (bus server, recorder, device,
   controller as processes), its figures read from ``rig run --report``;
+- ``rig DEVICE (python)`` (with ``--python-path``): the same with the embedded
+  bus's per-frame path in Python (``HILRIG_PURE_PYTHON=1``), interleaved;
 - ``rig DEVICE +QoS`` (with ``--cpu-latency US``): the same with ``rig run
   --cpu-latency US``, device and controller holding that CPU wake-up latency
   target (PM QoS; 0 us is what cyclictest holds), interleaved with the rest.
@@ -45,12 +47,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import common as bc  # noqa: E402
+from rig.bus.embedded import wire  # noqa: E402
 from rig.clock import StatsRing, TickClock, percentiles_us  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 DEVICES = ("hydraulic", "gyro", "electrostatic")
 BITRATE = 1_000_000
 QOS = " +QoS"  # the suffix of a rig contestant run with --cpu-latency
+PY = " (python)"  # ... and of one run with the bus's per-frame path in Python
 SETTLE_S = 2.0  # CPU is counted from this long after a process appears (imports, start-up)
 
 
@@ -262,14 +266,14 @@ class CpuSampler(threading.Thread):
         return out
 
 
-def _rig_contestant(name: str) -> tuple[str, bool]:
-    """``rig DEVICE [+QoS]`` -> (DEVICE, whether it holds the CPU latency target)."""
+def _rig_contestant(name: str) -> tuple[str, bool, bool]:
+    """``rig DEVICE[ +QoS| (python)]`` -> (DEVICE, holds the CPU latency target, Python path)."""
     device = name[4:]
-    return device.removesuffix(QOS), device.endswith(QOS)
+    return device.removesuffix(QOS).removesuffix(PY), device.endswith(QOS), device.endswith(PY)
 
 
 def run_rig(device: str, seconds: float, realtime: bool, timing: str, tmp: Path,
-            cpu_latency_us: int | None = None) -> dict[str, float]:
+            cpu_latency_us: int | None = None, pure: bool = False) -> dict[str, float]:
     report = tmp / f"rig-{device}-{time.monotonic_ns()}.json"
     argv = [sys.executable, "-m", "rig.cli.main", "run", device, "--duration", f"{seconds:g}",
             "--out", str(tmp / "logs"), "--report", str(report), "--timing", timing,
@@ -277,6 +281,8 @@ def run_rig(device: str, seconds: float, realtime: bool, timing: str, tmp: Path,
     if cpu_latency_us is not None:
         argv += ["--cpu-latency", str(cpu_latency_us)]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
+    if pure:
+        env[wire.PURE_ENV] = "1"
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, cwd=REPO)
     sampler = CpuSampler(proc.pid)
     sampler.start()
@@ -363,6 +369,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--short", action="store_true", help="10 s per contestant in 2 rounds")
     ap.add_argument("--cpu-latency", type=int, default=None, metavar="US",
                     help="also run each rig DEVICE with rig run --cpu-latency US (+QoS rows)")
+    ap.add_argument("--python-path", action="store_true",
+                    help="also run each rig DEVICE with the bus's per-frame path in Python "
+                         "(HILRIG_PURE_PYTHON=1; '(python)' rows)")
     args = ap.parse_args(argv)
     seconds, rounds = (10.0, 2) if args.short else (args.seconds, args.rounds)
     if seconds <= 0 or rounds < 1:
@@ -376,6 +385,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     names = ["floor", "naive"] + [f"rig {d}" for d in args.devices]
     if args.cpu_latency is not None:
         names += [f"rig {d}{QOS}" for d in args.devices]
+    if args.python_path:
+        names += [f"rig {d}{PY}" for d in args.devices]
     ok = True
     print(f"rig benchmark: 1 kHz, {rounds} rounds of {per:g} s per contestant; realtime {args.realtime}")
     for timing in (("ideal", "bitrate") if args.timing == "both" else (args.timing,)):
@@ -385,9 +396,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             for name in bc.rotated(names, r):
                 steal0 = bc.steal_seconds()
                 if name.startswith("rig "):
-                    device, qos = _rig_contestant(name)
+                    device, qos, pure = _rig_contestant(name)
                     row = run_rig(device, per, realtime, timing, tmp,
-                                  args.cpu_latency if qos else None)
+                                  args.cpu_latency if qos else None, pure)
                 else:
                     row = (run_floor if name == "floor" else run_naive)(ctx, n, realtime, timing)
                 row["steal_ms"] = (bc.steal_seconds() - steal0) * 1e3
