@@ -101,11 +101,11 @@ def test_the_parser_is_not_used_for_a_message_class_it_cannot_fill(monkeypatch):
         raise ValueError("other fields")
 
     monkeypatch.setattr(fast, "Parser", refuse)
-    messages.c_parser.cache_clear()
+    messages._parser.cache_clear()
     try:
         assert messages.c_parser() is None
     finally:
-        messages.c_parser.cache_clear()
+        messages._parser.cache_clear()
 
 
 def _pair(**rx_args):
@@ -275,7 +275,7 @@ def test_the_receiver_sleeps_to_its_timeout_reads_and_tells_the_socket_apart():
         assert [(m.arbitration_id, bytes(m.data), m.channel) for m in got] == \
             [(0x10, b"\x01\x02", "t")] * 2
         os.write(w, rec[:7])  # a record cut by the read: it waits inside for the rest
-        assert receive(1.0) == []
+        assert receive(0.05) is None  # and no empty list comes out
         os.write(w, rec[7:] + rec[:20])
         assert [m.arbitration_id for m in receive(1.0)] == [0x10]
         os.write(w, rec[20:])

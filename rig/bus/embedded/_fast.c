@@ -15,9 +15,9 @@
  * Receiver(fifo, sock, parser, channel)(timeout) -> list | None | False
  *     Sleep in ppoll() until this node's FIFO or the server's socket is
  *     readable or `timeout` s (None: no limit) have passed; read the FIFO and
- *     parse it.  The messages (an empty list if another reader took the
- *     bytes; a record cut by the read waits inside for the rest), None on
- *     timeout, False when only the socket is readable.
+ *     parse it, and wait on while that gave no whole frame (a record cut by
+ *     the read waits inside for its rest).  The messages (never an empty
+ *     list), None on timeout, False when only the socket is readable.
  *
  * Sender(busfd, map, lagging, own_fd, parser)(msg) -> True | False | tuple
  *     One node's send of a plain classic frame (11-bit ID, data, DLC <= 8):
@@ -369,22 +369,10 @@ static void receiver_dealloc(Receiver *self)
     Py_TYPE(self)->tp_free((PyObject *)self);
 }
 
-static PyObject *receiver_call(Receiver *self, PyObject *args, PyObject *kwds)
+/* sleep until the FIFO (1) or only the server's socket (2) is readable, or the
+ * deadline (ns, -1: none) passes (0); -1 on an error */
+static int wait_readable(Receiver *self, int64_t deadline)
 {
-    PyObject *timeout;
-    int64_t deadline = -1;
-    if (kwds != NULL || !PyArg_UnpackTuple(args, "Receiver", 1, 1, &timeout))
-        return NULL;
-    if (self->parser == NULL) {
-        PyErr_SetString(PyExc_RuntimeError, "_fast.Receiver was not initialised");
-        return NULL;
-    }
-    if (timeout != Py_None) {
-        double t = PyFloat_AsDouble(timeout);
-        if (t == -1.0 && PyErr_Occurred())
-            return NULL;
-        deadline = monotonic_ns() + (t > 0 ? (int64_t)(t * 1e9) : 0);
-    }
     struct pollfd p[2] = {{self->fifo, POLLIN, 0}, {self->sock, POLLIN, 0}};
     for (;;) {
         struct timespec ts, *tsp = NULL;
@@ -401,16 +389,21 @@ static PyObject *receiver_call(Receiver *self, PyObject *args, PyObject *kwds)
         r = ppoll(p, 2, tsp, NULL);
         Py_END_ALLOW_THREADS
         if (r > 0)
-            break;
+            return p[0].revents ? 1 : 2;
         if (r == 0)
-            Py_RETURN_NONE;
-        if (errno != EINTR)
-            return PyErr_SetFromErrno(PyExc_OSError);
+            return 0;
+        if (errno != EINTR) {
+            PyErr_SetFromErrno(PyExc_OSError);
+            return -1;
+        }
         if (PyErr_CheckSignals() < 0)
-            return NULL;
+            return -1;
     }
-    if (!p[0].revents)
-        Py_RETURN_FALSE; /* only the server's socket: the caller looks at it */
+}
+
+/* the frames of one read of the FIFO (after the record the last read cut) */
+static PyObject *read_frames(Receiver *self)
+{
     ssize_t got;
     memcpy(read_buf, self->cut, (size_t)self->ncut);
     while ((got = read(self->fifo, read_buf + self->ncut, READ_SIZE)) < 0) {
@@ -429,6 +422,35 @@ static PyObject *receiver_call(Receiver *self, PyObject *args, PyObject *kwds)
         memcpy(self->cut, read_buf + used, (size_t)self->ncut);
     }
     return out;
+}
+
+static PyObject *receiver_call(Receiver *self, PyObject *args, PyObject *kwds)
+{
+    PyObject *timeout;
+    int64_t deadline = -1;
+    if (kwds != NULL || !PyArg_UnpackTuple(args, "Receiver", 1, 1, &timeout))
+        return NULL;
+    if (self->parser == NULL) {
+        PyErr_SetString(PyExc_RuntimeError, "_fast.Receiver was not initialised");
+        return NULL;
+    }
+    if (timeout != Py_None) {
+        double t = PyFloat_AsDouble(timeout);
+        if (t == -1.0 && PyErr_Occurred())
+            return NULL;
+        deadline = monotonic_ns() + (t > 0 ? (int64_t)(t * 1e9) : 0);
+    }
+    for (;;) {
+        int w = wait_readable(self, deadline);
+        if (w <= 0)
+            return w < 0 ? NULL : Py_NewRef(Py_None);
+        if (w == 2)
+            Py_RETURN_FALSE; /* only the server's socket: the caller looks at it */
+        PyObject *out = read_frames(self);
+        if (out == NULL || PyList_GET_SIZE(out) > 0)
+            return out;
+        Py_DECREF(out); /* no whole frame yet (or another thread took it): wait on */
+    }
 }
 
 static PyTypeObject ReceiverType = {

@@ -87,7 +87,7 @@ class EmbeddedBus(can.BusABC):
         self._own = bool(receive_own_messages)
         self._direct = None
         self._sender = self._receiver = None  # the C path's, in ideal timing
-        self._frames = None if os.environ.get(wire.PURE_ENV) else messages.c_parser()
+        self._frames = messages.c_parser()
         self._sock = self._connect(bitrate, data_bitrate, fd, timing, linger, start_server,
                                    connect_timeout)
         if self._offered_direct:
@@ -155,29 +155,23 @@ class EmbeddedBus(can.BusABC):
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Hand ``msg`` to the bus; :class:`FrameError` if it is not a valid frame."""
-        sender = self._sender
-        if sender is not None:  # ideal timing, the C path: plain classic frames in one call
+        if self._direct is not None:  # ideal timing: straight into the other nodes' FIFOs
             with self._send_lock:
                 try:
-                    got = sender(msg)
-                    if got is True:
-                        return
-                    if got is not False:  # some members' writes failed; the lock is held
+                    got = False if self._sender is None else self._sender(msg)
+                    if got is False:  # not a plain classic frame, or no C path: Python
+                        flags, dlc, aid, data = self._frame_of(msg)
+                        self._direct.send(flags, dlc, aid, data, timeout, self._own)
+                    elif got is not True:  # some members' writes failed; C holds the lock
                         self._direct.finish(got, 0, msg.dlc, msg.arbitration_id,
                                             bytes(msg.data), timeout, self._own)
-                        return
-                except (OSError, ValueError) as exc:
-                    raise BusError(f"embedded bus channel {self.channel!r}: send failed: "
-                                   f"{exc}") from exc
-        flags, dlc, aid, data = self._frame_of(msg)
-        if self._direct is not None:
-            with self._send_lock:
-                try:
-                    self._direct.send(flags, dlc, aid, data, timeout, self._own)
+                except FrameError:
+                    raise
                 except (OSError, ValueError) as exc:
                     raise BusError(f"embedded bus channel {self.channel!r}: send failed: "
                                    f"{exc}") from exc
             return
+        flags, dlc, aid, data = self._frame_of(msg)
         rec = wire.HEADER.pack(wire.FRAME, flags, dlc, len(data), aid, time.monotonic(),
                                0.0) + data
         with self._send_lock:
@@ -216,17 +210,15 @@ class EmbeddedBus(can.BusABC):
         """python-can's ``recv``; without filters, straight from this bus (the 1 ms path)."""
         if self._filters is not None or _RECV_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):
             return super().recv(timeout)  # filtering and python-can's receive log
-        rx, receive = self._rx, self._receiver
-        if receive is not None and not rx:  # ideal timing, the C path: most calls end here
-            t0 = 0.0 if timeout is None else time.monotonic()
+        rx = self._rx
+        if self._receiver is not None and not rx:  # ideal timing, the C path: most calls end here
             got = self._receive_c(timeout)
-            if got:
-                rx.extend(got)
-                return rx.popleft()
             if got is None:
                 return None
-            if timeout is not None:  # the socket spoke, or the bytes went: wait on
-                timeout = max(0.0, t0 + timeout - time.monotonic())
+            if got is not False:
+                rx.extend(got)
+                return rx.popleft()
+            # False: the server's socket spoke, which it does only when it goes away
         return self._recv_internal(timeout)[0]
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
@@ -254,7 +246,7 @@ class EmbeddedBus(can.BusABC):
                 return rx.popleft(), False
 
     def _receive_c(self, timeout: float | None) -> list | None | bool:
-        """One wait of the C receiver: messages, None (timed out), False (the socket spoke)."""
+        """One wait of the C receiver: messages (some), None (timed out), False (the socket spoke)."""
         try:
             return self._receiver(timeout)  # type: ignore[misc]
         except OSError as exc:
@@ -267,12 +259,12 @@ class EmbeddedBus(can.BusABC):
             left = None if deadline is None else deadline - time.monotonic()
             if receive is not None:  # the C path: wait, read, parse in one call
                 got = self._receive_c(left)
-                if got:
-                    rx.extend(got)
-                    return rx.popleft(), False
                 if got is None:
                     return None, False
-                readable = got is False
+                if got is not False:
+                    rx.extend(got)
+                    return rx.popleft(), False
+                readable = True
             else:
                 ready = select.select(fds, (), (), None if left is None else max(0.0, left))[0]
                 if not ready:

@@ -53,11 +53,6 @@ from typing import Any, Iterator
 from rig.bus.embedded import wire
 from rig.errors import BusError
 
-try:  # the per-frame path in C, built by pip install where a compiler is
-    from rig.bus.embedded import _fast
-except ImportError:
-    _fast = None
-
 MAGIC = b"hilrigD1"
 HEAD = struct.Struct("<8sQQQ")  # magic, generation, frames, rx_overruns
 _GEN = struct.Struct("<Q")  # at 8
@@ -128,7 +123,7 @@ class DirectPort:
         self._fd = -1
         self._peers: dict[int, int] = {}  # token -> write fd of its FIFO
         self._peer_fds: tuple[int, ...] = ()  # its values, for the C path
-        self.fast = None if os.environ.get(wire.PURE_ENV) else _fast
+        self.fast = wire.fast_module()  # the C path, or None
         self._sender: Any = None  # the C path's sender, told of each new member table
         self._lagging: set[int] = set()
         self._generation = -1

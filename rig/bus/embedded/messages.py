@@ -38,19 +38,20 @@ def message_factory() -> Any:
 new_message = message_factory()
 
 
-@functools.cache
 def c_parser() -> Any:
-    """The C parser of FRAME records (rig.bus.embedded._fast), or None.
+    """The C parser of FRAME records (``_fast.Parser``), or None.
 
-    None where it was not built, or where this python-can's Message has other
-    fields than the ones it fills.
+    None where :func:`wire.fast_module` gives none, or where this python-can's
+    Message has other fields than the ones it fills.
     """
+    fast = wire.fast_module()
+    return None if fast is None else _parser(fast)
+
+
+@functools.cache
+def _parser(fast: Any) -> Any:
     try:
-        from rig.bus.embedded import _fast
-    except ImportError:
-        return None
-    try:
-        return _fast.Parser(EmbeddedMessage)
+        return fast.Parser(EmbeddedMessage)
     except ValueError:  # a python-can whose Message has other fields
         return None
 

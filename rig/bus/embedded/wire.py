@@ -28,7 +28,7 @@ import socket
 import struct
 import tempfile
 from pathlib import Path
-from typing import Iterator
+from typing import Any, Iterator
 
 try:
     import fcntl
@@ -60,6 +60,21 @@ TIMINGS = ("bitrate", "ideal")
 PURE_ENV = "HILRIG_PURE_PYTHON"
 _CHANNEL = re.compile(r"[A-Za-z0-9_.-]{1,64}\Z")
 _FD_LENGTH_SET = frozenset(FD_LENGTHS)
+
+
+def fast_module() -> Any:
+    """The per-frame path in C (rig.bus.embedded._fast), or None.
+
+    None where it was not built, and where :data:`PURE_ENV` is set: read when
+    a node opens the bus, so a test or benchmark can choose per node.
+    """
+    if os.environ.get(PURE_ENV):
+        return None
+    try:
+        from rig.bus.embedded import _fast
+    except ImportError:
+        return None
+    return _fast
 
 
 def check_channel(channel: object) -> str:
