@@ -29,11 +29,11 @@ def test_crc8_check_value() -> None:
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.integers(0, 0x7FF), st.binary(min_size=2, max_size=8))
-def test_compiled_crc_equals_reference(frame_id: int, data: bytes) -> None:
+@given(st.integers(0, 0x7FF), st.binary(min_size=2, max_size=64))
+def test_table_crc_equals_reference(frame_id: int, data: bytes) -> None:
     expected = _bitwise_crc8(bytes((frame_id & 0xFF, frame_id >> 8)) + data[1:])
     assert e2e_crc(frame_id, data) == expected
-    assert crc_function(frame_id, len(data))(int.from_bytes(data, "little")) == expected
+    assert crc_function(frame_id, len(data))(data) == expected
 
 
 @pytest.mark.parametrize("device", ["hydraulic", "gyro", "electrostatic"])
@@ -96,8 +96,10 @@ def test_frame_of_another_id_fails_crc() -> None:
 
 
 def test_counter_15_is_invalid() -> None:
-    v = int.from_bytes(bytes(6), "little") | 15 << 8
-    data = (v | crc_function(FID, 6)(v)).to_bytes(6, "little")
+    data = bytearray(6)
+    data[1] = 15
+    data[0] = crc_function(FID, 6)(data)
+    data = bytes(data)
     assert E2EReceiver().check(FID, data).status is E2EStatus.CRC_ERROR
 
 
@@ -150,3 +152,15 @@ def test_reset_forgets() -> None:
 def test_too_short_raises(data: bytes) -> None:
     with pytest.raises(FrameError, match="0x181"):
         E2EReceiver().check(FID, data)
+
+
+def test_no_code_is_compiled_for_a_received_length() -> None:
+    """A frame of any length the wire allows is checked by plain code (no exec)."""
+    import builtins
+    import unittest.mock
+
+    with unittest.mock.patch.object(builtins, "exec", side_effect=AssertionError("exec")), \
+            unittest.mock.patch.object(builtins, "compile", side_effect=AssertionError("compile")):
+        rx = E2EReceiver()
+        for n in range(2, 65):
+            assert rx.check(0x7F0 + n % 8, bytes(n)).status in set(E2EStatus)

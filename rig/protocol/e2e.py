@@ -18,6 +18,7 @@ is the number of frames missed before this one (only non-zero for
 from __future__ import annotations
 
 import enum
+import struct
 from functools import lru_cache
 from typing import Callable, Mapping, NamedTuple
 
@@ -89,21 +90,38 @@ def crc_namespace() -> dict[str, bytes]:
 
 
 @lru_cache(maxsize=1024)  # bounded: a babbling node may send any ID and length
-def crc_function(data_id: int, length: int) -> Callable[[int], int]:
-    """A compiled ``f(v) -> crc`` for frames of ``length`` bytes with ``data_id``."""
-    src = f"def crc(v):\n    return {crc_expression(data_id, length)}\n"
-    namespace = crc_namespace()
-    exec(compile(src, f"<e2e crc 0x{data_id:03X}/{length}>", "exec"), namespace)
-    return namespace["crc"]
+def crc_function(data_id: int, length: int) -> Callable[[bytes], int]:
+    """``f(data) -> crc`` for frames of ``length`` bytes with ``data_id`` (byte 0 skipped).
+
+    Two bytes per table step (``U``), the final xorout folded into the last
+    step's table (``UX``, or ``TX`` for an odd last byte).
+    """
+    if length < 2:
+        raise ConfigError(f"E2E frame 0x{data_id:03X} needs at least 2 bytes, has {length}")
+    tables = _tables()
+    u, odd = tables["U"], (length - 1) % 2
+    last = tables["TX"] if odd else tables["UX"]
+    state = _data_id_state(data_id)
+    unpack = struct.Struct("<x" + "H" * ((length - 1) // 2) + "B" * odd).unpack
+
+    def crc(data: bytes) -> int:
+        c = state
+        steps = unpack(data)
+        for w in steps[:-1]:
+            c = u[w ^ c]
+        return last[steps[-1] ^ c]
+
+    return crc
 
 
 def protect(data_id: int, data: bytes, counter: int) -> bytes:
     """``data`` with the counter (``counter % 15``) and the CRC written in."""
     if len(data) < 2:
         raise FrameError(f"frame 0x{data_id:03X}: {len(data)} bytes cannot carry E2E", data_id)
-    v = int.from_bytes(data, "little") & ~0xFFF | (counter % COUNTER_MODULUS) << 8
-    v |= crc_function(data_id, len(data))(v)
-    return v.to_bytes(len(data), "little")
+    out = bytearray(data)
+    out[1] = out[1] & 0xF0 | counter % COUNTER_MODULUS
+    out[0] = crc_function(data_id, len(out))(out)
+    return bytes(out)
 
 
 class E2EStatus(enum.Enum):
@@ -182,7 +200,7 @@ class E2EReceiver:
         n = len(data)
         if n < 2:
             raise FrameError(f"frame 0x{frame_id:03X}: {n} bytes cannot carry E2E", frame_id)
-        if crc_function(frame_id, n)(int.from_bytes(data, "little")) != data[0]:
+        if crc_function(frame_id, n)(data) != data[0]:
             return _CRC_ERROR
         counter = data[1] & 0x0F
         if counter >= COUNTER_MODULUS:
