@@ -8,6 +8,7 @@ simply has no decoded message: its raw frame is always recorded.
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass
 from typing import Any, Iterable, Mapping, Protocol, Sequence
@@ -43,6 +44,17 @@ class Decoded:
     @property
     def topic(self) -> str:
         return signal_topic(self.device, self.codec.name)
+
+    def channel_metadata(self) -> dict[str, str]:
+        """What other tools need to read the decoded channel: IDs, units, value tables (JSON)."""
+        units = getattr(self.codec, "units", {})
+        choices = getattr(self.codec, "choices", {})
+        fields = dict(zip(self.signals, self.schema.fields))
+        return {"device": self.device, "role": self.role, "frame_id": f"0x{self.frame_id:03X}",
+                "message": self.codec.name, "dbc": f"{self.device}.dbc",
+                "units": json.dumps({fields[s]: units.get(s, "") for s in self.signals}),
+                "value_tables": json.dumps({fields[s]: {str(k): v for k, v in choices[s].items()}
+                                            for s in self.signals if s in choices})}
 
 
 def codec_frame_id(codec: Any) -> int:
@@ -93,8 +105,10 @@ def parse_devices(spec: str | Iterable[str] | Mapping[str, int] | None) -> dict[
 class SignalDecoders:
     """Frame ID -> :class:`Decoded`, for the devices on the bus."""
 
-    def __init__(self, entries: Sequence[Decoded]) -> None:
+    def __init__(self, entries: Sequence[Decoded], databases: Mapping[str, Any] | None = None) -> None:
         self.by_id: dict[int, Decoded] = {}
+        # device -> cantools Database with the IDs in use: attached to recordings as DBC text
+        self.databases: dict[str, Any] = dict(databases or {})
         for entry in entries:
             # the first device keeps a shared ID (NMT 0x000 addresses every node)
             self.by_id.setdefault(entry.frame_id, entry)
@@ -110,11 +124,13 @@ class SignalDecoders:
         from rig.protocol import load_protocol  # optional at import: raw recording needs none
 
         entries: list[Decoded] = []
+        databases: dict[str, Any] = {}
         for device, node in devices.items():
             proto = load_protocol(device, node_id=node)
             codecs = {role: getattr(proto, role) for role in ROLES if hasattr(proto, role)}
             entries += _entries(device, codecs)
-        return cls(entries)
+            databases[device] = proto.database
+        return cls(entries, databases)
 
     @classmethod
     def from_dbc(cls, device: str, dbc_path: str | os.PathLike) -> "SignalDecoders":
@@ -126,7 +142,7 @@ class SignalDecoders:
         except (OSError, cantools.database.UnsupportedDatabaseFormatError) as exc:
             raise ConfigError(f"cannot load DBC {dbc_path}: {exc}") from exc
         codecs = {_role(m.name): DbcCodec(m) for m in db.messages}
-        return cls(_entries(device, codecs))
+        return cls(_entries(device, codecs), {device: db})
 
     def entries(self) -> list[Decoded]:
         return list(self.by_id.values())
@@ -144,6 +160,9 @@ class DbcCodec:
         self.name: str = message.name
         self.frame_id: int = message.frame_id
         self.signal_names = tuple(sig.name for sig in message.signals)
+        self.units = {s.name: s.unit or "" for s in message.signals}
+        self.choices = {s.name: {int(k): str(v) for k, v in s.choices.items()}
+                        for s in message.signals if s.choices}
 
     def decode(self, data: bytes) -> Mapping[str, float]:
         try:

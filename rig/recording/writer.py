@@ -25,6 +25,7 @@ from rig.recording.signals import SignalDecoders
 from rig.recording.topics import EVENTS_TOPIC, RAW_TOPIC, TIMING_TOPIC
 
 PROFILE = "hilrig"
+DBC_MEDIA_TYPE = "application/x-dbc"  # no registered type exists; the common one
 
 
 class Compression(Enum):
@@ -95,17 +96,26 @@ class McapRecorder:
         self._events = self._channel(EVENTS_TOPIC, fixed["RigEvent"])
         self._timing = self._channel(TIMING_TOPIC, fixed["TimingStats"])
         for entry in self.decoders.entries() if self.decoders else ():
-            channel = self._channel(entry.topic, entry.schema)
+            channel = self._channel(entry.topic, entry.schema, entry.channel_metadata())
             self._decoded[entry.frame_id] = (channel, entry, entry.schema.cls)
+        self._attach_dbcs()
         if self.metadata:
             w.add_metadata(PROFILE, {str(k): str(v) for k, v in self.metadata.items()})
         self.flush()
         return self
 
-    def _channel(self, topic: str, schema: Any) -> int:
+    def _channel(self, topic: str, schema: Any, metadata: Mapping[str, str] | None = None) -> int:
         w = self._require()
         return w.register_channel(topic, "protobuf",
-                                  w.register_schema(schema.name, "protobuf", schema.data))
+                                  w.register_schema(schema.name, "protobuf", schema.data),
+                                  dict(metadata or {}))
+
+    def _attach_dbcs(self) -> None:
+        """Each decoded device's DBC, with the frame IDs in use, as an MCAP attachment."""
+        w = self._require()
+        now = time.time_ns()
+        for device, db in (self.decoders.databases if self.decoders else {}).items():
+            w.add_attachment(now, now, f"{device}.dbc", DBC_MEDIA_TYPE, db.as_dbc_string().encode())
 
     def close(self) -> None:
         """Write the summary and close the file (idempotent)."""
