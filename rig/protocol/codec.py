@@ -1,8 +1,8 @@
-"""Codecs compiled from DBC messages: one specialised encode/decode per message.
+"""Codecs built once from DBC messages: one encode/decode pair per message.
 
-The DBC is parsed with cantools once; for each message a Python function source
-is generated from its signal layout (shifts and masks over one little-endian
-``int``, constants inlined, the E2E CRC unrolled) and exec'd once.  Physical
+The DBC is parsed with cantools once; each message's layout becomes a table of
+shifts, masks and scales over one little-endian ``int`` that two plain closures
+walk (no code is generated from the DBC: a user's file is data).  Physical
 values in, physical values out, with the DBC's scaling and cantools' rounding
 (``round((x - offset) / scale)``), so the bytes equal cantools' ``encode``.
 
@@ -57,7 +57,7 @@ class Codec:
         self.saturated: Counter[str] = Counter()
         self.encode: Callable[..., bytes]
         self.decode: Callable[[bytes], dict[str, float]]
-        self.encode, self.decode = _compile(self, message)
+        self.encode, self.decode = _build(self, message)
 
     def __repr__(self) -> str:
         return f"Codec({self.name}, 0x{self.frame_id:03X}, {self.length} bytes)"
@@ -135,75 +135,59 @@ def _default(sig: Any, lo: float, hi: float) -> float:
     return min(max(0, lo), hi)
 
 
-def _raw_expr(sig: Any, x: str) -> str:
-    """Source of cantools' physical-to-raw conversion of variable ``x``."""
-    scale, offset = sig.conversion.scale, sig.conversion.offset
-    if scale == 1 and offset == 0:
-        return f"round({x})"
-    shifted = f"({x} - {offset!r})" if offset else x
-    return f"round({shifted} / {scale!r})"
+def _build(codec: Codec, message: Any) -> tuple[Callable[..., bytes], Callable[[bytes], dict]]:
+    """``(encode, decode)`` of ``message``: plain closures over per-signal tables.
 
-
-def _phys_expr(sig: Any, v: str) -> str:
-    """Source of the raw-to-physical conversion of the signal's bits in ``v``."""
-    mask = (1 << sig.length) - 1
-    raw = f"({v} >> {sig.start} & {mask:#x})" if sig.start else f"({v} & {mask:#x})"
-    if sig.is_signed:
-        half = 1 << (sig.length - 1)
-        raw = f"(({raw} ^ {half:#x}) - {half:#x})"
-    scale, offset = sig.conversion.scale, sig.conversion.offset
-    if scale == 1 and offset == 0:
-        return raw
-    out = f"{raw} * {float(scale)!r}"
-    return f"{out} + {float(offset)!r}" if offset else out
-
-
-def generate_source(codec: Codec, message: Any) -> str:
-    """The Python source of ``_factory(codec) -> (encode, decode)`` for ``message``."""
-    fid, n = codec.frame_id, codec.length
-    enc = ["    def encode(values, counter=None):",
-           "      try:",
-           "        if not KNOWN.issuperset(values):",
-           "            codec._unknown(values)",
-           "        get = values.get"]
-    parts = []
-    for i, sig in enumerate(message.signals):
+    Encoding saturates out-of-range values (``codec._saturate``) and fills in
+    the E2E counter and CRC; decoding checks the DLC.  Rounding and scaling are
+    cantools' own, so both sides give its bits and values.
+    """
+    fid, n, name = codec.frame_id, codec.length, codec.name
+    known = frozenset(codec.signal_names)
+    sat = codec._saturate
+    to_raw: list[tuple[str, int, int, float, float, float, float, float]] = []
+    for sig in message.signals:
         if codec.e2e and sig.name in E2E_SIGNALS:
             continue
         lo, hi = codec.ranges[sig.name]
-        enc += [f"        x = get({sig.name!r}, {_default(sig, lo, hi)!r})",
-                f"        if not {lo!r} <= x <= {hi!r}:",
-                f"            x = sat({sig.name!r}, x)"]
-        mask = (1 << sig.length) - 1
-        raw = _raw_expr(sig, "x")
-        enc.append(f"        r{i} = {raw} & {mask:#x}" if sig.is_signed else f"        r{i} = {raw}")
-        parts.append(f"r{i} << {sig.start}" if sig.start else f"r{i}")
-    if codec.e2e:
-        enc += ["        if counter is None:",
-                "            counter = get('Counter', 0)",
-                f"        v = counter % {e2e.COUNTER_MODULUS} << 8"
-                + "".join(f" | {p}" for p in parts),
-                f"        return (v | {e2e.crc_expression(fid, n)}).to_bytes({n}, 'little')"]
-    else:
-        enc.append(f"        return ({' | '.join(parts) or '0'}).to_bytes({n}, 'little')")
-    # a value that is no number (None, str) fails a comparison: say which frame
-    enc += ["      except TypeError as exc:",
-            "        raise codec._not_numbers(values) from exc"]
-    fields = ", ".join(f"{s.name!r}: {_phys_expr(s, 'v')}" for s in message.signals)
-    dec = ["    def decode(data):",
-           f"        if len(data) != {n}:",
-           f"            raise FrameError('frame 0x{fid:03X} ({codec.name}): DLC ' + str(len(data))"
-           f" + ' but {n} expected', {fid})",
-           "        v = from_bytes(data, 'little')",
-           f"        return {{{fields}}}"]
-    return "\n".join(["def _factory(codec):", "    sat = codec._saturate",
-                      "    from_bytes = int.from_bytes",
-                      f"    KNOWN = frozenset({codec.signal_names!r})"]
-                     + enc + dec + ["    return encode, decode", ""])
+        to_raw.append((sig.name, sig.start, (1 << sig.length) - 1, sig.conversion.scale,
+                       sig.conversion.offset, lo, hi, _default(sig, lo, hi)))
+    # (name, start, mask, sign bit (0: unsigned), scale, offset); scale None: the raw integer
+    to_phys = [(s.name, s.start, (1 << s.length) - 1, 1 << (s.length - 1) if s.is_signed else 0,
+                None if s.conversion.scale == 1 and s.conversion.offset == 0 else float(s.conversion.scale),
+                float(s.conversion.offset)) for s in message.signals]
+    crc = e2e.crc_function(fid, n) if codec.e2e else None
+    modulus = e2e.COUNTER_MODULUS
 
+    def encode(values: Mapping[str, Any], counter: int | None = None) -> bytes:
+        if not known.issuperset(values):
+            codec._unknown(values)
+        get = values.get
+        v = 0
+        try:
+            for sname, start, mask, scale, offset, lo, hi, default in to_raw:
+                x = get(sname, default)
+                if not lo <= x <= hi:
+                    x = sat(sname, x)
+                v |= (round((x - offset) / scale) & mask) << start
+            if crc is None:
+                return v.to_bytes(n, "little")
+            v |= (get("Counter", 0) if counter is None else counter) % modulus << 8
+        except TypeError as exc:  # a value that is no number (None, str): say which frame
+            raise codec._not_numbers(values) from exc
+        data = v.to_bytes(n, "little")
+        return (v | crc(data)).to_bytes(n, "little")
 
-def _compile(codec: Codec, message: Any) -> tuple[Callable[..., bytes], Callable[[bytes], dict]]:
-    src = generate_source(codec, message)
-    namespace: dict[str, Any] = {"FrameError": FrameError, **e2e.crc_namespace()}
-    exec(compile(src, f"<codec {codec.name} 0x{codec.frame_id:03X}>", "exec"), namespace)
-    return namespace["_factory"](codec)
+    def decode(data: bytes) -> dict[str, float]:
+        if len(data) != n:
+            raise FrameError(f"frame 0x{fid:03X} ({name}): DLC {len(data)} but {n} expected", fid)
+        v = int.from_bytes(data, "little")
+        out: dict[str, float] = {}
+        for sname, start, mask, half, scale, offset in to_phys:
+            raw = v >> start & mask
+            if half:
+                raw = (raw ^ half) - half
+            out[sname] = raw if scale is None else (raw * scale + offset if offset else raw * scale)
+        return out
+
+    return encode, decode
