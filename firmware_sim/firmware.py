@@ -3,7 +3,10 @@
 What every board of the rig does, whatever its plant: CANopen-like NMT states
 with a heartbeat, enable/disable by the command frame, zero-order hold of the
 latest valid command, a command watchdog with a latched fail-safe state,
-E2E checks on the command, EMCY frames on every fault, a status frame.
+E2E checks on the command, EMCY frames on every fault, a status frame; an
+SDO server on its object dictionary (the EDS, :mod:`firmware_sim.od`).
+CiA 301: PDOs (sensors, status) only in OPERATIONAL; SDO in PRE-OPERATIONAL
+and OPERATIONAL; EMCY on a change of the error state (docs/canopen.md).
 
 The node never touches a bus or a clock: :meth:`DeviceFirmware.on_message`
 takes received frames and :meth:`DeviceFirmware.tick` returns the frames of
@@ -19,7 +22,9 @@ from typing import Protocol as TypingProtocol, Mapping
 import can
 
 from rig.protocol import E2EReceiver, E2EStatus, is_stale, load_protocol
+from firmware_sim import od as board_od
 from firmware_sim.plausibility import SensorPlausibility
+from firmware_sim.sdo import SdoServer
 from rig.states import (EMCY_ERROR_CODE, FAIL_SAFE_FAULTS, FaultCode, NmtCommand, NmtState,
                         fault_bits)
 from rig.errors import ConfigError, FrameError
@@ -44,8 +49,8 @@ class FirmwareConfig:
     """Settings of the board's firmware; times in ticks of 1 ms."""
 
     node_id: int | None = None      # None: the DBC's default node
-    watchdog_ticks: int = 20        # no valid command for this long -> fail-safe
-    heartbeat_ticks: int = 100      # 10 Hz
+    watchdog_ticks: int = 20        # no valid command for this long -> fail-safe (0x2000)
+    heartbeat_ticks: int = 100      # 10 Hz (0x1017 at boot)
     status_ticks: int = 100         # 10 Hz
     e2e_error_limit: int = 5        # consecutive invalid commands before an E2E EMCY
     auto_start: bool = False        # go operational at boot, without an NMT start
@@ -87,6 +92,10 @@ class DeviceFirmware:
         if stuck is None:
             noisy = bool(getattr(getattr(device, "options", None), "noise", False))
             stuck = 50 if noisy else None
+        self.sensor_stuck_ticks = stuck
+        self._sdo_rx = 0x600 + self.node_id
+        self._sdo_tx = 0x580 + self.node_id
+        self._sdo = SdoServer(board_od.load_od(device.name, self.node_id), board_od.BoardObjects(self))
         self._plausibility = SensorPlausibility(getattr(device, "sensor_step_limits", {}),
                                                 stuck_ticks=stuck)
         self.counters = FirmwareCounters()
@@ -110,6 +119,13 @@ class DeviceFirmware:
         self._seq = {"sensors": 0, "status": 0}
         self._pending: list[can.Message] = []
         self._booted = False
+        # the object dictionary's settings, at their power-on values
+        self.watchdog_ticks = self.config.watchdog_ticks
+        self.e2e_error_limit = self.config.e2e_error_limit
+        self.heartbeat_ms = self.config.heartbeat_ticks
+        self._heartbeat_due = 0
+        self.error_history: list[int] = []   # 0x1003, newest first
+        self._last_data: dict[int, bytes] = {}  # frame ID -> data of the last PDO sent
 
     def _event(self, text: str) -> None:
         self.events.append((self.counters.ticks, text))
@@ -144,15 +160,21 @@ class DeviceFirmware:
             self._disable(fault.name)
 
     def _clear_faults(self) -> None:
-        """ResetFault: clear what is no longer active; contact stays while it lasts."""
+        """ResetFault: clear what is no longer active; contact stays while it lasts.
+
+        The error-reset EMCY goes out only when this clears the last fault: a
+        controller holding ResetFault with nothing active gets none (CiA 301:
+        EMCY on a change of the error state).
+        """
         still = {f for f in self.device.limit_faults()}
+        had_faults = bool(self.faults)
         if self.faults - still:
             self._event(f"faults reset: {sorted(FaultCode(f).name for f in self.faults - still)}")
         self.faults &= still
         self._latched &= still
         self._plausibility.reset()
         self.fail_safe = bool(self._latched)
-        if not self.faults:
+        if had_faults and not self.faults:
             self._emcy(FaultCode.NONE, 0.0)
 
     # -- frames in -----------------------------------------------------------
@@ -165,7 +187,17 @@ class DeviceFirmware:
             self._on_nmt(bytes(msg.data))
         elif fid == self._cmd.frame_id and not msg.is_extended_id:
             self._on_command(bytes(msg.data))
+        elif fid == self._sdo_rx and not msg.is_extended_id:
+            self._on_sdo(bytes(msg.data))
         # every other frame belongs to another node: a real board ignores it
+
+    def _on_sdo(self, data: bytes) -> None:
+        if self.nmt not in (NmtState.PRE_OPERATIONAL, NmtState.OPERATIONAL):
+            return  # CiA 301: no SDO in STOPPED (nor before boot-up)
+        reply = self._sdo.on_request(data)
+        if reply is not None:  # sent with the next tick's frames
+            self._pending.append(can.Message(arbitration_id=self._sdo_tx, data=reply,
+                                             is_extended_id=False))
 
     def _on_nmt(self, data: bytes) -> None:
         try:
@@ -237,7 +269,7 @@ class DeviceFirmware:
 
     def _invalid_command(self) -> None:
         self._consecutive_invalid += 1
-        if self._consecutive_invalid == self.config.e2e_error_limit:
+        if self._consecutive_invalid == self.e2e_error_limit:
             self._trip(FaultCode.E2E, float(self._consecutive_invalid))
 
     # -- one tick ------------------------------------------------------------
@@ -265,9 +297,10 @@ class DeviceFirmware:
                 self._trip(FaultCode.SENSOR)
             out.append(self._frame(self.proto.sensors, samples, "sensors"))
             self._awaiting_command = self.enabled
-        if k % self.config.heartbeat_ticks == 0:
+        if self.heartbeat_ms and k >= self._heartbeat_due:
+            self._heartbeat_due = k + self.heartbeat_ms
             out.append(self._heartbeat(self.nmt))
-        if k % self.config.status_ticks == 0 and self.nmt != NmtState.BOOT_UP:
+        if k % self.config.status_ticks == 0 and self.nmt == NmtState.OPERATIONAL:
             out.append(self._frame(self.proto.status, self.status_values(), "status"))
         out.extend(self._pending)
         self._pending = []
@@ -283,7 +316,7 @@ class DeviceFirmware:
         if self._awaiting_command:
             self.counters.deadline_misses += 1  # hold the previous command
         last = self._last_valid_tick if self._last_valid_tick is not None else k
-        if k - last >= self.config.watchdog_ticks:
+        if k - last >= self.watchdog_ticks:
             self._trip(FaultCode.WATCHDOG, float(k - last))
 
     def _check_range(self, cmd: Mapping[str, float]) -> None:
@@ -303,6 +336,22 @@ class DeviceFirmware:
             if f in (FaultCode.END_STOP, FaultCode.OVER_PRESSURE) and f not in active:
                 self.faults.discard(f)  # transient limit faults clear when the limit does
 
+    # -- the object dictionary's live values (read by SDO only) --------------
+    def error_register(self) -> int:
+        """0x1001 (and the EMCY's error register): generic + manufacturer bit on any fault."""
+        return 0x81 if self.faults else 0
+
+    def set_heartbeat_ms(self, ms: int) -> None:
+        """0x1017: the next heartbeat one new period from now (0: none)."""
+        self.heartbeat_ms = ms
+        self._heartbeat_due = self.counters.ticks + ms
+
+    def last_data(self, frame_id: int) -> bytes | None:
+        """The data of the last PDO sent (or, for the command, received valid) on ``frame_id``."""
+        if frame_id == self._cmd.frame_id:
+            return self._last_cmd[1] if self._last_cmd is not None else None
+        return self._last_data.get(frame_id)
+
     # -- frames out ----------------------------------------------------------
     def status_values(self) -> dict[str, float]:
         return {"NmtState": int(self.nmt), "Enabled": int(self.enabled),
@@ -314,6 +363,7 @@ class DeviceFirmware:
         n = self._seq[seq]
         self._seq[seq] = (n + 1) % 15  # E2E Profile 1 counter 0..14
         data = codec.encode(values, counter=n)
+        self._last_data[codec.frame_id] = data
         return can.Message(arbitration_id=codec.frame_id, data=data, is_extended_id=False)
 
     def _heartbeat(self, state: NmtState) -> can.Message:
@@ -323,9 +373,12 @@ class DeviceFirmware:
 
     def _emcy(self, fault: FaultCode, value: float) -> None:
         codec = self.proto.emcy
-        values = {"ErrorCode": EMCY_ERROR_CODE[fault], "ErrorRegister": 0x81 if fault else 0,
+        values = {"ErrorCode": EMCY_ERROR_CODE[fault], "ErrorRegister": self.error_register(),
                   "FaultCode": int(fault), "FaultValue": value,
                   "Tick": self.counters.ticks % 65536}
+        if fault:  # 0x1003: error code, the fault code as manufacturer information
+            self.error_history.insert(0, EMCY_ERROR_CODE[fault] | (int(fault) << 16))
+            del self.error_history[board_od.ERROR_HISTORY_LEN:]
         self._pending.append(can.Message(arbitration_id=codec.frame_id, data=codec.encode(values),
                                          is_extended_id=False))
         self.counters.emcy_sent += 1
