@@ -1,18 +1,132 @@
-"""Shared fixtures: bus nodes in their own processes."""
+"""Shared fixtures: bus nodes in their own processes; waits by signal with scaled deadlines; markers."""
 
 from __future__ import annotations
 
 import json
 import os
+import queue
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
+from typing import Callable, Iterable, TypeVar
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PURE_ENV = "HILRIG_PURE_PYTHON"  # rig.bus.embedded.wire.PURE_ENV
+SCALE_ENV = "HILRIG_TEST_TIMEOUT_SCALE"  # multiplies every deadline of a wait (a slow machine: 3)
+T = TypeVar("T")
+
+# Modules whose tests run separate processes on the wall clock (bus server, recorder, device,
+# controller, ``rig run``); a test elsewhere that does so carries @pytest.mark.realtime itself.
+REALTIME_MODULES = {"test_killed_controller", "test_shared_bus", "test_recorder_kill", "test_rig_run",
+                    "test_live", "test_bench_smoke"}
+# Modules whose every test takes several seconds of CPU (long simulations, many examples).
+SLOW_MODULES: set[str] = set()
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        module = item.path.stem
+        if module in REALTIME_MODULES:
+            item.add_marker(pytest.mark.realtime)
+        if module in SLOW_MODULES:
+            item.add_marker(pytest.mark.slow)
+
+
+def timeout_scale() -> float:
+    """``$HILRIG_TEST_TIMEOUT_SCALE`` (default 1): how much longer than here a wait may take."""
+    raw = os.environ.get(SCALE_ENV, "1")
+    try:
+        scale = float(raw)
+    except ValueError:
+        raise pytest.UsageError(f"{SCALE_ENV}={raw!r} is not a number") from None
+    if not scale > 0:
+        raise pytest.UsageError(f"{SCALE_ENV}={raw!r} must be > 0")
+    return scale
+
+
+def _exited(proc: object) -> str | None:
+    """Why a watched process (``subprocess.Popen`` or ``rig.processes.Child``) is gone, or None."""
+    popen = getattr(proc, "proc", proc)
+    code = popen.poll() if popen is not None else None
+    if code is None:
+        return None
+    tail = proc.tail() if hasattr(proc, "tail") else ""
+    name = getattr(proc, "name", f"pid {popen.pid}")
+    return f"{name} exited with code {code}" + (f":\n{tail}" if tail else "")
+
+
+def wait_for(predicate: Callable[[], T], what: str, timeout: float,
+             watch: Iterable[object] = (), poll: float = 0.05) -> T:
+    """Poll ``predicate`` until it returns a true value, and return that value.
+
+    Fails with ``what`` after ``timeout`` x ``$HILRIG_TEST_TIMEOUT_SCALE`` seconds, or at once
+    when a process in ``watch`` (``Popen`` or ``Child``) exits: a readiness signal that can no
+    longer come.  Bases are generous (several times what this machine takes under load); the
+    wait ends as soon as the signal is there, so a generous base costs nothing when all is well.
+    """
+    limit = timeout * timeout_scale()
+    deadline = time.monotonic() + limit
+    watched = list(watch)
+    while True:
+        value = predicate()
+        if value:
+            return value
+        for proc in watched:
+            gone = _exited(proc)
+            if gone is not None:
+                raise AssertionError(f"waiting for {what}: {gone}")
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{what}: not within {limit:.0f} s ({SCALE_ENV}={timeout_scale():g})")
+        time.sleep(poll)
+
+
+def bus_stats(channel: str) -> dict | None:
+    """The embedded bus server's statistics of ``channel``, or None while none serves it."""
+    from rig.bus.embedded.client import stats
+    from rig.errors import BusError
+    try:
+        return stats(channel, timeout=1.0)
+    except BusError:
+        return None
+
+
+def wait_bus(channel: str, server: object, timeout: float = 20.0) -> dict:
+    """Wait until a bus server answers on ``channel``."""
+    return wait_for(lambda: bus_stats(channel), f"the bus server on channel {channel!r}", timeout,
+                    watch=[server])
+
+
+def wait_frames(channel: str, frame_id: int, count: int, what: str, timeout: float = 30.0,
+                watch: Iterable[object] = ()) -> int:
+    """Wait until ``count`` frames of ``frame_id`` (standard ID) have crossed ``channel``."""
+    key = f"0x{frame_id:03X}"
+
+    def seen() -> int:
+        s = bus_stats(channel)
+        n = s["per_id"].get(key, 0) if s else 0
+        return n if n >= count else 0
+    return wait_for(seen, f"{count} {what} frames (0x{frame_id:03X}) on channel {channel!r}", timeout,
+                    watch=watch)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def private_runtime_dir(tmp_path_factory: pytest.TempPathFactory) -> Iterable[Path]:
+    """Bus servers of this session in a directory of its own, so another session's tests (or rigs)
+    on the same default channel never meet them.  An explicit ``$HILRIG_RUNTIME_DIR`` is kept."""
+    if os.environ.get("HILRIG_RUNTIME_DIR"):
+        yield Path(os.environ["HILRIG_RUNTIME_DIR"])
+        return
+    path = tmp_path_factory.mktemp("rt")
+    assert len(str(path)) + 40 < 100  # AF_UNIX path limit, with room for a channel name
+    os.environ["HILRIG_RUNTIME_DIR"] = str(path)
+    try:
+        yield path
+    finally:
+        del os.environ["HILRIG_RUNTIME_DIR"]
 
 # One node: opens the bus, says "ready", then follows commands from stdin
 # ("send <json frames>", "periodic <json frame> <period> <count>", "recv <n> <timeout>",
@@ -67,15 +181,31 @@ class Node:
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
                                      env=env)
         self.rx: list[list] = []
+        # its stdout read by a thread, so that a wait has a deadline even when no line comes
+        self._lines: queue.SimpleQueue[str | None] = queue.SimpleQueue()
+        threading.Thread(target=self._read, daemon=True).start()
 
-    def wait(self, key: str) -> None:
+    def _read(self) -> None:
         for line in self.proc.stdout:  # type: ignore[union-attr]
+            self._lines.put(line)
+        self._lines.put(None)
+
+    def wait(self, key: str, timeout: float = 60.0) -> None:
+        """Take its lines until one holds ``key`` (``ready``, ``done``); received frames go to ``rx``."""
+        limit = timeout * timeout_scale()
+        deadline = time.monotonic() + limit
+        while True:
+            try:
+                line = self._lines.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                raise AssertionError(f"node pid {self.proc.pid}: no {key!r} line within {limit:.0f} s") from None
+            if line is None:
+                raise AssertionError(f"node exited early (code {self.proc.wait()}) waiting for {key!r}")
             event = json.loads(line)
             if "rx" in event:
                 self.rx.append(event["rx"])
             elif key in event:
                 return
-        raise AssertionError(f"node exited early (code {self.proc.wait()})")
 
     def do(self, cmd: str, arg: object = None, wait: bool = True) -> None:
         self.proc.stdin.write(f"{cmd} {json.dumps(arg)}\n")  # type: ignore[union-attr]
@@ -86,7 +216,8 @@ class Node:
     def close(self) -> None:
         if self.proc.poll() is None:
             self.do("quit", wait=False)
-            self.proc.communicate(timeout=20)
+            self.proc.stdin.close()  # type: ignore[union-attr]
+            self.proc.wait(20 * timeout_scale())  # its stdout is drained by the reader thread
 
 
 @pytest.fixture(params=["c", "python"])
@@ -128,10 +259,8 @@ def nodes(tmp_path, monkeypatch):
     for n in started:
         n.close()
     sock = run_dir / "t.sock"
-    deadline = time.monotonic() + 5
-    while sock.exists() and time.monotonic() < deadline:
-        time.sleep(0.05)  # test teardown only: the server lingers 0.3 s then removes it
-    assert not sock.exists(), "the auto-started server did not exit after its last node"
+    # the server lingers 0.3 s after its last node, then removes its socket
+    wait_for(lambda: not sock.exists(), "the auto-started server's exit after its last node", 10.0)
 
 
 def std(ident: int, data: bytes = b"\x00" * 8) -> list:

@@ -94,6 +94,7 @@ def test_socketcan_without_af_can_says_what_to_do():
     assert isinstance(err.value.__cause__, OSError)
 
 
+@pytest.mark.vcan
 @pytest.mark.skipif(_af_can_missing() is not None, reason=str(_af_can_missing()))
 def test_socketcan_vcan0_round_trip():
     try:
@@ -107,6 +108,7 @@ def test_socketcan_vcan0_round_trip():
         assert got is not None and got.arbitration_id == 0x123 and bytes(got.data) == b"\x01\x02"
 
 
+@pytest.mark.vcan
 @pytest.mark.skipif(_af_can_missing() is not None, reason=str(_af_can_missing()))
 def test_missing_vcan_device_gives_the_commands():
     with pytest.raises(BusError, match="ip link add dev vcan9 type vcan"):

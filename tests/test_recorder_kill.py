@@ -1,4 +1,9 @@
-"""``kill -9`` of ``rig record`` mid-run on the embedded bus: the file keeps all but the last 0.5 s."""
+"""``kill -9`` of ``rig record`` mid-run on the embedded bus: the file keeps all but the last 0.5 s.
+
+The recorder flushes every 0.1 s (tests/test_recording_flush.py shows that on a fake clock); here,
+end to end on the wall clock, a frame also waits in the bus and in the recorder's batch before it
+is written, and on a loaded machine the recorder may run late by tens of ms, so the bound is 0.5 s.
+"""
 
 from __future__ import annotations
 
@@ -10,6 +15,7 @@ import time
 
 import can
 
+from conftest import wait_bus, wait_for
 from rig.bus import open_bus
 from rig.recording.reader import Truncation, iter_recorded, read_messages, recover
 from rig.recording.topics import RAW_TOPIC
@@ -22,21 +28,12 @@ def test_kill_9_of_the_recorder_loses_at_most_half_a_second(tmp_path):
                                "--timing", "ideal"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     recorder = None
     try:
-        deadline = time.monotonic() + 10
-        while True:
-            try:
-                from rig.bus.embedded.client import stats
-                stats(channel, timeout=0.5)
-                break
-            except Exception:
-                assert time.monotonic() < deadline, "bus server did not come up"
-                time.sleep(0.05)
+        wait_bus(channel, server)
         recorder = subprocess.Popen([sys.executable, "-m", "rig.cli.main", "record", "--channel", channel,
                                      "--out", str(path), "--devices", "hydraulic", "--quiet"],
                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        while not path.exists():
-            time.sleep(0.05)
-        time.sleep(0.5)
+        # the recorder opens the bus before it creates its file: the file means it hears every frame
+        wait_for(path.exists, "the recorder's file", 30.0, watch=[recorder])
         sent_at: list[float] = []
         with open_bus(channel=channel, timing="ideal") as bus:
             t0 = time.monotonic()

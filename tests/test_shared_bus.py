@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import json
 import os
-import time
 
+from conftest import wait_bus, wait_frames
 from rig.processes import Child, rig_argv
+from rig.protocol import load_protocol
 
 DEVICES = ("hydraulic", "gyro", "electrostatic")
 
 
 def test_three_devices_and_controllers_on_one_bus(tmp_path):
-    flags = ["--channel", f"shared{os.getpid()}", "--timing", "ideal"]
+    channel = f"shared{os.getpid()}"
+    flags = ["--channel", channel, "--timing", "ideal"]
     children: list[Child] = []
 
     def start(name: str, *argv: str) -> Child:
@@ -21,21 +23,24 @@ def test_three_devices_and_controllers_on_one_bus(tmp_path):
         return child
 
     try:
-        start("bus", "bus", "serve", *flags)
-        time.sleep(1.0)
+        wait_bus(channel, start("bus", "bus", "serve", *flags))
+        devices = []
         for dev in DEVICES:
             # the test is about sharing the bus, not timing: a watchdog that a busy CI host won't trip
-            start(f"device-{dev}", "device", dev, *flags, "--report", str(tmp_path / f"d-{dev}.json"),
-                  "--watchdog-ms", "500")
-        # start the controllers one at a time: seven Python processes importing at once on two
-        # cores make the first ticks miss their commands (the electrostatic plate, at 100 tau/s,
-        # does not forgive a 10 % miss rate: see the closing notes)
-        time.sleep(2.0)
+            devices.append(start(f"device-{dev}", "device", dev, *flags, "--report",
+                                 str(tmp_path / f"d-{dev}.json"), "--watchdog-ms", "500"))
+        # start the controllers one at a time, each once the one before runs: seven Python
+        # processes importing at once on two cores make the first ticks miss their commands (the
+        # electrostatic plate, at 100 tau/s, does not forgive a 10 % miss rate: see the closing notes)
+        for dev, device in zip(DEVICES, devices):
+            wait_frames(channel, load_protocol(dev).heartbeat.frame_id, 2, f"{dev} heartbeat",
+                        watch=children)
         controllers = []
         for dev in DEVICES:
             controllers.append(start(f"control-{dev}", "control", dev, *flags, "--duration", "3",
                                      "--report", str(tmp_path / f"c-{dev}.json")))
-            time.sleep(1.0)
+            wait_frames(channel, load_protocol(dev).command.frame_id, 20, f"{dev} command",
+                        watch=children[:1 + len(devices)])  # a controller ends after its 3 s
         for c in controllers:
             assert c.wait(60) == 0, c.tail()
     finally:
