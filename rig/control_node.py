@@ -18,7 +18,7 @@ from typing import Mapping, Protocol as TypingProtocol
 import can
 
 from rig.clock import TICK_S  # the device's sensor frame period
-from rig.errors import FrameError
+from rig.errors import ConfigError, FrameError
 from rig.protocol import E2EReceiver, E2EStatus, is_stale, load_protocol
 from rig.states import FaultCode, NmtCommand, NmtState, faults_from_bits
 
@@ -33,6 +33,11 @@ class Controller(TypingProtocol):
 class ControllerConfig:
     node_id: int | None = None
     heartbeat_timeout_s: float = 0.35   # 3.5 heartbeat periods of 100 ms
+    recover_after: int | None = None    # ResetFault after this many healthy periods in fail-safe (None: never)
+
+    def __post_init__(self) -> None:
+        if self.recover_after is not None and not 1 <= self.recover_after <= 1_000_000:
+            raise ConfigError(f"recover_after must be 1..1000000 periods, got {self.recover_after}")
 
 
 @dataclass
@@ -42,6 +47,9 @@ class ControllerCounters:
     sensor_repeated: int = 0
     sensor_crc_errors: int = 0
     sensor_stale: int = 0     # late (delayed, reordered) frames: discarded, counter re-seated
+    sensor_skipped: int = 0   # taken but not answered: a newer one was queued, or older than a period
+    fault_resets: int = 0     # ResetFault commands sent by the recovery policy
+    heartbeats: int = 0
     bad_frames: int = 0
     commands_sent: int = 0
     holds: int = 0
@@ -72,6 +80,7 @@ class ControllerNode:
         self.device_lost = False
         self.enable = True
         self.events: list[tuple[float, str]] = []
+        self._healthy = 0  # answered periods in a row while the device is fail-safe
 
     def start(self) -> list[can.Message]:
         """The frames that bring the device up: NMT start for its node."""
@@ -86,18 +95,22 @@ class ControllerNode:
         out.append(can.Message(arbitration_id=self.proto.nmt.frame_id, data=data, is_extended_id=False))
         return out
 
-    def on_message(self, msg: can.Message, now: float | None = None) -> list[can.Message]:
+    def on_message(self, msg: can.Message, now: float | None = None,
+                   answer: bool = True) -> list[can.Message]:
         """Take one frame; return the frames to send in answer (never raises for a bad frame).
 
         ``now`` is the receiver's time in the base :meth:`poll` uses (default: the
-        frame's timestamp, as in lockstep).
+        frame's timestamp, as in lockstep).  ``answer=False`` takes a sensor frame
+        without answering it (a newer one is queued, or it is too old): its E2E
+        counter and tick still count, the law does not step, and it is counted as
+        skipped.
         """
         now = msg.timestamp if now is None else now
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
             return []
         fid = msg.arbitration_id
         if fid == self._sensors_id:
-            return self._on_sensors(bytes(msg.data), now)
+            return self._on_sensors(bytes(msg.data), now, answer)
         try:
             if fid == self.proto.heartbeat.frame_id:
                 return self._on_heartbeat(bytes(msg.data), now)
@@ -109,6 +122,8 @@ class ControllerNode:
                     self.counters.status_e2e_errors += 1
             elif fid == self.proto.emcy.frame_id:
                 v = self.proto.emcy.decode(bytes(msg.data))
+                if len(self.counters.emcy) >= 100:
+                    del self.counters.emcy[:50]  # bounded: the report keeps the last 50
                 self.counters.emcy.append((int(v["FaultCode"]), float(v["FaultValue"])))
                 if v["FaultCode"]:
                     self._event(now, f"EMCY from device: {FaultCode(int(v['FaultCode'])).name}")
@@ -129,6 +144,7 @@ class ControllerNode:
 
     def _on_heartbeat(self, data: bytes, t: float) -> list[can.Message]:
         state = NmtState(int(self.proto.heartbeat.decode(data)["NmtState"]))
+        self.counters.heartbeats += 1
         if self.device_lost:
             self.device_lost = False
             self._event(t, "device heartbeat back")
@@ -145,23 +161,23 @@ class ControllerNode:
     def device_faults(self) -> set[FaultCode]:
         return faults_from_bits(int(self.device_state.get("FaultBits", 0)))
 
-    def _on_sensors(self, data: bytes, now: float) -> list[can.Message]:
+    def _on_sensors(self, data: bytes, now: float, answer: bool = True) -> list[can.Message]:
         try:
             result = self._rx.check(self._sensors_id, data)
         except FrameError:
             self.counters.bad_frames += 1
-            return self._hold()
+            return self._hold() if answer else []
         if result.status == E2EStatus.REPEATED:
             self.counters.sensor_repeated += 1
             return []  # the device's frame came twice: its command is already on its way
         if result.status not in (E2EStatus.OK, E2EStatus.INITIAL, E2EStatus.WRONG_SEQUENCE):
             self.counters.sensor_crc_errors += 1
-            return self._hold()
+            return self._hold() if answer else []
         try:
             sensors = self.proto.sensors.decode(data)
         except FrameError:
             self.counters.bad_frames += 1
-            return self._hold()
+            return self._hold() if answer else []
         if result.status == E2EStatus.WRONG_SEQUENCE and self._last_good is not None \
                 and is_stale(result.lost, (now - self._last_good[0]) / TICK_S):
             self.counters.sensor_stale += 1
@@ -177,12 +193,30 @@ class ControllerNode:
             self.counters.sensor_lost += lost
             self.k += 1 + lost
         self.counters.sensor_ok += 1
+        if not answer:
+            self.counters.sensor_skipped += 1
+            return []
         command = self.controller.step(sensors, self.k)
-        return [self._command(command, enable=self.enable)]
+        return [self._command(command, enable=self.enable, reset_fault=self._recovery_due(now))]
+
+    def _recovery_due(self, now: float) -> bool:
+        """The recovery policy: ResetFault once the device sat fail-safe for ``recover_after`` good periods."""
+        after = self.config.recover_after
+        if after is None or not self.device_state.get("FailSafe"):
+            self._healthy = 0
+            return False
+        self._healthy += 1
+        if self._healthy < after:
+            return False
+        self._healthy = 0  # the next try only after as many good periods again
+        self.counters.fault_resets += 1
+        self._event(now, f"device fail-safe for {after} healthy periods: ResetFault sent")
+        return True
 
     def _hold(self) -> list[can.Message]:
         """A bad sensor frame: repeat the last command so the device keeps its hold."""
         self.counters.holds += 1
+        self._healthy = 0
         if self.last_command is None:
             return []
         return [self._command(self.last_command, enable=self.enable)]

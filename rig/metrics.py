@@ -12,6 +12,7 @@ per axis, so the rig, the viewer and the summary speak of ``reference``,
 
 from __future__ import annotations
 
+import math
 from typing import Mapping
 
 import numpy as np
@@ -66,3 +67,61 @@ def tracking_indices(device: str, t: np.ndarray, monitor: Mapping[str, np.ndarra
         if u.size:
             out[f"IMSC_{key}"] = float(np.mean(u * u))
     return out
+
+
+class RunningIndices:
+    """:func:`tracking_indices` of a run as it goes, in memory that does not grow with it.
+
+    After ``skip`` (model time) only running maxima and sums are kept.  The
+    samples before ``skip`` are kept (at most ``skip / dt`` rows), so a run that
+    ends within the start-up transient is indexed over its second half, as
+    :meth:`result` says.
+    """
+
+    def __init__(self, device: str, dt: float, skip: float) -> None:
+        self.device, self.dt, self.skip = device, dt, skip
+        self._axes = TRACKING.get(device, ())
+        self._scale = INPUT_SCALE.get(device, {})
+        self._early_t: list[float] = []
+        self._early_monitor: list[dict[str, float]] = []
+        self._early_commands: list[dict[str, float]] = []
+        self._err: dict[str, list[float]] = {}   # axis -> [max |e|, sum e^2, n]
+        self._cmd: dict[str, list[float]] = {}   # command key -> [sum u^2, n]
+        self.last_t: float | None = None
+
+    def add(self, k: int, monitor: Mapping[str, float], commands: Mapping[str, float]) -> None:
+        t = k * self.dt
+        self.last_t = t
+        if t < self.skip:
+            self._early_t.append(t)
+            self._early_monitor.append({err: monitor[err] for _a, _r, err in self._axes if err in monitor})
+            self._early_commands.append(dict(commands))
+            return
+        for axis, _ref, err in self._axes:
+            e = monitor.get(err)
+            if e is not None and math.isfinite(e):
+                acc = self._err.setdefault(axis, [0.0, 0.0, 0])
+                acc[0] = max(acc[0], abs(e))
+                acc[1] += e * e
+                acc[2] += 1
+        for key, value in commands.items():
+            u = value * self._scale.get(key, 1.0)
+            if math.isfinite(u):
+                acc = self._cmd.setdefault(key, [0.0, 0])
+                acc[0] += u * u
+                acc[1] += 1
+
+    def result(self) -> tuple[dict[str, float], float]:
+        """The indices and the skip they used (half the run when it ended within ``skip``)."""
+        if self.last_t is not None and self.skip >= self.last_t:
+            skip = self.last_t / 2
+            return tracking_indices(self.device, np.array(self._early_t), stack_rows(self._early_monitor),
+                                    stack_rows(self._early_commands), skip=skip), skip
+        out: dict[str, float] = {}
+        for axis, (peak, sq, n) in self._err.items():
+            out[f"IAPE{axis}"] = peak
+            out[f"IMSE{axis}"] = sq / n
+            out[f"RMS{axis}"] = math.sqrt(sq / n)
+        for key, (sq, n) in self._cmd.items():
+            out[f"IMSC_{key}"] = sq / n
+        return out, self.skip

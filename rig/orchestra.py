@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import sys
 import tempfile
@@ -17,12 +18,8 @@ from rig.errors import BusError, RigError
 from rig.processes import Child, ChildDied, rig_argv, watch
 
 
-class Terminated(KeyboardInterrupt):
-    """SIGTERM reached ``rig run``: stop as for Ctrl-C."""
-
-
-def _terminated(signum: int, _frame: object) -> None:
-    raise Terminated()
+class Interrupted(RigError):
+    """Ctrl-C or SIGTERM reached ``rig run``: stop every part."""
 
 
 @dataclass(frozen=True)
@@ -43,6 +40,7 @@ class RigSettings:
     view: bool = False                 # stream live to a Rerun viewer (rig.live)
     view_url: str | None = None        # ... to this one (default: 127.0.0.1:9876, started if absent)
     view_save: Path | None = None      # ... to this .rrd file instead of a viewer
+    recover_after: int | None = None   # the controller's ResetFault policy (None: off)
 
     @property
     def embedded(self) -> bool:
@@ -74,6 +72,7 @@ class RunOutcome:
     reports: dict[str, dict] = field(default_factory=dict)
     bus_stats: dict | None = None
     problems: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)  # what went wrong on purpose (injected faults)
     wall_s: float = 0.0
 
     @property
@@ -99,6 +98,28 @@ class Rig:
             flags += ["--channel", f"run{os.getpid()}"]  # a bus of this run's own
         self.bus_flags = flags
         self.children: list[Child] = []
+        self.signals: list[str] = []  # SIGINT/SIGTERM received, in order
+
+    def _on_signal(self, signum: int, _frame: object) -> None:
+        """The first signal asks the run to stop (checked where it waits); each further one escalates.
+
+        Second: SIGTERM to every child's process group; third and later: SIGKILL.
+        Never raises, so no cleanup is cut short.
+        """
+        self.signals.append(signal.Signals(signum).name)
+        if len(self.signals) > 1:
+            sig = signal.SIGTERM if len(self.signals) == 2 else signal.SIGKILL
+            for child in self.children:
+                child.expected_exit = True
+                child.signal_group(sig)
+
+    def _check_signals(self) -> None:
+        if self.signals:
+            raise Interrupted(self.signals[0])
+
+    @property
+    def hurry(self) -> bool:
+        return len(self.signals) > 1
 
     def _child(self, name: str, argv: list[str], stdin_pipe: bool = False) -> Child:
         child = Child(name, argv, self.tmp / f"{name}.log", stdin_pipe=stdin_pipe)
@@ -118,14 +139,30 @@ class Rig:
         return out
 
     def run(self) -> RunOutcome:
-        """Run every part until the duration, a death, Ctrl-C or SIGTERM; always stop them all."""
+        """Run every part until the duration, a death, Ctrl-C or SIGTERM; always stop them all.
+
+        The run folder (children's logs, reports) is removed when the run is ok;
+        on a failure it is kept and the problems say where.
+        """
         if threading.current_thread() is not threading.main_thread():
-            return self._run()
-        previous = signal.signal(signal.SIGTERM, _terminated)  # `kill PID` stops the parts too
+            outcome = self._run()
+        else:
+            previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+            try:
+                outcome = self._run()
+            finally:
+                for s, handler in previous.items():
+                    signal.signal(s, handler)
         try:
-            return self._run()
-        finally:
-            signal.signal(signal.SIGTERM, previous)
+            if self.s.path.stat().st_size == 0:
+                self.s.path.unlink()  # a name reserved for a recorder that never wrote
+        except OSError:
+            pass
+        if outcome.ok:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+        else:
+            outcome.problems.append(f"the processes' logs are kept in {self.tmp}")
+        return outcome
 
     def _run(self) -> RunOutcome:
         s = self.s
@@ -134,13 +171,14 @@ class Rig:
         recorder: Child | None = None
         try:
             if s.embedded:
+                self._refuse_busy_channel()
                 server = self._child("bus", rig_argv("bus", "serve", *_without(self.bus_flags, "--interface")))
                 self._wait_bus(server)
             recorder = self._child("recorder", rig_argv(
                 "record", *self.bus_flags, "--out", str(s.path), "--devices", s.device,
                 "--report", str(self.tmp / "recorder.json"), "--events-stdin", "--quiet"),
                 stdin_pipe=True)
-            self._wait_file(recorder, s.path)
+            self._wait_file(recorder, s.path, nonempty=True)
             recorder.tell({"kind": "settings", "source": "rig run", "text": "run settings",
                            "detail": {"device": s.device, "controller": s.law, "scenario": s.scenario,
                                       "duration_s": s.duration_s, "seed": s.seed,
@@ -155,19 +193,28 @@ class Rig:
             controller = self._child("controller", rig_argv(
                 "control", s.device, *self.bus_flags, "--controller", s.law, "--scenario", s.scenario,
                 "--duration", str(s.duration_s), "--report", str(self.tmp / "controller.json"),
-                "--realtime", s.realtime, *self._realtime_flags(), *self._fault_flags()))
+                "--realtime", s.realtime, *self._realtime_flags(), *self._fault_flags(),
+                *([] if s.recover_after is None else ["--recover-after", str(s.recover_after)])))
             recorder.tell({"kind": "start", "source": "rig run",
                            "text": f"device pid {device.pid}, controller pid {controller.pid}"})
-            watch(self.children, until=controller, timeout=s.duration_s + 30.0,
-                  tick=self._progress(t0))
+            progress = self._progress(t0)
+
+            def tick() -> None:
+                self._check_signals()
+                if progress is not None:
+                    progress()
+            self._check_signals()
+            watch(self.children, until=controller, timeout=s.duration_s + 30.0, tick=tick)
             device.stop()
         except ChildDied as exc:
-            outcome.problems.append(str(exc))
+            text = self._blame(exc)
+            outcome.problems.append(text)
             if recorder is not None:
-                recorder.tell({"kind": "fault", "source": "rig run", "text": str(exc).splitlines()[0]})
-        except Terminated:
-            outcome.problems.append("terminated (SIGTERM): stopped every process")
-        except KeyboardInterrupt:
+                recorder.tell({"kind": "fault", "source": "rig run", "text": text.splitlines()[0]})
+        except Interrupted as exc:
+            outcome.problems.append("terminated (SIGTERM): stopped every process" if str(exc) == "SIGTERM"
+                                    else "interrupted (Ctrl-C): stopped every process")
+        except KeyboardInterrupt:  # not on the main thread: the caller's Ctrl-C
             outcome.problems.append("interrupted (Ctrl-C): stopped every process")
         finally:
             self._finish(outcome, recorder)
@@ -195,7 +242,7 @@ class Rig:
         self._wait_file(live, ready)
 
     def _stop_live(self, live: Child, outcome: RunOutcome) -> None:
-        live.stop(10.0)
+        live.stop(self._grace(10.0))
         report = _read_json(self.tmp / "live.json")
         if report is not None:
             outcome.reports["live"] = report
@@ -214,12 +261,38 @@ class Rig:
             bar.refresh()
         return tick
 
+    def _channel(self) -> str:
+        return _flag(self.bus_flags, "--channel") or os.environ.get("CAN_CHANNEL") or "rig0"
+
+    def _refuse_busy_channel(self) -> None:
+        """A channel another run (or anyone) serves is refused before any node of this run joins."""
+        try:
+            busy = _stats(self.bus_flags)
+        except BusError:
+            return
+        raise ChildDied(f"channel {self._channel()!r} is in use: a bus server with {busy.get('nodes', '?')} "
+                        f"node(s) serves it (another run?); choose another --channel or stop that run")
+
+    def _blame(self, exc: ChildDied) -> str:
+        """The death to report: the bus server's when it died, as every node then fails."""
+        bus = next((c for c in self.children if c.name == "bus"), None)
+        if bus is not None and bus.proc is not None and not bus.alive() and not bus.expected_exit:
+            return (f"bus server (pid {bus.pid}) died: {bus.why()}; every node lost the bus "
+                    f"({str(exc).splitlines()[0]})\n{bus.tail()}")
+        return str(exc)
+
     def _wait_bus(self, server: Child, timeout: float = 10.0) -> None:
         deadline = time.monotonic() + timeout
+        launched = time.monotonic()
         while True:
+            self._check_signals()
             try:
-                _stats(self.bus_flags)
-                return
+                up = _stats(self.bus_flags).get("uptime_s", 0.0)
+                if up > time.monotonic() - launched + 1.0:  # older than our server: someone else's
+                    raise ChildDied(f"channel {self._channel()!r} is in use: a bus server started "
+                                    f"{up:.0f} s ago serves it; choose another --channel")
+                if server.alive():
+                    return
             except BusError:
                 pass
             if not server.alive():
@@ -228,35 +301,41 @@ class Rig:
                 raise ChildDied(f"bus server (pid {server.pid}) not ready after {timeout:.0f} s")
             time.sleep(0.05)
 
-    def _wait_file(self, child: Child, path: Path, timeout: float = 15.0) -> None:
+    def _wait_file(self, child: Child, path: Path, timeout: float = 15.0, nonempty: bool = False) -> None:
+        """Wait for ``child`` to create ``path`` (or, ``nonempty``, to write to it: a reserved name)."""
         deadline = time.monotonic() + timeout
-        while not path.exists():
+        while not (path.exists() and (not nonempty or path.stat().st_size > 0)):
+            self._check_signals()
             if not child.alive():
                 raise ChildDied(f"{child.name} (pid {child.pid}) failed: {child.why()}\n{child.tail()}")
             if time.monotonic() > deadline:
                 raise ChildDied(f"{child.name} (pid {child.pid}) did not open {path}")
             time.sleep(0.05)
         time.sleep(0.2)  # let it subscribe before the device boots
+        self._check_signals()
 
     def _finish(self, outcome: RunOutcome, recorder: Child | None) -> None:
         by_name = {c.name: c for c in self.children}
         for name in ("controller", "device"):
             if name in by_name:
-                by_name[name].stop()
+                by_name[name].stop(self._grace(5.0))
                 report = _read_json(self.tmp / f"{name}.json")
                 if report is not None:
                     outcome.reports[name] = report
                 elif not outcome.problems:
                     outcome.problems.append(f"{name} wrote no report: {by_name[name].why()}\n"
                                             f"{by_name[name].tail()}")
-        time.sleep(0.1)  # frames in flight reach the recorder
+        if not self.hurry:
+            time.sleep(0.1)  # frames in flight reach the recorder
         if "live" in by_name:
             self._stop_live(by_name["live"], outcome)
-        if self.s.embedded and "bus" in by_name and by_name["bus"].alive():
+        if self.s.embedded and "bus" in by_name and by_name["bus"].alive() and not self.hurry:
             try:
                 outcome.bus_stats = _stats(self.bus_flags)
             except RigError as exc:
                 outcome.problems.append(f"bus statistics unavailable: {exc}")
+        told = len(outcome.problems)  # a death is on record already
+        self._judge(outcome)
         if recorder is not None:
             for name, report in outcome.reports.items():
                 t0_ns = int(report.get("faults_t0_ns") or 0)
@@ -264,22 +343,73 @@ class Rig:
                     recorder.tell({"kind": "fault", "source": name, "text": f"injected {kind} on 0x{frame_id:03X}",
                                    "detail": {"fault": kind, "frame_id": frame_id, "detail": detail, "t_s": t},
                                    "time_ns": t0_ns + int(t * 1e9)})
+                skipped = (report.get("counters") or {}).get("sensor_skipped")
+                if skipped:
+                    recorder.tell({"kind": "skip", "source": name,
+                                   "text": f"skipped {skipped} stale sensor frames",
+                                   "detail": {"skipped": skipped,
+                                              "max_age_us": report.get("max_age_us"),
+                                              "timestamps": report.get("skipped_timestamps") or []}})
                 recorder.tell({"kind": "report", "source": name, "text": f"{name} report",
-                               "detail": {k: v for k, v in report.items() if k not in ("series", "faults_log")}})
+                               "detail": {k: v for k, v in report.items()
+                                          if k not in ("series", "faults_log", "skipped_timestamps")}})
             if outcome.bus_stats is not None:
                 recorder.tell({"kind": "report", "source": "bus", "text": "bus statistics",
                                "detail": outcome.bus_stats})
+            for text in outcome.problems[told:]:
+                recorder.tell({"kind": "fault", "source": "rig run", "text": text.splitlines()[0]})
             recorder.tell({"kind": "stop", "source": "rig run", "text": "end of run"})
             recorder.close_stdin()
-            if recorder.wait(10.0) is None:
-                recorder.stop()
+            if recorder.wait(self._grace(10.0)) is None:
+                recorder.stop(self._grace(5.0))
             rec = _read_json(self.tmp / "recorder.json")
             if rec is not None:
                 outcome.reports["recorder"] = rec
+                self._judge_recording(outcome)
             else:
                 outcome.problems.append(f"recorder wrote no report: {recorder.why()}\n{recorder.tail()}")
         for child in reversed(self.children):
-            child.stop()
+            child.stop(self._grace(5.0))
         if self.s.verbose:
             for child in self.children:
                 print(f"--- {child.name} (pid {child.pid}, {child.why()}) ---\n{child.tail(40)}")
+
+    def _grace(self, seconds: float) -> float:
+        """How long a part may take to stop: short once a second signal asked to hurry."""
+        return 0.5 if self.hurry else seconds
+
+    @property
+    def _injected(self) -> bool:
+        return bool(self.s.faults or self.s.fault_file)
+
+    def _flag_problem(self, outcome: RunOutcome, text: str) -> None:
+        """A problem, or a note when the run injected faults on purpose."""
+        (outcome.notes if self._injected else outcome.problems).append(
+            text + (" (faults were injected on purpose)" if self._injected else ""))
+
+    def _judge(self, outcome: RunOutcome) -> None:
+        """What the reports say went wrong, so that the exit code tells the truth."""
+        dev = outcome.reports.get("device") or {}
+        counters = dev.get("counters") or {}
+        final = dev.get("final_state") or {}
+        trips = int(counters.get("watchdog_trips") or 0)
+        if trips:
+            self._flag_problem(outcome, f"the device's command watchdog tripped {trips} time(s) "
+                                        f"(no valid command for {self.s.watchdog_ms} ms)")
+        if final.get("FailSafe"):
+            self._flag_problem(outcome, "the device ended the run fail-safe (latched; "
+                                        "rig control --recover-after N resets it)")
+        ctl = outcome.reports.get("controller") or {}
+        if ctl.get("problem") and not outcome.problems:
+            outcome.problems.append(f"controller: {ctl['problem']}")
+        errors = (outcome.bus_stats or {}).get("errors") or {}
+        overruns = sum(int(v) for k, v in errors.items() if "overrun" in k and isinstance(v, (int, float)))
+        if overruns:
+            self._flag_problem(outcome, f"{overruns} frame(s) lost to receive overruns "
+                                        f"(a node did not read its queue in time)")
+
+    def _judge_recording(self, outcome: RunOutcome) -> None:
+        on_bus = (outcome.bus_stats or {}).get("frames")
+        recorded = (outcome.reports.get("recorder") or {}).get("frames_written")
+        if on_bus is not None and recorded is not None and on_bus != recorded:
+            self._flag_problem(outcome, f"{on_bus - recorded} frame(s) on the bus NOT recorded")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -30,12 +31,14 @@ class Child:
     proc: subprocess.Popen | None = None
     expected_exit: bool = False
     _log: IO[bytes] | None = field(default=None, repr=False)
+    _pidfd: int | None = field(default=None, repr=False)
 
     def start(self, env: dict[str, str] | None = None) -> "Child":
         self._log = open(self.log_path, "wb")
         self.proc = subprocess.Popen(self.argv, stdin=subprocess.PIPE if self.stdin_pipe else subprocess.DEVNULL,
                                      stdout=self._log, stderr=subprocess.STDOUT, env=env,
                                      start_new_session=True)  # Ctrl-C reaches the parent only
+        self._pidfd = os.pidfd_open(self.proc.pid)  # readable once it exits, reaped or not
         return self
 
     @property
@@ -45,6 +48,25 @@ class Child:
 
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
+
+    def _exited(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` for the process to end, without reaping it."""
+        if self.proc is None or self.proc.returncode is not None or self._pidfd is None:
+            return True
+        return bool(select.select([self._pidfd], [], [], timeout)[0])
+
+    def signal_group(self, sig: int) -> None:
+        """``sig`` to the child's process group (its session), while its PID is still ours.
+
+        The child is not yet reaped (a zombie at worst), so its PID, the group's ID,
+        cannot belong to anyone else.
+        """
+        if self.proc is None or self.proc.returncode is not None:
+            return
+        try:
+            os.killpg(self.proc.pid, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
 
     def tell(self, event: dict) -> None:
         """Send one JSON line on its stdin (the recorder's events channel)."""
@@ -63,24 +85,26 @@ class Child:
                 pass
 
     def stop(self, timeout: float = 5.0) -> int | None:
-        """SIGINT, then SIGTERM, then SIGKILL — to this PID only."""
+        """SIGINT, then SIGTERM, then SIGKILL to its process group; then SIGKILL to what is left of it."""
         if self.proc is None:
             return None
         self.expected_exit = True
         for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 2.0), (signal.SIGKILL, 2.0)):
-            if self.proc.poll() is not None:
+            if self._exited(0):
                 break
-            try:
-                os.kill(self.proc.pid, sig)
-            except ProcessLookupError:
-                break
-            try:
-                self.proc.wait(wait)
-            except subprocess.TimeoutExpired:
-                continue
+            self.signal_group(sig)
+            self._exited(wait)
+        self.signal_group(signal.SIGKILL)  # the leader is gone: nothing it started outlives it
+        try:
+            self.proc.wait(5.0)
+        except subprocess.TimeoutExpired:
+            pass
         self.close_stdin()
         if self._log is not None:
             self._log.close()
+        if self._pidfd is not None and self.proc.returncode is not None:
+            os.close(self._pidfd)
+            self._pidfd = None
         return self.proc.poll()
 
     def wait(self, timeout: float | None) -> int | None:

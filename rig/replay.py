@@ -27,7 +27,7 @@ from rig.control_node import ControllerConfig, ControllerNode
 from rig.errors import RecordingError
 from rig.metrics import standard_tracking
 from rig.protocol import DEVICES, load_protocol
-from rig.recording.reader import Truncation, frame_to_message, iter_recorded
+from rig.recording.reader import Truncation, frame_to_message, iter_recorded, seconds_to_ns
 from rig.recording.topics import EVENTS_TOPIC, RAW_TOPIC
 
 SIDES = ("device", "controller")
@@ -49,6 +49,22 @@ def read_settings(path: Path) -> dict:
             except ValueError:
                 continue
     return {}
+
+
+SKIP_KIND = "skip"  # the event rig run writes for the sensor frames its controller did not answer
+
+
+def read_skipped(path: Path) -> frozenset[int]:
+    """Bus timestamps (ns) of the sensor frames the recorded controller took without answering."""
+    out: set[int] = set()
+    for rec in iter_recorded(path, topics=(EVENTS_TOPIC,), truncation=Truncation.STOP):
+        ev = rec.decode()
+        if ev.kind == SKIP_KIND and ev.detail_json:
+            try:
+                out.update(seconds_to_ns(float(t)) for t in json.loads(ev.detail_json).get("timestamps", ()))
+            except (ValueError, TypeError, AttributeError):
+                continue
+    return frozenset(out)
 
 
 def side_ids(device: str, node_id: int | None = None) -> dict[str, set[int]]:
@@ -126,7 +142,8 @@ class ControllerReplay:
 
 
 def through_controller(frames: list[can.Message], device: str, law: str | None = None,
-                       scenario: str | None = None, node_id: int | None = None) -> ControllerReplay:
+                       scenario: str | None = None, node_id: int | None = None,
+                       skipped: frozenset[int] = frozenset()) -> ControllerReplay:
     """Run a controller over the recorded device frames; compare with the recorded commands.
 
     The controller answers every device frame it takes with at most one
@@ -134,7 +151,9 @@ def through_controller(frames: list[can.Message], device: str, law: str | None =
     command recorded (whatever the bus timing did to their interleaving).  The
     controller's sign-off (trailing commands with Enable = 0) has no offline
     twin; device frames after the live controller stopped reading are answered
-    offline only; neither counts as a difference.
+    offline only; neither counts as a difference.  The sensor frames at the bus
+    timestamps (ns) in ``skipped`` (:func:`read_skipped`) are taken unanswered,
+    as the live controller took them.
     """
     law, scenario = registry.resolve(device, law, scenario)
     node = ControllerNode(device, registry.make_controller(device, law, scenario),
@@ -151,7 +170,8 @@ def through_controller(frames: list[can.Message], device: str, law: str | None =
         if m.arbitration_id not in ids["device"] or m.is_extended_id:
             continue
         k_before = node.k
-        offline += [(m.timestamp, r) for r in node.on_message(m, now=m.timestamp)
+        answer = not (skipped and m.arbitration_id == sensors_id and seconds_to_ns(m.timestamp) in skipped)
+        offline += [(m.timestamp, r) for r in node.on_message(m, now=m.timestamp, answer=answer)
                     if r.arbitration_id == command_id]
         if m.arbitration_id == sensors_id and node.k != k_before:
             result.monitor.append((int(round(m.timestamp * 1e9)), node.controller.monitor()))
@@ -182,6 +202,6 @@ def monitor_series(path: Path) -> Iterator[tuple[int, str, dict[str, float]]]:
     settings = read_settings(path)
     device = settings.get("device") or detect_device(frames)
     law, scenario = settings.get("controller"), settings.get("scenario")
-    replay = through_controller(frames, device, law, scenario)
+    replay = through_controller(frames, device, law, scenario, skipped=read_skipped(path))
     for t_ns, values in replay.monitor:
         yield t_ns, device, {**values, **standard_tracking(device, values)}

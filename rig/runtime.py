@@ -13,13 +13,12 @@ from dataclasses import asdict
 from typing import Callable
 
 import can
-import numpy as np
 
 from firmware_sim.firmware import DeviceFirmware
-from rig.clock import StatsRing, TickClock, percentiles_us
+from rig.clock import TICK_S, StatsRing, TickClock, percentiles_us
 from rig.control_node import ControllerNode
 from rig.errors import BusError
-from rig.metrics import stack_rows
+from rig.metrics import RunningIndices
 
 
 class StopFlag:
@@ -77,27 +76,50 @@ def device_loop(bus: can.BusABC, fw: DeviceFirmware, *, duration_s: float | None
             "events": [f"tick {k}: {text}" for k, text in fw.events[-200:]]}
 
 
+def bus_age_s(timestamp: float) -> float:
+    """Seconds since a frame's bus timestamp: epoch seconds (python-can) or CLOCK_MONOTONIC."""
+    return (time.time() if timestamp > 1e9 else time.monotonic()) - timestamp
+
+
+SKIPPED_KEEP = 5000  # skipped sensor frames whose timestamps the report lists (for replay)
+
+
 def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float | None,
-                    stop: StopFlag, keep_series: bool = True,
+                    stop: StopFlag, indices: RunningIndices | None = None,
                     on_event: Callable[[str], None] | None = None,
-                    first_frame_timeout_s: float = 15.0) -> dict:
-    """Answer every sensor frame with a command for ``duration_s`` (wall) or until a stop.
+                    first_frame_timeout_s: float = 15.0, max_age_s: float = TICK_S) -> dict:
+    """Answer the newest sensor frame with a command for ``duration_s`` (wall) or until a stop.
+
+    Latest-value semantics, as a CAN controller's receive mailbox: on a sensor
+    frame the queue is drained without waiting; only the newest sensor frame is
+    answered, the others (and one older than ``max_age_s`` by its bus
+    timestamp) are taken unanswered and counted as skipped.  Other frames
+    (heartbeat, status, EMCY) all reach the node.
 
     The duration counts from the first sensor frame, so a device that starts
     later does not shorten the run; none within ``first_frame_timeout_s`` ends
-    it.  Records the compute latency (frame received to command sent) and, when
-    ``keep_series``, the law's monitor values for the summary's indices.
+    it.  Records the compute latency (frame received to command sent) and feeds
+    the law's monitor values to ``indices``.
     """
     compute = StatsRing()
-    series_k: list[int] = []
-    series: list[dict[str, float]] = []
-    commands: list[dict[str, float]] = []
+    skipped_at: list[float] = []  # bus timestamps of skipped sensor frames (the first SKIPPED_KEEP)
+    answered_age_max = 0.0
     for frame in node.start():
         _send(bus, frame)
     t_open = time.perf_counter()
     t_start: float | None = None
     seen_events = 0
     sensors_id = node.proto.sensors.frame_id
+
+    def take(msg: can.Message) -> None:
+        for reply in node.on_message(msg, now=time.perf_counter()):
+            _send(bus, reply)
+
+    def skip(msg: can.Message) -> None:
+        node.on_message(msg, now=time.perf_counter(), answer=False)
+        if len(skipped_at) < SKIPPED_KEEP:
+            skipped_at.append(msg.timestamp)
+
     while not stop.set:
         now = time.perf_counter()
         if t_start is None:
@@ -107,20 +129,31 @@ def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float 
         elif duration_s is not None and now - t_start >= duration_s:
             break
         msg = bus.recv(timeout=0.05)
-        if msg is not None:
+        if msg is not None and msg.arbitration_id != sensors_id:
+            take(msg)
+        elif msg is not None:
+            while (nxt := bus.recv(timeout=0)) is not None:  # the mailbox: keep the newest sample
+                if nxt.arbitration_id == sensors_id:
+                    skip(msg)
+                    msg = nxt
+                else:
+                    take(nxt)
             t_rx = time.perf_counter_ns()
-            k_before = node.k
-            replies = node.on_message(msg, now=t_rx / 1e9)
-            for reply in replies:
-                _send(bus, reply)
-            if msg.arbitration_id == sensors_id and replies:
-                if t_start is None:
-                    t_start = t_rx / 1e9
-                compute.add(time.perf_counter_ns() - t_rx)
-                if keep_series and node.k != k_before:
-                    series_k.append(node.k)
-                    series.append(node.controller.monitor())
-                    commands.append(node.last_command or {})
+            age = bus_age_s(msg.timestamp)
+            if age > max_age_s:
+                skip(msg)  # never command for a sample older than one period
+            else:
+                k_before = node.k
+                replies = node.on_message(msg, now=t_rx / 1e9)
+                for reply in replies:
+                    _send(bus, reply)
+                if replies:
+                    if t_start is None:
+                        t_start = t_rx / 1e9
+                    compute.add(time.perf_counter_ns() - t_rx)
+                    answered_age_max = max(answered_age_max, age)
+                    if indices is not None and node.k != k_before:
+                        indices.add(node.k, node.controller.monitor(), node.last_command or {})
         node.poll(time.perf_counter())
         if on_event is not None and len(node.events) > seen_events:
             for _t, text in node.events[seen_events:]:
@@ -136,11 +169,6 @@ def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float 
     counters["emcy"] = counters["emcy"][-50:]
     return {"role": "controller", "device": node.device_name, "stopped_by": stop.reason or "duration",
             "compute_us": {"p50": c50, "p99": c99, "max": cmax, "n": len(compute)},
-            "counters": counters, "events": [text for _t, text in node.events[-200:]],
-            "series": {"k": series_k, "monitor": series, "commands": commands} if keep_series else None}
-
-
-def series_arrays(series: dict) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """Turn a controller report's series into arrays (k, monitor, commands)."""
-    return (np.array(series["k"], dtype=float), stack_rows(series["monitor"]),
-            stack_rows(series["commands"]))
+            "answered_age_max_us": answered_age_max * 1e6, "max_age_us": max_age_s * 1e6,
+            "skipped_timestamps": skipped_at,
+            "counters": counters, "events": [text for _t, text in node.events[-200:]]}

@@ -58,6 +58,9 @@ def summary_rows(o: RunOutcome) -> list[tuple[str, str]]:
         rows.append(("E2E at controller", f"sensor ok {cc.get('sensor_ok', 0)}, lost {cc.get('sensor_lost', 0)}, "
                      f"repeated {cc.get('sensor_repeated', 0)}, CRC errors {cc.get('sensor_crc_errors', 0)}, "
                      f"heartbeat timeouts {cc.get('heartbeat_timeouts', 0)}"))
+        if cc.get("sensor_skipped"):
+            rows.append(("stale sensor frames", f"skipped {cc['sensor_skipped']} (no command for a sample "
+                         f"older than {_fmt(ctl.get('max_age_us'), ' us', 3)} or superseded)"))
     b = o.bus_stats or {}
     if b:
         rows.append(("bus load", f"mean {_fmt(b.get('load_total'), '', 3)}  last {b.get('window_s', 1):g} s {_fmt(b.get('load_window'), '', 3)}  "
@@ -79,6 +82,8 @@ def format_summary(o: RunOutcome) -> str:
     rows = summary_rows(o)
     width = max(len(k) for k, _ in rows)
     lines = [head, "-" * len(head)] + [f"{k:<{width}}  {v}" for k, v in rows]
+    for n in o.notes:
+        lines.append(f"note: {n}")
     for p in o.problems:
         lines.append(f"problem: {p}")
     return "\n".join(lines)

@@ -18,7 +18,7 @@ from mcap.reader import make_reader
 from rig.orchestra import Rig, RigSettings
 from rig.protocol import load_database, load_protocol
 from rig.recording.reader import read_messages
-from rig.replay import read_frames, through_controller
+from rig.replay import read_frames, read_skipped, through_controller
 from rig.summary import format_summary
 
 rr_chunk = pytest.importorskip("rerun.chunk")
@@ -80,7 +80,7 @@ def test_mcap_reads_back_with_mcap_and_decodes_with_the_dbc(run):
 def test_replay_through_the_same_controller_is_bit_identical(run):
     device, outcome = run
     result = through_controller(read_frames(outcome.settings.path), device, LAWS[device],
-                                SCENARIOS[device])
+                                SCENARIOS[device], skipped=read_skipped(outcome.settings.path))
     assert result.bit_identical, (result.pairs, result.differing, result.missing, result.first_difference)
     assert result.pairs > 1500
 

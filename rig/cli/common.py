@@ -23,6 +23,21 @@ def positive_float(text: str) -> float:
     return value
 
 
+WATCHDOG_MS_RANGE = (1, 10_000)
+
+
+def add_watchdog_flag(parser: argparse.ArgumentParser, help: str) -> None:
+    parser.add_argument("--watchdog-ms", type=float, default=20, help=help)
+
+
+def check_watchdog_ms(value: float) -> int:
+    """The command watchdog in whole ms, 1..10000 (a larger one is no watchdog at all)."""
+    lo, hi = WATCHDOG_MS_RANGE
+    if not lo <= value <= hi or value != int(value):
+        raise ConfigError(f"--watchdog-ms must be a whole {lo}..{hi} ms, got {value:g}")
+    return int(value)
+
+
 def node_id(text: str) -> int:
     try:
         value = int(text, 0)

@@ -20,6 +20,10 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--node-id", type=common.node_id, default=None, help="the device's node ID")
     p.add_argument("--duration", type=common.positive_float, default=None,
                    help="wall-clock seconds (default: the scenario's length at 1 kHz)")
+    p.add_argument("--recover-after", type=int, default=None, metavar="N",
+                   help="recovery policy: when the device is fail-safe, send ResetFault after N "
+                        "healthy periods (answered sensor frames) in a row, and again after every "
+                        "further N while it stays fail-safe (default: never; a fail-safe board stays so)")
     p.add_argument("--quiet", action="store_true", help="do not log events")
     common.add_report_flag(p)
     common.add_fault_flags(p)
@@ -30,8 +34,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from rig import registry
     from rig.control_node import ControllerConfig, ControllerNode
-    from rig.metrics import tracking_indices
-    from rig.runtime import StopFlag, controller_loop, series_arrays
+    from rig.metrics import RunningIndices
+    from rig.runtime import StopFlag, controller_loop
 
     log = common.Log(f"control {args.device}", args.quiet)
     law, scenario = registry.resolve(args.device, args.controller, args.scenario)
@@ -39,9 +43,11 @@ def run(args: argparse.Namespace) -> int:
     dt = registry.model_dt(args.device)
     duration = args.duration if args.duration is not None else sc.duration / dt / 1000.0
     node = ControllerNode(args.device, registry.make_controller(args.device, law, scenario),
-                          ControllerConfig(node_id=args.node_id))
+                          ControllerConfig(node_id=args.node_id, recover_after=args.recover_after))
+    indices = RunningIndices(args.device, dt, sc.skip)
     from firmware_sim.sensor_faults import is_sensor_fault
     args.fault = [f for f in args.fault if not is_sensor_fault(f)]  # sensor faults are the device's
+    injected = list(args.fault) + ([str(args.faults)] if args.faults is not None else [])
     specs = common.fault_specs_from_args(args)
     common.check_realtime_args(args)  # before the bus is opened
     stop = StopFlag().install()
@@ -53,27 +59,39 @@ def run(args: argparse.Namespace) -> int:
         log(f"{law} on {scenario} for {duration:g} s, device node {node.proto.node_id} "
             f"on {raw_bus.channel_info}")
         rt = common.apply_realtime_from_args(args, log)
-        report = controller_loop(bus, node, duration_s=duration, stop=stop, on_event=log)
+        report = controller_loop(bus, node, duration_s=duration, stop=stop, indices=indices,
+                                 on_event=log)
     if injector is not None:
         report["faults_injected"] = injector.counts()
         report["faults_log"] = [[i.t, i.kind.value, i.frame_id, i.detail] for i in injector.log[:2000]]
         report["faults_t0_ns"] = t0_ns  # epoch ns of the injector's time 0
     report.update(law=law, scenario=scenario, realtime=rt.summary() if rt else "off")
-    k, monitor, commands = series_arrays(report["series"])
-    skip = sc.skip
-    if k.size and skip >= k[-1] * dt:  # a run shorter than the start-up transient: index its second half
-        skip = k[-1] * dt / 2
+    report["indices"], skip = indices.result()
+    if skip != sc.skip:
         log(f"run shorter than the scenario's {sc.skip:g} start-up skip: indices over t >= {skip:g}")
-    report["indices"] = tracking_indices(args.device, k * dt, monitor, commands, skip=skip)
     report["indices_skip"] = skip
-    report["series"] = None
     c = report["counters"]
     log(f"stopped ({report['stopped_by']}): {c['sensor_ok']} sensor frames, {c['commands_sent']} commands, "
         f"lost {c['sensor_lost']}, CRC errors {c['sensor_crc_errors']}, "
         f"compute p99 {report['compute_us']['p99']:.0f} us")
     for name, value in report["indices"].items():
         log(f"{name} = {value:.4g}")
+    if c["sensor_skipped"]:
+        log(f"skipped {c['sensor_skipped']} stale sensor frames (a newer one was queued, or older "
+            f"than {report['max_age_us']:.0f} us): no command for them")
     if c["sensor_ok"] == 0:
-        log("no sensor frame arrived: is the device running on this bus and node?")
+        report["problem"] = _nothing_arrived(report, injected)
+        log(report["problem"])
     common.write_report(args.report, report)
     return 0 if c["sensor_ok"] > 0 else 1
+
+
+def _nothing_arrived(report: dict, faults: list[str]) -> str:
+    """Why no sensor frame was taken, as far as this node can tell."""
+    beats = report["counters"]["heartbeats"]
+    if faults:
+        return (f"no sensor frame arrived: the loss was injected ({', '.join(faults)}); "
+                f"{beats} device heartbeats were seen")
+    if beats:
+        return f"no sensor frame arrived, though {beats} device heartbeats did: the sensor frames are lost"
+    return "no sensor frame arrived: is the device running on this bus and node?"

@@ -17,8 +17,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--node-id", type=common.node_id, default=None, help="CANopen node ID (1..127)")
     p.add_argument("--scenario", default=None, help="take the device options of this scenario")
     p.add_argument("--seed", type=int, default=0, help="seed of noise, disturbance, spread")
-    p.add_argument("--watchdog-ms", type=int, default=20,
-                   help="no valid command for this long puts the device in fail-safe (default 20)")
+    common.add_watchdog_flag(p, "no valid command for this long (1..10000 ms) puts the device in "
+                                "fail-safe (default 20)")
     p.add_argument("--auto-start", action="store_true", help="go operational without an NMT start")
     p.add_argument("--duration", type=common.positive_float, default=None,
                    help="stop after this many seconds (default: until Ctrl-C)")
@@ -35,8 +35,7 @@ def run(args: argparse.Namespace) -> int:
     from rig.runtime import StopFlag, device_loop
 
     log = common.Log(f"device {args.device}", args.quiet)
-    if args.watchdog_ms < 1:
-        raise common.ConfigError(f"--watchdog-ms must be >= 1, got {args.watchdog_ms}")
+    args.watchdog_ms = common.check_watchdog_ms(args.watchdog_ms)
     if args.scenario is not None:
         registry.resolve(args.device, None, args.scenario)
     from firmware_sim.sensor_faults import (FaultySensors, is_sensor_fault, load_sensor_faults,

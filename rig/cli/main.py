@@ -7,14 +7,27 @@ Each subcommand is a module of this package with ``add_parser(subparsers)``
 
 from __future__ import annotations
 
+import os
+import signal
+
+
+def _interrupted_early(signum: int, _frame: object) -> None:
+    """Ctrl-C before :func:`main` took over: nothing is started yet, so leave without a traceback."""
+    os.write(2, b"interrupted\n")
+    os._exit(128 + signum)
+
+
+signal.signal(signal.SIGINT, _interrupted_early)  # first thing: start-up imports take a while
+
 import argparse
 import importlib
 import sys
+import threading
 from typing import Sequence
 
 from rig.errors import ConfigError, RigError
 
-SUBCOMMANDS = ("run", "device", "control", "record", "replay", "view", "reproduce",
+SUBCOMMANDS = ("run", "device", "control", "record", "replay", "export", "view", "reproduce",
                "bus", "campaign", "bench")
 
 
@@ -42,11 +55,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
+    args: argparse.Namespace | None = None
+    owner = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler) if owner else None
+    try:  # from here on a Ctrl-C is caught below
+        args = build_parser().parse_args(argv)
         return int(args._run(args) or 0)
     except KeyboardInterrupt:
+        if owner:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C cannot cut the goodbye short
         print("interrupted", file=sys.stderr)
         return 130
     except (RigError, OSError) as exc:
@@ -60,6 +77,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: internal error {type(exc).__name__}: {exc} (run with --debug for the "
               f"traceback)", file=sys.stderr)
         return 1
+    finally:
+        if owner and previous is not None:
+            signal.signal(signal.SIGINT, previous)  # under ``python -m``: the quiet early exit
 
 
 if __name__ == "__main__":

@@ -31,8 +31,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rig.replay import (detect_device, onto_bus, read_frames, read_settings, side_ids,
-                            through_controller)
+    from rig.replay import (detect_device, onto_bus, read_frames, read_settings, read_skipped,
+                            side_ids, through_controller)
     from rig.runtime import StopFlag
 
     if not args.path.is_file():
@@ -51,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
         return 0 if timing.frames else 1
     law = args.through_controller or settings.get("controller")
     scenario = args.scenario or settings.get("scenario")
-    result = through_controller(frames, device, law, scenario)
+    result = through_controller(frames, device, law, scenario, skipped=read_skipped(args.path))
     print(f"{device}: {result.law} on {result.scenario} over {len(frames)} recorded frames")
     print(f"  sensor frames answered: {result.pairs}, identical commands: {result.identical}, "
           f"differing: {result.differing}, unmatched: {result.missing}")

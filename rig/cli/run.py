@@ -31,7 +31,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="wall-clock seconds of control (default 10)")
     p.add_argument("--out", type=Path, default=Path("logs"), help="folder for the recording (default logs/)")
     p.add_argument("--seed", type=int, default=0, help="seed of noise, disturbance, spread")
-    p.add_argument("--watchdog-ms", type=int, default=20, help="device command watchdog (default 20 ms)")
+    common.add_watchdog_flag(p, "device command watchdog, 1..10000 ms (default 20)")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="inject a fault, e.g. drop:ids=0x181,rate=0.01 (repeatable; see docs/faults.md)")
     p.add_argument("--faults", type=Path, default=None, help="a TOML file of [[fault]] tables")
@@ -41,6 +41,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="stream live to this viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
     p.add_argument("--view-save", type=Path, default=None, metavar="RRD",
                    help="stream live to this .rrd file instead of a viewer")
+    p.add_argument("--recover-after", type=int, default=None, metavar="N",
+                   help="the controller's recovery policy: ResetFault after N healthy periods while "
+                        "the device is fail-safe (default: off)")
     p.add_argument("--verbose", action="store_true", help="show the processes' logs")
     p.add_argument("--report", type=Path, default=None,
                    help="write the processes' reports, bus statistics and problems (JSON) to this file")
@@ -51,12 +54,33 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     return p
 
 
+def _reserve(path: Path) -> bool:
+    """Create ``path`` empty if nobody has (O_EXCL): the name is then this run's alone."""
+    try:
+        with open(path, "xb"):
+            return True
+    except FileExistsError:
+        return False
+
+
 def _recording_path(out: Path, device: str, law: str, scenario: str) -> Path:
+    """A new recording file, created exclusively: two runs never write one file.
+
+    In a folder the name carries the time, the PID and, if taken all the same, a
+    number; an explicit ``.mcap`` that exists is refused.
+    """
     if out.suffix == ".mcap":
         out.parent.mkdir(parents=True, exist_ok=True)
+        if not _reserve(out):
+            raise common.ConfigError(f"{out} exists: give a new --out (a recording is never overwritten)")
         return out
     out.mkdir(parents=True, exist_ok=True)
-    return out / f"{device}-{law}-{scenario}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
+    stem = f"{device}-{law}-{scenario}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+    for n in range(1000):
+        path = out / (f"{stem}.mcap" if n == 0 else f"{stem}-{n}.mcap")
+        if _reserve(path):
+            return path
+    raise common.ConfigError(f"no free recording name in {out} for {stem}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -66,8 +90,7 @@ def run(args: argparse.Namespace) -> int:
     from rig.summary import format_summary
 
     law, scenario = registry.resolve(args.device, args.controller, args.scenario)
-    if args.watchdog_ms < 1:
-        raise common.ConfigError(f"--watchdog-ms must be >= 1, got {args.watchdog_ms}")
+    args.watchdog_ms = common.check_watchdog_ms(args.watchdog_ms)
     common.check_cpu_latency(args.cpu_latency)
     # validate fault specs here, so a typo fails before anything starts
     from firmware_sim.sensor_faults import is_sensor_fault, load_sensor_faults, parse_sensor_fault
@@ -79,13 +102,16 @@ def run(args: argparse.Namespace) -> int:
     if args.faults is not None:
         load_fault_file(args.faults, registry.device_frame_ids())
         load_sensor_faults(args.faults)
+    if args.recover_after is not None and args.recover_after < 1:
+        raise common.ConfigError(f"--recover-after must be >= 1 periods, got {args.recover_after}")
     path = _recording_path(args.out, args.device, law, scenario)
     settings = RigSettings(device=args.device, law=law, scenario=scenario, duration_s=args.duration,
                            seed=args.seed, watchdog_ms=args.watchdog_ms, path=path,
                            bus_flags=common.bus_flags_from_args(args), realtime=args.realtime,
                            cpu_latency_us=args.cpu_latency,
                            faults=tuple(args.fault), fault_file=args.faults, verbose=args.verbose,
-                           view=args.view, view_url=args.view_url, view_save=args.view_save)
+                           view=args.view, view_url=args.view_url, view_save=args.view_save,
+                           recover_after=args.recover_after)
     result = Rig(settings).run()
     print(format_summary(result))
     common.write_report(args.report, {
