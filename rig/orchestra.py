@@ -16,6 +16,7 @@ from pathlib import Path
 from rig.bus import EMBEDDED
 from rig.errors import BusError, RigError
 from rig.processes import Child, ChildDied, rig_argv, watch
+from rig.timeouts import scaled
 
 
 class Interrupted(RigError):
@@ -204,7 +205,7 @@ class Rig:
                 if progress is not None:
                     progress()
             self._check_signals()
-            watch(self.children, until=controller, timeout=s.duration_s + 30.0, tick=tick)
+            watch(self.children, until=controller, timeout=s.duration_s + scaled(30.0), tick=tick)
             device.stop()
         except ChildDied as exc:
             text = self._blame(exc)
@@ -282,6 +283,7 @@ class Rig:
         return str(exc)
 
     def _wait_bus(self, server: Child, timeout: float = 10.0) -> None:
+        timeout = scaled(timeout)
         deadline = time.monotonic() + timeout
         launched = time.monotonic()
         while True:
@@ -303,7 +305,7 @@ class Rig:
 
     def _wait_file(self, child: Child, path: Path, timeout: float = 15.0, nonempty: bool = False) -> None:
         """Wait for ``child`` to create ``path`` (or, ``nonempty``, to write to it: a reserved name)."""
-        deadline = time.monotonic() + timeout
+        deadline = time.monotonic() + scaled(timeout)
         while not (path.exists() and (not nonempty or path.stat().st_size > 0)):
             self._check_signals()
             if not child.alive():

@@ -19,6 +19,7 @@ from rig.clock import TICK_S, StatsRing, TickClock, percentiles_us
 from rig.control_node import ControllerNode
 from rig.errors import BusError
 from rig.metrics import RunningIndices
+from rig.timeouts import scaled
 
 
 class StopFlag:
@@ -101,6 +102,7 @@ def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float 
     it.  Records the compute latency (frame received to command sent) and feeds
     the law's monitor values to ``indices``.
     """
+    first_frame_timeout_s = scaled(first_frame_timeout_s)
     compute = StatsRing()
     skipped_at: list[float] = []  # bus timestamps of skipped sensor frames (the first SKIPPED_KEEP)
     answered_age_max = 0.0
