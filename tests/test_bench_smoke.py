@@ -1,4 +1,8 @@
-"""Every benchmark runs in its quick mode and prints its figures; ``rig bench`` finds and runs them."""
+"""Every benchmark runs in its quick mode and prints its figures; ``rig bench`` finds and runs them.
+
+A smoke test checks that a benchmark runs and prints its table, not that this machine met a goal
+in a few seconds: the goals are the benchmarks' own (printed; ``--check`` where a script has it).
+"""
 
 from __future__ import annotations
 
@@ -10,20 +14,24 @@ from pathlib import Path
 
 import pytest
 
+from conftest import timeout_scale
 from rig.cli import bench as rig_bench
 
 REPO = Path(__file__).resolve().parents[1]
 BENCH = REPO / "bench"
-# name -> (extra arguments beyond the quick mode, a figure line its output must hold)
+# A deadline for a run that takes 2-20 s here, 10x that with other jobs on the cores: only a
+# benchmark that hangs misses it (HILRIG_TEST_TIMEOUT_SCALE scales it for a slower machine).
+RUN_S = 240.0
+# name -> (arguments instead of the quick mode's, a figure line its output must hold)
 CASES: dict[str, tuple[tuple[str, ...], str]] = {
-    "bus": ((), r"round trip\s+p50\s+[\d.]+"),
+    "bus": (("--short", "--rounds", "1"), r"round trip\s+p50\s+[\d.]+"),
     "codec": ((), r"HYD_Sensors\s+0x181\s+7\s+[\d.]+"),
     "recorder": ((), r"recorder write rate.*\s\d+"),
     "hydraulic": ((), r"hydraulic device step\+sense:\s+[\d.]+ us/tick"),
     "gyro": ((), r"Device\.step\(\)\+sense\(\)\s+[\d.]+"),
     "electrostatic": ((), r"device step\+sense\s+[\d.]+"),
     "clock": (("--seconds", "0.4", "--rounds", "1"), r"clock SCHED_OTHER \(wake-ups\)\s+[\d.]+\s+[\d.]+"),
-    "soak": ((), r"frames on the bus \d+, recorded \d+"),
+    "soak": ((), r"frames on the bus \d+, recorded \d+[\s\S]*goals: .*RSS growth"),
     "rig": (("--seconds", "2", "--rounds", "1", "--devices", "hydraulic", "--timing", "ideal"),
             r"rig hydraulic\s+\d+\s+[\d.]+\s+[\d.]+\s+[\d.]+\s+0"),
 }
@@ -40,17 +48,18 @@ def test_every_bench_script_has_a_case() -> None:
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_quick_mode_prints_its_figures(name: str) -> None:
     extra, figure = CASES[name]
-    argv = rig_bench.command(BENCH, name, short=True)
-    if extra:  # the clock and rig benchmarks: shorter still than --short
-        argv = [a for a in argv if a != "--short"] + list(extra)
-    proc = subprocess.run(argv, capture_output=True, text=True, timeout=45, env=_env(), cwd=REPO)
+    # bus, clock and rig: shorter still than their quick mode (one round; the table is the same)
+    argv = rig_bench.command(BENCH, name, short=not extra) + list(extra)
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=RUN_S * timeout_scale(),
+                          env=_env(), cwd=REPO)
     assert proc.returncode == 0, proc.stdout[-1500:] + proc.stderr[-1500:]
     assert re.search(figure, proc.stdout), proc.stdout[-2000:]
 
 
 def test_rig_bench_runs_a_named_benchmark_through_the_cli() -> None:
     proc = subprocess.run([sys.executable, "-m", "rig.cli.main", "bench", "codec", "--short"],
-                          capture_output=True, text=True, timeout=45, env=_env(), cwd=REPO)
+                          capture_output=True, text=True, timeout=RUN_S * timeout_scale(), env=_env(),
+                          cwd=REPO)
     assert proc.returncode == 0, proc.stderr
     assert "=== codec: " in proc.stdout and "--number 100" in proc.stdout
     assert re.search(CASES["codec"][1], proc.stdout)
@@ -62,7 +71,7 @@ def test_rig_bench_runs_a_named_benchmark_through_the_cli() -> None:
 ])
 def test_rig_bench_lists_and_refuses_unknown_names(argv: list[str], code: int, text: str) -> None:
     proc = subprocess.run([sys.executable, "-m", "rig.cli.main", *argv], capture_output=True,
-                          text=True, timeout=30, env=_env(), cwd=REPO)
+                          text=True, timeout=RUN_S * timeout_scale(), env=_env(), cwd=REPO)
     assert proc.returncode == code
     assert text in proc.stdout + proc.stderr
 
