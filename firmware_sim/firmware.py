@@ -219,6 +219,7 @@ class DeviceFirmware:
             self._event("NMT reset")
             counters = self.counters
             self._reset_node()
+            self._sdo.reset()
             self.counters = counters
         else:
             self.counters.bad_frames += 1

@@ -51,9 +51,10 @@ class SdoServer:
         self.store = store
         self.requests = 0
         self.aborts = 0
-        self._reset()
+        self.reset()
 
-    def _reset(self) -> None:
+    def reset(self) -> None:
+        """Drop any open transfer (an NMT reset)."""
         self._mode = ""            # "", "up" or "down"
         self._index, self._sub = 0, 0
         self._var: ODVariable | None = None
@@ -70,7 +71,7 @@ class SdoServer:
         ccs = data[0] >> 5
         try:
             if ccs == 4:           # the client aborts: no reply
-                self._reset()
+                self.reset()
                 return None
             if ccs == 2:
                 return self._init_upload(data)
@@ -91,11 +92,11 @@ class SdoServer:
     def _abort(self, code: int) -> bytes:
         self.aborts += 1
         reply = _ABORT.pack(0x80, self._index, self._sub, code)
-        self._reset()
+        self.reset()
         return reply
 
     def _find(self, data: bytes) -> ODVariable:
-        self._reset()
+        self.reset()
         _, self._index, self._sub = _HEAD.unpack_from(data)
         if self._index not in self.od:
             raise SdoAbortedError(NO_OBJECT)
@@ -131,7 +132,7 @@ class SdoServer:
         reply = bytes([self._toggle | ((7 - len(chunk)) << 1) | int(last)]) + chunk.ljust(7, b"\0")
         self._toggle ^= 0x10
         if last:
-            self._reset()
+            self.reset()
         return reply
 
     # -- download --------------------------------------------------------------
@@ -172,7 +173,7 @@ class SdoServer:
                 raise SdoAbortedError(LENGTH)
             var, raw = self._var, bytes(self._buf)
             self._commit(var, raw)
-            self._reset()
+            self.reset()
         return reply
 
     @staticmethod

@@ -2,11 +2,25 @@
 
 Received messages are :class:`EmbeddedMessage`: ``timestamp`` is the end of
 the frame's bus slot (its EOF plus the 3-bit intermission, when the bus is
-free again) and ``sof_timestamp`` its start of frame, both CLOCK_MONOTONIC
-seconds (``time.monotonic()`` / ``time.perf_counter()`` on Linux) shared by
-every process on the host; ``timestamp - sof_timestamp`` is the frame's
+free again) and ``sof_timestamp`` its start of frame, both seconds since the
+epoch as python-can defines them (and SocketCAN stamps them).  The bus itself
+runs on CLOCK_MONOTONIC, shared by every process on the host; a node maps it
+to the epoch once, when it opens the bus (:func:`messages.epoch_offset`), so
+differences of timestamps are the model's, to the 0.24 us resolution of a
+float of epoch seconds: ``timestamp - sof_timestamp`` is the frame's
 ``bitlen.message_bits(msg).duration_s(bitrate, data_bitrate)`` in
-``bitrate`` timing and 0 in ``ideal`` timing.
+``bitrate`` timing and 0 in ``ideal`` timing.  Compare timestamps with
+``time.time()``, never with ``time.monotonic()``.
+
+Options python-can's tools pass to every interface (``single_handle`` from
+``python -m can.logger`` and the other ``can.cli`` tools, bit-timing keys
+from a config file, ...) are accepted and ignored (logged at debug level); a
+misspelled option of this bus is refused, with the nearest known one.
+
+Errors are python-can's: :class:`~rig.errors.BusOpenError` (a
+``can.CanInitializationError``) when the bus cannot be opened,
+:class:`~rig.errors.BusDeadError` (a ``can.CanOperationError``) for a send or
+receive on a bus that went away.
 
 ``send`` returns once the frame is written to the server's socket (checked,
 in arbitration; not yet on the wire); it blocks, up to ``timeout``, only
@@ -17,6 +31,7 @@ while this node already has 256 frames waiting (a full TX FIFO).  In
 
 from __future__ import annotations
 
+import difflib
 import json
 import logging
 import os
@@ -31,13 +46,25 @@ import can
 
 from rig.bus.embedded import connect, messages, wire
 from rig.bus.embedded.messages import EmbeddedMessage
-from rig.errors import BusError, ConfigError, FrameError
+from rig.errors import BusDeadError, BusError, BusOpenError, ConfigError, FrameError
 
 _HSIZE = wire.HEADER.size
 _RECV_LOG = logging.getLogger("can.bus")  # where BusABC.recv logs each received frame
 _HEADER_UNPACK = wire.HEADER.unpack_from
 DEFAULT_CHANNEL = "rig0"
 DEFAULT_BITRATE = 1_000_000
+_LOG = logging.getLogger(__name__)
+_OPTIONS = ("bitrate", "data_bitrate", "fd", "timing", "receive_own_messages", "can_filters",
+            "linger", "start_server", "connect_timeout")
+# What python-can passes to any interface, whatever it takes: can.cli's
+# create_bus_from_namespace adds single_handle (can.logger, can.player,
+# can.viewer, can.bridge, cantools monitor); --bus-kwargs' own example is
+# app_name and serial; can.util.load_config turns a config file's state into a
+# can.BusState and leaves its bit-timing keys beside the timing it builds.
+PYTHON_CAN_GENERIC = frozenset(
+    {"single_handle", "app_name", "serial", "state", "poll_interval"}
+    | set(can.typechecking.BitTimingDict.__annotations__)
+    | set(can.typechecking.BitTimingFdDict.__annotations__))
 
 
 class EmbeddedBus(can.BusABC):
@@ -54,7 +81,11 @@ class EmbeddedBus(can.BusABC):
             ``can.BitTimingFd`` giving the bitrates.
         receive_own_messages: also receive the frames this node sends.
         linger: seconds an auto-started server outlives its last node.
-        start_server: start a server if none runs (else :class:`BusError`).
+        start_server: start a server if none runs (else :class:`BusOpenError`).
+        connect_timeout: seconds to wait for the server.
+
+    Other keywords: those in :data:`PYTHON_CAN_GENERIC` are ignored; any other
+    raises :class:`ConfigError` naming the nearest known one.
     """
 
     def __init__(self, channel: Any = DEFAULT_CHANNEL, can_filters: Any = None, *,
@@ -62,11 +93,8 @@ class EmbeddedBus(can.BusABC):
                  fd: bool | None = None, timing: Any = None,
                  receive_own_messages: bool = False, linger: float = 2.0,
                  start_server: bool = True, connect_timeout: float = 15.0,
-                 **unknown: Any) -> None:
-        if unknown:  # python-can passes config-file keys here: refuse typos, do not drop them
-            raise ConfigError(f"unknown option(s) for the embedded bus: {', '.join(unknown)} "
-                              f"(known: bitrate, data_bitrate, fd, timing, "
-                              f"receive_own_messages, can_filters, linger, start_server)")
+                 **others: Any) -> None:
+        _check_others(others)
         self.channel = wire.check_channel(DEFAULT_CHANNEL if channel is None else channel)
         if isinstance(timing, can.BitTimingFd):
             bitrate, data_bitrate, fd = timing.nom_bitrate, timing.data_bitrate, True
@@ -87,11 +115,21 @@ class EmbeddedBus(can.BusABC):
         self._own = bool(receive_own_messages)
         self._direct = None
         self._sender = self._receiver = None  # the C path's, in ideal timing
-        self._frames = messages.c_parser()
-        self._sock = self._connect(bitrate, data_bitrate, fd, timing, linger, start_server,
-                                   connect_timeout)
-        if self._offered_direct:
-            self._join_direct()
+        self._offset = messages.epoch_offset()  # bus time (monotonic) -> epoch, once per bus
+        self._frames = messages.c_parser(self._offset)
+        self._skipping, self._bad = False, 0  # the Python parser's (split_frames)
+        try:
+            self._sock = self._connect(bitrate, data_bitrate, fd, timing, linger, start_server,
+                                       connect_timeout)
+            if self._offered_direct:
+                self._join_direct()
+        except BusOpenError:
+            raise
+        except (BusError, OSError) as exc:  # python-can's: CanInitializationError
+            raise BusOpenError(str(exc) if isinstance(exc, BusError) else
+                               f"embedded bus channel {self.channel!r}: cannot open: "
+                               f"{exc}") from exc
+        if self._direct is not None:
             self._direct_fds = (self._direct.fileno(), self._sock.fileno())
             fast = self._direct.fast
             if fast is not None and self._frames is not None:
@@ -113,7 +151,7 @@ class EmbeddedBus(can.BusABC):
                 sock = wire.connect(ch, timeout)
             except (OSError, ValueError):
                 if not start_server:
-                    raise BusError(f"no embedded bus server serves channel {ch!r} "
+                    raise BusOpenError(f"no embedded bus server serves channel {ch!r} "
                                    f"(start one: rig bus serve --channel {ch})") from None
                 with wire.channel_lock(ch):
                     try:
@@ -124,7 +162,7 @@ class EmbeddedBus(can.BusABC):
                         try:
                             sock = wire.connect(ch, timeout)
                         except (OSError, ValueError) as exc:
-                            raise BusError(f"embedded bus server for channel {ch!r} started "
+                            raise BusOpenError(f"embedded bus server for channel {ch!r} started "
                                            f"but cannot be reached: {exc}") from exc
             try:
                 self.fd, self.timing, self.bitrate, self.data_bitrate, \
@@ -138,7 +176,7 @@ class EmbeddedBus(can.BusABC):
             except BaseException:
                 sock.close()
                 raise
-        raise BusError(f"embedded bus channel {ch!r}: the server kept closing connections; "
+        raise BusOpenError(f"embedded bus channel {ch!r}: the server kept closing connections; "
                        f"see {wire.runtime_dir() / (ch + '.log')}")
 
     def _join_direct(self) -> None:
@@ -168,8 +206,8 @@ class EmbeddedBus(can.BusABC):
                 except FrameError:
                     raise
                 except (OSError, ValueError) as exc:
-                    raise BusError(f"embedded bus channel {self.channel!r}: send failed: "
-                                   f"{exc}") from exc
+                    raise BusDeadError(f"embedded bus channel {self.channel!r}: send failed: "
+                                       f"{exc}") from exc
             return
         flags, dlc, aid, data = self._frame_of(msg)
         rec = wire.HEADER.pack(wire.FRAME, flags, dlc, len(data), aid, time.monotonic(),
@@ -184,8 +222,8 @@ class EmbeddedBus(can.BusABC):
                 except BlockingIOError:
                     pass
                 except OSError as exc:
-                    raise BusError(f"embedded bus channel {self.channel!r}: send failed: "
-                                   f"{exc}") from exc
+                    raise BusDeadError(f"embedded bus channel {self.channel!r}: send failed: "
+                                       f"{exc}") from exc
                 left = None if deadline is None else deadline - time.monotonic()
                 if left is not None and left <= 0 or \
                         not select.select([], [self._sock], [], left)[1]:
@@ -238,9 +276,9 @@ class EmbeddedBus(can.BusABC):
                     return None, False
                 continue
             except OSError as exc:
-                raise BusError(f"embedded bus channel {self.channel!r}: {exc}") from exc
+                raise BusDeadError(f"embedded bus channel {self.channel!r}: {exc}") from exc
             if not data:
-                raise BusError(f"embedded bus channel {self.channel!r}: the server went away")
+                raise BusDeadError(f"embedded bus channel {self.channel!r}: the server went away")
             self._parse(self._buf, data)
             if rx:
                 return rx.popleft(), False
@@ -250,7 +288,7 @@ class EmbeddedBus(can.BusABC):
         try:
             return self._receiver(timeout)  # type: ignore[misc]
         except OSError as exc:
-            raise BusError(f"embedded bus channel {self.channel!r}: {exc}") from exc
+            raise BusDeadError(f"embedded bus channel {self.channel!r}: {exc}") from exc
 
     def _recv_direct(self, deadline: float | None) -> tuple[can.Message | None, bool]:
         rx, fds, receive = self._rx, self._direct_fds, self._receiver
@@ -277,7 +315,8 @@ class EmbeddedBus(can.BusABC):
                     except BlockingIOError:
                         data = b""
                     except OSError as exc:
-                        raise BusError(f"embedded bus channel {self.channel!r}: {exc}") from exc
+                        raise BusDeadError(f"embedded bus channel {self.channel!r}: {exc}") \
+                            from exc
                     if data:
                         self._parse(self._fbuf, data)
                     if rx:
@@ -291,12 +330,12 @@ class EmbeddedBus(can.BusABC):
                 except OSError:
                     gone = True
                 if gone:
-                    raise BusError(f"embedded bus channel {self.channel!r}: "
-                                   f"the server went away")
+                    raise BusDeadError(f"embedded bus channel {self.channel!r}: "
+                                       f"the server went away")
 
     def _parse(self, buf: bytearray, data: bytes) -> None:
         frames = self._frames
-        if frames is not None:  # the C parser: records to messages in one call
+        if frames is not None:  # the C parser: checked records to messages in one call
             if buf:  # the rest of a record cut by the last read
                 buf += data
                 msgs, used = frames(self.channel, buf)
@@ -307,25 +346,41 @@ class EmbeddedBus(can.BusABC):
                     buf += data[used:]
             self._rx.extend(msgs)
             return
-        if not buf and len(data) >= _HSIZE:  # the common case: one whole record
-            kind, flags, dlc, length, aid, sof, eof = _HEADER_UNPACK(data)
-            if len(data) == _HSIZE + length:
-                if kind == wire.FRAME:
-                    self._rx.append(messages.from_record(self.channel, flags, dlc, aid, sof, eof,
-                                             data[_HSIZE:]))
+        offset = self._offset
+        if not buf and len(data) >= _HSIZE and not self._skipping:  # the common case:
+            kind, flags, dlc, length, aid, sof, eof = _HEADER_UNPACK(data)  # one plain frame
+            if len(data) == _HSIZE + length and kind == wire.FRAME and not flags \
+                    and aid <= 0x7FF and dlc == length <= 8 \
+                    and 0.0 <= sof <= eof <= messages.TIME_LIMIT:  # messages.frame_ok's
+                self._rx.append(messages.from_record(self.channel, 0, dlc, aid, sof + offset,
+                                                     eof + offset, data[_HSIZE:]))
                 return
         if buf:  # the rest of a record cut by the last read
             buf += data
-            records, used = wire.split_records(buf)
+            records, used, bad, self._skipping = messages.split_frames(buf, self._skipping)
             del buf[:used]
         else:
-            records, used = wire.split_records(data)
+            records, used, bad, self._skipping = messages.split_frames(data, self._skipping)
             if used < len(data):
                 buf += data[used:]
+        if bad:
+            self._bad += bad
+            _LOG.warning("embedded bus channel %r: %d bad record(s) skipped (%d in all)",
+                         self.channel, bad, self._bad)
         channel, append = self.channel, self._rx.append
-        for kind, flags, dlc, aid, sof, eof, payload in records:
-            if kind == wire.FRAME:
-                append(messages.from_record(channel, flags, dlc, aid, sof, eof, payload))
+        for flags, dlc, aid, sof, eof, payload in records:
+            append(messages.from_record(channel, flags, dlc, aid, sof + offset, eof + offset,
+                                        payload))
+
+    @property
+    def bad_records(self) -> int:
+        """Runs of bytes received that were no valid frame record, skipped."""
+        return self._frames.bad_records if self._frames is not None else self._bad
+
+    @property
+    def epoch_offset(self) -> float:
+        """``time.time() - time.monotonic()`` as this node read it at open."""
+        return self._offset
 
     def stats(self) -> dict:
         """The bus's counters and load (see :func:`stats`)."""
@@ -347,6 +402,21 @@ class EmbeddedBus(can.BusABC):
         return [{"interface": "hilrig", "channel": name} for name in names]
 
 
+def _check_others(others: dict[str, Any]) -> None:
+    """Ignore python-can's generic keywords; refuse any other (a typo must not pass)."""
+    ignored = sorted(set(others) & PYTHON_CAN_GENERIC)
+    if ignored:
+        _LOG.debug("embedded bus: ignoring python-can option(s) %s", ", ".join(ignored))
+    unknown = sorted(set(others) - PYTHON_CAN_GENERIC)
+    if unknown:
+        hints = []
+        for name in unknown:
+            near = difflib.get_close_matches(name, _OPTIONS, n=1)
+            hints.append(f"{name} (did you mean {near[0]}?)" if near else name)
+        raise ConfigError(f"unknown option(s) for the embedded bus: {', '.join(hints)}; "
+                          f"known: {', '.join(_OPTIONS)}")
+
+
 def stats(channel: Any = DEFAULT_CHANNEL, timeout: float = 5.0) -> dict:
     """Counters and bus load of a running channel, from any process.
 
@@ -360,7 +430,7 @@ def stats(channel: Any = DEFAULT_CHANNEL, timeout: float = 5.0) -> dict:
     try:
         sock = wire.connect(ch, timeout)
     except (OSError, ValueError):
-        raise BusError(f"no embedded bus server serves channel {ch!r} (nothing has it open; "
+        raise BusOpenError(f"no embedded bus server serves channel {ch!r} (nothing has it open; "
                        f"start one: rig bus serve --channel {ch})") from None
     with sock:
         buf = bytearray()
