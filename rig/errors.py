@@ -2,10 +2,14 @@
 
 Every error the rig raises on purpose is a :class:`RigError`, so the CLI can
 print ``error: ...`` for it and a traceback only with ``--debug``.  Driver
-errors (python-can, mcap, OS) are wrapped with ``raise ... from``.
+errors (python-can, mcap, OS) are wrapped with ``raise ... from``.  Bus
+errors are python-can's too (:class:`can.CanError`), so code written for any
+python-can interface catches them.
 """
 
 from __future__ import annotations
+
+import can
 
 
 class RigError(Exception):
@@ -16,8 +20,16 @@ class ConfigError(RigError, ValueError):
     """A bad setting: CLI value, environment, scenario file, parameter."""
 
 
-class BusError(RigError):
+class BusError(RigError, can.CanError):
     """A bus that cannot be opened, or failed while in use."""
+
+
+class BusOpenError(BusError, can.CanInitializationError):
+    """A bus that cannot be opened (python-can's ``CanInitializationError``)."""
+
+
+class BusDeadError(BusError, can.CanOperationError):
+    """A send or receive on a bus that went away (python-can's ``CanOperationError``)."""
 
 
 class FrameError(RigError, ValueError):

@@ -15,6 +15,11 @@ from rig.errors import BusError, ConfigError, FrameError
 
 from conftest import std
 
+# Message times are floats of epoch seconds: each is the bus's exact time rounded to 2**-22 s
+# (1.7e9 s needs 31 bits of the 53), so a difference of two is within one such step.
+EPOCH_ULP = 2.0 ** -22
+
+
 @pytest.mark.parametrize("timing", ["ideal", "bitrate"])
 def test_three_nodes_see_one_global_order(per_frame_path, nodes, timing):
     ns = [nodes(channel="t", timing=timing, receive_own_messages=True) for _ in range(3)]
@@ -75,10 +80,10 @@ def test_back_to_back_frames_are_spaced_by_their_bit_time(nodes, fd):
         msg = can.Message(arbitration_id=cur[0], is_extended_id=cur[1], is_fd=cur[3],
                           bitrate_switch=cur[4], data=bytes.fromhex(cur[5]))
         bit_time = message_bits(msg).duration_s(1_000_000, 4_000_000 if fd else None)
-        assert cur[7] - cur[8] == pytest.approx(bit_time, abs=1e-9)  # eof - sof
-        if cur[8] <= prev[7] + 1e-9:  # queued behind prev: starts the moment it ends
-            assert cur[7] - prev[7] == pytest.approx(bit_time, abs=1e-9)
-    back_to_back = sum(cur[8] == pytest.approx(prev[7], abs=1e-9)
+        assert cur[7] - cur[8] == pytest.approx(bit_time, abs=EPOCH_ULP)  # eof - sof
+        if cur[8] <= prev[7] + EPOCH_ULP:  # queued behind prev: starts the moment it ends
+            assert cur[7] - prev[7] == pytest.approx(bit_time, abs=EPOCH_ULP)
+    back_to_back = sum(cur[8] == pytest.approx(prev[7], abs=EPOCH_ULP)
                        for prev, cur in zip(rx.rx, rx.rx[1:]))
     assert back_to_back >= 50  # the sender outruns the bus: nearly all queue
 
@@ -215,8 +220,8 @@ def test_racing_starters_share_one_server(nodes):
 def test_ideal_timing_delivers_at_once(per_frame_path, nodes):
     a, b = nodes(channel="t", timing="ideal"), nodes(channel="t", timing="ideal")
     nodes.ready(a, b)
-    sent = time.monotonic()
+    sent = time.time()
     a.do("send", [std(0x1, b"") for _ in range(5)])
     b.do("recv", [5, 10])
     assert all(r[7] == r[8] for r in b.rx)  # sof == eof: no bit time
-    assert all(sent - 1 < r[7] < time.monotonic() for r in b.rx)  # CLOCK_MONOTONIC base
+    assert all(sent - 1 < r[7] < time.time() for r in b.rx)  # epoch seconds, as python-can's

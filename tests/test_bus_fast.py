@@ -38,7 +38,6 @@ RECORDS = [  # (flags, dlc, arbitration_id, payload)
     (0, 0, 0x7FF, b""),
     (wire.EXT, 3, 0x1ABCDEF, b"abc"),
     (wire.RTR, 4, 0x10, b""),
-    (wire.RTR, 2, 0x11, b"ab"),  # never on the bus; __init__ drops a remote frame's data
     (wire.EXT | wire.RTR, 8, 0x1FFFFFFF, b""),
     (wire.FD | wire.BRS, 12, 0x55, bytes(12)),
     (wire.FD | wire.ESI | wire.EXT, 64, 0x1234, bytes(range(64))),
@@ -64,15 +63,31 @@ def test_c_messages_are_what_can_message_builds(flags, dlc, aid, payload):
 
 
 def test_the_parser_leaves_a_cut_record_and_skips_other_kinds():
-    parse = _fast().Parser(messages.EmbeddedMessage)
+    """Another kind is a bad record: skipped to the next byte that can start a frame."""
     one = wire.HEADER.pack(wire.FRAME, 0, 2, 2, 0x10, 1.0, 1.0) + b"\x01\x02"
-    other = wire.HEADER.pack(wire.STATS, 0, 0, 2, 0, 0.0, 0.0) + b"{}"
+    other = wire.HEADER.pack(wire.STATS, 0, 0, 2, 0, 0.0, 0.0) + b"{}"  # no byte 0x01 in it
     stream = one + other + one
     for cut in range(len(stream) + 1):
+        parse = _fast().Parser(messages.EmbeddedMessage)
         msgs, used = parse("t", stream[:cut])
-        whole = [n for n in (len(one), len(one + other), len(stream)) if n <= cut]
-        assert used == (whole[-1] if whole else 0)
+        if cut < len(one):
+            want = 0
+        elif cut < len(one) + wire.HEADER.size:
+            want = len(one)  # the other record's header is not whole yet
+        elif cut < len(stream):
+            want = min(cut, len(one + other))  # skipped to the next 0x01; the last frame is cut
+        else:
+            want = len(stream)
+        assert used == want
         assert len(msgs) == (cut >= len(one)) + (cut == len(stream))
+        assert parse.bad_records == (cut >= len(one) + wire.HEADER.size)
+
+
+def test_the_parser_adds_its_offset_to_both_times():
+    parse = _fast().Parser(messages.EmbeddedMessage, 1.7e9)
+    msgs, _ = parse("t", wire.HEADER.pack(wire.FRAME, 0, 0, 0, 0x10, 2.0, 2.5))
+    assert (msgs[0].sof_timestamp, msgs[0].timestamp) == (2.0 + 1.7e9, 2.5 + 1.7e9)
+    assert parse.offset == 1.7e9
 
 
 class _ExtraField(messages.EmbeddedMessage):
@@ -101,11 +116,11 @@ def test_the_parser_is_not_used_for_a_message_class_it_cannot_fill(monkeypatch):
         raise ValueError("other fields")
 
     monkeypatch.setattr(fast, "Parser", refuse)
-    messages._parser.cache_clear()
+    messages._parser_fits.cache_clear()
     try:
         assert messages.c_parser() is None
     finally:
-        messages._parser.cache_clear()
+        messages._parser_fits.cache_clear()
 
 
 def _pair(**rx_args):
@@ -117,9 +132,9 @@ def _pair(**rx_args):
 def _raw_records(bus: EmbeddedBus) -> list[tuple]:
     """What waits in a node's FIFO, as records, read around its parser."""
     data = os.read(bus._direct.fileno(), 1 << 16)
-    records, used = wire.split_records(data)
-    assert used == len(data)
-    return records
+    records, used, bad, _ = messages.split_frames(data)
+    assert used == len(data) and not bad
+    return [(wire.FRAME, *r) for r in records]
 
 
 def test_both_paths_write_the_same_records(nodes, per_frame_path):
@@ -344,36 +359,50 @@ def test_the_sender_reads_a_message_of_either_class_from_its_slots(nodes, cls):
         rx.shutdown()
 
 
-_records = st.lists(st.tuples(
+_plain = st.tuples(st.just(wire.FRAME), st.just(0), st.integers(0, 8), st.integers(0, 0x7FF),
+                   st.floats(0, 1e4), st.floats(0, 1e4)).map(
+    lambda r: (*r[:4], min(r[4:]), max(r[4:]), bytes(r[2])))  # valid: a fair share of frames
+_any = st.tuples(
     st.sampled_from([wire.FRAME, wire.FRAME, wire.FRAME, wire.STATS, 99]),
     st.integers(0, 63), st.integers(0, 255), st.integers(0, 0xFFFFFFFF),
-    st.floats(allow_nan=False), st.floats(allow_nan=False), st.binary(max_size=80)),
-    max_size=6)
+    st.floats(), st.floats(), st.binary(max_size=80))
+_records = st.lists(st.one_of(_plain, _any, st.binary(max_size=30).map(lambda b: (b,))),
+                    max_size=8)
+
+
+def _pack(record: tuple) -> bytes:
+    if len(record) == 1:
+        return record[0]  # junk between records
+    kind, flags, dlc, aid, t1, t2, p = record
+    return wire.HEADER.pack(kind, flags, dlc, len(p), aid, t1, t2) + p
 
 
 @settings(max_examples=300, deadline=None)
 @given(records=_records, cuts=st.lists(st.integers(0, 600), max_size=4), junk=st.binary(max_size=40))
 def test_the_c_parser_reads_any_stream_as_the_python_one(records, cuts, junk):
-    """Any records (any kind, flags, DLC, ID, times, payload), cut anywhere, junk at the end."""
+    """Any records (any kind, flags, DLC, ID, times incl. NaN, payload), junk between and at
+    the end, cut anywhere: the same messages, the same bytes left, the same bad records."""
     parse = _fast().Parser(messages.EmbeddedMessage)
-    stream = b"".join(wire.HEADER.pack(kind, flags, dlc, len(p), aid, t1, t2) + p
-                      for kind, flags, dlc, aid, t1, t2, p in records) + junk
+    stream = b"".join(map(_pack, records)) + junk
     pieces, last = [], 0
     for cut in sorted(c % (len(stream) + 1) for c in cuts) + [len(stream)]:
         pieces.append(stream[last:cut])
         last = cut
     c_buf, c_msgs = bytearray(), []
-    py_buf, py_msgs = bytearray(), []
+    py_buf, py_msgs, py_bad, skipping = bytearray(), [], 0, False
     for piece in pieces:
         c_buf += piece
         msgs, used = parse("t", c_buf)
         del c_buf[:used]
         c_msgs += msgs
         py_buf += piece
-        recs, used = wire.split_records(py_buf)
+        recs, used, bad, skipping = messages.split_frames(py_buf, skipping)
         del py_buf[:used]
-        py_msgs += [messages.from_record("t", fl, dlc, aid, t1, t2, p)
-                    for kind, fl, dlc, aid, t1, t2, p in recs if kind == wire.FRAME]
+        py_bad += bad
+        py_msgs += [messages.from_record("t", *r) for r in recs]
     assert c_buf == py_buf
+    assert parse.bad_records == py_bad
     assert [[getattr(m, f) for f in FIELDS] for m in c_msgs] == \
         [[getattr(m, f) for f in FIELDS] for m in py_msgs]
+    whole, _, whole_bad, _ = messages.split_frames(stream)  # the cuts change nothing
+    assert len(whole) == len(py_msgs) and whole_bad == py_bad

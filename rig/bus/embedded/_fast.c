@@ -3,11 +3,15 @@
  * part is optional: where this module is not built, or declines a frame, the
  * Python path does the same work.
  *
- * Parser(cls)(channel, buf) -> (messages, used)
+ * Parser(cls, offset=0.0)(channel, buf) -> (messages, used)
  *     The FRAME records at the start of `buf` as `cls` (client.EmbeddedMessage)
  *     objects, filled as can.Message.__init__ fills them (data a bytearray,
- *     empty for a remote frame), and the bytes the whole records take; other
- *     record kinds are skipped, a record cut at the end is left.  Parser(cls)
+ *     empty for a remote frame), times plus `offset` (the bus's epoch offset),
+ *     and the bytes the whole records take; a valid record cut at the end is
+ *     left.  Every record is checked as messages.frame_ok checks it; anything
+ *     else is skipped to the next byte that can start a record, as
+ *     messages.split_frames does, each run of skipped bytes counted in
+ *     `bad_records` (a run may continue into the next call).  Parser(cls)
  *     raises ValueError unless the fields of `cls` are exactly the slots it
  *     fills, python-can 4's twelve and sof_timestamp: the caller then builds
  *     messages through can.Message.__init__.
@@ -52,7 +56,8 @@
 
 #define HSIZE 25
 #define MAX_PAYLOAD 64
-#define MAX_RECORD (HSIZE + 65535)
+#define MAX_CUT (HSIZE + MAX_PAYLOAD) /* what a parse leaves: less than a whole record */
+#define TIME_LIMIT 1e12                 /* messages.TIME_LIMIT */
 #define KIND_FRAME 1
 #define FLAG_EXT 1
 #define FLAG_RTR 2
@@ -67,7 +72,7 @@
 #define READ_SIZE (1 << 16)
 
 /* a read lands after the previous read's cut record; used with the GIL held only */
-static char read_buf[MAX_RECORD + READ_SIZE];
+static char read_buf[MAX_CUT + READ_SIZE];
 
 /* -- common ------------------------------------------------------------------ */
 static int64_t monotonic_ns(void)
@@ -138,6 +143,9 @@ typedef struct {
     PyTypeObject *cls;           /* the received messages' class */
     PyTypeObject *base;          /* its base holding can.Message's slots, or NULL */
     Py_ssize_t offset[N_FIELDS]; /* of each field's slot in a `cls` object */
+    double epoch;                /* added to every record's times */
+    unsigned long long bad;      /* runs of skipped bytes */
+    int skipping;                /* the last parse ended inside such a run */
 } Parser;
 
 /* the number of slot names the classes of `cls`'s MRO declare, or -1 if one has a
@@ -181,9 +189,14 @@ static Py_ssize_t count_slots(PyTypeObject *cls)
 static int parser_init(Parser *self, PyObject *args, PyObject *kwds)
 {
     PyObject *cls;
-    static char *kw[] = {"cls", NULL};
-    if (!PyArg_ParseTupleAndKeywords(args, kwds, "O!:Parser", kw, &PyType_Type, &cls))
+    double epoch = 0.0;
+    static char *kw[] = {"cls", "offset", NULL};
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "O!|d:Parser", kw, &PyType_Type, &cls,
+                                     &epoch))
         return -1;
+    self->epoch = epoch;
+    self->bad = 0;
+    self->skipping = 0;
     PyTypeObject *t = (PyTypeObject *)cls, *base = t->tp_base;
     if (count_slots(t) != N_FIELDS) {
         PyErr_Format(PyExc_ValueError, "%R has other fields than can.Message's and "
@@ -237,7 +250,7 @@ static PyObject *new_message(Parser *self, PyObject *channel, const unsigned cha
     if (m == NULL)
         return NULL;
     PyObject *v[N_FIELDS];
-    v[F_TIMESTAMP] = PyFloat_FromDouble(eof);
+    v[F_TIMESTAMP] = PyFloat_FromDouble(eof + self->epoch);
     v[F_ID] = PyLong_FromUnsignedLong(aid);
     v[F_EXT] = PyBool_FromLong(flags & FLAG_EXT);
     v[F_REMOTE] = PyBool_FromLong(flags & FLAG_RTR);
@@ -251,7 +264,7 @@ static PyObject *new_message(Parser *self, PyObject *channel, const unsigned cha
     v[F_RX] = PyBool_FromLong(!(flags & FLAG_OWN));
     v[F_BRS] = PyBool_FromLong(flags & FLAG_BRS);
     v[F_ESI] = PyBool_FromLong(flags & FLAG_ESI);
-    v[F_SOF] = PyFloat_FromDouble(sof);
+    v[F_SOF] = PyFloat_FromDouble(sof + self->epoch);
     int failed = 0;
     for (int f = 0; f < N_FIELDS; f++) {
         PyObject **slot = (PyObject **)((char *)m + self->offset[f]);
@@ -265,7 +278,37 @@ static PyObject *new_message(Parser *self, PyObject *channel, const unsigned cha
     return m;
 }
 
-/* the messages of the whole records in b[0:n]; *used: the bytes they take */
+static int fd_length(unsigned n)
+{
+    return n <= 8 || n == 12 || n == 16 || n == 20 || n == 24 || n == 32 || n == 48 || n == 64;
+}
+
+/* messages.frame_ok of the header at r: a FRAME record a node may receive */
+static int frame_ok(const unsigned char *r)
+{
+    unsigned flags = r[1], dlc = r[2];
+    uint16_t length;
+    uint32_t aid;
+    double sof, eof;
+    memcpy(&length, r + 3, 2);
+    memcpy(&aid, r + 5, 4);
+    memcpy(&sof, r + 9, 8);
+    memcpy(&eof, r + 17, 8);
+    if (r[0] != KIND_FRAME || !(0.0 <= sof && sof <= eof && eof <= TIME_LIMIT))
+        return 0; /* NaN fails every comparison */
+    if (flags & ~(FLAG_EXT | FLAG_RTR | FLAG_FD | FLAG_BRS | FLAG_ESI | FLAG_OWN))
+        return 0;
+    if (aid > (flags & FLAG_EXT ? 0x1FFFFFFFu : 0x7FFu))
+        return 0;
+    if (flags & FLAG_FD)
+        return !(flags & FLAG_RTR) && fd_length(length) && dlc == length;
+    if (flags & (FLAG_BRS | FLAG_ESI) || dlc > 8)
+        return 0;
+    return flags & FLAG_RTR ? length == 0 : length == dlc;
+}
+
+/* the messages of the whole valid records in b[0:n]; *used: the bytes they
+ * take and the bytes skipped (messages.split_frames) */
 static PyObject *parse_records(Parser *self, PyObject *channel, const unsigned char *b,
                                Py_ssize_t n, Py_ssize_t *used)
 {
@@ -274,19 +317,27 @@ static PyObject *parse_records(Parser *self, PyObject *channel, const unsigned c
     if (out == NULL)
         return NULL;
     while (n - off >= HSIZE) {
+        if (!frame_ok(b + off)) {
+            if (!self->skipping) {
+                self->bad++;
+                self->skipping = 1;
+            }
+            const unsigned char *next = memchr(b + off + 1, KIND_FRAME, (size_t)(n - off - 1));
+            off = next == NULL ? n : next - b;
+            continue;
+        }
+        self->skipping = 0;
         uint16_t length;
         memcpy(&length, b + off + 3, 2);
         if (off + HSIZE + length > n)
             break;
-        if (b[off] == KIND_FRAME) {
-            PyObject *m = new_message(self, channel, b + off);
-            if (m == NULL || PyList_Append(out, m) < 0) {
-                Py_XDECREF(m);
-                Py_DECREF(out);
-                return NULL;
-            }
-            Py_DECREF(m);
+        PyObject *m = new_message(self, channel, b + off);
+        if (m == NULL || PyList_Append(out, m) < 0) {
+            Py_XDECREF(m);
+            Py_DECREF(out);
+            return NULL;
         }
+        Py_DECREF(m);
         off += HSIZE + length;
     }
     *used = off;
@@ -318,12 +369,20 @@ static PyObject *parser_call(Parser *self, PyObject *args, PyObject *kwds)
     return result;
 }
 
+static PyMemberDef parser_members[] = {
+    {"bad_records", T_ULONGLONG, offsetof(Parser, bad), READONLY,
+     "runs of bytes skipped because they were no valid FRAME record"},
+    {"offset", T_DOUBLE, offsetof(Parser, epoch), READONLY, "added to every record's times"},
+    {NULL, 0, 0, 0, NULL},
+};
+
 static PyTypeObject ParserType = {
     PyVarObject_HEAD_INIT(NULL, 0)
     .tp_name = "rig.bus.embedded._fast.Parser",
     .tp_basicsize = sizeof(Parser),
     .tp_flags = Py_TPFLAGS_DEFAULT,
-    .tp_doc = "Parser(cls)(channel, buf) -> (messages, used)",
+    .tp_doc = "Parser(cls, offset=0.0)(channel, buf) -> (messages, used)",
+    .tp_members = parser_members,
     .tp_new = PyType_GenericNew,
     .tp_init = (initproc)parser_init,
     .tp_dealloc = (destructor)parser_dealloc,
@@ -336,7 +395,7 @@ typedef struct {
     int fifo, sock;
     Parser *parser;
     PyObject *channel;
-    char *cut;          /* the start of a record the last read cut, MAX_RECORD bytes */
+    char *cut;          /* what the last parse left (a cut record), MAX_CUT bytes */
     Py_ssize_t ncut;
 } Receiver;
 
@@ -351,7 +410,7 @@ static int receiver_init(Receiver *self, PyObject *args, PyObject *kwds)
         PyErr_SetString(PyExc_ValueError, "_fast.Receiver: the parser was not initialised");
         return -1;
     }
-    if (self->cut == NULL && (self->cut = PyMem_Malloc(MAX_RECORD)) == NULL) {
+    if (self->cut == NULL && (self->cut = PyMem_Malloc(MAX_CUT)) == NULL) {
         PyErr_NoMemory();
         return -1;
     }
@@ -417,7 +476,7 @@ static PyObject *read_frames(Receiver *self)
     Py_ssize_t n = self->ncut + got, used;
     PyObject *out = parse_records(self->parser, self->channel,
                                   (const unsigned char *)read_buf, n, &used);
-    if (out != NULL) { /* a cut record is shorter than MAX_RECORD: it fits */
+    if (out != NULL) { /* a parse leaves less than MAX_CUT: it fits */
         self->ncut = n - used;
         memcpy(self->cut, read_buf + used, (size_t)self->ncut);
     }
