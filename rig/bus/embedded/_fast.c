@@ -236,16 +236,30 @@ static void parser_dealloc(Parser *self)
     Py_TYPE(self)->tp_free((PyObject *)self);
 }
 
-static PyObject *new_message(Parser *self, PyObject *channel, const unsigned char *r)
-{
-    unsigned flags = r[1];
+/* a record header's fields after kind, flags and dlc (r[0..2]) */
+typedef struct {
     uint16_t length;
     uint32_t aid;
     double sof, eof;
-    memcpy(&length, r + 3, 2);
-    memcpy(&aid, r + 5, 4);
-    memcpy(&sof, r + 9, 8);
-    memcpy(&eof, r + 17, 8);
+} Header;
+
+static Header read_header(const unsigned char *r)
+{
+    Header h;
+    memcpy(&h.length, r + 3, 2);
+    memcpy(&h.aid, r + 5, 4);
+    memcpy(&h.sof, r + 9, 8);
+    memcpy(&h.eof, r + 17, 8);
+    return h;
+}
+
+static PyObject *new_message(Parser *self, PyObject *channel, const unsigned char *r)
+{
+    unsigned flags = r[1];
+    Header h = read_header(r);
+    uint16_t length = h.length;
+    uint32_t aid = h.aid;
+    double sof = h.sof, eof = h.eof;
     PyObject *m = self->cls->tp_alloc(self->cls, 0);
     if (m == NULL)
         return NULL;
@@ -287,18 +301,13 @@ static int fd_length(unsigned n)
 static int frame_ok(const unsigned char *r)
 {
     unsigned flags = r[1], dlc = r[2];
-    uint16_t length;
-    uint32_t aid;
-    double sof, eof;
-    memcpy(&length, r + 3, 2);
-    memcpy(&aid, r + 5, 4);
-    memcpy(&sof, r + 9, 8);
-    memcpy(&eof, r + 17, 8);
-    if (r[0] != KIND_FRAME || !(0.0 <= sof && sof <= eof && eof <= TIME_LIMIT))
+    Header h = read_header(r);
+    unsigned length = h.length;
+    if (r[0] != KIND_FRAME || !(0.0 <= h.sof && h.sof <= h.eof && h.eof <= TIME_LIMIT))
         return 0; /* NaN fails every comparison */
     if (flags & ~(FLAG_EXT | FLAG_RTR | FLAG_FD | FLAG_BRS | FLAG_ESI | FLAG_OWN))
         return 0;
-    if (aid > (flags & FLAG_EXT ? 0x1FFFFFFFu : 0x7FFu))
+    if (h.aid > (flags & FLAG_EXT ? 0x1FFFFFFFu : 0x7FFu))
         return 0;
     if (flags & FLAG_FD)
         return !(flags & FLAG_RTR) && fd_length(length) && dlc == length;
