@@ -17,6 +17,7 @@ from rig.view import build_rrd
 rr_chunk = pytest.importorskip("rerun.chunk")
 DBC = Path(__file__).resolve().parents[1] / "rig" / "protocol" / "dbc" / "hydraulic.dbc"
 T0 = 1_700_000_000_000_000_000
+WINDOW_NS = 1_000_000_000
 
 
 def _recording(path: Path, n_sensor: int, n_status: int) -> None:
@@ -37,16 +38,19 @@ def _recording(path: Path, n_sensor: int, n_status: int) -> None:
                                             is_extended_id=False), timestamp_ns=t + 500_000)
         rec.write_event("fault", "end stop", source="hydraulic", time_ns=T0 + 5)
         for w in range(3):
+            window = {"window_start_ns": T0 + w * WINDOW_NS, "window_end_ns": T0 + (w + 1) * WINDOW_NS}
             rec.write_timing({"scope": "window", "device": "", "frames": 100 + w,
-                              "bus_load": 0.2}, time_ns=T0 + w)
+                              "bus_load": 0.2, **window}, time_ns=T0 + (w + 1) * WINDOW_NS)
             rec.write_timing({"scope": "window", "device": "hydraulic",
-                              "round_trip_p99_us": 300.0 + w}, time_ns=T0 + w)
+                              "round_trip_p99_us": 300.0 + w, **window}, time_ns=T0 + (w + 1) * WINDOW_NS)
 
 
 def _rows(rrd: Path) -> Counter:
+    """Rows on the timelines per entity (the static legend styles left out)."""
     rows: Counter = Counter()
     for chunk in rr_chunk.RrdReader(str(rrd)).stream():
-        rows[chunk.entity_path] += chunk.num_rows
+        if not chunk.is_static:
+            rows[chunk.entity_path] += chunk.num_rows
     return rows
 
 
@@ -65,7 +69,9 @@ def test_rrd_holds_entities_and_row_counts(tmp_path, n_sensor, n_status):
     assert rows["/signals/hydraulic/HYD_Status/FaultBits"] == n_status
     for key in ("reference", "measured", "error"):
         assert rows[f"/tracking/hydraulic/{key}"] == n_sensor
-    assert rows["/bus/bus_load"] == 3 and rows["/timing/hydraulic/round_trip_p99_us"] == 3
+    assert rows["/inputs/hydraulic/SpoolCmd"] == n_sensor
+    assert rows["/state/hydraulic/Enable"] == 1  # a lane holds the changes only
+    assert rows["/health/bus/bus_load"] == 3 and rows["/health/hydraulic/round_trip_p99_us"] == 3
     assert rows["/events"] == 1
     assert {k: rows[k] for k in written} == written
     blueprints = rr_chunk.RrdReader(str(rrd)).blueprints()

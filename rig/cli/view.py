@@ -1,4 +1,4 @@
-"""``rig view``: a recording in the Rerun viewer, or saved as ``.rrd``."""
+"""``rig view``: recordings in the Rerun viewer, saved as ``.rrd``, or as a screenshot."""
 
 from __future__ import annotations
 
@@ -8,33 +8,45 @@ from pathlib import Path
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser(
-        "view", help="view a recording in Rerun (or save it as .rrd)",
-        description="Turn an MCAP recording into a Rerun recording with a prepared layout: "
-                    "measured output (reference and tracking error with a monitor series), "
-                    "control inputs, device state, bus load, loop timing, events; every decoded "
-                    "signal as /signals/<device>/<Message>/<Signal>. A truncated recording is "
-                    "shown up to the damage.")
-    p.add_argument("mcap", type=Path, help="the .mcap recording")
+        "view", help="view recordings in Rerun (or save them as .rrd / a screenshot)",
+        description="Turn MCAP recordings into a Rerun recording with a prepared layout, a tab per "
+                    "device: reference and measured output, tracking error (with the barrier bounds "
+                    "where the law has them), each control input with its limits, enable / fail-safe "
+                    "/ NMT lanes, bus load against the budget, tick lateness and round trip, deadline "
+                    "miss / watchdog / E2E markers, events; the law's internals in their own tab; a "
+                    "markdown summary. Timelines: time since the run's first frame, epoch, tick. "
+                    "Two or more recordings go on the same plots, aligned on each run's start. "
+                    "A truncated recording is shown up to the damage.")
+    p.add_argument("mcap", type=Path, nargs="+", help="the .mcap recording(s); several are compared")
     p.add_argument("--save", type=Path, default=None, metavar="RRD",
                    help="write this .rrd instead of opening the viewer")
+    p.add_argument("--screenshot", type=Path, default=None, metavar="PNG",
+                   help="render the view with the real viewer under Xvfb (software Vulkan) to this PNG "
+                        "instead of opening it (needs xvfb-run and mesa-vulkan-drivers)")
+    p.add_argument("--tab", default=None, help="the tab shown first, e.g. 'hydraulic internals'")
     return p
 
 
 def run(args: argparse.Namespace) -> int:
     from rig.view import build_rrd, open_viewer
 
-    rrd = args.save or args.mcap.with_suffix(".rrd")
-    rows = build_rrd(args.mcap, rrd, monitor=_monitor(args.mcap))
+    mcaps = args.mcap
+    base = mcaps[0] if len(mcaps) == 1 else mcaps[0].with_name(f"{mcaps[0].stem}-vs-{len(mcaps) - 1}.mcap")
+    rrd = args.save or (args.screenshot.with_suffix(".rrd") if args.screenshot else base.with_suffix(".rrd"))
+    monitors = [_monitor(m) for m in mcaps]
+    rows = build_rrd(mcaps[0] if len(mcaps) == 1 else mcaps, rrd,
+                     monitor=monitors[0] if len(mcaps) == 1 else monitors, active=args.tab)
     print(f"{len(rows)} series, {sum(rows.values())} rows -> {rrd}")
-    if args.save is None:
+    if args.screenshot is not None:
+        from rig.screenshot import render
+        print(f"screenshot -> {render(rrd, args.screenshot)}")
+    elif args.save is None:
         open_viewer(rrd)
     return 0
 
 
 def _monitor(mcap: Path):
-    """The controller's monitor series, once rig.replay provides it."""
-    try:
-        from rig.replay import monitor_series
-    except ImportError:
-        return None
+    """The controller's monitor series, recomputed offline from the recording."""
+    from rig.replay import monitor_series
+
     return monitor_series(mcap)
