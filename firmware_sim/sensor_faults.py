@@ -95,6 +95,15 @@ def load_sensor_faults(path: Path) -> list[SensorFault]:
             if isinstance(t, dict) and t.get("kind") in SENSOR_KINDS]
 
 
+def check_sensor_signals(faults: Iterable[SensorFault], device: str, signals: Iterable[str]) -> None:
+    """ConfigError for a fault on a signal the board does not sense (checked before anything starts)."""
+    known = list(signals)
+    for f in faults:
+        if f.signal not in known:
+            raise ConfigError(f"sensor fault {f.kind.value} on {f.signal!r}: the {device} board "
+                              f"senses {', '.join(known)}")
+
+
 class FaultySensors:
     """``device`` with sensor faults injected; every other attribute is the device's.
 

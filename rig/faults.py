@@ -56,6 +56,11 @@ class FaultSpec:
     babble_dlc: int = 8
 
     def __post_init__(self) -> None:
+        for name in ("rate", "start", "delay"):
+            if not math.isfinite(getattr(self, name)):
+                raise ConfigError(f"{self.kind.value}: {name} must be a finite number, got {getattr(self, name)}")
+        if math.isnan(self.end):
+            raise ConfigError(f"{self.kind.value}: end must be a number (or absent: no end), got nan")
         if self.kind == FaultKind.BABBLE:
             if not 0 < self.rate <= 20000:
                 raise ConfigError(f"babble rate must be 0 < frames/s <= 20000, got {self.rate}")
@@ -146,6 +151,9 @@ def read_fault_tables(path: Path) -> list:
         doc = tomllib.loads(Path(path).read_text())
     except OSError as exc:
         raise ConfigError(f"cannot read fault file {path}: {exc.strerror}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"fault file {path} is not a TOML text file: byte 0x{exc.object[exc.start]:02x} "
+                          f"at offset {exc.start} is not UTF-8") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"fault file {path} is not valid TOML: {exc}") from exc
     unknown = set(doc) - {"fault", "seed"}

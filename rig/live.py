@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import socket
 import subprocess
@@ -66,15 +67,63 @@ def _listening(port: int) -> bool:
         return False
 
 
+def listener_pids(port: int) -> set[int | None]:
+    """PIDs of the processes listening on TCP ``port`` on loopback or any address (None: not visible)."""
+    import psutil
+
+    local = {"127.0.0.1", "0.0.0.0", "::", "::1", "::ffff:127.0.0.1"}
+    return {c.pid for c in psutil.net_connections(kind="tcp")
+            if c.status == psutil.CONN_LISTEN and c.laddr and c.laddr.port == port and c.laddr.ip in local}
+
+
+def _describe(pid: int | None) -> str:
+    import psutil
+
+    if pid is None:
+        return "a process this user cannot see (another user's)"
+    try:
+        p = psutil.Process(pid)
+        return f"pid {pid} ({p.name()}, uid {p.uids().real})"
+    except psutil.Error:
+        return f"pid {pid}"
+
+
+def _own_viewer(pid: int | None, started: subprocess.Popen | None) -> bool:
+    """Whether ``pid`` is a Rerun viewer of this user (the one just ``started``, or its child)."""
+    import psutil
+
+    if pid is None:
+        return False
+    try:
+        p = psutil.Process(pid)
+        if started is not None:
+            return pid == started.pid or any(a.pid == started.pid for a in p.parents())
+        return p.uids().real == os.getuid() and "rerun" in " ".join([p.name(), *p.cmdline()[:2]]).lower()
+    except psutil.Error:
+        return False
+
+
+def _check_listener(port: int, started: subprocess.Popen | None) -> None:
+    """RigError unless every listener on ``port`` is our Rerun viewer: never stream to a stranger."""
+    strangers = [pid for pid in listener_pids(port) if not _own_viewer(pid, started)]
+    if strangers:
+        raise RigError(f"127.0.0.1:{port} is held by {_describe(strangers[0])}, not a Rerun viewer of "
+                       f"yours: refusing to stream the run there; free the port, or use "
+                       f"--view-url / --view-save FILE.rrd")
+
+
 def ensure_viewer(port: int | None = None, timeout: float = 15.0) -> tuple[str, subprocess.Popen | None]:
     """A viewer on 127.0.0.1:``port`` (default :data:`DEFAULT_PORT`): the one there, or a new one.
 
     Returns its URL and the process started (``None`` if one was running).
     Raises :class:`RigError` if a new one exits or does not listen in time
-    (no display, say).  A new viewer is left running after the run, to look at.
+    (no display, say), or if what listens there is not a Rerun viewer of this
+    user (a stranger would receive the run).  A new viewer is left running
+    after the run, to look at.
     """
     port = DEFAULT_PORT if port is None else port
     if _listening(port):
+        _check_listener(port, None)
         return viewer_url(port), None
     proc = open_viewer(port=port)
     deadline = time.monotonic() + timeout
@@ -85,6 +134,7 @@ def ensure_viewer(port: int | None = None, timeout: float = 15.0) -> tuple[str, 
         if time.monotonic() > deadline:
             raise RigError(f"the Rerun viewer did not listen on 127.0.0.1:{port} within {timeout:.0f} s")
         time.sleep(0.1)
+    _check_listener(port, proc)  # someone may have taken the port while it started
     return viewer_url(port), proc
 
 

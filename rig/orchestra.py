@@ -402,8 +402,8 @@ class Rig:
             self._flag_problem(outcome, "the device ended the run fail-safe (latched; "
                                         "rig control --recover-after N resets it)")
         ctl = outcome.reports.get("controller") or {}
-        if ctl.get("problem") and not outcome.problems:
-            outcome.problems.append(f"controller: {ctl['problem']}")
+        if ctl.get("problem"):  # the controller's own word first: it says more than its exit code
+            outcome.problems.insert(0, f"controller: {ctl['problem']}")
         errors = (outcome.bus_stats or {}).get("errors") or {}
         overruns = sum(int(v) for k, v in errors.items() if "overrun" in k and isinstance(v, (int, float)))
         if overruns:

@@ -38,11 +38,14 @@ def run(args: argparse.Namespace) -> int:
     args.watchdog_ms = common.check_watchdog_ms(args.watchdog_ms)
     if args.scenario is not None:
         registry.resolve(args.device, None, args.scenario)
-    from firmware_sim.sensor_faults import (FaultySensors, is_sensor_fault, load_sensor_faults,
-                                            parse_sensor_fault)
+    from firmware_sim.sensor_faults import (FaultySensors, check_sensor_signals, is_sensor_fault,
+                                            load_sensor_faults, parse_sensor_fault)
     sensor_faults = [parse_sensor_fault(f) for f in args.fault if is_sensor_fault(f)]
     if args.faults is not None:
         sensor_faults += load_sensor_faults(args.faults)
+    if sensor_faults:  # a board of its own: sensing here must not change the run's noise
+        check_sensor_signals(sensor_faults, args.device,
+                             registry.make_device(args.device, args.scenario, seed=args.seed).sense())
     args.fault = [f for f in args.fault if not is_sensor_fault(f)]
     dev = registry.make_device(args.device, args.scenario, seed=args.seed)
     if sensor_faults:

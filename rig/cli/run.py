@@ -93,15 +93,20 @@ def run(args: argparse.Namespace) -> int:
     args.watchdog_ms = common.check_watchdog_ms(args.watchdog_ms)
     common.check_cpu_latency(args.cpu_latency)
     # validate fault specs here, so a typo fails before anything starts
-    from firmware_sim.sensor_faults import is_sensor_fault, load_sensor_faults, parse_sensor_fault
+    from firmware_sim.sensor_faults import (check_sensor_signals, is_sensor_fault, load_sensor_faults,
+                                            parse_sensor_fault)
+    sensor_faults = []
     for text in args.fault:
         if is_sensor_fault(text):
-            parse_sensor_fault(text)
+            sensor_faults.append(parse_sensor_fault(text))
         else:
             parse_fault_flag(text, registry.device_frame_ids())
     if args.faults is not None:
         load_fault_file(args.faults, registry.device_frame_ids())
-        load_sensor_faults(args.faults)
+        sensor_faults += load_sensor_faults(args.faults)
+    if sensor_faults:  # a board of its own: sensing here must not change the run's noise
+        check_sensor_signals(sensor_faults, args.device,
+                             registry.make_device(args.device, scenario, seed=args.seed).sense())
     if args.recover_after is not None and args.recover_after < 1:
         raise common.ConfigError(f"--recover-after must be >= 1 periods, got {args.recover_after}")
     path = _recording_path(args.out, args.device, law, scenario)

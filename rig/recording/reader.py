@@ -98,7 +98,9 @@ def iter_recorded(path: str | os.PathLike, *, topics: Iterable[str] | None = Non
                 break
             except _DAMAGE as exc:
                 if not header:
-                    raise RecordingError(f"{path} is not an MCAP recording: {exc}") from exc
+                    why = "the file is empty (0 bytes)" if stream.tell() == 0 and not os.path.getsize(path) \
+                        else str(exc) or type(exc).__name__
+                    raise RecordingError(f"{path} is not an MCAP recording: {why}") from exc
                 _damaged(path, stream.tell(), count, str(exc) or type(exc).__name__, truncation)
                 return
             if isinstance(record, Header):

@@ -1,0 +1,78 @@
+"""SIGSTOP of the controller for 200 ms in a real-time ``rig run``, then SIGCONT.
+
+The device must go fail-safe on its watchdog; the controller, when it runs again,
+must answer only the newest sensor frame (latest-value semantics: no command for a
+sample older than one 1 ms period), say that it skipped the rest, and the run must
+fail naming the trip.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+
+import pytest
+
+from rig.protocol import load_protocol
+from rig.recording.reader import Truncation, iter_recorded, read_messages
+from rig.recording.topics import EVENTS_TOPIC
+from rig.states import FaultCode
+from robust_helpers import RigThread, settings
+
+pytestmark = pytest.mark.realtime
+
+STALL_S = 0.2
+WATCHDOG_MS = 20
+# the EMCY follows the last command by the watchdog; the device is SCHED_FIFO where root,
+# and 10 ms covers a tick that a loaded 2-core host delays (still half the watchdog)
+EMCY_MARGIN_MS = 10.0
+
+
+def test_stalled_controller_answers_only_fresh_samples_and_the_run_fails(tmp_path):
+    run = RigThread(settings(tmp_path, 6.0)).start()
+    try:
+        run.wait_commands(1000)
+        controller = run.child("controller")
+        os.kill(controller.pid, signal.SIGSTOP)
+        t_stop = (time.time(), time.monotonic())
+        time.sleep(STALL_S)  # the fault itself: the controller is stopped this long
+        os.kill(controller.pid, signal.SIGCONT)
+        t_cont = (time.time(), time.monotonic())
+    finally:
+        outcome = run.join()
+    assert not outcome.ok
+    assert any("watchdog tripped" in p for p in outcome.problems), outcome.problems
+    assert any("fail-safe" in p for p in outcome.problems), outcome.problems
+
+    ctl = outcome.reports["controller"]
+    # the device kept sending at 1 kHz while the controller slept: ~200 frames queued,
+    # all but the newest skipped (100: half, for a device itself delayed by the host)
+    assert ctl["counters"]["sensor_skipped"] >= 100, ctl["counters"]
+    assert ctl["answered_age_max_us"] <= ctl["max_age_us"] == 1000.0
+
+    proto = load_protocol("hydraulic")
+    frames = list(read_messages(outcome.settings.path, truncation=Truncation.STOP))
+    epoch = frames[0].timestamp > 1e9  # the bus clock: python-can's epoch, or CLOCK_MONOTONIC
+    stop_t, cont_t = (t_stop[0], t_cont[0]) if epoch else (t_stop[1], t_cont[1])
+    commands = [m.timestamp for m in frames if m.arbitration_id == proto.command.frame_id]
+    sensors = [m.timestamp for m in frames if m.arbitration_id == proto.sensors.frame_id]
+    emcy = [m.timestamp for m in frames if m.arbitration_id == proto.emcy.frame_id
+            and int(proto.emcy.decode(bytes(m.data))["FaultCode"]) == FaultCode.WATCHDOG]
+    before = [t for t in commands if t <= stop_t + 0.01]
+    assert emcy and before
+    trip_ms = (emcy[0] - before[-1]) * 1e3
+    assert WATCHDOG_MS - 1 <= trip_ms <= WATCHDOG_MS + EMCY_MARGIN_MS, trip_ms
+
+    # each command after SIGCONT answers a distinct sensor frame at most a period old when
+    # taken: never more commands than sensor frames sent since a little before SIGCONT
+    window = 0.05
+    after = [t for t in commands if cont_t < t <= cont_t + window]
+    fresh = [t for t in sensors if cont_t - 0.005 < t <= cont_t + window]
+    assert len(after) <= len(fresh) + 1, (len(after), len(fresh))
+
+    skips = [json.loads(r.decode().detail_json) for r in iter_recorded(
+        outcome.settings.path, topics=(EVENTS_TOPIC,), truncation=Truncation.STOP)
+        if r.decode().kind == "skip"]
+    assert skips and skips[0]["skipped"] == ctl["counters"]["sensor_skipped"]
