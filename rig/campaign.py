@@ -14,7 +14,6 @@ runs with 30 % parameter spread, the paper's noise and 1 % frame loss.
 from __future__ import annotations
 
 import math
-import statistics
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +21,7 @@ from typing import Callable
 
 from firmware_sim.sensor_faults import FaultySensors, SensorFault, SensorFaultKind
 from rig import registry
+from rig.campaigns.execute import counter_value, injected_count, latency, record_frames
 from rig.faults import FaultInjector, FaultKind, FaultSpec
 from rig.lockstep import TICK_S, RunResult, run_lockstep
 from rig.protocol import load_protocol
@@ -56,15 +56,6 @@ class Row:
     frames_recorded: int
     events_recorded: int
     detail: dict = field(default_factory=dict)
-
-
-def _value(name: str, r_fw, r_node) -> int:
-    scope, _, attr = name.partition(".")
-    if scope == "fw":
-        return int(getattr(r_fw.counters, attr))
-    if scope == "emcy":
-        return sum(1 for code, _ in r_node.counters.emcy if code == int(attr))
-    return int(getattr(r_node.counters, attr))
 
 
 def cases(device: str, start: float = 0.2, end: float = 1.4) -> list[Case]:
@@ -120,18 +111,6 @@ def cases(device: str, start: float = 0.2, end: float = 1.4) -> list[Case]:
     ]
 
 
-def _latency(inj: list[float], det: list[float]) -> tuple[float, float] | None:
-    pairs, j = [], 0
-    for t in sorted(inj):
-        while j < len(det) and det[j] < t - 1e-9:
-            j += 1
-        if j == len(det):
-            break
-        pairs.append(round((det[j] - t) * 1e3, 6))  # ms, without float dust
-        j += 1
-    return (statistics.median(pairs), max(pairs)) if pairs else None
-
-
 def _rms(r: RunResult) -> float | None:
     """The run's RMS tracking error (first axis), from rig.metrics."""
     from rig.metrics import tracking_indices
@@ -162,28 +141,6 @@ def _reaction(r: RunResult, base_rms: float | None) -> str:
     return "; ".join(parts) or "none needed"
 
 
-def _record(frames, injected, path: Path) -> tuple[int, int]:
-    """Write the link's frames and one event per injected fault; read back (frames, events)."""
-    from rig.recording import McapRecorder
-    from rig.recording.reader import Truncation, iter_recorded
-    from rig.recording.topics import EVENTS_TOPIC, RAW_TOPIC
-    base = 1_000_000_000_000_000_000  # a fixed epoch: lockstep has no wall clock
-    items = [(round(m.timestamp * 1e9), 0, m) for m in frames]
-    items += [(round(t * 1e9), 1, (kind, fid, text)) for t, kind, fid, text in injected]
-    with McapRecorder(path) as rec:
-        for t, what, item in sorted(items, key=lambda x: (x[0], x[1])):
-            if what == 0:
-                rec.write_frame(item, timestamp_ns=base + t)
-            else:
-                kind, fid, text = item
-                rec.write_event("fault", f"injected {kind}", source="campaign",
-                                detail={"frame_id": fid, "detail": text}, time_ns=base + t)
-    counts = {RAW_TOPIC: 0, EVENTS_TOPIC: 0}
-    for m in iter_recorded(path, topics=counts, truncation=Truncation.RAISE):
-        counts[m.topic] += 1
-    return counts[RAW_TOPIC], counts[EVENTS_TOPIC]
-
-
 def run_case(device: str, case: Case, *, seed: int = 0, seconds: float = 1.5,
              base_rms: float | None = None, workdir: Path | None = None) -> Row:
     """Run one case in lockstep and measure it."""
@@ -196,7 +153,7 @@ def run_case(device: str, case: Case, *, seed: int = 0, seconds: float = 1.5,
         if case.sensor and not sensors:  # wrap the board's sensors before its first sample
             fw.device = FaultySensors(fw.device, case.sensor, seed=seed)
             sensors.append(fw.device)
-        now = sum(_value(n, fw, node) for n in case.counters if not n.startswith("rec."))
+        now = sum(counter_value(n, fw, node) for n in case.counters if not n.startswith("rec."))
         det_times.extend([tick * TICK_S] * (now - last[0]))
         last[0] = now
         return []
@@ -211,19 +168,15 @@ def run_case(device: str, case: Case, *, seed: int = 0, seconds: float = 1.5,
             injected.append((f.start, f.kind.value, r.firmware.proto.sensors.frame_id,
                              f"{f.signal} {f.start:g}..{f.end:g} s"))
             inj_times.append(f.start)
-    # a bus-off or a babbling node is one fault however many frames it touches
-    episodic = {FaultKind.BUS_OFF, FaultKind.BABBLE}
-    n_injected = len(inj_times) if case.sensor else (
-        len({i.kind for i in injector.log}) if any(s.kind in episodic for s in case.bus)
-        else len(injector.log))
+    n_injected = injected_count(list(case.bus), injector, inj_times if case.sensor else [])
     babble = sum(1 for m in r.frames if any(m.arbitration_id == s.babble_id for s in case.bus
                                             if s.kind == FaultKind.BABBLE))
     detected = len(det_times)
     if case.counters == ("rec.babble",):  # seen by the recorder: every babble frame is on file
         detected, det_times = int(babble > 0), inj_times[:1]
     with tempfile.TemporaryDirectory(dir=workdir) as tmp:
-        n_rec, n_events = _record(r.frames, injected, Path(tmp) / "case.mcap")
-    return Row(case.name, n_injected, detected, case.detector, _latency(inj_times, det_times),
+        n_rec, n_events = record_frames(r.frames, injected, Path(tmp) / "case.mcap")
+    return Row(case.name, n_injected, detected, case.detector, latency(inj_times, det_times),
                _reaction(r, base_rms), len(r.frames), n_rec, n_events,
                detail={"samples_altered": sensors[0].injected if sensors else None,
                        "frames_affected": len(injector.log), "babble_frames": babble})

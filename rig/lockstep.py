@@ -18,7 +18,7 @@ import numpy as np
 from firmware_sim.firmware import DeviceFirmware, FirmwareConfig
 from rig import registry
 from rig.clock import TICK_S
-from rig.control_node import ControllerConfig, ControllerNode
+from rig.control_node import Controller, ControllerConfig, ControllerNode
 from rig.faults import FaultInjector
 from rig.metrics import stack_rows
 
@@ -82,17 +82,24 @@ def run_lockstep(device: str, law: str | None = None, scenario: str | None = Non
                  firmware_config: FirmwareConfig | None = None, faults: FaultInjector | None = None,
                  keep_frames: bool = False, ticks: int | None = None,
                  on_tick: Callable[[int, DeviceFirmware, ControllerNode], Iterable[can.Message]] | None = None,
+                 params: object | None = None, controller: Controller | None = None,
                  ) -> RunResult:
     """Run ``device`` under ``law`` on ``scenario`` for the scenario's duration (model time).
 
     ``faults`` drop, delay, corrupt... frames between the nodes and may babble;
-    ``on_tick`` may inject frames of its own each tick.
+    ``on_tick`` may inject frames of its own each tick.  ``params``: the board's true
+    parameters (default: nominal); ``controller``: a law object of one's own (then
+    ``law`` is only its label).
     """
-    law, scenario = registry.resolve(device, law, scenario)
+    label = law
+    law, scenario = registry.resolve(device, None if controller is not None else law, scenario)
+    if controller is not None:
+        law = label or type(controller).__qualname__
     sc = registry.scenarios(device)[scenario]
-    dev = registry.make_device(device, scenario, seed=seed, options=device_options)
+    dev = registry.make_device(device, scenario, seed=seed, options=device_options, params=params)
     fw = DeviceFirmware(dev, firmware_config)
-    node = ControllerNode(device, registry.make_controller(device, law, scenario),
+    node = ControllerNode(device, controller if controller is not None
+                          else registry.make_controller(device, law, scenario),
                           ControllerConfig(node_id=fw.node_id))
     if ticks is None:
         ticks = BOOT_TICKS + int(round((duration if duration is not None else sc.duration) / dev.dt))

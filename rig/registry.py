@@ -60,15 +60,15 @@ def make_controller(device: str, law: str | None = None, scenario: str | None = 
 
 
 def make_device(device: str, scenario: str | None = None, *, seed: int = 0,
-                options: dict | None = None):
-    """The emulated board with the scenario's device options (and overrides)."""
+                options: dict | None = None, params: object | None = None):
+    """The emulated board with the scenario's device options (and overrides); ``params``: its true parameters."""
     mod = device_module(device)
     merged: dict = {}
     if scenario is not None:
         merged.update(scenarios(device)[scenario].device_options)
     merged.update(options or {})
     opts = mod.DeviceOptions.from_mapping(merged)
-    return mod.Device(seed=seed, options=opts)
+    return mod.Device(params, seed=seed, options=opts)
 
 
 def model_dt(device: str) -> float:

@@ -76,7 +76,7 @@ class Device:
         spread = self.options.spread
         # The spread is drawn once per device (a unit), from its own stream.
         self.params = base.spread(random.Random(seed + 0x5EED), spread) if spread else base
-        self.scale = NOMINAL if params is None else base  # the nominal g0, w0: the rig's time scale
+        self.scale = NOMINAL  # the nominal g0, w0: the rig's fixed time scale, whatever the unit's parameters
         self.dt = self.params.dtau
         self._stepper = Stepper(Coefficients.of(self.params, self.scale), self.dt)
         self._g0n, self._w0n = self.scale.g0, self.scale.w0
