@@ -21,7 +21,7 @@ import can
 import can.interfaces
 import can.util
 
-from rig.errors import BusError
+from rig.errors import BusOpenError
 
 EMBEDDED = "hilrig"
 _EMBEDDED_CLASS = ("rig.bus.embedded.client", "EmbeddedBus")
@@ -62,7 +62,7 @@ def _resolve(given: dict[str, Any], config_file: str | None,
             sources.append(can.util.load_file_config(config_file, context))
         sources.append(can.util.load_file_config(config_file))
     except json.JSONDecodeError as exc:
-        raise BusError(f"CAN_CONFIG is not valid JSON ({exc}); e.g. CAN_CONFIG="
+        raise BusOpenError(f"CAN_CONFIG is not valid JSON ({exc}); e.g. CAN_CONFIG="
                        f"'{{\"receive_own_messages\": true}}'") from exc
     interface = _first(sources, "interface", "bustype") or EMBEDDED
     channel = _first(sources, "channel")
@@ -73,9 +73,9 @@ def _resolve(given: dict[str, Any], config_file: str | None,
         return dict(can.util.load_config(path=config_file, config=config, context=context))
     except NotImplementedError as exc:  # CanInterfaceNotImplementedError too
         known = ", ".join(sorted(can.interfaces.VALID_INTERFACES))
-        raise BusError(f"unknown CAN interface {interface!r}; known: {known}") from exc
+        raise BusOpenError(f"unknown CAN interface {interface!r}; known: {known}") from exc
     except (ValueError, TypeError) as exc:
-        raise BusError(f"bad CAN bus setting for interface {interface!r}: {exc}") from exc
+        raise BusOpenError(f"bad CAN bus setting for interface {interface!r}: {exc}") from exc
 
 
 def _check_options(interface: str, options: dict[str, Any]) -> None:
@@ -89,9 +89,12 @@ def _check_options(interface: str, options: dict[str, Any]) -> None:
         return
     known = _GENERIC_OPTIONS | {n for n, p in params.items()
                                 if p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL)}
-    unknown = sorted(set(options) - known)
+    ignored: frozenset[str] = frozenset()
+    if interface == EMBEDDED:  # it takes and ignores what python-can's tools pass to any bus
+        from rig.bus.embedded.client import PYTHON_CAN_GENERIC as ignored
+    unknown = sorted(set(options) - known - ignored)
     if unknown:
-        raise BusError(f"unknown option(s) {', '.join(unknown)} for CAN interface "
+        raise BusOpenError(f"unknown option(s) {', '.join(unknown)} for CAN interface "
                        f"{interface!r}; it takes: {', '.join(sorted(known - {'self'}))}")
 
 
@@ -122,12 +125,12 @@ def open_bus(interface: str | None = None, channel: Any = None, bitrate: int | N
     """Open a python-can bus from arguments, environment and config file.
 
     ``options`` are further keyword arguments of the chosen interface's bus
-    class; a name it does not take raises :class:`BusError`.  ``timing``:
+    class; a name it does not take raises :class:`BusOpenError`.  ``timing``:
     ``"ideal"``/``"bitrate"`` for the embedded bus, else a ``can.BitTiming``.
 
     Raises:
-        BusError: one line saying what was tried and what to do, from the
-            driver's error.
+        BusOpenError: (a ``can.CanInitializationError``) one line saying what
+            was tried and what to do, from the driver's error.
     """
     _ensure_registered()
     named = {"bitrate": bitrate, "fd": fd, "data_bitrate": data_bitrate, "timing": timing,
@@ -138,18 +141,18 @@ def open_bus(interface: str | None = None, channel: Any = None, bitrate: int | N
     iface, ch = config.pop("interface"), config.pop("channel")
     _check_options(iface, options)
     if isinstance(config.get("timing"), str) and iface != EMBEDDED:
-        raise BusError(f"timing {config['timing']!r} (ideal|bitrate) applies to the embedded "
+        raise BusOpenError(f"timing {config['timing']!r} (ideal|bitrate) applies to the embedded "
                        f"bus only, not to interface {iface!r}")
     rate = config.get("bitrate")
     if rate is not None and (isinstance(rate, bool) or not isinstance(rate, (int, float))
                              or rate <= 0 or rate != int(rate)):
-        raise BusError(f"bitrate {rate!r} is not a positive whole number of bit/s "
+        raise BusOpenError(f"bitrate {rate!r} is not a positive whole number of bit/s "
                        f"(e.g. --bitrate 500000 or CAN_BITRATE=500000)")
     what = f"{iface} bus on channel {ch!r}" + (f" at {int(rate)} bit/s" if rate else "")
     try:
         return can.Bus(channel=ch, interface=iface, ignore_config=True, **config)
     except Exception as exc:
-        raise BusError(f"cannot open the {what}: {exc}; {_hint(iface, ch, exc)}") from exc
+        raise BusOpenError(f"cannot open the {what}: {exc}; {_hint(iface, ch, exc)}") from exc
 
 
 def bitrate_arg(text: str) -> int:

@@ -171,7 +171,7 @@ def record(bus: can.BusABC, path: str | os.PathLike, *,
                                    remote=msg.is_remote_frame, fd=msg.is_fd,
                                    brs=msg.bitrate_switch)
                     msg = bus.recv(timeout=0.0) if got < MAX_BATCH else None
-            except (can.CanError, BusError) as exc:
+            except can.CanError as exc:  # BusError is one: the embedded bus too
                 rec.write_event("fault", f"bus receive failed: {exc}", source="recorder")
                 raise BusError(f"recorder: receiving from the bus failed: {exc}") from exc
             rec.flush_if_due()
