@@ -55,7 +55,12 @@ SKIP_KIND = "skip"  # the event rig run writes for the sensor frames its control
 
 
 def read_skipped(path: Path) -> frozenset[int]:
-    """Bus timestamps (ns) of the sensor frames the recorded controller took without answering."""
+    """Bus timestamps (ns) of the sensor frames the recorded controller took without answering.
+
+    They are the controller's own timestamps of those frames, the same floats the
+    recorder stamps them with, so they name the frames exactly (a burst after a
+    late tick puts frames closer together than any tolerance could tell).
+    """
     out: set[int] = set()
     for rec in iter_recorded(path, topics=(EVENTS_TOPIC,), truncation=Truncation.STOP):
         ev = rec.decode()
