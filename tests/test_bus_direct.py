@@ -194,7 +194,8 @@ def test_records_parse_whole_or_cut_anywhere(per_frame_path, cut):
               + _record(0x1ABCDE, wire.EXT | wire.OWN, bytes(range(8)), 2.0)
               + wire.HEADER.pack(wire.STATS, 0, 0, 3, 0, 0.0, 0.0) + b"{}\n"  # not a frame
               + _record(0x7FF, wire.FD | wire.BRS | wire.ESI, bytes(12), 3.0))
-    node = SimpleNamespace(channel="t", _rx=deque(), _offset=0.0, _skipping=False, _bad=0,
+    node = SimpleNamespace(channel="t", _rx=deque(), _offset=0.0, _min_time=0.0,
+                           _skipping=False, _bad=0,
                            _frames=messages.c_parser() if per_frame_path == "c" else None)
     buf = bytearray()
     pieces = [stream] if cut is None else [stream[:cut], stream[cut:]]

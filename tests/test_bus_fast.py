@@ -360,8 +360,8 @@ def test_the_sender_reads_a_message_of_either_class_from_its_slots(nodes, cls):
 
 
 _plain = st.tuples(st.just(wire.FRAME), st.just(0), st.integers(0, 8), st.integers(0, 0x7FF),
-                   st.floats(0, 1e4), st.floats(0, 1e4)).map(
-    lambda r: (*r[:4], min(r[4:]), max(r[4:]), bytes(r[2])))  # valid: a fair share of frames
+                   st.floats(0, 1e4), st.floats(0, 1.0)).map(
+    lambda r: (*r[:4], r[4], r[4] + r[5], bytes(r[2])))  # valid: a fair share of frames
 _any = st.tuples(
     st.sampled_from([wire.FRAME, wire.FRAME, wire.FRAME, wire.STATS, 99]),
     st.integers(0, 63), st.integers(0, 255), st.integers(0, 0xFFFFFFFF),

@@ -3,7 +3,7 @@
  * part is optional: where this module is not built, or declines a frame, the
  * Python path does the same work.
  *
- * Parser(cls, offset=0.0)(channel, buf) -> (messages, used)
+ * Parser(cls, offset=0.0, min_time=0.0)(channel, buf) -> (messages, used)
  *     The FRAME records at the start of `buf` as `cls` (client.EmbeddedMessage)
  *     objects, filled as can.Message.__init__ fills them (data a bytearray,
  *     empty for a remote frame), times plus `offset` (the bus's epoch offset),
@@ -58,6 +58,7 @@
 #define MAX_PAYLOAD 64
 #define MAX_CUT (HSIZE + MAX_PAYLOAD) /* what a parse leaves: less than a whole record */
 #define TIME_LIMIT 1e12                 /* messages.TIME_LIMIT */
+#define MAX_FRAME_S 1.0                 /* messages.MAX_FRAME_S */
 #define KIND_FRAME 1
 #define FLAG_EXT 1
 #define FLAG_RTR 2
@@ -144,6 +145,7 @@ typedef struct {
     PyTypeObject *base;          /* its base holding can.Message's slots, or NULL */
     Py_ssize_t offset[N_FIELDS]; /* of each field's slot in a `cls` object */
     double epoch;                /* added to every record's times */
+    double min_time;             /* a record starting earlier is not valid */
     unsigned long long bad;      /* runs of skipped bytes */
     int skipping;                /* the last parse ended inside such a run */
 } Parser;
@@ -189,12 +191,13 @@ static Py_ssize_t count_slots(PyTypeObject *cls)
 static int parser_init(Parser *self, PyObject *args, PyObject *kwds)
 {
     PyObject *cls;
-    double epoch = 0.0;
-    static char *kw[] = {"cls", "offset", NULL};
-    if (!PyArg_ParseTupleAndKeywords(args, kwds, "O!|d:Parser", kw, &PyType_Type, &cls,
-                                     &epoch))
+    double epoch = 0.0, min_time = 0.0;
+    static char *kw[] = {"cls", "offset", "min_time", NULL};
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "O!|dd:Parser", kw, &PyType_Type, &cls,
+                                     &epoch, &min_time))
         return -1;
     self->epoch = epoch;
+    self->min_time = min_time;
     self->bad = 0;
     self->skipping = 0;
     PyTypeObject *t = (PyTypeObject *)cls, *base = t->tp_base;
@@ -298,12 +301,13 @@ static int fd_length(unsigned n)
 }
 
 /* messages.frame_ok of the header at r: a FRAME record a node may receive */
-static int frame_ok(const unsigned char *r)
+static int frame_ok(const unsigned char *r, double min_time)
 {
     unsigned flags = r[1], dlc = r[2];
     Header h = read_header(r);
     unsigned length = h.length;
-    if (r[0] != KIND_FRAME || !(0.0 <= h.sof && h.sof <= h.eof && h.eof <= TIME_LIMIT))
+    if (r[0] != KIND_FRAME || !(min_time <= h.sof && h.sof <= h.eof
+                                && h.eof <= h.sof + MAX_FRAME_S && h.eof < TIME_LIMIT))
         return 0; /* NaN fails every comparison */
     if (flags & ~(FLAG_EXT | FLAG_RTR | FLAG_FD | FLAG_BRS | FLAG_ESI | FLAG_OWN))
         return 0;
@@ -326,7 +330,7 @@ static PyObject *parse_records(Parser *self, PyObject *channel, const unsigned c
     if (out == NULL)
         return NULL;
     while (n - off >= HSIZE) {
-        if (!frame_ok(b + off)) {
+        if (!frame_ok(b + off, self->min_time)) {
             if (!self->skipping) {
                 self->bad++;
                 self->skipping = 1;
@@ -390,7 +394,7 @@ static PyTypeObject ParserType = {
     .tp_name = "rig.bus.embedded._fast.Parser",
     .tp_basicsize = sizeof(Parser),
     .tp_flags = Py_TPFLAGS_DEFAULT,
-    .tp_doc = "Parser(cls, offset=0.0)(channel, buf) -> (messages, used)",
+    .tp_doc = "Parser(cls, offset=0.0, min_time=0.0)(channel, buf) -> (messages, used)",
     .tp_members = parser_members,
     .tp_new = PyType_GenericNew,
     .tp_init = (initproc)parser_init,

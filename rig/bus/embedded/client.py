@@ -51,6 +51,7 @@ from rig.errors import BusDeadError, BusError, BusOpenError, ConfigError, FrameE
 _HSIZE = wire.HEADER.size
 _RECV_LOG = logging.getLogger("can.bus")  # where BusABC.recv logs each received frame
 _HEADER_UNPACK = wire.HEADER.unpack_from
+_TIME_LIMIT, _MAX_FRAME_S = messages.TIME_LIMIT, messages.MAX_FRAME_S
 DEFAULT_CHANNEL = "rig0"
 DEFAULT_BITRATE = 1_000_000
 _LOG = logging.getLogger(__name__)
@@ -116,7 +117,8 @@ class EmbeddedBus(can.BusABC):
         self._direct = None
         self._sender = self._receiver = None  # the C path's, in ideal timing
         self._offset = messages.epoch_offset()  # bus time (monotonic) -> epoch, once per bus
-        self._frames = messages.c_parser(self._offset)
+        self._min_time = max(0.0, time.monotonic() - messages.JOIN_SLACK_S)
+        self._frames = messages.c_parser(self._offset, self._min_time)
         self._skipping, self._bad = False, 0  # the Python parser's (split_frames)
         try:
             self._sock = self._connect(bitrate, data_bitrate, fd, timing, linger, start_server,
@@ -346,21 +348,23 @@ class EmbeddedBus(can.BusABC):
                     buf += data[used:]
             self._rx.extend(msgs)
             return
-        offset = self._offset
+        offset, min_time = self._offset, self._min_time
         if not buf and len(data) >= _HSIZE and not self._skipping:  # the common case:
             kind, flags, dlc, length, aid, sof, eof = _HEADER_UNPACK(data)  # one plain frame
             if len(data) == _HSIZE + length and kind == wire.FRAME and not flags \
-                    and aid <= 0x7FF and dlc == length <= 8 \
-                    and 0.0 <= sof <= eof <= messages.TIME_LIMIT:  # messages.frame_ok's
+                    and aid <= 0x7FF and dlc == length <= 8 and eof < _TIME_LIMIT \
+                    and min_time <= sof <= eof <= sof + _MAX_FRAME_S:  # messages.frame_ok's
                 self._rx.append(messages.from_record(self.channel, 0, dlc, aid, sof + offset,
                                                      eof + offset, data[_HSIZE:]))
                 return
         if buf:  # the rest of a record cut by the last read
             buf += data
-            records, used, bad, self._skipping = messages.split_frames(buf, self._skipping)
+            records, used, bad, self._skipping = messages.split_frames(buf, self._skipping,
+                                                                       min_time)
             del buf[:used]
         else:
-            records, used, bad, self._skipping = messages.split_frames(data, self._skipping)
+            records, used, bad, self._skipping = messages.split_frames(data, self._skipping,
+                                                                       min_time)
             if used < len(data):
                 buf += data[used:]
         if bad:

@@ -65,8 +65,10 @@ def epoch_offset() -> float:
     return offset
 
 
-def c_parser(offset: float = 0.0) -> Any:
+def c_parser(offset: float = 0.0, min_time: float = 0.0) -> Any:
     """A C parser of FRAME records (``_fast.Parser``) adding ``offset`` to times, or None.
+
+    ``min_time``: records that start earlier are not valid (see :func:`frame_ok`).
 
     None where :func:`wire.fast_module` gives none, or where this python-can's
     Message has other fields than the ones it fills.  One per bus: it holds
@@ -75,7 +77,7 @@ def c_parser(offset: float = 0.0) -> Any:
     fast = wire.fast_module()
     if fast is None or not _parser_fits(fast):
         return None
-    return fast.Parser(EmbeddedMessage, offset)
+    return fast.Parser(EmbeddedMessage, offset, min_time)
 
 
 @functools.cache
@@ -87,18 +89,27 @@ def _parser_fits(fast: Any) -> bool:
     return True
 
 
-# any reading of CLOCK_MONOTONIC (uptime in s); also rejects NaN and infinities
+# above any reading of CLOCK_MONOTONIC (uptime in s); rejects infinities
 TIME_LIMIT = 1e12
+# longer than any frame: 64 bytes of CAN FD without BRS at the slowest bitrate, 1 kbit/s,
+# take 736 bits (bitlen.worst_case_bits), 0.74 s
+MAX_FRAME_S = 1.0
+# a node's records start after it joined, less a frame in flight: this long before its open
+JOIN_SLACK_S = 10.0
 
 
 def frame_ok(kind: int, flags: int, dlc: int, length: int, aid: int, sof: float,
-             eof: float) -> bool:
+             eof: float, min_time: float = 0.0) -> bool:
     """Whether a record header is a FRAME record a node may receive.
 
     Its frame passes :func:`wire.check_frame` on a CAN FD bus (flag ``OWN``
-    aside), and ``0 <= sof <= eof <= TIME_LIMIT``.
+    aside); ``min_time <= sof <= eof <= sof + MAX_FRAME_S`` and
+    ``eof < TIME_LIMIT`` (NaN fails every comparison).  The times matter most
+    where garbage is skipped: bytes that happen to look like a header rarely
+    hold two such times.
     """
-    if kind != wire.FRAME or not 0.0 <= sof <= eof <= TIME_LIMIT:
+    if kind != wire.FRAME or not min_time <= sof <= eof <= sof + MAX_FRAME_S \
+            or not eof < TIME_LIMIT:
         return False
     if not flags:
         return aid <= 0x7FF and dlc == length <= 8
@@ -109,7 +120,7 @@ def frame_ok(kind: int, flags: int, dlc: int, length: int, aid: int, sof: float,
     return True
 
 
-def split_frames(buf: bytes | bytearray, skipping: bool = False
+def split_frames(buf: bytes | bytearray, skipping: bool = False, min_time: float = 0.0
                  ) -> tuple[list[tuple], int, int, bool]:
     """The valid FRAME records at the start of ``buf``: ``(records, used, bad, skipping)``.
 
@@ -117,12 +128,13 @@ def split_frames(buf: bytes | bytearray, skipping: bool = False
     valid record cut at the end stays for the next read.  Anything else is
     skipped to the next byte that can start a record (kind ``FRAME``);
     ``bad`` counts the runs of skipped bytes.  ``skipping``: the last call
-    ended inside such a run (pass what it returned).
+    ended inside such a run (pass what it returned); ``min_time``: see
+    :func:`frame_ok`.
     """
     out, off, n, bad, unpack = [], 0, len(buf), 0, wire.HEADER.unpack_from
     while n - off >= _HSIZE:
         kind, flags, dlc, length, aid, sof, eof = unpack(buf, off)
-        if not frame_ok(kind, flags, dlc, length, aid, sof, eof):
+        if not frame_ok(kind, flags, dlc, length, aid, sof, eof, min_time):
             if not skipping:
                 bad, skipping = bad + 1, True
             nxt = buf.find(_KIND_FRAME, off + 1)
