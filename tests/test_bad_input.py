@@ -6,13 +6,14 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
+from conftest import wait_bus, wait_frames
 from rig.cli.main import main
 from rig.lockstep import run_lockstep
+from rig.protocol import load_protocol
 from rig.recording import McapRecorder
 from rig.recording.reader import Truncation, read_messages
 
@@ -120,6 +121,7 @@ def test_bad_fault_files(capsys, tmp_path, text, needle):
     assert needle in _one_error(capsys, 2, ["run", "hydraulic", "--faults", str(path)])
 
 
+@pytest.mark.realtime
 def test_bus_vanishes_mid_run(tmp_path):
     """Kill the embedded bus server under a running device: one error line, exit 1, no traceback."""
     env = dict(os.environ, PYTHONPATH=str(ROOT))
@@ -128,12 +130,12 @@ def test_bus_vanishes_mid_run(tmp_path):
     server = subprocess.Popen(rig + ["bus", "serve", "--channel", chan], env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        time.sleep(1.5)
+        wait_bus(chan, server)
         device = subprocess.Popen(rig + ["device", "hydraulic", "--channel", chan, "--auto-start",
                                          "--realtime", "off", "--quiet", "--duration", "30"],
                                   env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        time.sleep(1.5)
-        assert device.poll() is None
+        wait_frames(chan, load_protocol("hydraulic").heartbeat.frame_id, 2, "device heartbeat",
+                    watch=[device])  # it runs: the bus is open and its loop is going
         os.kill(server.pid, signal.SIGKILL)
         server.wait(5)
         _, err = device.communicate(timeout=15)

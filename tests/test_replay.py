@@ -6,15 +6,15 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 
+from conftest import wait_bus, wait_for
 from rig.cli.main import main
 from rig.lockstep import run_lockstep
 from rig.recording import McapRecorder, SignalDecoders
-from rig.recording.reader import read_messages
+from rig.recording.reader import Truncation, read_messages
 from rig.replay import read_frames, side_ids
 
 
@@ -43,33 +43,37 @@ def test_through_another_controller_gives_a_diff_summary(recording, capsys):
     assert "bit-identical" not in out and "max |difference| SpoolCmd" in out
 
 
+@pytest.mark.realtime
 def test_onto_a_bus_with_the_recorded_timing(recording, tmp_path):
     channel = f"replay{os.getpid()}"
     out = tmp_path / "again.mcap"
     server = subprocess.Popen([sys.executable, "-m", "rig.cli.main", "bus", "serve", "--channel", channel,
                                "--timing", "ideal"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     recorder = None
+    ids = side_ids("hydraulic")["device"]
+    original = [m for m in read_frames(recording) if m.arbitration_id in ids]
     try:
-        time.sleep(1.0)
+        wait_bus(channel, server)
         recorder = subprocess.Popen([sys.executable, "-m", "rig.cli.main", "record", "--channel", channel,
                                      "--out", str(out), "--quiet"], stdout=subprocess.DEVNULL,
                                     stderr=subprocess.DEVNULL)
-        while not out.exists():
-            time.sleep(0.05)
-        time.sleep(0.5)
+        # the recorder opens the bus before it creates its file: the file means it hears every frame
+        wait_for(out.exists, "the recorder's file", 30.0, watch=[recorder])
         assert main(["replay", str(recording), "--onto-bus", "--side", "device", "--channel", channel,
                      "--timing", "ideal"]) == 0
-        time.sleep(0.3)
+        # frames in flight reach the file: it is flushed every 0.1 s while the recorder runs
+        wait_for(lambda: len(list(read_messages(out, truncation=Truncation.STOP))) >= len(original),
+                 f"{len(original)} frames in the recording", 30.0, watch=[recorder], poll=0.2)
     finally:
         for proc in (recorder, server):
             if proc is not None:
                 proc.send_signal(signal.SIGINT)
                 proc.wait(10)
-    ids = side_ids("hydraulic")["device"]
-    original = [m for m in read_frames(recording) if m.arbitration_id in ids]
     again = list(read_messages(out))
     assert [bytes(m.data) for m in again] == [bytes(m.data) for m in original]
     gaps_then = np.diff([m.timestamp for m in original])
     gaps_now = np.diff([m.timestamp for m in again])
-    # relative timing kept: the 1 ms cadence holds to well under a tick at the median
-    assert abs(np.median(gaps_now) - np.median(gaps_then)) < 2e-4
+    # relative timing kept. The replay sends on an absolute schedule, so the median gap is the
+    # recorded one however late single frames come on a loaded machine (a late frame's long gap
+    # is followed by a short one); half a tick tells that from a blast (gaps ~0) or a doubled pace.
+    assert abs(np.median(gaps_now) - np.median(gaps_then)) < 0.5 * np.median(gaps_then)

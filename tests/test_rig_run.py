@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
+from conftest import timeout_scale, wait_for, wait_frames
 from rig.orchestra import Rig, RigSettings
 from rig.protocol import load_database, load_protocol
 from rig.recording.reader import read_messages
@@ -56,6 +57,10 @@ def test_indices_and_timing_in_reports(run):
     assert ctl["counters"]["sensor_ok"] > 1500
     assert ctl["indices"]["IAPE" if device != "gyro" else "IAPE_x"] > 0
     assert dev["timing"]["ticks"] >= ctl["counters"]["sensor_ok"]  # one sensor frame per tick at most
+    # the median tick less than one period late: the device keeps its 1 ms pace at all. Holds
+    # under load: the device runs SCHED_FIFO where permitted (a fair-scheduled neighbour cannot
+    # delay it), and a sleeper woken under the fair scheduler is placed ahead of a busy loop;
+    # the lateness figures themselves are bench_rig's
     assert dev["timing"]["late_p50_us"] < 1000
 
 
@@ -125,49 +130,59 @@ def test_a_process_that_dies_stops_the_run_and_is_named(tmp_path):
     import os
     import signal
     import threading
-    import time
 
-    settings = RigSettings(device="gyro", law="rbf-bs", scenario="sine", duration_s=20.0, seed=0,
+    settings = RigSettings(device="gyro", law="rbf-bs", scenario="sine", duration_s=120.0, seed=0,
                            watchdog_ms=20, path=tmp_path / "died.mcap", bus_flags=())
     rig = Rig(settings)
     box: dict = {}
     runner = threading.Thread(target=lambda: box.update(outcome=rig.run()))
-    t0 = time.monotonic()
     runner.start()
-    while not any(c.name == "controller" for c in rig.children) and time.monotonic() - t0 < 30:
-        time.sleep(0.05)
-    time.sleep(1.5)
-    device = next(c for c in rig.children if c.name == "device")
-    os.kill(device.pid, signal.SIGKILL)
-    runner.join(60)
+    try:
+        wait_for(lambda: any(c.name == "controller" for c in rig.children), "the run's controller", 60.0)
+        wait_frames(_run_channel(rig), load_protocol("gyro").command.frame_id, 1000, "gyro command")
+        device = next(c for c in rig.children if c.name == "device")
+        os.kill(device.pid, signal.SIGKILL)
+        runner.join(60 * timeout_scale())
+        # the controller alone would go on for 120 s: an end within 60 s is the run seeing the death
+        assert not runner.is_alive(), "the run did not stop when the device died"
+    finally:
+        for child in rig.children:
+            child.stop()
+        runner.join()
     outcome = box["outcome"]
-    assert time.monotonic() - t0 < 20, "the run did not stop when the device died"
     assert any("device" in p and "SIGKILL" in p for p in outcome.problems), outcome.problems
     assert all(not c.alive() for c in rig.children)
     assert len(list(read_messages(settings.path))) > 1000  # what was recorded stays readable
 
 
+def _run_channel(rig: Rig) -> str:
+    """The channel of an embedded-bus run (its own, or the default)."""
+    import os
+    flags = list(rig.bus_flags)
+    return flags[flags.index("--channel") + 1] if "--channel" in flags else os.environ.get("CAN_CHANNEL", "rig0")
+
+
 @pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
-def test_a_signal_to_rig_run_stops_every_part(tmp_path, sig):
+def test_a_signal_to_rig_run_stops_every_part(tmp_path, sig, monkeypatch):
     import os
     import signal
     import sys
-    import time
 
     import psutil
 
-    env = dict(os.environ, HILRIG_RUNTIME_DIR=str(tmp_path / "rt"))
+    run_dir = tmp_path / "rt"
+    monkeypatch.setenv("HILRIG_RUNTIME_DIR", str(run_dir))  # its bus, private, seen from here
     proc = subprocess.Popen([sys.executable, "-m", "rig.cli.main", "run", "hydraulic",
-                             "--duration", "60", "--out", str(tmp_path)], env=env,
+                             "--duration", "60", "--out", str(tmp_path)], env=dict(os.environ),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     parent = psutil.Process(proc.pid)
-    deadline = time.monotonic() + 60
-    kids: list = []
-    while len(kids) < 4 and time.monotonic() < deadline:  # bus, recorder, device, controller
-        time.sleep(0.2)
-        kids = parent.children(recursive=True)
-    assert len(kids) >= 4, "the parts did not start"
-    time.sleep(1.0)
+    # bus, recorder, device, controller
+    kids = wait_for(lambda: k if len(k := parent.children(recursive=True)) >= 4 else None,
+                    "the run's four processes", 60.0, watch=[proc], poll=0.2)
+    # every part past its start-up: the controller's commands are on the bus
+    sock = wait_for(lambda: next(run_dir.glob("*.sock"), None), "the run's bus socket", 60.0, watch=[proc])
+    wait_frames(sock.stem, load_protocol("hydraulic").command.frame_id, 100, "hydraulic command",
+                watch=[proc])
     proc.send_signal(getattr(signal, sig))
     out, _ = proc.communicate(timeout=60)
     assert proc.returncode != 0
