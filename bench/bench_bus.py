@@ -197,7 +197,7 @@ def _bus_receiver(channel: str, timing: str, n: int, ready, out) -> None:
         now = time.monotonic()
         seqs.append(SEQ.unpack_from(m.data)[0])
         arrivals.append(now)
-        late.append(now - m.timestamp)
+        late.append(time.time() - m.timestamp)  # bus timestamps are epoch seconds
     bus.shutdown()
     out.put((seqs, arrivals, late))
 
