@@ -108,43 +108,39 @@ def test_a_killed_node_leaves_the_bus_working(nodes):
     assert st["nodes"] == 2 and st["frames"] == 20 and st["errors"]["rx_overruns"] == 0
 
 
-def test_a_node_that_does_not_read_loses_frames_alone(nodes, monkeypatch):
-    monkeypatch.setattr(direct, "FULL_WAIT_S", 0.05)
-    timed_out = []
-    wait_room = direct.DirectPort._wait_room
-
-    def counting(self, tok, fd, rec, timeout):
-        fresh = tok not in self._lagging
-        ok = wait_room(self, tok, fd, rec, timeout)
-        if fresh and not ok:
-            timed_out.append(tok)
-        return ok
-
-    monkeypatch.setattr(direct.DirectPort, "_wait_room", counting)
+def test_a_node_that_does_not_read_loses_frames_alone(nodes):
+    """Its full FIFO is its overrun at once: no send waits for it (tests/test_security_bus.py
+    names the node by pid)."""
     tx = EmbeddedBus("t", timing="ideal", linger=0.3)
     reader = EmbeddedBus("t", timing="ideal", linger=0.3)
     sleeper = EmbeddedBus("t", timing="ideal", linger=0.3)  # never reads
     n = direct.PIPE_SIZE // (wire.HEADER.size + 8) + 2000  # more than its FIFO holds
     got: list[int] = []
 
+    progress = threading.Condition()
+
     def read() -> None:
         while len(got) < n:
             m = reader.recv(5)
             if m is None:
                 return
-            got.append(int.from_bytes(m.data[:4], "little"))
+            with progress:
+                got.append(int.from_bytes(m.data[:4], "little"))
+                progress.notify()
 
     t = threading.Thread(target=read)
     t.start()
     try:
         for k in range(n):
+            if k % 1000 == 0:  # the reader keeps within 1000 frames: it never overruns
+                with progress:
+                    assert progress.wait_for(lambda: len(got) >= k - 1000, 30)
             tx.send(can.Message(arbitration_id=0x99, is_extended_id=False,
                                 data=k.to_bytes(4, "little") + bytes(4)))
         t.join(30)
         assert got == list(range(n))  # the reader lost nothing
         lost = stats("t")["errors"]["rx_overruns"]
         assert 0 < lost <= n  # the sleeper's FIFO filled; it alone lost frames
-        assert timed_out == [sleeper._direct.token]  # one wait for it, not one per frame
     finally:
         for bus in (tx, reader, sleeper):
             bus.shutdown()
@@ -156,7 +152,7 @@ def test_the_server_going_away_is_an_error(nodes):
     try:
         server.send_signal(signal.SIGTERM)
         server.wait(10)
-        with pytest.raises(Exception, match="server went away"):
+        with pytest.raises(wire.ServerGoneError, match=r"bus server of channel t \(pid \d+\) is gone"):
             node.recv(5)
     finally:
         node.shutdown()

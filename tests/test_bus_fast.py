@@ -218,8 +218,9 @@ def test_a_new_member_sends_the_sender_to_python_once(nodes):
                 bus.shutdown()
 
 
-def test_the_sender_reports_a_full_fifo_and_keeps_the_lock(nodes, monkeypatch):
-    """EAGAIN comes back as (time, [(index, errno)]) with the bus lock held: Python finishes."""
+def test_the_sender_counts_a_full_fifo_and_reports_a_dead_one(nodes):
+    """EAGAIN is that reader's overrun, counted in its slot, no wait; EPIPE comes back as
+    (time, [(index, errno)]) with the bus lock held: Python finishes."""
     import errno
     import fcntl
 
@@ -230,6 +231,9 @@ def test_the_sender_reports_a_full_fifo_and_keeps_the_lock(nodes, monkeypatch):
         tx.send(msg)  # the table is read
         rx.recv(1)
         port = tx._direct
+        peers, slots = port._peer_fds, tuple(port._slots[t] for t in port._peers)
+        spare = next(i for i in range(direct.MAX_NODES) if i not in slots + (port.slot,))
+        counted = direct.OVERRUNS_AT + spare * direct.OVERRUN.size
         full_r, full_w = os.pipe()
         os.set_blocking(full_w, False)
         try:
@@ -237,10 +241,15 @@ def test_the_sender_reports_a_full_fifo_and_keeps_the_lock(nodes, monkeypatch):
                 os.write(full_w, bytes(4096))
         except BlockingIOError:
             pass
-        peers = port._peer_fds
-        tx._sender.set_peers(peers + (full_w,), port._generation)
+        before = port.counters()[1]
+        tx._sender.set_peers(peers + (full_w,), port._generation, slots + (spare,))
+        assert tx._sender(msg) is True  # done: the full one lost it, no one waited
+        assert direct.OVERRUN.unpack_from(port._map, counted)[0] == 1
+        assert port.counters()[1] == before + 1
+        assert rx.recv(1).data == bytearray(b"\x07")
+        os.close(full_r)  # now a dead reader
         got = tx._sender(msg)
-        assert got[1] == [(len(peers), errno.EAGAIN)]
+        assert got[1] == [(len(peers), errno.EPIPE)]
         assert isinstance(got[0], float)
         other = os.open(direct.bus_file("t"), os.O_RDWR)
         try:
@@ -252,8 +261,7 @@ def test_the_sender_reports_a_full_fifo_and_keeps_the_lock(nodes, monkeypatch):
         finally:
             os.close(other)
         assert rx.recv(1).data == bytearray(b"\x07")  # the others had it before
-        tx._sender.set_peers(peers, port._generation)
-        os.close(full_r)
+        tx._sender.set_peers(peers, port._generation, slots)
         os.close(full_w)
     finally:
         tx.shutdown()

@@ -23,16 +23,18 @@
  *     the read waits inside for its rest).  The messages (never an empty
  *     list), None on timeout, False when only the socket is readable.
  *
- * Sender(busfd, map, lagging, own_fd, parser)(msg) -> True | False | tuple
+ * Sender(busfd, map, own_fd, own_slot, overruns_at, parser)(msg) -> True | False | tuple
  *     One node's send of a plain classic frame (11-bit ID, data, DLC <= 8):
  *     flock(busfd) ... write the record to every member's FIFO ... count it
- *     ... unlock, as DirectPort.send does.  True when every write went
- *     through; False when it does not take the frame (any other kind, a member
- *     lagging, or the member table changed since set_peers()): nothing
- *     written, nothing held, and the caller takes the Python path; or
- *     (time, [(index, errno), ...]) with the lock STILL HELD when some writes
- *     failed (EAGAIN: a full FIFO; EPIPE: a dead reader): the caller deals
- *     with those and unlocks.
+ *     ... unlock, as DirectPort.send does.  A full FIFO (EAGAIN) is its
+ *     reader's overrun: counted in the u64 at map[overruns_at + 8 * slot] and
+ *     in the total, never waited for.  True when the send is done; False when
+ *     it does not take the frame (any other kind, or the member table changed
+ *     since set_peers()): nothing written, nothing held, and the caller takes
+ *     the Python path; or (time, [(index, errno), ...]) with the lock STILL
+ *     HELD when some writes failed otherwise (EPIPE: a dead reader): the
+ *     caller deals with those, writes the own copy, counts the frame and
+ *     unlocks.
  *
  * The record layout is wire.HEADER, "<BBBHIdd" (25 bytes, little endian);
  * tests/test_bus_fast.py compares both paths' records byte for byte.
@@ -70,6 +72,7 @@
 #define OFF_FRAMES 16
 #define OFF_OVERRUNS 24
 #define MAP_MIN 32
+#define MAX_SLOTS 64
 #define READ_SIZE (1 << 16)
 
 /* a read lands after the previous read's cut record; used with the GIL held only */
@@ -542,20 +545,23 @@ typedef struct {
     PyObject_HEAD
     int busfd;
     int own_fd;           /* this node's FIFO (receive_own_messages), else -1 */
+    int own_slot;         /* this node's slot: its own FIFO's overruns count there */
+    Py_ssize_t overruns_at; /* the per-slot overrun counters' offset in the map */
     int has_map;
     Py_buffer map;        /* the bus file's table, held until close() */
     PyObject *fds;        /* tuple: the other members' FIFOs */
+    PyObject *slots;      /* tuple: their slots, index for index */
     long long generation; /* the table's generation `fds` was read at; -1: none */
-    PyObject *lagging;    /* DirectPort._lagging: while not empty, Python sends */
     Parser *parser;       /* its slot offsets read a message's fields; or NULL */
 } Sender;
 
 static int sender_init(Sender *self, PyObject *args, PyObject *kwds)
 {
-    PyObject *map, *lagging, *parser;
-    static char *kw[] = {"busfd", "map", "lagging", "own_fd", "parser", NULL};
-    if (!PyArg_ParseTupleAndKeywords(args, kwds, "iOO!iO:Sender", kw, &self->busfd, &map,
-                                     &PySet_Type, &lagging, &self->own_fd, &parser))
+    PyObject *map, *parser;
+    static char *kw[] = {"busfd", "map", "own_fd", "own_slot", "overruns_at", "parser", NULL};
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "iOiinO:Sender", kw, &self->busfd, &map,
+                                     &self->own_fd, &self->own_slot, &self->overruns_at,
+                                     &parser))
         return -1;
     if (parser != Py_None && !Py_IS_TYPE(parser, &ParserType)) {
         PyErr_SetString(PyExc_TypeError, "_fast.Sender: parser must be a Parser or None");
@@ -568,15 +574,28 @@ static int sender_init(Sender *self, PyObject *args, PyObject *kwds)
     if (PyObject_GetBuffer(map, &self->map, PyBUF_WRITABLE) < 0)
         return -1;
     self->has_map = 1;
-    if (self->map.len < MAP_MIN) {
-        PyErr_SetString(PyExc_ValueError, "_fast.Sender: the bus map is too short");
+    if (self->map.len < MAP_MIN || self->overruns_at < MAP_MIN
+            || self->map.len < self->overruns_at + 8 * MAX_SLOTS
+            || self->own_slot < 0 || self->own_slot >= MAX_SLOTS) {
+        PyErr_SetString(PyExc_ValueError, "_fast.Sender: the bus map is too short for its "
+                        "counters, or the slot is out of range");
         return -1;
     }
-    Py_XSETREF(self->lagging, Py_NewRef(lagging));
     Py_XSETREF(self->parser, parser == Py_None ? NULL : (Parser *)Py_NewRef(parser));
     Py_XSETREF(self->fds, PyTuple_New(0));
+    Py_XSETREF(self->slots, PyTuple_New(0));
     self->generation = -1;
-    return self->fds == NULL ? -1 : 0;
+    return self->fds == NULL || self->slots == NULL ? -1 : 0;
+}
+
+/* one frame lost by the reader of `slot` (under the lock) */
+static void count_overrun(Sender *self, long slot)
+{
+    char *at = (char *)self->map.buf + self->overruns_at + 8 * slot;
+    uint64_t n;
+    memcpy(&n, at, 8);
+    n += 1;
+    memcpy(at, &n, 8);
 }
 
 static void sender_dealloc(Sender *self)
@@ -584,21 +603,33 @@ static void sender_dealloc(Sender *self)
     if (self->has_map)
         PyBuffer_Release(&self->map);
     Py_XDECREF(self->fds);
-    Py_XDECREF(self->lagging);
+    Py_XDECREF(self->slots);
     Py_XDECREF(self->parser);
     Py_TYPE(self)->tp_free((PyObject *)self);
 }
 
 static PyObject *sender_set_peers(Sender *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    if (nargs != 2 || !PyTuple_Check(args[0])) {
-        PyErr_SetString(PyExc_TypeError, "set_peers(fds: tuple, generation: int)");
+    if (nargs != 3 || !PyTuple_Check(args[0]) || !PyTuple_Check(args[2])
+            || PyTuple_GET_SIZE(args[0]) != PyTuple_GET_SIZE(args[2])) {
+        PyErr_SetString(PyExc_TypeError, "set_peers(fds: tuple, generation: int, "
+                        "slots: tuple of the same length)");
         return NULL;
     }
     long long generation = PyLong_AsLongLong(args[1]);
     if (generation == -1 && PyErr_Occurred())
         return NULL;
+    for (Py_ssize_t i = 0; i < PyTuple_GET_SIZE(args[2]); i++) {
+        long slot = PyLong_AsLong(PyTuple_GET_ITEM(args[2], i));
+        if (slot == -1 && PyErr_Occurred())
+            return NULL;
+        if (slot < 0 || slot >= MAX_SLOTS) {
+            PyErr_SetString(PyExc_ValueError, "set_peers: a slot is out of range");
+            return NULL;
+        }
+    }
     Py_XSETREF(self->fds, Py_NewRef(args[0]));
+    Py_XSETREF(self->slots, Py_NewRef(args[2]));
     self->generation = generation;
     Py_RETURN_NONE;
 }
@@ -679,15 +710,17 @@ static PyObject *sender_call(Sender *self, PyObject *args, PyObject *kwds)
 
     if (kwds != NULL || !PyArg_UnpackTuple(args, "Sender", 1, 1, &msg))
         return NULL;
-    if (!self->has_map || PySet_GET_SIZE(self->lagging))
+    if (!self->has_map)
         Py_RETURN_FALSE;
     int plain = plain_frame(self, msg, &aid, &dlc, &data);
     if (plain <= 0)
         return plain < 0 ? NULL : Py_NewRef(Py_False);
 
     char *m = (char *)self->map.buf;
-    PyObject *fds = Py_NewRef(self->fds); /* set_peers may run while the lock is awaited */
+    /* set_peers may run while the lock is awaited: this send keeps the pair it began with */
+    PyObject *fds = Py_NewRef(self->fds), *slots = Py_NewRef(self->slots);
     Py_ssize_t n = PyTuple_GET_SIZE(fds);
+    uint64_t lost = 0;
     size_t size = HSIZE + (size_t)data.len;
     uint16_t length = (uint16_t)data.len;
     uint32_t id32 = (uint32_t)aid;
@@ -718,6 +751,11 @@ static PyObject *sender_call(Sender *self, PyObject *args, PyObject *kwds)
         int err = fd < 0 ? EBADF : write_record((int)fd, rec, size);
         if (!err)
             continue;
+        if (err == EAGAIN) { /* that reader is behind: it alone loses the frame */
+            count_overrun(self, PyLong_AsLong(PyTuple_GET_ITEM(slots, i)));
+            lost += 1;
+            continue;
+        }
         if (failed == NULL && (failed = PyList_New(0)) == NULL)
             goto fail_locked;
         PyObject *item = Py_BuildValue("(ni)", i, err);
@@ -727,25 +765,28 @@ static PyObject *sender_call(Sender *self, PyObject *args, PyObject *kwds)
         }
         Py_DECREF(item);
     }
+    uint64_t frames, overruns;
     if (failed != NULL) { /* the lock stays held: the caller finishes and unlocks */
         result = Py_BuildValue("(dO)", now, failed);
         if (result == NULL)
             goto fail_locked;
+        memcpy(&overruns, m + OFF_OVERRUNS, 8);
+        overruns += lost; /* the caller counts the frame and its own losses */
+        memcpy(m + OFF_OVERRUNS, &overruns, 8);
         goto done;
     }
-    uint64_t lost = 0;
     if (self->own_fd >= 0) {
         rec[1] = FLAG_OWN;
         int err = write_record(self->own_fd, rec, size);
-        if (err == EAGAIN)
-            lost = 1; /* this node does not read its own FIFO */
-        else if (err) {
+        if (err == EAGAIN) { /* this node does not read its own FIFO */
+            count_overrun(self, self->own_slot);
+            lost += 1;
+        } else if (err) {
             errno = err;
             PyErr_SetFromErrno(PyExc_OSError);
             goto fail_locked;
         }
     }
-    uint64_t frames, overruns;
     memcpy(&frames, m + OFF_FRAMES, 8);
     memcpy(&overruns, m + OFF_OVERRUNS, 8);
     frames += 1;
@@ -760,6 +801,7 @@ fail_locked:
     unlock_bus(self->busfd);
 done:
     Py_DECREF(fds);
+    Py_DECREF(slots);
     Py_XDECREF(failed);
     PyBuffer_Release(&data);
     return result;
@@ -767,7 +809,7 @@ done:
 
 static PyMethodDef sender_methods[] = {
     {"set_peers", (PyCFunction)(void (*)(void))sender_set_peers, METH_FASTCALL,
-     "set_peers(fds, generation): the members' FIFOs as of that table generation"},
+     "set_peers(fds, generation, slots): the members' FIFOs and slots as of that generation"},
     {"close", (PyCFunction)sender_close, METH_NOARGS, "release the bus map"},
     {NULL, NULL, 0, NULL},
 };
@@ -777,7 +819,7 @@ static PyTypeObject SenderType = {
     .tp_name = "rig.bus.embedded._fast.Sender",
     .tp_basicsize = sizeof(Sender),
     .tp_flags = Py_TPFLAGS_DEFAULT,
-    .tp_doc = "Sender(busfd, map, lagging, own_fd, parser)(msg) -> True | False | tuple",
+    .tp_doc = "Sender(busfd, map, own_fd, own_slot, overruns_at, parser)(msg) -> True | False | tuple",
     .tp_new = PyType_GenericNew,
     .tp_init = (initproc)sender_init,
     .tp_dealloc = (destructor)sender_dealloc,

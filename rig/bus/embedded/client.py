@@ -280,7 +280,7 @@ class EmbeddedBus(can.BusABC):
             except OSError as exc:
                 raise BusDeadError(f"embedded bus channel {self.channel!r}: {exc}") from exc
             if not data:
-                raise BusDeadError(f"embedded bus channel {self.channel!r}: the server went away")
+                raise wire.server_gone(self.channel, self._sock)
             self._parse(self._buf, data)
             if rx:
                 return rx.popleft(), False
@@ -332,8 +332,7 @@ class EmbeddedBus(can.BusABC):
                 except OSError:
                     gone = True
                 if gone:
-                    raise BusDeadError(f"embedded bus channel {self.channel!r}: "
-                                       f"the server went away")
+                    raise wire.server_gone(self.channel, self._sock)
 
     def _parse(self, buf: bytearray, data: bytes) -> None:
         frames = self._frames

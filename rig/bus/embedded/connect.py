@@ -80,7 +80,9 @@ def start_server(channel: str, bitrate: int, data_bitrate: int | None, fd: bool,
     log_path = wire.runtime_dir() / f"{channel}.log"
     r, w = os.pipe()
     try:
-        with open(log_path, "ab") as log:
+        # never through a link: a planted one would make this append elsewhere
+        with os.fdopen(wire.open_private(log_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT),
+                       "ab") as log:
             proc = subprocess.Popen(cmd + ["--ready-fd", str(w)], pass_fds=(w,), env=env,
                                     stdin=subprocess.DEVNULL, stdout=log, stderr=log)
         os.close(w)

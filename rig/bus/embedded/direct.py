@@ -13,9 +13,12 @@ The bus file (``<channel>.bus`` beside the server's socket) is a small shared
 table::
 
     magic 8s | generation u64 | frames u64 | rx_overruns u64 | 64 x (state u8, pid u32, token u64)
+    | 64 x overruns u64 (of the slot's reader)
 
 A node takes a free slot under the lock and bumps ``generation``; senders
-reopen their FIFO list when it changed.  A FIFO whose reader died gives EPIPE
+reopen their FIFO list when it changed.  A freed slot keeps its pid and its
+overrun count until it is taken again (never-used slots are taken first), so
+the server can still say who lost frames after that node left.  A FIFO whose reader died gives EPIPE
 (its reader held the only read end) and its slot is freed; the server frees
 the slot of a node whose connection closed.  The server is a member too: it
 reads its copy in batches to count every frame for ``rig bus
@@ -30,10 +33,15 @@ rules; anything unusual (another kind of frame, a full FIFO, a dead reader, a
 new member) comes back here.  ``HILRIG_PURE_PYTHON=1`` keeps all of it in
 Python.
 
-A receiver that does not read fills its FIFO (1 MiB, about 30,000 frames); a
-sender waits up to :data:`FULL_WAIT_S` for room, as a node waits on a
-saturated bus, then drops the frame for that receiver only and counts an rx
-overrun; it does not wait for that receiver again until a write succeeds.
+A receiver that does not read fills its FIFO (1 MiB, about 30,000 frames);
+then every frame it misses is its rx overrun, as a CAN controller's full
+receive buffer: the write fails at once (the FIFOs are non-blocking), the
+sender counts it in that receiver's slot and goes on.  No sender ever waits
+for a receiver, so a node that stops reading delays no one else.
+
+Every file here is made without following a link (``O_NOFOLLOW``,
+``O_EXCL``, ``mkfifo``) in the private runtime directory (see
+:func:`rig.bus.embedded.wire.runtime_dir`), FIFOs mode 0600.
 """
 
 from __future__ import annotations
@@ -43,7 +51,6 @@ import errno
 import fcntl
 import mmap
 import os
-import select
 import stat
 import struct
 import time
@@ -53,15 +60,17 @@ from typing import Any, Iterator
 from rig.bus.embedded import wire
 from rig.errors import BusError
 
-MAGIC = b"hilrigD1"
+MAGIC = b"hilrigD2"
 HEAD = struct.Struct("<8sQQQ")  # magic, generation, frames, rx_overruns
 _GEN = struct.Struct("<Q")  # at 8
 _COUNTS = struct.Struct("<QQ")  # at 16: frames, rx_overruns
 SLOT = struct.Struct("<BxxxIQ")  # state, pid, token
 MAX_NODES = 64
-SIZE = HEAD.size + MAX_NODES * SLOT.size
+OVERRUN = struct.Struct("<Q")  # a slot's reader's lost frames, in the array after the slots
+OVERRUNS_AT = HEAD.size + MAX_NODES * SLOT.size
+SIZE = OVERRUNS_AT + MAX_NODES * OVERRUN.size
 PIPE_SIZE = 1 << 20
-FULL_WAIT_S = 0.2
+_OPEN = os.O_NOFOLLOW | os.O_CLOEXEC if hasattr(os, "O_NOFOLLOW") else 0
 _FREE, _USED, _COUNTER = 0, 1, 2  # slot states; _COUNTER: the server, written last
 
 
@@ -78,27 +87,63 @@ def fifo_dir(channel: str) -> Path:
     return wire.runtime_dir() / f"{channel}.rx"
 
 
+def _open_dir(rx: Path) -> int | None:
+    """An fd of the FIFO folder itself, never of a link's target (None: no folder there)."""
+    try:
+        return os.open(rx, os.O_RDONLY | os.O_DIRECTORY | _OPEN)
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        if exc.errno in (errno.ELOOP, errno.ENOTDIR):
+            os.unlink(rx)  # a link or a file in our private folder: only that entry goes
+            return None
+        raise
+
+
+def _empty(dfd: int) -> None:
+    """Unlink every entry of the folder open as ``dfd`` (entries only, no link followed)."""
+    for name in os.listdir(dfd):
+        with contextlib.suppress(FileNotFoundError, IsADirectoryError, PermissionError):
+            os.unlink(name, dir_fd=dfd)
+
+
 def create(channel: str) -> None:
     """A fresh bus file and FIFO folder for a server that starts (stale ones go)."""
     path, rx = bus_file(channel), fifo_dir(channel)
-    rx.mkdir(mode=0o700, exist_ok=True)
-    for stale in rx.iterdir():
-        stale.unlink(missing_ok=True)
+    dfd = _open_dir(rx)
+    if dfd is None:
+        os.mkdir(rx, 0o700)
+        dfd = os.open(rx, os.O_RDONLY | os.O_DIRECTORY | _OPEN)
+    try:
+        st = os.fstat(dfd)
+        if st.st_uid != os.getuid():
+            raise BusError(f"embedded bus channel {channel!r}: {rx} belongs to uid "
+                           f"{st.st_uid}, not to this user; refusing it")
+        os.fchmod(dfd, 0o700)
+        _empty(dfd)
+    finally:
+        os.close(dfd)
     tmp = path.with_suffix(".bus.tmp")
-    tmp.write_bytes(HEAD.pack(MAGIC, 0, 0, 0) + bytes(SIZE - HEAD.size))
-    tmp.replace(path)  # a node of a killed server keeps the old inode, not this one
+    tmp.unlink(missing_ok=True)  # a leftover (or a planted link): the entry, not its target
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | _OPEN, 0o600)
+    try:
+        os.write(fd, HEAD.pack(MAGIC, 0, 0, 0) + bytes(SIZE - HEAD.size))
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)  # a node of a killed server keeps the old inode, not this one
 
 
 def remove(channel: str) -> None:
     bus_file(channel).unlink(missing_ok=True)
     rx = fifo_dir(channel)
-    if rx.is_dir():
-        for f in rx.iterdir():
-            f.unlink(missing_ok=True)
+    dfd = _open_dir(rx)
+    if dfd is not None:
         try:
+            _empty(dfd)
+        finally:
+            os.close(dfd)
+        with contextlib.suppress(OSError):
             rx.rmdir()
-        except OSError:
-            pass
 
 
 def _alive(pid: int) -> bool:
@@ -123,24 +168,25 @@ class DirectPort:
         self._fd = -1
         self._peers: dict[int, int] = {}  # token -> write fd of its FIFO
         self._peer_fds: tuple[int, ...] = ()  # its values, for the C path
+        self._slots: dict[int, int] = {}  # token -> its slot (where its overruns count)
         self.fast = wire.fast_module()  # the C path, or None
         self._sender: Any = None  # the C path's sender, told of each new member table
-        self._lagging: set[int] = set()
         self._generation = -1
+        self._seen: dict[int, tuple[int, int]] = {}  # slot -> (pid, overruns) at the last look
+        self._busfd = wire.open_private(bus_file(channel), os.O_RDWR)
         try:
-            self._busfd = os.open(bus_file(channel), os.O_RDWR)
-        except OSError as exc:
-            raise BusError(f"embedded bus channel {channel!r}: cannot open its bus file: "
-                           f"{exc}") from exc
-        try:
+            if os.fstat(self._busfd).st_size < SIZE:
+                raise BusError(f"embedded bus channel {channel!r}: "
+                               f"{bus_file(channel)} is not a bus file (too short)")
             self._map = mmap.mmap(self._busfd, SIZE)
             if HEAD.unpack_from(self._map)[0] != MAGIC:
                 raise BusError(f"embedded bus channel {channel!r}: "
-                               f"{bus_file(channel)} is not a bus file")
-            os.mkfifo(self._fifo, 0o600)
+                               f"{bus_file(channel)} is not a bus file of this version")
+            os.mkfifo(self._fifo, 0o600)  # EEXIST rather than follow anything there
             # read-write: the FIFO never reads end-of-file while no writer has it open,
             # and when this process dies the last reader goes, so writers get EPIPE
-            self._fd = os.open(self._fifo, os.O_RDWR | os.O_NONBLOCK)
+            self._fd = os.open(self._fifo, os.O_RDWR | os.O_NONBLOCK | _OPEN)
+            os.fchmod(self._fd, 0o600)  # whatever the umask
             try:
                 fcntl.fcntl(self._fd, fcntl.F_SETPIPE_SZ, PIPE_SIZE)
             except OSError:
@@ -163,14 +209,43 @@ class DirectPort:
 
     def _take_slot(self) -> int:
         m, pid = self._map, os.getpid()
-        for i in range(MAX_NODES):
+        # never-used slots first: a freed one keeps its reader's overruns for the server
+        free = [i for i in range(MAX_NODES) if SLOT.unpack_from(m, HEAD.size + i * SLOT.size)[1] == 0]
+        for i in free + [i for i in range(MAX_NODES) if i not in free]:
             off = HEAD.size + i * SLOT.size
             state, owner, _ = SLOT.unpack_from(m, off)
             if state == _FREE or not _alive(owner):
+                OVERRUN.pack_into(m, OVERRUNS_AT + i * OVERRUN.size, 0)
                 SLOT.pack_into(m, off, self._state, pid, self.token)
                 self._bump()
                 return i
         raise BusError(f"embedded bus channel {self.channel!r}: {MAX_NODES} nodes already")
+
+    def slot_pid(self, token: int) -> int | None:
+        """The pid holding ``token``'s slot (None: no such member)."""
+        for i in range(MAX_NODES):
+            state, pid, tok = SLOT.unpack_from(self._map, HEAD.size + i * SLOT.size)
+            if state != _FREE and tok == token:
+                return pid
+        return None
+
+    def new_overruns(self) -> dict[int, int]:
+        """Frames each reader (by pid) lost since the last call; freed slots count too."""
+        out: dict[int, int] = {}
+        for i in range(MAX_NODES):
+            _state, pid, _tok = SLOT.unpack_from(self._map, HEAD.size + i * SLOT.size)
+            lost = OVERRUN.unpack_from(self._map, OVERRUNS_AT + i * OVERRUN.size)[0]
+            seen_pid, seen = self._seen.get(i, (0, 0))
+            delta = lost - seen if seen_pid == pid and lost >= seen else lost  # a new owner
+            if pid and delta:
+                out[pid] = out.get(pid, 0) + delta
+            self._seen[i] = (pid, lost)
+        return out
+
+    def _overrun(self, slot: int) -> None:
+        """One frame lost by the reader of ``slot`` (under the lock)."""
+        off = OVERRUNS_AT + slot * OVERRUN.size
+        OVERRUN.pack_into(self._map, off, OVERRUN.unpack_from(self._map, off)[0] + 1)
 
     def _bump(self) -> None:
         magic, gen, frames, overruns = HEAD.unpack_from(self._map)
@@ -180,18 +255,18 @@ class DirectPort:
         """Free ``token``'s slot (under the lock)."""
         for i in range(MAX_NODES):
             off = HEAD.size + i * SLOT.size
-            state, _pid, tok = SLOT.unpack_from(self._map, off)
+            state, pid, tok = SLOT.unpack_from(self._map, off)
             if state != _FREE and tok == token:
-                SLOT.pack_into(self._map, off, _FREE, 0, 0)
+                SLOT.pack_into(self._map, off, _FREE, pid, 0)  # its pid names its overruns
                 self._bump()
         self._forget(token)
 
     def _forget(self, token: int) -> None:
         fd = self._peers.pop(token, None)
+        self._slots.pop(token, None)
         if fd is not None:
             os.close(fd)
             self._peers_changed()
-        self._lagging.discard(token)
 
     def free_slot(self, token: int) -> None:
         """Free a node's slot from outside it (the server, when its connection closed)."""
@@ -199,31 +274,44 @@ class DirectPort:
             self._free(token)
         (fifo_dir(self.channel) / f"{token:016x}").unlink(missing_ok=True)
 
+    def _open_peer(self, tok: int) -> int | None:
+        """The write end of ``tok``'s FIFO, non-blocking; None if it is no live FIFO."""
+        try:
+            fd = os.open(fifo_dir(self.channel) / f"{tok:016x}", os.O_WRONLY | os.O_NONBLOCK | _OPEN)
+        except OSError:  # ENXIO: no reader; ENOENT: gone: a dead node's slot
+            return None
+        if not stat.S_ISFIFO(os.fstat(fd).st_mode):
+            os.close(fd)
+            return None
+        return fd
+
     def _refresh(self) -> None:
         nodes, counters = {}, {}
         for i in range(MAX_NODES):
             state, _pid, tok = SLOT.unpack_from(self._map, HEAD.size + i * SLOT.size)
             if state != _FREE and tok != self.token:
-                (counters if state == _COUNTER else nodes)[tok] = None
+                (counters if state == _COUNTER else nodes)[tok] = i
         live = nodes | counters  # nodes first: a waiting receiver wakes one write sooner
         for tok in [t for t in self._peers if t not in live]:
             self._forget(tok)
         for tok in live:
             if tok in self._peers:
                 continue
-            try:
-                self._peers[tok] = os.open(fifo_dir(self.channel) / f"{tok:016x}",
-                                           os.O_WRONLY | os.O_NONBLOCK)
-            except OSError:  # ENXIO: no reader; ENOENT: gone: a dead node's slot
+            fd = self._open_peer(tok)
+            if fd is None:
                 self._free(tok)
+            else:
+                self._peers[tok] = fd
         self._peers = {tok: self._peers[tok] for tok in live if tok in self._peers}
+        self._slots = {tok: live[tok] for tok in self._peers}
         self._generation = HEAD.unpack_from(self._map)[1]
         self._peers_changed()
 
     def _peers_changed(self) -> None:
         self._peer_fds = tuple(self._peers.values())
         if self._sender is not None:
-            self._sender.set_peers(self._peer_fds, self._generation)
+            self._sender.set_peers(self._peer_fds, self._generation,
+                                   tuple(self._slots[t] for t in self._peers))
 
     # -- the per-frame path -------------------------------------------------------
     def send(self, flags: int, dlc: int, aid: int, data: bytes, timeout: float | None,
@@ -231,7 +319,8 @@ class DirectPort:
         """Write one frame to every other member, in the global order; its bus time.
 
         ``own``: also into this node's FIFO, marked as its own (python-can's
-        ``receive_own_messages``), in its place in the order.
+        ``receive_own_messages``), in its place in the order.  ``timeout`` is
+        python-can's; unused: a send never waits for a reader.
         """
         busfd = self._busfd
         fcntl.flock(busfd, fcntl.LOCK_EX)
@@ -239,7 +328,7 @@ class DirectPort:
             if _GEN.unpack_from(self._map, 8)[0] != self._generation:
                 self._refresh()
             now = time.monotonic()
-            self._deliver(now, flags, dlc, aid, data, timeout, own, None)
+            self._deliver(now, flags, dlc, aid, data, own, None)
         finally:
             fcntl.flock(busfd, fcntl.LOCK_UN)
         return now
@@ -250,57 +339,56 @@ class DirectPort:
         ``parser``: the client's ``_fast.Parser`` (or None); the sender reads
         the fields of messages of its classes straight from their slots.
 
-        It writes as :meth:`send` does, and keeps to this port's member table
-        (the port tells it of every change); it leaves every other frame, and
-        every send while a member lags, to :meth:`send`.
+        It writes as :meth:`send` does (a full FIFO: that reader's overrun,
+        counted), and keeps to this port's member table (the port tells it of
+        every change); it leaves every other frame to :meth:`send`.
         """
         if self.fast is None:
             return None
         if self._sender is None:
-            self._sender = self.fast.Sender(self._busfd, self._map, self._lagging,
-                                            self._fd if own else -1, parser)
-            self._sender.set_peers(self._peer_fds, self._generation)
+            self._sender = self.fast.Sender(self._busfd, self._map, self._fd if own else -1,
+                                            self.slot, OVERRUNS_AT, parser)
+            self._sender.set_peers(self._peer_fds, self._generation,
+                                   tuple(self._slots[t] for t in self._peers))
         return self._sender
 
     def finish(self, got: tuple[float, list[tuple[int, int]]], flags: int, dlc: int,
                aid: int, data: bytes, timeout: float | None, own: bool) -> float:
-        """The rest of a C send that could not write to some members; it holds the lock."""
+        """The rest of a C send that met a dead reader (EPIPE); it holds the lock."""
         now, failed = got
         try:
             tokens = tuple(self._peers)
-            self._deliver(now, flags, dlc, aid, data, timeout, own,
+            self._deliver(now, flags, dlc, aid, data, own,
                           [(tokens[i], self._peer_fds[i], err) for i, err in failed])
         finally:
             fcntl.flock(self._busfd, fcntl.LOCK_UN)
         return now
 
     def _deliver(self, now: float, flags: int, dlc: int, aid: int, data: bytes,
-                 timeout: float | None, own: bool,
-                 failed: list[tuple[int, int, int]] | None) -> None:
+                 own: bool, failed: list[tuple[int, int, int]] | None) -> None:
         """Under the lock: the record to every member, own copy, counters.
 
         ``failed``: None to write to every member here; else the C path wrote
-        the rest and these (token, fd, errno) are what it could not.
+        the rest (and counted the full FIFOs) and these (token, fd, errno) are
+        what it could not.  A full FIFO is its reader's overrun, never a wait.
         """
         rec = wire.HEADER.pack(wire.FRAME, flags, dlc, len(data), aid, now, now) + data
+        lost = 0
         if failed is None:
             failed, write = [], os.write
             for tok, fd in self._peers.items():
                 try:
                     write(fd, rec)
-                except (BlockingIOError, BrokenPipeError) as exc:
+                except BlockingIOError:
+                    self._overrun(self._slots[tok])  # that reader is behind: it alone loses
+                    lost += 1
+                except OSError as exc:
                     failed.append((tok, fd, exc.errno))
-                    continue
-                if self._lagging:
-                    self._lagging.discard(tok)
-        lost, dead = 0, []
-        for tok, fd, err in failed:
-            if err == errno.EPIPE:
-                dead.append(tok)  # freed after the loop: it changes the peer table
-            elif err != errno.EAGAIN:
+        dead = []
+        for tok, _fd, err in failed:
+            if err != errno.EPIPE:
                 raise OSError(err, os.strerror(err))
-            elif not self._wait_room(tok, fd, rec, timeout):
-                lost += 1
+            dead.append(tok)  # freed after the loop: it changes the peer table
         for tok in dead:
             self._free(tok)
         if own:
@@ -308,28 +396,10 @@ class DirectPort:
                 os.write(self._fd, wire.HEADER.pack(wire.FRAME, flags | wire.OWN, dlc,
                                                     len(data), aid, now, now) + data)
             except BlockingIOError:
-                lost += 1  # this node does not read its own FIFO
+                self._overrun(self.slot)  # this node does not read its own FIFO
+                lost += 1
         frames, overruns = _COUNTS.unpack_from(self._map, 16)
         _COUNTS.pack_into(self._map, 16, frames + 1, overruns + lost)
-
-    def _wait_room(self, tok: int, fd: int, rec: bytes, timeout: float | None) -> bool:
-        """Wait (bounded) for a full FIFO to take ``rec``; False: dropped for that node."""
-        if tok in self._lagging:
-            return False
-        limit = FULL_WAIT_S if timeout is None else min(FULL_WAIT_S, timeout)
-        deadline = time.monotonic() + limit
-        while True:
-            left = deadline - time.monotonic()
-            if left <= 0 or not select.select([], [fd], [], left)[1]:
-                self._lagging.add(tok)
-                return False
-            try:
-                os.write(fd, rec)
-                return True
-            except BlockingIOError:
-                continue  # another writer's wake-up; the room went again
-            except BrokenPipeError:
-                return False
 
     def fileno(self) -> int:
         return self._fd

@@ -20,6 +20,7 @@ server only counts them, and relays for nodes that do not join that way.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ctypes
 import heapq
 import json
@@ -29,11 +30,13 @@ import signal
 import socket
 import sys
 import time
+import traceback
 from collections import Counter, deque
+from pathlib import Path
 from typing import Sequence
 
 from rig.bus.bitlen import frame_bits
-from rig.bus.embedded import direct, wire
+from rig.bus.embedded import direct, messages, wire
 from rig.bus.embedded.pipeline import Frame, Stage
 from rig.errors import FrameError, RigError
 
@@ -45,10 +48,11 @@ DIRECT_BATCH_S = 0.02  # direct delivery: how often the server reads its copy to
 
 class _Client:
     __slots__ = ("sock", "inbuf", "out", "greeted", "node", "own", "pending", "paused",
-                 "token")
+                 "token", "pid")
 
-    def __init__(self, sock: socket.socket) -> None:
+    def __init__(self, sock: socket.socket, pid: int = 0) -> None:
         self.sock = sock
+        self.pid = pid  # its process (SO_PEERCRED), to name it in the overrun counts
         self.inbuf = bytearray()
         self.out = bytearray()
         self.greeted = False
@@ -79,6 +83,7 @@ class BusServer:
         self.direct = self.ideal and direct_delivery and not stages and direct.available()
         self._port: direct.DirectPort | None = None
         self._fbuf = bytearray()
+        self._fskip = False  # the last read of the FIFO ended inside garbage
         self._clients: dict[socket.socket, _Client] = {}
         self._nodes: list[_Client] = []
         self._listener: socket.socket | None = None
@@ -95,15 +100,28 @@ class BusServer:
         self.per_id: Counter[str] = Counter()
         self.errors: Counter[str] = Counter()
         self._recent: deque[tuple[float, float]] = deque()
+        self._overruns: Counter[int] = Counter()  # per reader's pid: frames it lost
+        self._seen_overruns = 0  # the direct table's total at the last look per slot
+        self._sock_id: tuple[int, int] | None = None  # (dev, inode) of the socket bound
+        self._trace_left = 5  # tracebacks of unexpected errors written to the log
 
     # -- socket plumbing ---------------------------------------------------
     def bind(self) -> None:
         """Listen on the channel's address (the caller ensures no other server)."""
         path = wire.socket_path(self.channel)
         if wire.use_unix():
-            path.unlink(missing_ok=True)  # stale, from a server that was killed
+            _clear_stale_socket(self.channel, path)
             sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-            sock.bind(str(path))
+            old = os.umask(0o177)  # the socket file 0600 whatever the caller's umask
+            try:
+                sock.bind(str(path))
+            except BaseException:
+                sock.close()
+                raise
+            finally:
+                os.umask(old)
+            st = os.lstat(path)
+            self._sock_id = (st.st_dev, st.st_ino)
         else:
             sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
             sock.bind(("127.0.0.1", 0))
@@ -118,18 +136,42 @@ class BusServer:
             self._port = direct.DirectPort(self.channel, counter=True)  # it counts every frame
 
     def close(self) -> None:
+        """Stop listening; remove the channel's files, unless a newer server has them now."""
         if self._listener is not None:
             self._listener.close()
             self._listener = None
-            wire.socket_path(self.channel).unlink(missing_ok=True)
+            try:
+                with wire.channel_lock(self.channel, remove=True):  # no starter meanwhile
+                    self._remove_files()
+            except (OSError, RigError) as exc:
+                print(f"warning: channel {self.channel!r}: leftovers not removed: {exc}",
+                      file=sys.stderr)
         if self._port is not None:
             self._port.close()
             self._port = None
-            direct.remove(self.channel)
         for sock in list(self._clients):
             sock.close()
         self._clients.clear()
         self._nodes.clear()
+
+    def _remove_files(self) -> None:
+        path = wire.socket_path(self.channel)
+        if wire.use_unix():
+            try:
+                st = os.lstat(path)
+            except FileNotFoundError:
+                return
+            if (st.st_dev, st.st_ino) != self._sock_id:
+                return  # a newer server of the channel replaced this one's (stale) socket
+        path.unlink(missing_ok=True)
+        if self._port is not None:
+            self._port.close()
+            self._port = None
+            direct.remove(self.channel)
+        log = wire.runtime_dir() / f"{self.channel}.log"
+        with contextlib.suppress(OSError):
+            if os.lstat(log).st_size == 0:
+                log.unlink()  # a server that had nothing to say leaves no log
 
     def serve(self) -> None:
         """Run until a signal, or (``auto_exit``) ``linger`` s after the last node left."""
@@ -157,7 +199,13 @@ class BusServer:
                 if sock is self._listener:
                     self._accept()
                 elif sock in self._clients:
-                    self._read(self._clients[sock], now)
+                    client = self._clients[sock]
+                    try:
+                        self._read(client, now)
+                    except Exception:  # whatever a peer sent: it costs that peer alone
+                        self._trace()
+                        if client.sock in self._clients:
+                            self._drop(client, "protocol_errors")
             if self._port is not None:
                 if wake is not None and now >= wake or self._port in r:
                     self._read_direct()
@@ -171,8 +219,21 @@ class BusServer:
             sock, _ = self._listener.accept()  # type: ignore[union-attr]
         except OSError:
             return
+        pid = 0
+        if hasattr(socket, "SO_PEERCRED") and sock.family == socket.AF_UNIX:
+            pid, uid, _gid = wire.peer_credentials(sock)
+            if uid != os.getuid():  # the socket is 0600: only root gets here as another user
+                self.errors["protocol_errors"] += 1
+                sock.close()
+                return
         sock.setblocking(False)
-        self._clients[sock] = _Client(sock)
+        self._clients[sock] = _Client(sock, pid)
+
+    def _trace(self) -> None:
+        """Log the traceback of an unexpected error (the first few: the log stays small)."""
+        if self._trace_left > 0:
+            self._trace_left -= 1
+            traceback.print_exc(file=sys.stderr)
 
     def _drop(self, client: _Client, error: str | None = None) -> None:
         if error:
@@ -229,10 +290,17 @@ class BusServer:
             if kind == wire.FRAME and client.node:
                 self._submit(client, aid, flags, dlc, payload, t1, now)
             elif kind == wire.HELLO and not client.greeted:
+                problem = wire.check_hello(flags, dlc, length, aid, t1, t2)
+                if problem is not None:
+                    self._send(client, wire.REFUSE, payload=f"malformed hello: {problem}".encode())
+                    self._flush_one(client)
+                    self._drop(client, "protocol_errors")
+                    return
                 if not self._hello(client, flags, aid, t1, t2):
                     return
             elif kind == wire.JOIN and client.node and self._port is not None \
-                    and len(payload) == 8 and not client.token:
+                    and len(payload) == 8 and not client.token \
+                    and self._port.slot_pid(int.from_bytes(payload, "little")) == client.pid:
                 client.token = int.from_bytes(payload, "little")  # frames reach it directly
             elif kind == wire.STATS and client.greeted:
                 if self._port is not None:
@@ -247,12 +315,25 @@ class BusServer:
         """Frames the direct nodes wrote: count them, pass them to socket nodes."""
         buf = self._fbuf
         buf += self._port.drain()  # type: ignore[union-attr]
-        records, used = wire.split_records(buf)
+        self._look_at_overruns()
+        # no sender writes garbage (each writes whole records): a process of this user
+        # did; it is skipped and counted, never a crash
+        records, used, bad, self._fskip = messages.split_frames(buf, self._fskip)
         del buf[:used]
-        for _kind, flags, dlc, aid, sof, eof, data in records:
+        self.errors["protocol_errors"] += bad
+        for flags, dlc, aid, sof, eof, data in records:
             f = Frame(aid, flags, dlc, data, sof, None, 0, 0)  # already ordered: no arbitration
             f.sof, f.eof = sof, eof
             self._finish(f)
+
+    def _look_at_overruns(self) -> None:
+        """Fold the direct table's per-reader losses into the per-pid counts (when they rose)."""
+        port = self._port
+        if port is None or port.counters()[1] == self._seen_overruns:
+            return  # the common case: nobody lost a frame since the last look
+        self._seen_overruns = port.counters()[1]
+        for pid, lost in port.new_overruns().items():
+            self._overruns[pid] += lost
 
     def _flush_one(self, client: _Client) -> None:
         try:
@@ -267,7 +348,7 @@ class BusServer:
             problems.append(f"protocol version {version:g}, server speaks {wire.VERSION}")
         if bitrate and bitrate != self.bitrate:
             problems.append(f"bitrate {bitrate} asked, bus runs at {self.bitrate}")
-        if data_bitrate and int(data_bitrate) != self.data_bitrate:
+        if data_bitrate and data_bitrate != self.data_bitrate:
             problems.append(f"data bitrate {int(data_bitrate)} asked, bus runs at "
                             f"{self.data_bitrate}")
         if flags & wire.H_FD_GIVEN and bool(flags & wire.H_FD) != self.fd:
@@ -388,6 +469,7 @@ class BusServer:
                 c.out += rec
             else:
                 self.errors["rx_overruns"] += 1  # that node is not reading: it loses frames
+                self._overruns[c.pid] += 1
 
     def stats(self, now: float) -> dict:
         """Counters and bus load (modelled bit time over wall time)."""
@@ -395,6 +477,7 @@ class BusServer:
         recent = sum(min(e, now) - max(s, lo) for s, e in self._recent if e > lo and s < now)
         uptime = max(now - self.started, 1e-9)
         frames, overruns = self._port.counters() if self._port is not None else (self.frames, 0)
+        self._look_at_overruns()
         return {"channel": self.channel, "bitrate": self.bitrate,
                 "data_bitrate": self.data_bitrate, "fd": self.fd,
                 "timing": "ideal" if self.ideal else "bitrate", "nodes": len(self._nodes),
@@ -406,7 +489,22 @@ class BusServer:
                 "errors": {"invalid_frames": self.errors["invalid_frames"],
                            "protocol_errors": self.errors["protocol_errors"],
                            "rx_overruns": self.errors["rx_overruns"] + overruns},
+                "server_pid": os.getpid(),
+                "rx_overruns_by_pid": {str(pid): n for pid, n in sorted(self._overruns.items())
+                                       if n},
                 "per_id": dict(sorted(self.per_id.most_common(2000)))}
+
+
+def _clear_stale_socket(channel: str, path: Path) -> None:
+    """Remove the socket of a killed server of ``channel``; refuse anything else there."""
+    try:
+        wire.connect(channel, 1.0).close()
+    except FileNotFoundError:
+        return
+    except ConnectionRefusedError:
+        path.unlink()  # ours (connect checked the owner) and no one listens: stale
+        return
+    raise RigError(f"an embedded bus server already serves channel {channel!r} ({path})")
 
 
 def _low_timer_slack() -> None:
@@ -461,13 +559,7 @@ def run_server(server: BusServer, ready_fd: int | None = None) -> None:
     try:
         if ready_fd is None:
             with wire.channel_lock(server.channel):
-                try:
-                    wire.connect(server.channel, 1.0).close()
-                except (OSError, ValueError):
-                    server.bind()
-                else:
-                    raise RigError(f"an embedded bus server already serves channel "
-                                   f"{server.channel!r} ({wire.socket_path(server.channel)})")
+                server.bind()  # refuses a channel a live server serves
         else:
             server.bind()
     except BaseException as exc:

@@ -22,9 +22,11 @@ Times are CLOCK_MONOTONIC seconds (``time.monotonic()``, the same clock as
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import re
 import socket
+import stat
 import struct
 import tempfile
 from pathlib import Path
@@ -36,7 +38,7 @@ except ImportError:  # not on Windows: there the starter race is not guarded
     fcntl = None  # type: ignore[assignment]
 
 from rig.bus.bitlen import FD_LENGTHS
-from rig.errors import BusError, ConfigError, FrameError
+from rig.errors import BusDeadError, BusError, ConfigError, FrameError
 
 VERSION = 1
 HEADER = struct.Struct("<BBBHIdd")
@@ -53,6 +55,7 @@ FRAME_FLAGS = EXT | RTR | FD | BRS | ESI
 
 # hello / welcome flags
 H_FD, H_FD_GIVEN, H_IDEAL, H_TIMING_GIVEN, H_OWN, H_MONITOR, H_DIRECT = 1, 2, 4, 8, 16, 32, 64
+H_KNOWN = H_FD | H_FD_GIVEN | H_IDEAL | H_TIMING_GIVEN | H_OWN | H_MONITOR
 
 TIMINGS = ("bitrate", "ideal")
 # set (non-empty): the per-frame path in Python even where its C module is built
@@ -60,6 +63,8 @@ TIMINGS = ("bitrate", "ideal")
 PURE_ENV = "HILRIG_PURE_PYTHON"
 _CHANNEL = re.compile(r"[A-Za-z0-9_.-]{1,64}\Z")
 _FD_LENGTH_SET = frozenset(FD_LENGTHS)
+_NOFOLLOW = getattr(os, "O_NOFOLLOW", 0)
+_CRED = struct.Struct("3i")  # struct ucred: pid, uid, gid
 
 
 def fast_module() -> Any:
@@ -97,11 +102,34 @@ def check_bitrate(value: object, what: str = "bitrate") -> int:
     return int(rate)
 
 
+def _uid() -> int:
+    return os.getuid() if hasattr(os, "getuid") else -1
+
+
+def _check_private(path: Path, st: os.stat_result) -> None:
+    """Refuse ``path`` unless it is a real directory of this user that no one else can enter."""
+    problem = None
+    if stat.S_ISLNK(st.st_mode):
+        problem = "is a symbolic link"
+    elif not stat.S_ISDIR(st.st_mode):
+        problem = "is not a directory"
+    elif hasattr(os, "getuid") and st.st_uid != _uid():
+        problem = f"belongs to uid {st.st_uid}, not to this user (uid {_uid()})"
+    elif hasattr(os, "getuid") and st.st_mode & 0o077:
+        problem = f"has mode {stat.S_IMODE(st.st_mode):04o}: others may enter it (0700 needed)"
+    if problem:
+        raise BusError(f"the embedded bus runtime directory {path} {problem}; refusing to use "
+                       f"it (another user may have planted it): remove it, or set "
+                       f"HILRIG_RUNTIME_DIR or XDG_RUNTIME_DIR to a private directory")
+
+
 def runtime_dir() -> Path:
     """Per-user directory of the servers' sockets, locks and logs.
 
     ``$HILRIG_RUNTIME_DIR``, else ``$XDG_RUNTIME_DIR/hilrig``, else
-    ``<tmp>/hilrig-<uid>``; created mode 0700.
+    ``<tmp>/hilrig-<uid>``; created mode 0700.  An existing one is used only
+    if it is a real directory (not a link) of this user with mode 0700:
+    another local user could otherwise plant links or a fake server in it.
     """
     explicit = os.environ.get("HILRIG_RUNTIME_DIR")
     xdg = os.environ.get("XDG_RUNTIME_DIR")
@@ -110,14 +138,35 @@ def runtime_dir() -> Path:
     elif xdg and os.path.isdir(xdg) and os.access(xdg, os.W_OK):
         path = Path(xdg) / "hilrig"
     else:
-        uid = os.getuid() if hasattr(os, "getuid") else os.getpid()
-        path = Path(tempfile.gettempdir()) / f"hilrig-{uid}"
+        path = Path(tempfile.gettempdir()) / f"hilrig-{_uid() if _uid() >= 0 else os.getpid()}"
     try:
-        path.mkdir(mode=0o700, parents=True, exist_ok=True)
-    except OSError as exc:
-        raise BusError(f"cannot create the embedded bus runtime directory {path}: {exc}; "
-                       f"set HILRIG_RUNTIME_DIR to a writable directory") from exc
+        st = os.lstat(path)
+    except FileNotFoundError:
+        try:
+            path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+            os.mkdir(path, 0o700)  # EEXIST if someone raced us: checked below like any other
+            os.chmod(path, 0o700)  # whatever the umask
+        except FileExistsError:
+            pass
+        except OSError as exc:
+            raise BusError(f"cannot create the embedded bus runtime directory {path}: {exc}; "
+                           f"set HILRIG_RUNTIME_DIR to a writable directory") from exc
+        st = os.lstat(path)
+    _check_private(path, st)
     return path
+
+
+def open_private(path: Path, flags: int, mode: int = 0o600) -> int:
+    """``os.open`` of a regular file of this user, never through a symbolic link."""
+    try:
+        fd = os.open(path, flags | _NOFOLLOW | getattr(os, "O_CLOEXEC", 0), mode)
+    except OSError as exc:
+        raise BusError(f"embedded bus: cannot open {path}: {exc}") from exc
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode) or hasattr(os, "getuid") and st.st_uid != _uid():
+        os.close(fd)
+        raise BusError(f"embedded bus: {path} is not a regular file of this user; refusing it")
+    return fd
 
 
 def use_unix() -> bool:
@@ -129,10 +178,36 @@ def socket_path(channel: str) -> Path:
     return runtime_dir() / (f"{channel}.sock" if use_unix() else f"{channel}.port")
 
 
+class ServerGoneError(BusDeadError):
+    """The bus server of a channel exited (or was killed) while this node was on it."""
+
+
+def _check_socket_file(path: Path) -> None:
+    """Refuse a socket file that is not this user's (FileNotFoundError: none there)."""
+    st = os.lstat(path)
+    if not stat.S_ISSOCK(st.st_mode) or st.st_uid != _uid():
+        what = "is not a socket" if not stat.S_ISSOCK(st.st_mode) else \
+            f"belongs to uid {st.st_uid}, not to this user (uid {_uid()})"
+        raise BusError(f"embedded bus: {path} {what}; refusing to join it (it is not a bus "
+                       f"server of this user): remove it")
+
+
+def peer_credentials(sock: socket.socket) -> tuple[int, int, int]:
+    """(pid, uid, gid) of the process at the other end of a Unix socket (at its connect)."""
+    cred = sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, _CRED.size)
+    return _CRED.unpack(cred)
+
+
 def connect(channel: str, timeout: float) -> socket.socket:
-    """A connected socket to ``channel``'s server; OSError if none is listening."""
+    """A connected socket to ``channel``'s server; OSError if none is listening.
+
+    :class:`BusError` if the socket there or its server is not this user's:
+    a node must never join another user's bus.
+    """
     path = socket_path(channel)
     if use_unix():
+        if hasattr(os, "getuid"):
+            _check_socket_file(path)
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         target: object = str(path)
     else:
@@ -143,10 +218,45 @@ def connect(channel: str, timeout: float) -> socket.socket:
     sock.settimeout(timeout)
     try:
         sock.connect(target)
+        if use_unix() and hasattr(socket, "SO_PEERCRED"):
+            pid, uid, _gid = peer_credentials(sock)
+            if uid != _uid():
+                raise BusError(f"embedded bus channel {channel!r}: the server at {path} "
+                               f"(pid {pid}) runs as uid {uid}, not as this user (uid "
+                               f"{_uid()}); refusing to join it")
     except BaseException:
         sock.close()
         raise
     return sock
+
+
+def server_pid(channel: str) -> int | None:
+    """The pid of the live server of ``channel`` (this user's), or None if none serves it."""
+    try:
+        sock = connect(channel, 2.0)
+    except (OSError, ValueError):
+        return None
+    with sock:
+        if use_unix() and hasattr(socket, "SO_PEERCRED"):
+            return peer_credentials(sock)[0]
+        return 0  # no credentials on this host: a server listens, pid unknown
+
+
+def channel_in_use(channel: str) -> bool:
+    """Whether a live bus server serves ``channel`` now (a run of its own may not start there).
+
+    :class:`BusError` if the channel's socket is another user's (refuse that too).
+    """
+    return server_pid(check_channel(channel)) is not None
+
+
+def server_gone(channel: str, sock: socket.socket) -> ServerGoneError:
+    """The error a node raises when its connection to the server ends: it names the server."""
+    try:
+        pid: object = peer_credentials(sock)[0]  # kept by the kernel after the peer died
+    except (OSError, AttributeError):
+        pid = "unknown"
+    return ServerGoneError(f"the bus server of channel {channel} (pid {pid}) is gone")
 
 
 def split_records(buf: bytes | bytearray) -> tuple[list[tuple], int]:
@@ -222,13 +332,51 @@ def arbitration_key(arbitration_id: int, flags: int) -> int:
 
 
 @contextlib.contextmanager
-def channel_lock(channel: str) -> Iterator[None]:
-    """Hold the channel's lock file: one starter of its server at a time."""
+def channel_lock(channel: str, remove: bool = False) -> Iterator[None]:
+    """Hold the channel's lock file: one starter (or closer) of its server at a time.
+
+    ``remove``: unlink the lock file before releasing it (the server, when it
+    exits).  A waiter that then gets the lock on the unlinked file sees that
+    the path no longer names it and locks the path anew.
+    """
     path = runtime_dir() / f"{channel}.lock"
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+    while True:
+        fd = open_private(path, os.O_RDWR | os.O_CREAT)
+        if fcntl is None:
+            break
+        fcntl.flock(fd, fcntl.LOCK_EX)  # held for a server start: well under a second
+        try:
+            here = os.lstat(path)
+        except FileNotFoundError:
+            here = None
+        mine = os.fstat(fd)
+        if here is not None and (here.st_ino, here.st_dev) == (mine.st_ino, mine.st_dev):
+            break
+        os.close(fd)  # its holder removed it meanwhile
     try:
-        if fcntl is not None:
-            fcntl.flock(fd, fcntl.LOCK_EX)  # held for a server start: well under a second
         yield
     finally:
+        if remove:
+            path.unlink(missing_ok=True)
         os.close(fd)  # releases the lock
+
+
+def check_hello(flags: int, dlc: int, length: int, bitrate: int, data_bitrate: float,
+                version: float) -> str | None:
+    """What is malformed in a HELLO record's fields (None: well formed).
+
+    Every field comes from another process: a NaN, an infinity, a fraction or
+    an unknown bit must cost only that connection.
+    """
+    if flags & ~H_KNOWN:
+        return f"unknown hello flag bits 0x{flags & ~H_KNOWN:02X}"
+    if dlc or length:
+        return f"a hello carries no DLC or payload ({dlc}, {length} bytes given)"
+    if bitrate and not 1_000 <= bitrate <= 16_000_000:
+        return f"bitrate {bitrate} is out of 1000..16000000"
+    if not math.isfinite(data_bitrate) or data_bitrate and (
+            not data_bitrate.is_integer() or not 1_000 <= data_bitrate <= 16_000_000):
+        return f"data bitrate {data_bitrate!r} is not 0 or a whole number in 1000..16000000"
+    if not math.isfinite(version):
+        return f"protocol version {version!r} is not a number"
+    return None
