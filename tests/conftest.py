@@ -24,13 +24,14 @@ T = TypeVar("T")
 REALTIME_MODULES = {"test_killed_controller", "test_shared_bus", "test_recorder_kill", "test_rig_run",
                     "test_live", "test_bench_smoke"}
 # Modules whose every test takes several seconds of CPU (long simulations, many examples).
-SLOW_MODULES: set[str] = set()
+SLOW_MODULES = {"test_reproduce"}
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
         module = item.path.stem
-        if module in REALTIME_MODULES:
+        # the nodes fixture: bus nodes and their server in processes of their own
+        if module in REALTIME_MODULES or "nodes" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.realtime)
         if module in SLOW_MODULES:
             item.add_marker(pytest.mark.slow)

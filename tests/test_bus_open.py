@@ -143,6 +143,7 @@ def _rig(*argv: str, env: dict) -> subprocess.CompletedProcess:
                           text=True, env=env, timeout=60)
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("extra,delivery", [((), "server"), (("--timing", "ideal"), "direct"),
                                             (("--timing", "ideal", "--relay"), "server")])
 def test_rig_bus_serve_and_stats(tmp_path, extra, delivery):

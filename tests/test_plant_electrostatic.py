@@ -30,6 +30,7 @@ def scripted_voltages() -> list[tuple[float, float]]:
     return seq
 
 
+@pytest.mark.slow  # solve_ivp at tight tolerances
 def test_stepper_matches_solve_ivp() -> None:
     """Largest |x1 error| < 1e-4 of the range (x1 in 0..2: 2e-4), Radau at rtol 1e-10, same ZOH input."""
     seq = scripted_voltages()

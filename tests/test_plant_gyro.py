@@ -35,6 +35,7 @@ def scripted_forces(n: int) -> list[tuple[float, float]]:
     return out
 
 
+@pytest.mark.slow  # solve_ivp at tight tolerances
 @pytest.mark.parametrize("substeps", [1, 2])
 def test_stepper_matches_solve_ivp_on_held_inputs(substeps: int) -> None:
     # 12 model units = 12 000 ticks; LSODA restarts at every tick with the held force,

@@ -34,6 +34,7 @@ def scripted(k: int) -> float:
     return 0.0
 
 
+@pytest.mark.slow  # solve_ivp at tight tolerances: ~15 s each
 @pytest.mark.parametrize("beta", [NOMINAL.beta, BETA_SIM])
 def test_stepper_matches_solve_ivp(beta: float) -> None:
     """Largest position error below 1e-4 of the 0.1 m stroke (10 um), per issue 4.

@@ -154,6 +154,7 @@ record(rx, sys.argv[1], decoders=SignalDecoders([]))
 """
 
 
+@pytest.mark.realtime
 def test_kill_9_loses_at_most_half_a_second(tmp_path):
     path = tmp_path / "killed.mcap"
     proc = subprocess.Popen([sys.executable, "-c", KILL_SCRIPT, str(path), str(ROOT)],
