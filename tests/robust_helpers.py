@@ -13,8 +13,9 @@ from rig.recording.reader import Truncation, read_messages
 
 
 def settings(tmp_path: Path, seconds: float, **extra) -> RigSettings:
+    extra.setdefault("bus_flags", ())
     return RigSettings(device="hydraulic", law="bc-td", scenario="test2", duration_s=seconds, seed=0,
-                       watchdog_ms=20, path=tmp_path / "run.mcap", bus_flags=(), **extra)
+                       watchdog_ms=20, path=tmp_path / "run.mcap", **extra)
 
 
 class RigThread:
