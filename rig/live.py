@@ -48,8 +48,7 @@ from rig.recording.signals import SignalDecoders
 from rig.recording.timing import PassiveTiming
 from rig.replay import side_ids
 from rig.states import FaultCode, NmtState
-from rig.view import (HIDDEN_SIGNALS, Series, blueprint, open_viewer, role_of, send_events,
-                      send_series, timing_series)
+from rig.view import HIDDEN_SIGNALS, Scene, Series, blueprint, error_bounds, open_viewer, role_of, timing_series
 
 DEFAULT_PORT = 9876  # Rerun's default gRPC port
 
@@ -167,6 +166,8 @@ class LiveView:
             law, scenario = registry.resolve(device, law, scenario)
             self.node = ControllerNode(device, registry.make_controller(device, law, scenario))
             self.node.enable = False  # it answers nothing anyway: no NMT restarts either
+        self._bounds = error_bounds(device, law, scenario) if law is not None else {}
+        self._scene: Scene | None = None  # rig.view's sender, from the first frame on
         self.period_ns = int(1e9 / rate_hz)
         self.window_ns = int(window_s * 1e9)
         self._due: dict[int, int] = {}
@@ -207,7 +208,7 @@ class LiveView:
             self.node.on_message(msg, now=msg.timestamp)
             if due and fid == self.proto.sensors.frame_id and self.node.k != k:
                 values = self.node.controller.monitor()
-                self._series[f"/tracking/{self.device}"].add(t, standard_tracking(self.device, values))
+                self._series[f"/tracking/{self.device}"].add(t, {**values, **standard_tracking(self.device, values)})
         if due:
             # phase-locked to the first kept frame, so 1 kHz frames give rate_hz rows exactly
             nxt = self._due.get(fid, t) + self.period_ns
@@ -238,12 +239,14 @@ class LiveView:
         """Send what accumulated since the last flush."""
         if self.t0 is None:
             return
+        if self._scene is None:
+            self._scene = Scene(self.rec, self.t0, bounds=self._bounds)
+            self.rows = self._scene.rows
         for origin, series in self._series.items():
-            for entity, n in send_series(self.rec, origin, series, self.t0).items():
-                self.rows[entity] += n
+            self._scene.send(origin, series)
         self._series.clear()
         if self._events:
-            self.rows["/events"] += send_events(self.rec, self._events, self.t0)
+            self._scene.events(self._events)
             self._events = []
 
     def report(self) -> dict[str, Any]:

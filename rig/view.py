@@ -512,7 +512,7 @@ class Scene:
                     color = REFERENCE_COLOR if key == "reference" else self.color
                     self.scalars(f"{paths['tracking']}/{k}", s.times, s.column(k) * q.scale,
                                  q.name("" if key == "reference" else self.label), color,
-                                 width=2.5 if key == "reference" else 1.5)
+                                 width=1.0 if key == "reference" else 2.5)  # the reference on top, thin
             if a.suffix in self.bounds and f"error{a.suffix}" in s.values:
                 for b, v in zip(("bound_lower", "bound_upper"), self.bounds[a.suffix]):
                     self._limit(f"{paths['tracking']}/{b}{a.suffix}", s.times, v * a.error.scale,

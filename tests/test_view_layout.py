@@ -199,3 +199,26 @@ def test_rerun_own_mcap_import_shows_messages_not_plots(tmp_path, recordings):
     assert entities["/can/hydraulic/HYD_Sensors"] > 0 and entities["/can/raw"] > 0
     assert any(c.endswith(":message") for c in columns)
     assert not any(":Scalars:" in c for c in columns), "Rerun's import now logs scalars: update README"
+
+
+@pytest.mark.screenshot
+@pytest.mark.slow
+@pytest.mark.parametrize("device", DEVICES)
+def test_the_viewer_draws_every_view(tmp_path, recordings, device):
+    """The real viewer, in software under Xvfb: every view of the device tab and of the
+    internals tab has data in the shown range and is drawn with something on it."""
+    from rig.screenshot import blank_views, ink, missing, render
+
+    reason = missing()
+    if reason:
+        pytest.skip(reason)
+    pytest.importorskip("datafusion", reason="Rerun's dataframe API needs datafusion (rerun-sdk[catalog])")
+    mcap = recordings[device]
+    for tab in (device, f"{device} internals"):
+        rrd = tmp_path / f"{tab}.rrd"
+        build_rrd(mcap, rrd, monitor=monitor_series(mcap), active=tab)
+        bp, span = _blueprint_of(rrd, [mcap], active=tab)
+        rows = _view_rows(rrd, bp, span)
+        assert not [v for v, n in rows.items() if n == 0], rows
+        png = render(rrd, tmp_path / f"{tab}.png")
+        assert not blank_views(png, bp), ink(png, bp)

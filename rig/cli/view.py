@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import tempfile
 from pathlib import Path
 
 
@@ -32,16 +33,18 @@ def run(args: argparse.Namespace) -> int:
 
     mcaps = args.mcap
     base = mcaps[0] if len(mcaps) == 1 else mcaps[0].with_name(f"{mcaps[0].stem}-vs-{len(mcaps) - 1}.mcap")
-    rrd = args.save or (args.screenshot.with_suffix(".rrd") if args.screenshot else base.with_suffix(".rrd"))
-    monitors = [_monitor(m) for m in mcaps]
-    rows = build_rrd(mcaps[0] if len(mcaps) == 1 else mcaps, rrd,
-                     monitor=monitors[0] if len(mcaps) == 1 else monitors, active=args.tab)
-    print(f"{len(rows)} series, {sum(rows.values())} rows -> {rrd}")
-    if args.screenshot is not None:
-        from rig.screenshot import render
-        print(f"screenshot -> {render(rrd, args.screenshot)}")
-    elif args.save is None:
-        open_viewer(rrd)
+    with tempfile.TemporaryDirectory() as tmp:
+        # a screenshot alone leaves no .rrd behind
+        rrd = args.save or (Path(tmp) / "view.rrd" if args.screenshot else base.with_suffix(".rrd"))
+        monitors = [_monitor(m) for m in mcaps]
+        rows = build_rrd(mcaps[0] if len(mcaps) == 1 else mcaps, rrd,
+                         monitor=monitors[0] if len(mcaps) == 1 else monitors, active=args.tab)
+        print(f"{len(rows)} series, {sum(rows.values())} rows -> {rrd}")
+        if args.screenshot is not None:
+            from rig.screenshot import render
+            print(f"screenshot -> {render(rrd, args.screenshot)}")
+        elif args.save is None:
+            open_viewer(rrd)
     return 0
 
 
