@@ -19,16 +19,25 @@ def _interrupted_early(signum: int, _frame: object) -> None:
 
 signal.signal(signal.SIGINT, _interrupted_early)  # first thing: start-up imports take a while
 
+import sys
+
+# The rig's long-running processes never read or write MF4; python-can's can.io imports
+# asammdf when installed (sympy, pandas: seconds of start-up and ~200 MB that mlockall locks
+# in the real-time ones), so they keep it out.  ``rig export`` to .mf4 still has it.
+_LEAN = (["device"], ["control"], ["record"], ["bus", "serve"])
+_words = [w for w in sys.argv[1:4] if not w.startswith("-")]
+if any(_words[:len(lean)] == lean for lean in _LEAN):
+    sys.modules.setdefault("asammdf", None)  # import asammdf -> ImportError: MF4 support off
+
 import argparse
 import importlib
-import sys
 import threading
 from typing import Sequence
 
 from rig.errors import ConfigError, RigError
 
 SUBCOMMANDS = ("run", "device", "control", "record", "replay", "export", "view", "reproduce",
-               "bus", "campaign", "bench")
+               "bus", "campaign", "bench", "tune", "sweep")
 
 
 def build_parser() -> argparse.ArgumentParser:
