@@ -267,12 +267,14 @@ class Rig:
 
     def _refuse_busy_channel(self) -> None:
         """A channel another run (or anyone) serves is refused before any node of this run joins."""
+        from rig.bus.embedded.wire import channel_in_use
         try:
-            busy = _stats(self.bus_flags)
-        except BusError:
-            return
-        raise ChildDied(f"channel {self._channel()!r} is in use: a bus server with {busy.get('nodes', '?')} "
-                        f"node(s) serves it (another run?); choose another --channel or stop that run")
+            busy = channel_in_use(self._channel())
+        except BusError as exc:  # another user's socket there
+            raise ChildDied(f"channel {self._channel()!r} cannot be used: {exc}") from exc
+        if busy:
+            raise ChildDied(f"channel {self._channel()!r} is in use: a bus server serves it "
+                            f"(another run?); choose another --channel or stop that run")
 
     def _blame(self, exc: ChildDied) -> str:
         """The death to report: the bus server's when it died, as every node then fails."""
@@ -405,10 +407,13 @@ class Rig:
         if ctl.get("problem"):  # the controller's own word first: it says more than its exit code
             outcome.problems.insert(0, f"controller: {ctl['problem']}")
         errors = (outcome.bus_stats or {}).get("errors") or {}
-        overruns = sum(int(v) for k, v in errors.items() if "overrun" in k and isinstance(v, (int, float)))
+        overruns = int(errors.get("rx_overruns") or 0)
         if overruns:
+            names = {str(c.pid): c.name for c in self.children if c.proc is not None}
+            by_pid = (outcome.bus_stats or {}).get("rx_overruns_by_pid") or {}
+            who = ", ".join(f"{names.get(pid, 'pid ' + pid)} {n}" for pid, n in by_pid.items())
             self._flag_problem(outcome, f"{overruns} frame(s) lost to receive overruns "
-                                        f"(a node did not read its queue in time)")
+                                        f"({who or 'a node'} did not read its queue in time)")
 
     def _judge_recording(self, outcome: RunOutcome) -> None:
         on_bus = (outcome.bus_stats or {}).get("frames")
