@@ -186,9 +186,9 @@ def test_resume_drops_a_line_cut_short(reference, tmp_path):
     out.mkdir()
     src = (out1 / runner.JOURNAL).read_bytes().splitlines(keepends=True)
     (out / runner.META).write_bytes((out1 / runner.META).read_bytes())
-    (out / runner.JOURNAL).write_bytes(b"".join(src[:5]) + src[5][:20])  # killed mid-write
+    (out / runner.JOURNAL).write_bytes(b"".join(src[:38]) + src[38][:20])  # killed mid-write
     res = runner.run(load_campaign(path), out, workers=1, progress=False)
-    assert res.ran == 35
+    assert res.ran == 2
     assert [r["run"] for r in res.rows] == list(range(40))
 
 
