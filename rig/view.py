@@ -42,14 +42,15 @@ from controllers.electrostatic import G0, V_MAX
 from controllers.gyro import U_MAX
 from rig.clock import TICK_NS
 from rig.errors import RecordingError
-from rig.recording.reader import Truncation, iter_recorded
-from rig.recording.topics import EVENTS_TOPIC, TIMING_TOPIC, split_signal_topic
+from rig.recording.reader import Truncation, frame_to_message, iter_recorded
+from rig.recording.topics import EVENTS_TOPIC, RAW_TOPIC, TIMING_TOPIC, split_signal_topic
 
 MonitorSeries = Iterable[tuple[int, str, Mapping[str, float]]]
 HIDDEN_SIGNALS = ("CRC", "Counter")  # E2E bookkeeping: logged, not plotted
 BUS_LOAD_BUDGET = 0.70  # the bus load a design may plan for, as a fraction
 EPOCH_MIN_NS = 10**17  # a timestamp above this (1973) is epoch time, below it monotonic
 MIN_WINDOW_NS = 50_000_000  # a shorter statistics window has no meaningful bus load
+WINDOW_NS = 500_000_000  # the loop-health windows the view recomputes from the raw frames
 _LEVELS = {"fault": "ERROR", "exit": "WARN", "error": "ERROR", "bad-event": "WARN", "skip": "WARN"}
 _BUS_FIELDS = ("bus_load", "bus_load_worst", "frames")
 
@@ -260,7 +261,10 @@ def _plot(name: str, entities: Sequence[str], time_range: tuple[float, float] | 
     origin = os.path.commonpath(entities) if entities else "/"
     return rrb.TimeSeriesView(name=name, origin=origin, contents=[f"+ {e}" for e in entities],
                               plot_legend=rrb.PlotLegend(corner="LeftTop", visible=True),
-                              axis_x=_time_axis(time_range))
+                              axis_x=_time_axis(time_range), tooltips=_TOOLTIPS[0])
+
+
+_TOOLTIPS = [True]  # off while a screenshot is built: the pointer of Xvfb rests mid-window
 
 
 def device_views(device: str, runs: Sequence[str] = ("",), *, tracked: bool = True,
@@ -325,14 +329,17 @@ def device_views(device: str, runs: Sequence[str] = ("",), *, tracked: bool = Tr
 
 
 def layout(devices: Mapping[str, Mapping[str, Any]], runs: Sequence[str] = ("",), *,
-           active: str | None = None, time_range: tuple[float, float] | None = None):
+           active: str | None = None, time_range: tuple[float, float] | None = None, tooltips: bool = True):
     """The blueprint: a tab per device, a tab of the law's internals per device, events and summary.
 
     ``devices``: device -> ``{"tracked": bool, "internals": keys, "sensors": message}`` (see
     :func:`device_views`); ``active``: the tab shown first (default the first device);
-    ``time_range``: the x axis of every plot, seconds on ``time`` (``None``: automatic).
+    ``time_range``: the x axis of every plot, seconds on ``time`` (``None``: automatic);
+    ``tooltips``: hover tooltips on the plots (off for screenshots).
     """
     import rerun.blueprint as rrb
+
+    _TOOLTIPS[0] = tooltips
 
     tabs = []
     for device, opts in sorted(devices.items()):
@@ -654,11 +661,16 @@ def _load(mcap_path: str | os.PathLike, monitor: MonitorSeries | None) -> _Loade
             raw.append((ev.time_ns or t, "event", ev))
         elif rec.topic == TIMING_TOPIC:
             raw.append((t, "timing", {f.name: v for f, v in rec.decode().ListFields()}))
+        elif rec.topic == RAW_TOPIC:
+            clocks.see(t, True)
+            raw.append((t, "raw", frame_to_message(rec.decode())))
     if clocks.frame0 is None:
         if not raw:
             raise RecordingError(f"recording {mcap_path} holds no messages")
         clocks.frame0 = min(t for t, _k, _v in raw)
     out.t0, out.epoch0 = clocks.frame0, clocks.epoch0()
+    timing = _passive_timing(out.roles) if any(k == "raw" for _t, k, _v in raw) else None
+    window_end: int | None = None
     for t_raw, kind, value in raw:
         t = clocks.to_frames(t_raw)
         if kind == "signal":
@@ -667,18 +679,44 @@ def _load(mcap_path: str | os.PathLike, monitor: MonitorSeries | None) -> _Loade
             out.series[f"/signals/{device}/{message}"].add(t, values)
         elif kind == "event":
             _take_event(out, t, value)
+        elif kind == "raw":
+            window_end = t + WINDOW_NS if window_end is None else window_end
+            if t >= window_end:
+                _add_windows(out, timing.window(t), t)
+                window_end = t + WINDOW_NS
+            m = value
+            timing.observe(t, m.arbitration_id, bytes(m.data), dlc=m.dlc, extended=m.is_extended_id,
+                           remote=m.is_remote_frame, fd=m.is_fd, brs=m.bitrate_switch)
         elif value.get("scope") == "run":
             out.run_rows.append(value)
-        elif value.get("window_end_ns", 0) - value.get("window_start_ns", 0) >= MIN_WINDOW_NS:
-            origin, numbers = timing_series(value)
-            if numbers and (origin != "/bus" or numbers.get("frames")):
-                out.series[origin].add(t, numbers)
+        elif timing is None:  # no raw frames: the recorder's own windows
+            _add_windows(out, [value], t)
     for t, device, values in monitor or ():
         row = dict(values)
         if "error" not in row and "reference" in row and "measured" in row:
             row["error"] = row["reference"] - row["measured"]
         out.series[f"/tracking/{device}"].add(clocks.to_frames(int(t)), row)
     return out
+
+
+def _passive_timing(roles: Mapping[str, Mapping[str, str]]):
+    """The recorder's loop statistics over the recorded frames, for the devices seen."""
+    from rig.protocol import load_protocol
+    from rig.recording.node import e2e_checker
+    from rig.recording.signals import SignalDecoders
+    from rig.recording.timing import PassiveTiming
+
+    decoders = SignalDecoders.for_devices({d: load_protocol(d).node_id for d in roles if d in DISPLAY})
+    return PassiveTiming(decoders.ids("sensors"), decoders.ids("command"), e2e_check=e2e_checker(decoders))
+
+
+def _add_windows(out: _Loaded, rows: Iterable[Mapping[str, Any]], t: int) -> None:
+    for row in rows:
+        if row.get("window_end_ns", 0) - row.get("window_start_ns", 0) < MIN_WINDOW_NS:
+            continue
+        origin, numbers = timing_series(row)
+        if numbers and (origin != "/bus" or numbers.get("frames")):
+            out.series[origin].add(t, numbers)
 
 
 def _take_event(out: _Loaded, t: int, ev) -> None:
@@ -757,7 +795,7 @@ def _entity_name(label: str) -> str:
 
 def build_rrd(mcap_paths: str | os.PathLike | Sequence[str | os.PathLike], rrd_path: str | os.PathLike, *,
               monitor: MonitorSeries | Sequence[MonitorSeries | None] | None = None,
-              active: str | None = None) -> dict[str, int]:
+              active: str | None = None, tooltips: bool = True) -> dict[str, int]:
     """Write ``rrd_path`` from one recording, or several on the same plots, with the layout.
 
     Args:
@@ -766,6 +804,7 @@ def build_rrd(mcap_paths: str | os.PathLike | Sequence[str | os.PathLike], rrd_p
         monitor: ``(log_time_ns, device, values)`` of the controller's monitor
             (e.g. :func:`rig.replay.monitor_series`), one per recording when several.
         active: the tab shown first (a device, ``<device> internals``, ...).
+        tooltips: hover tooltips on the plots (off for a screenshot).
 
     Returns:
         Rows written per entity path.
@@ -796,7 +835,8 @@ def build_rrd(mcap_paths: str | os.PathLike | Sequence[str | os.PathLike], rrd_p
     rows: dict[str, int] = {}
     try:
         span = (0.0, max((ld.t_end - ld.t0) / 1e9 for ld in loaded))
-        rec.save(os.fspath(rrd_path), default_blueprint=layout(devices, runs, active=active, time_range=span))
+        rec.save(os.fspath(rrd_path), default_blueprint=layout(devices, runs, active=active, time_range=span,
+                                                                    tooltips=tooltips))
         rec.send_recording_name(name)
         for i, (run, label, ld) in enumerate(zip(runs, labels, loaded)):
             s = ld.settings

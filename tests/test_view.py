@@ -71,7 +71,10 @@ def test_rrd_holds_entities_and_row_counts(tmp_path, n_sensor, n_status):
         assert rows[f"/tracking/hydraulic/{key}"] == n_sensor
     assert rows["/inputs/hydraulic/SpoolCmd"] == n_sensor
     assert rows["/state/hydraulic/Enable"] == 1  # a lane holds the changes only
-    assert rows["/health/bus/bus_load"] == 3 and rows["/health/hydraulic/round_trip_p99_us"] == 3
+    # loop health is recomputed from the raw frames in 0.5 s windows (the recorded windows are not used)
+    windows = n_sensor // 500
+    assert windows - 1 <= rows["/health/bus/bus_load"] <= windows
+    assert windows - 1 <= rows["/health/hydraulic/round_trip_p99_us"] <= windows
     assert rows["/events"] == 1
     assert {k: rows[k] for k in written} == written
     blueprints = rr_chunk.RrdReader(str(rrd)).blueprints()

@@ -216,7 +216,7 @@ def test_the_viewer_draws_every_view(tmp_path, recordings, device):
     mcap = recordings[device]
     for tab in (device, f"{device} internals"):
         rrd = tmp_path / f"{tab}.rrd"
-        build_rrd(mcap, rrd, monitor=monitor_series(mcap), active=tab)
+        build_rrd(mcap, rrd, monitor=monitor_series(mcap), active=tab, tooltips=False)
         bp, span = _blueprint_of(rrd, [mcap], active=tab)
         rows = _view_rows(rrd, bp, span)
         assert not [v for v, n in rows.items() if n == 0], rows

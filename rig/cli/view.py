@@ -38,7 +38,8 @@ def run(args: argparse.Namespace) -> int:
         rrd = args.save or (Path(tmp) / "view.rrd" if args.screenshot else base.with_suffix(".rrd"))
         monitors = [_monitor(m) for m in mcaps]
         rows = build_rrd(mcaps[0] if len(mcaps) == 1 else mcaps, rrd,
-                         monitor=monitors[0] if len(mcaps) == 1 else monitors, active=args.tab)
+                         monitor=monitors[0] if len(mcaps) == 1 else monitors, active=args.tab,
+                         tooltips=args.screenshot is None)
         print(f"{len(rows)} series, {sum(rows.values())} rows -> {rrd}")
         if args.screenshot is not None:
             from rig.screenshot import render
