@@ -13,6 +13,7 @@ estimates) that are not on the bus: :func:`monitor_series`, for viewing.
 
 from __future__ import annotations
 
+import bisect
 import json
 import time
 from dataclasses import dataclass, field
@@ -54,12 +55,31 @@ def read_settings(path: Path) -> dict:
 SKIP_KIND = "skip"  # the event rig run writes for the sensor frames its controller did not answer
 
 
+SKIP_MATCH_NS = 50_000  # below a frame's wire time (>= 47 us at 1 Mbit/s): never a neighbour
+
+
+def _match_skipped(sensor_ns: list[int], skipped: frozenset[int]) -> frozenset[int]:
+    """The recorded sensor frames (ns) the skips name: the nearest to each, within SKIP_MATCH_NS."""
+    if not skipped:
+        return frozenset()
+    order = sorted(sensor_ns)
+    out: set[int] = set()
+    for t in skipped:
+        i = bisect.bisect_left(order, t)
+        near = min((order[j] for j in (i - 1, i) if 0 <= j < len(order)), key=lambda x: abs(x - t),
+                   default=None)
+        if near is not None and abs(near - t) <= SKIP_MATCH_NS:
+            out.add(near)
+    return frozenset(out)
+
+
 def read_skipped(path: Path) -> frozenset[int]:
     """Bus timestamps (ns) of the sensor frames the recorded controller took without answering.
 
-    They are the controller's own timestamps of those frames, the same floats the
-    recorder stamps them with, so they name the frames exactly (a burst after a
-    late tick puts frames closer together than any tolerance could tell).
+    They are the controller's own timestamps of those frames; each process turns
+    the bus clock into epoch seconds itself, so they may differ from the
+    recorder's by microseconds: :func:`through_controller` takes for each the
+    nearest recorded sensor frame within :data:`SKIP_MATCH_NS`.
     """
     out: set[int] = set()
     for rec in iter_recorded(path, topics=(EVENTS_TOPIC,), truncation=Truncation.STOP):
@@ -171,6 +191,8 @@ def through_controller(frames: list[can.Message], device: str, law: str | None =
     offline: list[tuple[float, can.Message]] = []
     # what the device sent after the recorded controller's last command, nobody answered
     last = max((i for i, m in enumerate(frames) if m.arbitration_id == command_id), default=len(frames))
+    skipped = _match_skipped([seconds_to_ns(m.timestamp) for m in frames if m.arbitration_id == sensors_id
+                              and not m.is_extended_id], skipped)
     for m in frames[:last]:
         if m.arbitration_id not in ids["device"] or m.is_extended_id:
             continue
