@@ -28,7 +28,7 @@ import inspect
 import math
 from typing import Any, Mapping, Sequence
 
-from controllers.hydraulic_laws import PI, Backstepping, NumericalBackstepping
+from controllers.hydraulic_laws import PAPER_RIG_GAINS, PI, Backstepping, NumericalBackstepping
 from controllers.references import Sine, Square
 from controllers.scenario import Scenario
 
@@ -58,8 +58,28 @@ SCENARIOS = {
     "test3": Scenario("test3", Square(0.055, 0.005, 0.2), 10.0,
                       "Table 4 test 3: square 55 +- 5 mm at 0.2 Hz (two periods)", _RIG,
                       skip=_SKIP),
+    "train": Scenario("train", Sine(0.055, 0.0075, 2 * math.pi), 4.0,
+                      "tuning task (rig tune): 55 + 7.5 sin(2 pi t) mm, seal friction, LVDT noise; "
+                      "none of the evaluated tasks", {**_RIG, "noise": True, "noise_std": NOISE_STD},
+                      skip=_SKIP),
 }
 DEFAULT_SCENARIO = "test2"
+
+TUNE_SCENARIO = "train"
+"""The one task ``rig tune`` trains every law on; tests 1-3, sim, spread and load are held out."""
+TUNING: dict[str, dict[str, tuple[float, float]]] = {
+    # law -> gain -> (low, high), searched in log10: the same box width (decades) per gain
+    "pi": {"kp": (10.0, 3000.0), "ki": (1.0, 1e5)},
+    "bc-td": {"k1": (30.0, 2000.0), "k2": (20.0, 1000.0), "k3": (50.0, 800.0),
+              "wt": (30.0, 500.0), "w_vel": (100.0, 1000.0)},
+    "bc": {"k1": (30.0, 2000.0), "k2": (20.0, 1000.0), "k3": (50.0, 800.0)},
+}
+PAPER_GAINS: dict[str, dict[str, float]] = {
+    "pi": {"kp": 90.0, "ki": 10.0},
+    "bc-td": dict(PAPER_RIG_GAINS),
+    "bc": {k: v for k, v in PAPER_RIG_GAINS.items() if k != "wt"},
+}
+"""The paper's own gains per law (the 1 kHz rig's for the backstepping laws)."""
 
 
 def _law_options(cls: type) -> set[str]:

@@ -20,24 +20,40 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help=f"any of {', '.join(common.DEVICES)} (default: all)")
     p.add_argument("--out", type=Path, default=Path("logs/reproduce"), help="folder for the PNG plots")
     p.add_argument("--no-plots", action="store_true", help="tables only")
+    p.add_argument("--plots", action="store_true", help="write the plots (the default; with --out "
+                   "docs/images the README's reproduce-*.png)")
+    p.add_argument("--gains", type=Path, action="append", default=[], metavar="FILE",
+                   help="a gains file of `rig tune` (repeatable): its law's tuned gains replace the "
+                        "committed ones in rig/reproduce/gains/")
+    p.add_argument("--strict", action="store_true",
+                   help="exit 1 when a paper claim does not hold (default: exit 1 only when a claim's "
+                        "outcome differs from what this model is documented to show)")
     return p
 
 
 def run(args: argparse.Namespace) -> int:
     from rig.reproduce import module, run_cases
+    from rig.tune import load_gains
+
+    for path in args.gains:
+        load_gains(path)  # a bad file fails before any run
 
     args.out.mkdir(parents=True, exist_ok=True)
     failed = 0
     for device in args.devices or common.DEVICES:
         mod = module(device)
         t0 = time.monotonic()
-        results = run_cases(device, mod.CASES, progress=lambda s: print(f"  running {s}", file=sys.stderr))
+        cases = mod.cases(args.gains) if hasattr(mod, "cases") else mod.CASES
+        results = run_cases(device, cases, progress=lambda s: print(f"  running {s}", file=sys.stderr))
         print(mod.table(results))
+        findings = getattr(mod, "FINDINGS", {})
         for claim, ok in mod.checks(results).items():
-            print(f"  [{'ok' if ok else 'FAILED'}] {claim}")
-            failed += not ok
+            expected = findings.get(claim, True)
+            note = "" if ok == expected else "  (differs from the documented finding)"
+            print(f"  [{'holds' if ok else 'does not hold'}] {claim}{note}")
+            failed += (not ok) if args.strict else (ok != expected)
         if not args.no_plots:
             for path in mod.plots(results, args.out):
                 print(f"  plot: {path}")
-        print(f"  ({len(mod.CASES)} runs in {time.monotonic() - t0:.1f} s)\n")
+        print(f"  ({len(cases)} runs in {time.monotonic() - t0:.1f} s)\n")
     return 1 if failed else 0

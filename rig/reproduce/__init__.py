@@ -18,6 +18,10 @@ import numpy as np
 from rig.lockstep import RunResult, run_lockstep
 from rig.metrics import tracking_indices
 from rig import registry
+from rig.tune import Gains, closed_loop, load_gains
+
+GAINS_DIR = Path(__file__).with_name("gains")
+"""The tuned gains the tables use: ``rig tune DEVICE --controller LAW --out GAINS_DIR/DEVICE-LAW.toml``."""
 
 
 @dataclass(frozen=True)
@@ -30,6 +34,7 @@ class Case:
     seed: int = 0
     duration: float | None = None  # model time; None: the scenario's
     device_options: dict = field(default_factory=dict)
+    gains: dict = field(default_factory=dict)  # the law's keyword options (empty: its defaults)
 
 
 @dataclass
@@ -40,8 +45,12 @@ class CaseResult:
 
 
 def run_case(device: str, case: Case) -> CaseResult:
-    res = run_lockstep(device, case.law, case.scenario, seed=case.seed, duration=case.duration,
-                       device_options=case.device_options or None)
+    if case.gains:
+        res = closed_loop(device, case.law, case.gains, case.scenario, seed=case.seed,
+                          duration=case.duration, device_options=case.device_options or None)
+    else:
+        res = run_lockstep(device, case.law, case.scenario, seed=case.seed, duration=case.duration,
+                           device_options=case.device_options or None)
     skip = registry.scenarios(device)[case.scenario].skip
     return CaseResult(case, res, tracking_indices(device, res.t, res.monitor, res.commands, skip=skip))
 
@@ -54,6 +63,45 @@ def run_cases(device: str, cases: list[Case],
             progress(f"{device}: {case.label}")
         out[case.label] = run_case(device, case)
     return out
+
+
+def tuned_gains(device: str, files: list[Path] | None = None) -> dict[str, Gains]:
+    """Law -> tuned gains: the committed files in :data:`GAINS_DIR`, then ``files`` over them."""
+    out = {g.controller: g for g in map(load_gains, sorted(GAINS_DIR.glob(f"{device}-*.toml")))}
+    for path in files or ():
+        g = load_gains(path)
+        if g.device == device:
+            out[g.controller] = g
+    return out
+
+
+def step_metrics(t: np.ndarray, y: np.ndarray, t_edge: float, t_end: float, y0: float, y1: float,
+                 band: float = 0.02) -> dict[str, float]:
+    """Step response of ``y`` to a step y0 -> y1 at ``t_edge``, over [t_edge, t_end).
+
+    rise: 10 % to 90 % of the step (s); overshoot: past y1, % of the step; settling: last
+    time outside +-``band`` of the step around y1, from the edge (s); steady-state error:
+    mean |y - y1| over the last 10 % of the window (same unit as y).
+    """
+    sel = (t >= t_edge) & (t < t_end)
+    tt, yy = t[sel] - t_edge, (y[sel] - y0) / (y1 - y0)  # normalised: 0 -> 1
+
+    def above(level: float) -> float:
+        return float(tt[np.argmax(yy >= level)]) if np.any(yy >= level) else float("nan")
+
+    outside = np.abs(yy - 1.0) > band
+    tail = tt >= 0.9 * tt[-1]
+    return {"rise": float(above(0.9) - above(0.1)),
+            "overshoot": float(max(0.0, yy.max() - 1.0) * 100.0),
+            "settling": _settling(tt, outside),
+            "steady_error": float(np.mean(np.abs(yy[tail] - 1.0)) * abs(y1 - y0))}
+
+
+def _settling(tt: np.ndarray, outside: np.ndarray) -> float:
+    if not outside.any():
+        return 0.0
+    last = int(np.nonzero(outside)[0][-1])
+    return float(tt[last + 1]) if last + 1 < tt.size else float("nan")  # NaN: never settled
 
 
 def module(device: str):

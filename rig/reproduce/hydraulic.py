@@ -1,84 +1,201 @@
-"""Servo valve board (Wang et al. 2022): Table 4 and Fig. 4, on the emulated rig.
+"""Servo valve board (Wang et al. 2022): Table 4 and Fig. 4, on the emulated rig, compared fairly.
 
-The shape to reproduce (PLANTS.md): BC-TD beats PI on IAPE and IMSE in tests 1
-and 2, by more in test 2; the two tie on IAPE for the square wave (test 3);
-BC without the tracking differentiator degrades badly under sensor noise.
+Every law runs with the paper's gains and with gains from one tuning procedure that is
+the same for every law (``rig/tune.py``: same cost, budget, optimiser and training task;
+the tuned gains are committed in ``rig/reproduce/gains/``).  BC-TD also runs with the
+project's earlier hand-grid gains (the law's defaults, which ``rig run`` uses).  Every
+variant is evaluated on tasks none was tuned on: tests 1-3 (seal friction), the noisy
+simulation task, +-20 % parameter spread (two seeded plants) and a 50 N load.
+
+Each paper claim is a function of the indices (:func:`checks`), so a crafted result
+can show that it fails (tests/test_claims_hydraulic.py).  :data:`FINDINGS` is what this
+model says about each claim; the tests hold the reproduction to it.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Mapping
 
-from rig.reproduce import Case, CaseResult, figure, format_table, save
+import numpy as np
+
+from controllers.hydraulic import PAPER_GAINS
+from rig.reproduce import Case, CaseResult, figure, format_table, save, step_metrics, tuned_gains
 
 TESTS = ("test1", "test2", "test3")
-CASES = [Case(f"{law} {t}", law, t) for t in TESTS for law in ("bc-td", "pi")] + [
-    Case("bc-td sim+noise", "bc-td", "sim"), Case("bc sim+noise", "bc", "sim")]
+LOAD_N = 50.0  # the arm's gravity at the piston, N [rec] (F_LOAD_REC)
+SPREAD = 0.2
+SPREAD_SEEDS = (1, 2)
+TASKS: dict[str, tuple[str, dict, int]] = {  # label -> scenario, device options, seed
+    **{t: (t, {}, 0) for t in TESTS},
+    "sim": ("sim", {}, 0),
+    **{f"spread{s}": ("test2", {"spread": SPREAD}, s) for s in SPREAD_SEEDS},
+    "load": ("test2", {"load": LOAD_N}, 0),
+}
+HELD_OUT = ("sim", "spread", "load")
 PAPER = {  # Table 4 [paper]: IAPE (m), IMSE (m^2), IMSC (V^2) for BC-TD / PI
     "test1": (1.7e-3, 3.2e-3, 8.21e-7, 4.91e-6, 1.24, 22.4),
     "test2": (1.1e-3, 4.2e-3, 3.31e-7, 8.63e-6, 5.09, 10.1),
     "test3": (1.0e-2, 1.0e-2, 2.37e-6, 3.49e-6, 2.17, 5.99),
 }
+EDGE_PERIOD = 2.5  # s: test 3's square wave, 0.2 Hz, an edge every 2.5 s
 
 
-def checks(r: dict[str, CaseResult]) -> dict[str, bool]:
-    i = {k: v.indices for k, v in r.items()}
-    ratio = {t: i[f"pi {t}"]["IAPE"] / i[f"bc-td {t}"]["IAPE"] for t in TESTS}
-    mse = {t: i[f"pi {t}"]["IMSE"] / i[f"bc-td {t}"]["IMSE"] for t in TESTS}
-    a, b = i["bc-td test3"]["IAPE"], i["pi test3"]["IAPE"]
+def variants(gains_files: list[Path] | None = None) -> dict[str, tuple[str, dict[str, float]]]:
+    """Label -> (law, gains): the paper's and the tuned gains per law, and BC-TD's hand grid."""
+    tuned = tuned_gains("hydraulic", gains_files)
+    out: dict[str, tuple[str, dict[str, float]]] = {}
+    for law in ("pi", "bc-td"):
+        out[f"{law} paper"] = (law, dict(PAPER_GAINS[law]))
+        if law == "bc-td":
+            out["bc-td grid"] = (law, {})
+        if law in tuned:
+            out[f"{law} tuned"] = (law, dict(tuned[law].gains))
+    return out
+
+
+def cases(gains_files: list[Path] | None = None) -> list[Case]:
+    out = [Case(f"{v} {task}", law, sc, seed=seed, device_options=opts, gains=g)
+           for v, (law, g) in variants(gains_files).items() for task, (sc, opts, seed) in TASKS.items()]
+    # the noise study: BC and BC-TD with the same (grid) gains, with and without LVDT noise
+    return out + [Case("bc noise", "bc", "sim"), Case("bc clean", "bc", "sim", device_options={"noise": False}),
+                  Case("bc-td clean", "bc-td", "sim", device_options={"noise": False})]
+
+
+CASES = cases()
+
+Indices = Mapping[str, Mapping[str, float]]
+
+
+def beats(i: Indices, a: str, b: str, tests: tuple[str, ...]) -> bool:
+    """``a`` has lower IAPE and IMSE than ``b`` on every task of ``tests``."""
+    return all(i[f"{a} {t}"][k] < i[f"{b} {t}"][k] for t in tests for k in ("IAPE", "IMSE"))
+
+
+def advantage(i: Indices, a: str, b: str, test: str) -> float:
+    """How many times lower ``a``'s IMSE is than ``b``'s on ``test`` (>1: ``a`` better)."""
+    return i[f"{b} {test}"]["IMSE"] / i[f"{a} {test}"]["IMSE"]
+
+
+def noise_sensitivity(i: Indices, law: str) -> float:
+    """IMSE added by the LVDT noise: the noisy run minus the same run without noise (m^2)."""
+    noisy = i["bc-td grid sim" if law == "bc-td" else f"{law} noise"]["IMSE"]
+    return noisy - i[f"{law} clean"]["IMSE"]
+
+
+def checks_of(i: Indices) -> dict[str, bool]:
+    """The paper's claims as tests that a result can fail (module docstring)."""
+    tuned = "pi tuned" in {k.rsplit(" ", 1)[0] for k in i} and "bc-td tuned" in {k.rsplit(" ", 1)[0] for k in i}
+    a, b = ("bc-td tuned", "pi tuned") if tuned else ("bc-td grid", "pi paper")
+    spread = tuple(f"spread{s}" for s in SPREAD_SEEDS)
     return {
-        "BC-TD beats PI on IAPE and IMSE in tests 1 and 2": all(ratio[t] > 1 and mse[t] > 1 for t in TESTS[:2]),
-        "by more in test 2": ratio["test2"] > ratio["test1"] and mse["test2"] > mse["test1"],
-        "IAPE within 30 % in test 3": abs(a - b) / max(a, b) < 0.3,
-        "BC much worse than BC-TD under noise (x3 IMSE)":
-            i["bc sim+noise"]["IMSE"] > 3 * i["bc-td sim+noise"]["IMSE"],
+        "paper's gains: BC-TD beats PI on IAPE and IMSE in tests 1 and 2": beats(i, "bc-td paper", "pi paper", TESTS[:2]),
+        "tuned alike: BC-TD beats PI on IAPE and IMSE in tests 1 and 2": beats(i, a, b, TESTS[:2]),
+        "tuned alike: BC-TD's advantage larger in test 2 than in test 1":
+            advantage(i, a, b, "test2") > max(1.0, advantage(i, a, b, "test1")),
+        "tuned alike: BC-TD's IMSE lower than PI's on the square wave (test 3)": advantage(i, a, b, "test3") > 1.0,
+        "tuned alike: BC-TD beats PI under +-20 % parameter spread": beats(i, a, b, spread),
+        "tuned alike: BC-TD beats PI with a 50 N load": beats(i, a, b, ("load",)),
+        "noise: the LVDT noise adds x3 more IMSE to BC than to BC-TD":
+            noise_sensitivity(i, "bc") > 3.0 * max(noise_sensitivity(i, "bc-td"), 0.0)
+            and noise_sensitivity(i, "bc") > 0.0,
     }
 
 
-def table(r: dict[str, CaseResult]) -> str:
+def checks(r: dict[str, CaseResult]) -> dict[str, bool]:
+    return checks_of({k: v.indices for k, v in r.items()})
+
+
+FINDINGS = {  # what this model says about each claim (the tests hold reproduce to it)
+    "paper's gains: BC-TD beats PI on IAPE and IMSE in tests 1 and 2": True,
+    "tuned alike: BC-TD beats PI on IAPE and IMSE in tests 1 and 2": False,
+    "tuned alike: BC-TD's advantage larger in test 2 than in test 1": False,
+    "tuned alike: BC-TD's IMSE lower than PI's on the square wave (test 3)": False,
+    "tuned alike: BC-TD beats PI under +-20 % parameter spread": False,
+    "tuned alike: BC-TD beats PI with a 50 N load": False,
+    "noise: the LVDT noise adds x3 more IMSE to BC than to BC-TD": True,
+}
+
+
+def _gains_text(g: Mapping[str, float]) -> str:
+    return ", ".join(f"{k} {v:.3g}" for k, v in g.items()) or "defaults"
+
+
+def step_table(r: dict[str, CaseResult], labels: list[str]) -> list[list[object]]:
+    """Test 3's three 10 mm edges after the skip, per variant: mean rise, overshoot, settling, ss error."""
     rows = []
-    for t in TESTS:
-        a, b = r[f"bc-td {t}"].indices, r[f"pi {t}"].indices
-        rows.append([t, a["IAPE"], b["IAPE"], a["IMSE"], b["IMSE"], a["IMSC_SpoolCmd"], b["IMSC_SpoolCmd"],
-                     b["IAPE"] / a["IAPE"], *PAPER[t][:2]])
-    out = ["Table 4, emulated rig through the frames (IAPE m, IMSE m^2, IMSC V^2; after 1 s)",
-           format_table(["test", "IAPE BC-TD", "IAPE PI", "IMSE BC-TD", "IMSE PI", "IMSC BC-TD",
-                         "IMSC PI", "PI/BC-TD IAPE", "paper IAPE BC-TD", "paper IAPE PI"], rows)]
-    a, b = r["bc-td sim+noise"].indices, r["bc sim+noise"].indices
-    out += ["", "Fig. 4, simulation reference 40 + 20 sin(4 pi t) mm with LVDT noise",
-            format_table(["law", "IAPE", "IMSE", "IMSC"],
-                         [["BC-TD", a["IAPE"], a["IMSE"], a["IMSC_SpoolCmd"]],
-                          ["BC", b["IAPE"], b["IMSE"], b["IMSC_SpoolCmd"]]]),
-            f"BC / BC-TD: IAPE x{b['IAPE'] / a['IAPE']:.1f}, IMSE x{b['IMSE'] / a['IMSE']:.1f}"]
+    for v in labels:
+        res = r[f"{v} test3"].run
+        y, ref = res.truth["xp"], res.monitor["r"]
+        ms = []
+        for n in (1, 2, 3):
+            t0 = n * EDGE_PERIOD
+            k = int(np.searchsorted(res.t, t0))
+            ms.append(step_metrics(res.t, y, t0, t0 + EDGE_PERIOD, float(ref[k - 1]), float(ref[k])))
+        mean = {key: float(np.mean([m[key] for m in ms])) for key in ms[0]}
+        rows.append([v, mean["rise"] * 1e3, mean["overshoot"], mean["settling"] * 1e3, mean["steady_error"] * 1e6])
+    return rows
+
+
+def table(r: dict[str, CaseResult]) -> str:
+    labels = [v for v in dict.fromkeys(k.rsplit(" ", 1)[0] for k in r) if f"{v} test1" in r]
+    gains = {v: r[f"{v} test1"].case.gains for v in labels}
+    cols = list(TESTS) + ["sim", "spread", "load"]
+
+    def value(v: str, task: str, key: str) -> float:
+        if task == "spread":  # the worse of the two spread plants
+            return max(r[f"{v} spread{s}"].indices[key] for s in SPREAD_SEEDS)
+        return r[f"{v} {task}"].indices[key]
+
+    out = ["Servo valve, Table 4 and held-out tasks, through the frames (after 1 s; spread: the worse "
+           "of two +-20 % plants; load: test 2 with 50 N)"]
+    for key, unit, pk in (("IAPE", "m", (0, 1)), ("IMSE", "m^2", (2, 3)), ("IMSC_SpoolCmd", "V^2", (4, 5))):
+        rows = [[v, _gains_text(gains[v]) if v != "bc-td grid" else "k1 400, k2 200, k3 300, wt 100, w_vel 500",
+                 *[value(v, t, key) for t in cols]] for v in labels]
+        rows += [[f"paper Table 4 {law}", "", *[PAPER[t][pk[j]] for t in TESTS], float("nan"), float("nan"),
+                  float("nan")] for j, law in enumerate(("BC-TD", "PI"))]
+        out += ["", f"{key.split('_')[0]} ({unit})", format_table(["law, gains", "gains", *cols], rows)]
+    out += ["", "Step response, test 3's 10 mm edges (mean of three; true position)",
+            format_table(["law, gains", "rise 10-90 % (ms)", "overshoot (%)", "settling 2 % (ms)",
+                          "ss error (um)"], step_table(r, labels))]
+    i = {k: v.indices for k, v in r.items()}
+    if "bc noise" in r:
+        out += ["", "Fig. 4, simulation reference 40 + 20 sin(4 pi t) mm: LVDT noise (1e-5 m) vs quantisation only",
+                format_table(["law (grid gains)", "IMSE noise", "IMSE quantisation only", "added by noise"],
+                             [["BC-TD", i["bc-td grid sim"]["IMSE"], i["bc-td clean"]["IMSE"],
+                               noise_sensitivity(i, "bc-td")],
+                              ["BC", i["bc noise"]["IMSE"], i["bc clean"]["IMSE"], noise_sensitivity(i, "bc")]])]
     return "\n".join(out)
 
 
 def plots(r: dict[str, CaseResult], out: Path) -> list[Path]:
+    shown = [v for v in ("pi paper", "pi tuned", "bc-td grid", "bc-td tuned") if f"{v} test1" in r]
     fig, axes = figure(3, 2)
     for row, t in enumerate(TESTS):
-        for law, style in (("bc-td", "-"), ("pi", "--")):
-            res = r[f"{law} {t}"].run
-            if law == "bc-td":
+        for n, v in enumerate(shown):
+            res = r[f"{v} {t}"].run
+            if n == 0:
                 axes[row][0].plot(res.t, res.monitor["r"] * 1e3, "k:", lw=1, label="reference")
-            axes[row][0].plot(res.t, (res.monitor["r"] + res.monitor["e"]) * 1e3, style, lw=1,
-                              label=law.upper())
-            axes[row][1].plot(res.t, res.monitor["e"] * 1e3, style, lw=1, label=law.upper())
+            axes[row][0].plot(res.t, res.truth["xp"] * 1e3, lw=0.9, label=v)
+            axes[row][1].plot(res.t, (res.truth["xp"] - res.monitor["r"]) * 1e3, lw=0.8, label=v)
         axes[row][0].set_ylabel(f"{t}: position (mm)")
-        axes[row][1].set_ylabel("error (mm)")
-        axes[row][0].legend(fontsize=7)
-        axes[row][1].legend(fontsize=7)
+        axes[row][1].set_ylabel("true error (mm)")
+        axes[row][1].set_ylim(-2, 2)
+        axes[row][0].legend(fontsize=6)
+        axes[row][1].legend(fontsize=6)
     for ax in axes[-1]:
         ax.set_xlabel("t (s)")
-    paths = [save(fig, out / "hydraulic_table4.png")]
-    fig, axes = figure(1, 2)
-    for label in ("bc-td sim+noise", "bc sim+noise"):
-        res = r[label].run
-        axes[0][0].plot(res.t, res.monitor["e"] * 1e3, lw=0.8, label=label.split()[0].upper())
-        axes[0][1].plot(res.t, res.commands["SpoolCmd"] * 10, lw=0.6, label=label.split()[0].upper())
-    axes[0][0].set_ylabel("tracking error (mm)")
-    axes[0][1].set_ylabel("valve command (V)")
-    for ax in axes[0]:
-        ax.set_xlabel("t (s)")
-        ax.legend(fontsize=7)
-    paths.append(save(fig, out / "hydraulic_fig4.png"))
+    paths = [save(fig, out / "reproduce-hydraulic-table4.png")]
+    if "bc noise" in r:
+        fig, axes = figure(1, 2)
+        for label, name in (("bc-td grid sim", "BC-TD"), ("bc noise", "BC")):
+            res = r[label].run
+            axes[0][0].plot(res.t, res.monitor["e"] * 1e3, lw=0.8, label=name)
+            axes[0][1].plot(res.t, res.commands["SpoolCmd"] * 10, lw=0.6, label=name)
+        axes[0][0].set_ylabel("tracking error (mm)")
+        axes[0][1].set_ylabel("valve command (V)")
+        for ax in axes[0]:
+            ax.set_xlabel("t (s)")
+            ax.legend(fontsize=7)
+        paths.append(save(fig, out / "reproduce-hydraulic-fig4.png"))
     return paths

@@ -1,0 +1,79 @@
+"""Each servo valve claim check fails on a crafted result that contradicts the claim."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+
+from rig.reproduce.hydraulic import FINDINGS, SPREAD_SEEDS, checks_of
+
+TASKS = ("test1", "test2", "test3", "load", *(f"spread{s}" for s in SPREAD_SEEDS))
+
+
+def holding() -> dict[str, dict[str, float]]:
+    """Indices for which every claim holds: BC-TD x2 better than PI (x4 in test 2), BC noise-sensitive."""
+    i: dict[str, dict[str, float]] = {}
+    for gains in ("paper", "tuned"):
+        for t in TASKS:
+            f = 4.0 if t == "test2" else 2.0
+            i[f"bc-td {gains} {t}"] = {"IAPE": 1e-3, "IMSE": 1e-7}
+            i[f"pi {gains} {t}"] = {"IAPE": f * 1e-3, "IMSE": f * 1e-7}
+    i["bc-td grid sim"] = {"IAPE": 1e-3, "IMSE": 2.0e-7}   # noise adds 1e-7
+    i["bc-td clean"] = {"IAPE": 1e-3, "IMSE": 1.0e-7}
+    i["bc noise"] = {"IAPE": 5e-3, "IMSE": 6.0e-6}         # noise adds 5e-6
+    i["bc clean"] = {"IAPE": 1e-3, "IMSE": 1.0e-6}
+    return i
+
+
+def test_all_claims_hold_on_the_holding_result():
+    assert all(checks_of(holding()).values())
+    assert set(checks_of(holding())) == set(FINDINGS)
+
+
+def _fails(i: dict, claim_start: str) -> None:
+    out = checks_of(i)
+    claim = next(c for c in out if c.startswith(claim_start))
+    assert not out[claim], claim
+
+
+@pytest.mark.parametrize("gains,claim", [("paper", "paper's gains"), ("tuned", "tuned alike: BC-TD beats PI on")])
+def test_beats_fails_when_pi_wins_one_index(gains, claim):
+    i = copy.deepcopy(holding())
+    i[f"pi {gains} test1"]["IMSE"] = 0.5e-7  # PI better on IMSE in test 1 only
+    _fails(i, claim)
+
+
+def test_larger_in_test_2_fails_when_the_advantage_is_flat():
+    i = copy.deepcopy(holding())
+    i["pi tuned test2"] = {"IAPE": 2e-3, "IMSE": 2e-7}  # same x2 as test 1
+    _fails(i, "tuned alike: BC-TD's advantage larger")
+
+
+def test_square_wave_fails_when_iape_ties_at_the_edge_but_pi_has_the_lower_imse():
+    # both IAPEs are the 10 mm edge itself: the old "IAPE within 30 %" check held for any law
+    i = copy.deepcopy(holding())
+    i["bc-td tuned test3"] = {"IAPE": 1e-2, "IMSE": 5e-7}
+    i["pi tuned test3"] = {"IAPE": 1e-2, "IMSE": 3e-7}
+    _fails(i, "tuned alike: BC-TD's IMSE lower than PI's on the square wave")
+
+
+@pytest.mark.parametrize("task,claim", [("spread2", "tuned alike: BC-TD beats PI under"),
+                                        ("load", "tuned alike: BC-TD beats PI with a 50 N load")])
+def test_held_out_claims_fail_when_pi_wins_there(task, claim):
+    i = copy.deepcopy(holding())
+    i[f"pi tuned {task}"] = {"IAPE": 0.5e-3, "IMSE": 0.5e-7}
+    _fails(i, claim)
+
+
+def test_noise_claim_fails_when_bc_is_worse_without_noise_too():
+    # the audit's case: BC is worse than BC-TD by the same amount with and without noise
+    i = copy.deepcopy(holding())
+    i["bc clean"]["IMSE"] = i["bc noise"]["IMSE"] - 1e-7
+    _fails(i, "noise:")
+
+
+def test_noise_claim_fails_when_noise_adds_equally_to_both():
+    i = copy.deepcopy(holding())
+    i["bc noise"]["IMSE"] = i["bc clean"]["IMSE"] + 1e-7
+    _fails(i, "noise:")
