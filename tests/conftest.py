@@ -95,8 +95,9 @@ def bus_stats(channel: str) -> dict | None:
         return None
 
 
-def wait_bus(channel: str, server: object, timeout: float = 20.0) -> dict:
-    """Wait until a bus server answers on ``channel``."""
+def wait_bus(channel: str, server: object, timeout: float = 60.0) -> dict:
+    """Wait until a bus server answers on ``channel`` (an ideal-timing server answers in idle
+    time, SCHED_IDLE: slowly when every core is busy)."""
     return wait_for(lambda: bus_stats(channel), f"the bus server on channel {channel!r}", timeout,
                     watch=[server])
 

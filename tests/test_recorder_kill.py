@@ -15,7 +15,7 @@ import time
 
 import can
 
-from conftest import wait_bus, wait_for
+from conftest import timeout_scale, wait_bus, wait_for
 from rig.bus import open_bus
 from rig.recording.reader import Truncation, iter_recorded, read_messages, recover
 from rig.recording.topics import RAW_TOPIC
@@ -50,7 +50,8 @@ def test_kill_9_of_the_recorder_loses_at_most_half_a_second(tmp_path):
         for proc in (recorder, server):
             if proc is not None and proc.poll() is None:
                 proc.send_signal(signal.SIGINT)
-                proc.wait(5)
+                # an ideal-timing server runs SCHED_IDLE: with every core busy its exit is slow
+                proc.wait(60 * timeout_scale())
     got = [int.from_bytes(bytes(m.data), "little")
            for m in read_messages(path, truncation=Truncation.STOP) if m.arbitration_id == 0x123]
     assert got == list(range(len(got))), "frames read back are a gapless prefix"

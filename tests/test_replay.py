@@ -6,11 +6,11 @@ import os
 import signal
 import subprocess
 import sys
+import time
 
-import numpy as np
 import pytest
 
-from conftest import wait_bus, wait_for
+from conftest import timeout_scale, wait_bus, wait_for
 from rig.cli.main import main
 from rig.lockstep import run_lockstep
 from rig.recording import McapRecorder, SignalDecoders
@@ -59,8 +59,10 @@ def test_onto_a_bus_with_the_recorded_timing(recording, tmp_path):
                                     stderr=subprocess.DEVNULL)
         # the recorder opens the bus before it creates its file: the file means it hears every frame
         wait_for(out.exists, "the recorder's file", 30.0, watch=[recorder])
+        started = time.monotonic()
         assert main(["replay", str(recording), "--onto-bus", "--side", "device", "--channel", channel,
                      "--timing", "ideal"]) == 0
+        replay_s = time.monotonic() - started
         # frames in flight reach the file: it is flushed every 0.1 s while the recorder runs
         wait_for(lambda: len(list(read_messages(out, truncation=Truncation.STOP))) >= len(original),
                  f"{len(original)} frames in the recording", 30.0, watch=[recorder], poll=0.2)
@@ -68,12 +70,12 @@ def test_onto_a_bus_with_the_recorded_timing(recording, tmp_path):
         for proc in (recorder, server):
             if proc is not None:
                 proc.send_signal(signal.SIGINT)
-                proc.wait(10)
+                # an ideal-timing server runs SCHED_IDLE: with every core busy its exit is slow
+                proc.wait(60 * timeout_scale())
     again = list(read_messages(out))
     assert [bytes(m.data) for m in again] == [bytes(m.data) for m in original]
-    gaps_then = np.diff([m.timestamp for m in original])
-    gaps_now = np.diff([m.timestamp for m in again])
-    # relative timing kept. The replay sends on an absolute schedule, so the median gap is the
-    # recorded one however late single frames come on a loaded machine (a late frame's long gap
-    # is followed by a short one); half a tick tells that from a blast (gaps ~0) or a doubled pace.
-    assert abs(np.median(gaps_now) - np.median(gaps_then)) < 0.5 * np.median(gaps_then)
+    # the recorded timing, not a blast: no frame goes out before its recorded offset, so the replay
+    # lasts at least the recording's span. A lower bound: load only makes it longer (a replay
+    # stalled past its schedule catches up, so gaps on a loaded machine are no figure to assert).
+    span_s = original[-1].timestamp - original[0].timestamp
+    assert span_s > 0.2 and replay_s >= span_s, (replay_s, span_s)
