@@ -153,14 +153,15 @@ def main() -> None:
         print(f"{dev:14s} {law:7s} {p['total']:8.1f} {1e3 / p['total']:6.1f}x {p['plant']:6.1f} "
               f"{p['law']:6.1f} {p['codec']:6.1f} {p['e2e']:6.1f} {p['rest']:6.1f}"
               f"  (goal >= 50x: {'ok' if 1e3 / p['total'] >= 50 else 'MISS'})")
-    eff2 = med["1 worker"] / (2 * med["dask 2"])
-    wall_1 = med["1 worker"] / args.runs  # s per run on one worker, the study's runs
-    proj = 10_000 * (wall_1 + o) / 64
+    # the projection takes CPU per run: on a core of its own a run's wall time is its CPU time
+    proj = 10_000 * (per_run + o) / 64
+    busy = {h: statistics.median(cpus[h]) / (statistics.median(walls[h]) * (1 if h == "1 worker" else 2))
+            for h in how}
+    print("CPU share the runs got of their workers' wall time (low: the machine was busy with others): "
+          + ", ".join(f"{h} {busy[h]:.0%}" for h in how))
     print(f"projection: 10,000 study runs on a 64-core cluster (one worker per core, each as fast as "
-          f"this one's): 10,000 x ({wall_1 * 1e3:.0f} ms per run + {o * 1e3:.2f} ms Dask overhead) / 64 "
-          f"= {proj:.0f} s ({proj / 60:.1f} min), plus the cluster's start-up; at this run's 2-worker "
-          f"Dask efficiency ({eff2:.0%}) instead: {10_000 * wall_1 / 64 / eff2:.0f} s")
-
+          f"this one's, no other load): 10,000 x ({per_run * 1e3:.0f} ms CPU per run + {o * 1e3:.2f} ms "
+          f"Dask overhead) / 64 = {proj:.0f} s ({proj / 60:.1f} min), plus the cluster's start-up")
 
 if __name__ == "__main__":
     main()
