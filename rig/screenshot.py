@@ -49,6 +49,9 @@ def render(rrd: str | os.PathLike, png: str | os.PathLike, *, size: tuple[int, i
     png.unlink(missing_ok=True)
     w, h = size
     cmd = ["xvfb-run", "-a", "-s", f"-screen 0 {w}x{h}x24", shutil.which("rerun"), "--renderer", "vulkan",
+           # a viewer of its own on loopback: with the default port taken, rerun hands the file to
+           # the viewer already there and exits
+           "--bind", "127.0.0.1", "--port", "auto",
            "--window-size", f"{w}x{h}", "--screenshot-to", os.fspath(png), os.fspath(rrd)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout,
                           env={**os.environ, "RERUN_ANALYTICS": "0"})

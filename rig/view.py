@@ -352,7 +352,11 @@ def layout(devices: Mapping[str, Mapping[str, Any]], runs: Sequence[str] = ("",)
         *[rrb.TextDocumentView(origin=f"{r}/summary", name=f"summary{f' ({r})' if r else ''}") for r in runs],
         rrb.Vertical(*[rrb.TextLogView(origin=f"{r}/events", name=f"events{f' ({r})' if r else ''}")
                        for r in runs]), name="summary and events"))
-    return rrb.Blueprint(rrb.Tabs(*tabs, active_tab=active),
+    # Rerun matches a tab name against views only: a container tab goes by its index
+    index = next((i for i, t in enumerate(tabs) if t.name == active), None)
+    if active is not None and index is None:
+        raise ValueError(f"no tab {active!r}; the tabs are {[t.name for t in tabs]}")
+    return rrb.Blueprint(rrb.Tabs(*tabs, active_tab=index),
                          rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
                          rrb.TimePanel(state="collapsed", timeline="time"))
 
