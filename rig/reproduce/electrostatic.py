@@ -9,6 +9,7 @@ barrier does not guarantee it.
 
 from __future__ import annotations
 
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -58,15 +59,54 @@ def in_barrier(r: CaseResult) -> bool:
     return bool(np.all((z1 > -(gains.ka - gains.margin)) & (z1 < gains.kb - gains.margin)))
 
 
-def checks(r: dict[str, CaseResult]) -> dict[str, bool]:
-    blf = [v for k, v in r.items() if k.startswith("blf")]
-    return {"no contact with any barrier law, every task": all(margin(v) > 0 for v in blf),
+REGION_LOADS = (0.0, 0.1, 0.15, 0.2, 0.25, 0.3, 0.5)  # unmodelled load, of the spring force at full gap
+REGION_TRANSITIONS = (0.5, 1.0, 3.0, 10.0)          # quintic move from 1 to 1.7, tau
+REGION_LAWS = ("blf-of", "quad-of")
+
+
+@lru_cache(maxsize=1)
+def region() -> dict[str, np.ndarray]:
+    """Min margin (g0; 0 = contact) per law over load x transition time: where the barrier claim holds."""
+    from rig.sweep import barrier_region
+    return barrier_region(REGION_LAWS, REGION_LOADS, REGION_TRANSITIONS)
+
+
+def checks_of(margins: dict[str, float], final: dict[str, float], inside: dict[str, bool],
+              grid: dict[str, np.ndarray]) -> dict[str, bool]:
+    """The paper's claims on per-run margins, final errors, in-barrier flags and the region grid."""
+    blf, quad = grid["blf-of"], grid["quad-of"]
+    contrast = (blf > 0) & (quad <= 0)
+    return {"no contact with any barrier law, every paper task (the quadratic laws need not touch there)":
+                all(v > 0 for k, v in margins.items() if k.startswith("blf")),
             "error decays (final mean |e| < 5e-3) without noise":
-                all(final_error(r[f"{law} {sc}"]) < 5e-3 for sc in SETPOINTS for law in ("blf-fs", "blf-of")),
+                all(final[f"{law} {sc}"] < 5e-3 for sc in SETPOINTS for law in ("blf-fs", "blf-of")),
             "with noise: inside the narrowed barrier":
-                all(in_barrier(r[f"{law} {sc}"]) for sc in NOISE for law in ("blf-fs", "blf-of")),
-            "quadratic law comes closer to an electrode than the barrier law (sp1.7-load, output feedback)":
-                margin(r["quad-of sp1.7-load"]) < margin(r["blf-of sp1.7-load"])}
+                all(inside[f"{law} {sc}"] for sc in NOISE for law in ("blf-fs", "blf-of")),
+            "region: the barrier law never touches where the quadratic law keeps its margin":
+                not bool(np.any((blf <= 0) & (quad > 0))),
+            "region: the barrier law keeps its margin where the quadratic law touches, in 3 cells or more":
+                int(contrast.sum()) >= 3}
+
+
+FINDINGS = {"no contact with any barrier law, every paper task (the quadratic laws need not touch there)": True,
+            "error decays (final mean |e| < 5e-3) without noise": True,
+            "with noise: inside the narrowed barrier": True,
+            "region: the barrier law never touches where the quadratic law keeps its margin": True,
+            "region: the barrier law keeps its margin where the quadratic law touches, in 3 cells or more": False}
+
+
+def checks(r: dict[str, CaseResult]) -> dict[str, bool]:
+    return checks_of({k: margin(v) for k, v in r.items()}, {k: final_error(v) for k, v in r.items()},
+                     {k: in_barrier(v) for k, v in r.items()}, region())
+
+
+def region_table(grid: dict[str, np.ndarray]) -> str:
+    rows = []
+    for i, load in enumerate(REGION_LOADS):
+        rows.append([f"{load:g}", *[" / ".join("touch" if grid[law][i, j] <= 0 else f"{grid[law][i, j]:.3f}"
+                                               for law in REGION_LAWS) for j in range(len(REGION_TRANSITIONS))]])
+    return "\n".join([f"Barrier region: move 1 -> 1.7, min margin (g0) {' / '.join(REGION_LAWS)}, 20 tau",
+                      format_table(["load \\ transition (tau)", *[f"{t:g}" for t in REGION_TRANSITIONS]], rows)])
 
 
 def table(r: dict[str, CaseResult]) -> str:
@@ -75,7 +115,8 @@ def table(r: dict[str, CaseResult]) -> str:
     return "\n".join(["Electrostatic actuator, 100 tau per task, estimates 30 % off, through the frames",
                       format_table(["law / task", "min margin (g0)", "final |e| (x1)", "in barrier",
                                     ""], rows),
-                      "margin: smallest distance to an insulating layer (d = 0.1 g0) over the run"])
+                      "margin: smallest distance to an insulating layer (d = 0.1 g0) over the run",
+                      "", region_table(region())])
 
 
 def plots(r: dict[str, CaseResult], out: Path) -> list[Path]:
@@ -94,4 +135,16 @@ def plots(r: dict[str, CaseResult], out: Path) -> list[Path]:
         ax.set_xlabel("tau")
         ax.set_ylabel("x1 = x / g0")
         ax.legend(fontsize=6)
-    return [save(fig, out / "electrostatic_tasks.png")]
+    paths = [save(fig, out / "reproduce-electrostatic-tasks.png")]
+    grid = region()
+    fig, axes = figure(1, len(REGION_LAWS))
+    for ax, law in zip(axes[0], REGION_LAWS):
+        im = ax.imshow(grid[law], origin="lower", cmap="RdYlGn", vmin=0, vmax=0.2, aspect="auto")
+        ax.set_xticks(range(len(REGION_TRANSITIONS)), [f"{t:g}" for t in REGION_TRANSITIONS])
+        ax.set_yticks(range(len(REGION_LOADS)), [f"{x:g}" for x in REGION_LOADS])
+        ax.set_xlabel("transition time to 1.7 (tau)")
+        ax.set_ylabel("unmodelled load")
+        ax.set_title(f"{law}: min margin (g0), red = contact", fontsize=9)
+        fig.colorbar(im, ax=ax)
+    paths.append(save(fig, out / "reproduce-electrostatic-region.png"))
+    return paths

@@ -40,11 +40,27 @@ def rms_percent(r: CaseResult, axis: str) -> float:
     return 100.0 * r.indices[f"RMS_{axis}"] / AMPLITUDE[axis]
 
 
+def checks_of(rms: dict[str, dict[str, float]], obs: dict[str, float]) -> dict[str, bool]:
+    """Claims on the RMS errors (% of amplitude, per label and axis) and observer errors per label."""
+    dist = ("sine", "random")
+    return {"rbf-bs: RMS error < 1 % of amplitude on both axes, both disturbances":
+                all(rms[f"rbf-bs {sc}"][a] < 1.0 for sc in dist for a in "xy"),
+            "rbf-bs: RMS error at most a quarter of PD's, both axes, both disturbances":
+                all(rms[f"rbf-bs {sc}"][a] <= 0.25 * rms[f"pd {sc}"][a] for sc in dist for a in "xy"),
+            "observer position error bounded (< 1e-3)": all(obs[f"rbf-bs {sc}"] < 1e-3 for sc in dist),
+            "random disturbance: larger error than the sinusoidal one (the paper), by 10 % or more":
+                all(rms["rbf-bs random"][a] > 1.1 * rms["rbf-bs sine"][a] for a in "xy")}
+
+
+FINDINGS = {"rbf-bs: RMS error < 1 % of amplitude on both axes, both disturbances": True,
+            "rbf-bs: RMS error at most a quarter of PD's, both axes, both disturbances": True,
+            "observer position error bounded (< 1e-3)": True,
+            "random disturbance: larger error than the sinusoidal one (the paper), by 10 % or more": False}
+
+
 def checks(r: dict[str, CaseResult]) -> dict[str, bool]:
-    ok = all(rms_percent(r[f"rbf-bs {sc}"], a) < 2.0 for sc in ("sine", "random") for a in "xy")
-    return {"rbf-bs: RMS error < 2 % of amplitude on both axes, both disturbances": ok,
-            "observer position error bounded (< 1e-3)":
-                all(observer_error(r[f"rbf-bs {sc}"]) < 1e-3 for sc in ("sine", "random"))}
+    return checks_of({k: {a: rms_percent(v, a) for a in "xy"} for k, v in r.items()},
+                     {k: observer_error(v) for k, v in r.items()})
 
 
 def table(r: dict[str, CaseResult]) -> str:
@@ -72,4 +88,4 @@ def plots(r: dict[str, CaseResult], out: Path) -> list[Path]:
         ax.set_ylabel("tracking error")
         ax.set_xlabel("tau")
         ax.legend(fontsize=7)
-    return [save(fig, out / "gyro_tracking.png")]
+    return [save(fig, out / "reproduce-gyro-tracking.png")]

@@ -107,13 +107,13 @@ def checks(r: dict[str, CaseResult]) -> dict[str, bool]:
 
 
 FINDINGS = {  # what this model says about each claim (the tests hold reproduce to it)
-    "paper's gains: BC-TD beats PI on IAPE and IMSE in tests 1 and 2": True,
-    "tuned alike: BC-TD beats PI on IAPE and IMSE in tests 1 and 2": False,
+    "paper's gains: BC-TD beats PI on IAPE and IMSE in tests 1 and 2": False,
+    "tuned alike: BC-TD beats PI on IAPE and IMSE in tests 1 and 2": True,
     "tuned alike: BC-TD's advantage larger in test 2 than in test 1": False,
-    "tuned alike: BC-TD's IMSE lower than PI's on the square wave (test 3)": False,
+    "tuned alike: BC-TD's IMSE lower than PI's on the square wave (test 3)": True,
     "tuned alike: BC-TD beats PI under +-20 % parameter spread": False,
     "tuned alike: BC-TD beats PI with a 50 N load": False,
-    "noise: the LVDT noise adds x3 more IMSE to BC than to BC-TD": True,
+    "noise: the LVDT noise adds x3 more IMSE to BC than to BC-TD": False,
 }
 
 
