@@ -54,13 +54,19 @@ def device_loop(bus: can.BusABC, fw: DeviceFirmware, *, duration_s: float | None
     max_ticks = None if duration_s is None else int(round(duration_s * 1000))
     seen_events = 0
     clock.start()
+    waited = True
     while not stop.set:
         wait = clock.remaining_s()
         if wait > 0:
+            waited = True
             msg = bus.recv(timeout=wait)
             if msg is not None:
                 fw.on_message(msg)
             continue
+        if not waited:  # behind schedule (a slow machine): frames that arrived still count
+            while (msg := bus.recv(timeout=0)) is not None:
+                fw.on_message(msg)
+        waited = False
         clock.begin_tick()
         for frame in fw.tick():
             _send(bus, frame)
@@ -103,6 +109,7 @@ def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float 
     the law's monitor values to ``indices``.
     """
     first_frame_timeout_s = scaled(first_frame_timeout_s)
+    max_age_s = scaled(max_age_s)  # a slower machine takes longer from the kernel's stamp to here
     compute = StatsRing()
     skipped_at: list[float] = []  # bus timestamps of skipped sensor frames (the first SKIPPED_KEEP)
     answered_age_max = 0.0

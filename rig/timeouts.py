@@ -3,7 +3,9 @@
 A part's start-up (Python imports, opening a bus, a first frame) takes longer on
 a slow machine: in the QEMU guest of the SocketCAN tests about 15x the host's.
 ``HILRIG_TIMEOUT_SCALE`` (a number >= 1, default 1) multiplies every such
-deadline; deadlines of the control loop itself (periods, watchdogs) do not scale.
+deadline, and the controller's bound on a sample's age (one period here: on a
+slower machine a frame's trip from the kernel to the law takes that much
+longer).  The control period and the device's watchdog do not scale.
 """
 
 from __future__ import annotations
