@@ -125,7 +125,8 @@ def test_garbage_in_the_servers_fifo_never_kills_it(rt):
         port = honest.tx._direct
         server_fifo = None
         for i in range(direct.MAX_NODES):
-            state, _pid, tok = direct.SLOT.unpack_from(port._map, direct.HEAD.size + i * direct.SLOT.size)
+            off = direct.HEAD.size + i * direct.SLOT.size
+            state, _pid, tok = direct.SLOT.unpack_from(port._map, off)
             if state == direct._COUNTER:
                 server_fifo = os.open(direct.fifo_dir("t") / f"{tok:016x}",
                                       os.O_WRONLY | os.O_NONBLOCK)

@@ -225,7 +225,8 @@ def test_a_runtime_dir_that_is_not_private_is_refused(tmp_path, monkeypatch, mod
 
 
 def test_links_in_the_runtime_dir_are_never_followed(rt, tmp_path):
-    """Links where the bus makes its table, FIFO folder and log: replaced or refused, never followed."""
+    """Links where the bus makes its table, FIFO folder, lock and log: replaced or refused,
+    never followed."""
     precious, folder, created = _victims(tmp_path)
     (rt / "t.bus.tmp").symlink_to(precious)
     (rt / "t.bus").symlink_to(precious)

@@ -101,6 +101,10 @@ def format_stats(st: dict) -> str:
              f"since start: {100 * st['load_total']:6.2f} %",
              f"  frames    {st['frames']}   waiting: {st['pending']}",
              "  errors    " + "  ".join(f"{k} {v}" for k, v in st["errors"].items())]
+    if st.get("rx_overruns_by_pid"):  # the readers that lost frames (a full receive FIFO)
+        lines.append("  overruns  " + "  ".join(
+            f"pid {pid}{' (server)' if int(pid) == st.get('server_pid') else ''}: {n}"
+            for pid, n in st["rx_overruns_by_pid"].items()))
     if st["per_id"]:
         lines.append("  ID          frames")
         lines += [f"  {key:<10} {n:>7}" for key, n in st["per_id"].items()]

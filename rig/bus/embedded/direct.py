@@ -210,7 +210,8 @@ class DirectPort:
     def _take_slot(self) -> int:
         m, pid = self._map, os.getpid()
         # never-used slots first: a freed one keeps its reader's overruns for the server
-        free = [i for i in range(MAX_NODES) if SLOT.unpack_from(m, HEAD.size + i * SLOT.size)[1] == 0]
+        free = [i for i in range(MAX_NODES)
+                if SLOT.unpack_from(m, HEAD.size + i * SLOT.size)[1] == 0]
         for i in free + [i for i in range(MAX_NODES) if i not in free]:
             off = HEAD.size + i * SLOT.size
             state, owner, _ = SLOT.unpack_from(m, off)
@@ -277,7 +278,8 @@ class DirectPort:
     def _open_peer(self, tok: int) -> int | None:
         """The write end of ``tok``'s FIFO, non-blocking; None if it is no live FIFO."""
         try:
-            fd = os.open(fifo_dir(self.channel) / f"{tok:016x}", os.O_WRONLY | os.O_NONBLOCK | _OPEN)
+            fd = os.open(fifo_dir(self.channel) / f"{tok:016x}",
+                         os.O_WRONLY | os.O_NONBLOCK | _OPEN)
         except OSError:  # ENXIO: no reader; ENOENT: gone: a dead node's slot
             return None
         if not stat.S_ISFIFO(os.fstat(fd).st_mode):
