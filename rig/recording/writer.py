@@ -16,7 +16,7 @@ from types import TracebackType
 from typing import Any, Callable, Mapping
 
 import can
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType, IndexType, Writer
 
 from rig.errors import FrameError, RecordingError
 from rig.recording.reader import seconds_to_ns
@@ -25,6 +25,7 @@ from rig.recording.signals import SignalDecoders
 from rig.recording.topics import EVENTS_TOPIC, RAW_TOPIC, TIMING_TOPIC
 
 PROFILE = "hilrig"
+INDEXES = IndexType.CHUNK | IndexType.ATTACHMENT | IndexType.METADATA
 DBC_MEDIA_TYPE = "application/x-dbc"  # no registered type exists; the common one
 
 
@@ -88,8 +89,11 @@ class McapRecorder:
             self._stream = open(self.path, "wb")
         except OSError as exc:
             raise RecordingError(f"cannot create recording {self.path}: {exc}") from exc
+        # no per-chunk message index records: optional in MCAP (readers scan a chunk they
+        # open), they were 60 % of the file, and their offsets kept in memory for the summary
+        # grew the recorder by ~3 kB/s; the chunk, attachment and metadata indexes stay
         w = self._writer = Writer(self._stream, chunk_size=self.chunk_size,
-                                  compression=self.compression.value)
+                                  compression=self.compression.value, index_types=INDEXES)
         w.start(profile=PROFILE, library="hilrig")
         fixed = rig_schemas()
         self._raw = self._channel(RAW_TOPIC, fixed["CanFrame"])
