@@ -23,9 +23,14 @@ DEVICES = ("hydraulic", "gyro", "electrostatic")
 def record(tmp: Path, device: str, *extra: str) -> Path:
     out = tmp / "-".join((device, *extra)).replace("--", "")
     out.mkdir()
-    subprocess.run(["rig", "run", device, "--duration", "4", "--out", str(out), *extra], check=True,
-                   stdout=subprocess.DEVNULL)
-    return next(out.glob("*.mcap"))
+    for attempt in range(3):  # a run on a busy machine may fail to start its bus in time: again
+        done = subprocess.run(["rig", "run", device, "--duration", "4", "--out", str(out), *extra],
+                              stdout=subprocess.DEVNULL)
+        if done.returncode == 0:
+            return next(out.glob("*.mcap"))
+        for f in out.glob("*.mcap"):
+            f.unlink()
+    raise SystemExit(f"rig run {device} {' '.join(extra)} failed 3 times")
 
 
 def shot(png: Path, *args: str) -> None:
