@@ -5,13 +5,20 @@ with a heartbeat, enable/disable by the command frame, zero-order hold of the
 latest valid command, a command watchdog with a latched fail-safe state,
 E2E checks on the command, EMCY frames on every fault, a status frame; an
 SDO server on its object dictionary (the EDS, :mod:`firmware_sim.od`).
+Two cycles: device-clocked (TPDO1 transmission type 0xFE: the board samples
+and sends on its own 1 ms clock) or SYNC-driven (type 1..240: the board
+samples on the SYNC, 0x080, and applies the command received in the cycle at
+the next SYNC); the 1 ms clock keeps the heartbeat, the status and the
+watchdog, which also trips on missing SYNCs.
 CiA 301: PDOs (sensors, status) only in OPERATIONAL; SDO in PRE-OPERATIONAL
 and OPERATIONAL; EMCY on a change of the error state (docs/canopen.md).
 
 The node never touches a bus or a clock: :meth:`DeviceFirmware.on_message`
 takes received frames and :meth:`DeviceFirmware.tick` returns the frames of
-one 1 ms tick.  The real-time runner calls them from the clock; the lockstep
-runner from simulated time; both exchange the same encoded frames.
+one 1 ms tick; in the SYNC cycle :meth:`DeviceFirmware.drain` takes the
+frames a SYNC made (its TPDO), to send at once.  The real-time runner calls
+them from the clock; the lockstep runner from simulated time; both exchange
+the same encoded frames.
 """
 
 from __future__ import annotations
@@ -44,6 +51,9 @@ class Device(TypingProtocol):
     def limit_faults(self) -> set[int]: ...
 
 
+CYCLES = ("device", "sync")
+
+
 @dataclass(frozen=True)
 class FirmwareConfig:
     """Settings of the board's firmware; times in ticks of 1 ms."""
@@ -55,8 +65,11 @@ class FirmwareConfig:
     e2e_error_limit: int = 5        # consecutive invalid commands before an E2E EMCY
     auto_start: bool = False        # go operational at boot, without an NMT start
     sensor_stuck_ticks: int | None = None  # frozen this long: implausible (None: 50 with noisy sensors)
+    cycle: str = "device"           # at boot: "device" (own 1 ms clock) or "sync" (0x1800 sub 2)
 
     def __post_init__(self) -> None:
+        if self.cycle not in CYCLES:
+            raise ConfigError(f"cycle must be one of {', '.join(CYCLES)}, got {self.cycle!r}")
         for name in ("watchdog_ticks", "heartbeat_ticks", "status_ticks", "e2e_error_limit"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"firmware setting {name} must be >= 1, got {getattr(self, name)}")
@@ -76,6 +89,7 @@ class FirmwareCounters:
     bad_frames: int = 0       # unknown to this node's protocol, wrong DLC, undecodable
     range_errors: int = 0
     emcy_sent: int = 0
+    syncs: int = 0            # SYNC frames taken (after boot-up)
 
 
 class DeviceFirmware:
@@ -124,6 +138,9 @@ class DeviceFirmware:
         self.e2e_error_limit = self.config.e2e_error_limit
         self.heartbeat_ms = self.config.heartbeat_ticks
         self._heartbeat_due = 0
+        self.tpdo_type = 1 if self.config.cycle == "sync" else board_od.DEVICE_CLOCKED  # 0x1800 sub 2
+        self._syncs_in_cycle = 0          # SYNCs since the last TPDO (type n: every n-th)
+        self._last_sync_tick: int | None = None
         self.error_history: list[int] = []   # 0x1003, newest first
         self._last_data: dict[int, bytes] = {}  # frame ID -> data of the last PDO sent
 
@@ -189,6 +206,8 @@ class DeviceFirmware:
             self._on_command(bytes(msg.data))
         elif fid == self._sdo_rx and not msg.is_extended_id:
             self._on_sdo(bytes(msg.data))
+        elif fid == board_od.SYNC_COB_ID and not msg.is_extended_id:
+            self._on_sync(len(msg.data))
         # every other frame belongs to another node: a real board ignores it
 
     def _on_sdo(self, data: bytes) -> None:
@@ -198,6 +217,43 @@ class DeviceFirmware:
         if reply is not None:  # sent with the next tick's frames
             self._pending.append(can.Message(arbitration_id=self._sdo_tx, data=reply,
                                              is_extended_id=False))
+
+    @property
+    def sync_mode(self) -> bool:
+        """Whether the cycle runs on the SYNC (TPDO1 transmission type 1..240)."""
+        return self.tpdo_type in board_od.SYNC_TYPES
+
+    def set_tpdo_type(self, value: int) -> None:
+        """0x1800 sub 2: 1..240 the SYNC cycle (TPDO on every n-th SYNC), 0xFE/0xFF the own clock."""
+        was = self.sync_mode
+        self.tpdo_type = value
+        self._syncs_in_cycle = 0
+        if self.sync_mode != was:
+            self._last_sync_tick = self.counters.ticks  # the first SYNC gets a whole watchdog time
+            self._event(f"cycle: {'SYNC' if self.sync_mode else 'device clock'} "
+                        f"(TPDO1 transmission type 0x{value:02X})")
+
+    def _on_sync(self, dlc: int) -> None:
+        """A SYNC: in the SYNC cycle, apply the cycle's command, step, sample, send the TPDO."""
+        if not self._booted:
+            return  # not powered up yet
+        if dlc > 1:  # 0 bytes, or 1 with a counter (0x1019, not kept here)
+            self.counters.bad_frames += 1
+            return
+        self.counters.syncs += 1
+        self._last_sync_tick = self.counters.ticks
+        if not self.sync_mode:
+            return  # a device-clocked board takes no notice of SYNC
+        self._syncs_in_cycle += 1
+        send = self._syncs_in_cycle >= self.tpdo_type
+        if send:
+            self._syncs_in_cycle = 0
+        self._cycle(self.counters.ticks, self._pending, tpdo=send, watch=False)
+
+    def drain(self) -> list[can.Message]:
+        """The frames made since the last tick (a SYNC's TPDO, SDO replies), to send now."""
+        out, self._pending = self._pending, []
+        return out
 
     def _on_nmt(self, data: bytes) -> None:
         try:
@@ -286,18 +342,10 @@ class DeviceFirmware:
                           else NmtState.PRE_OPERATIONAL)
         if FaultCode.E2E in self.faults and self._consecutive_invalid == 0:
             self.faults.discard(FaultCode.E2E)  # valid commands again: the E2E fault clears
-        if self.enabled:
-            self._apply_command(k)
-        self.device.step()
-        self._check_limits()
-        if self.nmt == NmtState.OPERATIONAL:
-            samples = self.device.sense()
-            why = self._plausibility.check(samples)
-            if why:
-                self._event(f"sensor implausible: {why}")
-                self._trip(FaultCode.SENSOR)
-            out.append(self._frame(self.proto.sensors, samples, "sensors"))
-            self._awaiting_command = self.enabled
+        if not self.sync_mode:
+            self._cycle(k, out, tpdo=True, watch=True)
+        elif self.enabled:
+            self._watch_sync(k)
         if self.heartbeat_ms and k >= self._heartbeat_due:
             self._heartbeat_due = k + self.heartbeat_ms
             out.append(self._heartbeat(self.nmt))
@@ -308,7 +356,23 @@ class DeviceFirmware:
         self.counters.ticks += 1
         return out
 
-    def _apply_command(self, k: int) -> None:
+    def _cycle(self, k: int, out: list[can.Message], *, tpdo: bool, watch: bool) -> None:
+        """One control cycle: the held command, one model step, the sample and its TPDO."""
+        if self.enabled:
+            self._apply_command(k, watch)
+        self.device.step()
+        self._check_limits()
+        if self.nmt == NmtState.OPERATIONAL:
+            samples = self.device.sense()
+            why = self._plausibility.check(samples)
+            if why:
+                self._event(f"sensor implausible: {why}")
+                self._trip(FaultCode.SENSOR)
+            if tpdo:
+                out.append(self._frame(self.proto.sensors, samples, "sensors"))
+                self._awaiting_command = self.enabled
+
+    def _apply_command(self, k: int, watch: bool) -> None:
         cmd, self._fresh_command = self._fresh_command, None
         if cmd is not None:
             self._check_range(cmd)
@@ -316,9 +380,22 @@ class DeviceFirmware:
             return
         if self._awaiting_command:
             self.counters.deadline_misses += 1  # hold the previous command
+        if watch:
+            self._check_watchdog(k)
+
+    def _check_watchdog(self, k: int) -> None:
         last = self._last_valid_tick if self._last_valid_tick is not None else k
         if k - last >= self.watchdog_ticks:
             self._trip(FaultCode.WATCHDOG, float(k - last))
+
+    def _watch_sync(self, k: int) -> None:
+        """The SYNC cycle's watchdog, on the 1 ms clock: no SYNC, or no command, for 0x2000 ms."""
+        last = self._last_sync_tick if self._last_sync_tick is not None else self._last_valid_tick
+        if last is not None and k - last >= self.watchdog_ticks and FaultCode.WATCHDOG not in self.faults:
+            self._event(f"no SYNC for {k - last} ms")
+            self._trip(FaultCode.WATCHDOG, float(k - last))
+            return
+        self._check_watchdog(k)
 
     def _check_range(self, cmd: Mapping[str, float]) -> None:
         for name, (lo, hi) in self._cmd.ranges.items():

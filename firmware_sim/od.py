@@ -1,7 +1,7 @@
 """The boards' CANopen object dictionaries: generated EDS files (CiA 306) and their live values.
 
 One description makes each EDS: the device's DBC (PDO COB-IDs, mappings, cycle
-times, signal types and factors) plus :data:`BOARDS` (identity) and the
+times, signal types and factors) plus the device's spec (identity, :mod:`rig.devices`) and the
 firmware's own settings and counters.  The files live beside the DBCs in
 ``rig/protocol/eds/<device>.eds``; regenerate them with
 ``python -m firmware_sim.od`` (a test fails when a file differs from what this
@@ -14,6 +14,7 @@ runs on the 1 kHz tick.
 
 from __future__ import annotations
 
+import io
 import math
 import sys
 from dataclasses import MISSING, dataclass, fields
@@ -24,8 +25,8 @@ from typing import TYPE_CHECKING, Any, Iterator
 import canopen
 from canopen.objectdictionary import ODVariable, ObjectDictionary
 
-from rig import __version__
-from rig.protocol import DEFAULT_NODE_IDS, DEVICES, load_database
+from rig import __version__, devices
+from rig.protocol import DEVICES, load_database
 from rig.states import FAIL_SAFE_FAULTS, fault_bits
 
 if TYPE_CHECKING:
@@ -52,6 +53,12 @@ RPDO_DATA = 0x2200   # + RPDO number - 1: the values of the last valid RPDO rece
 
 ERROR_HISTORY_LEN = 8  # 0x1003 sub-indices
 
+SYNC_COB_ID = 0x080     # 0x1005: the SYNC the boards consume (exactly 0x080; EMCY is 0x080 + node)
+SYNC_TPDO = 0x1800      # TPDO1 (the sensors): its transmission type (sub 2) picks the cycle
+DEVICE_CLOCKED = 0xFE   # transmission type of an event-driven PDO: the board's own 1 ms clock
+SYNC_TYPES = range(1, 241)  # synchronous, cyclic: on every n-th SYNC (CiA 301)
+EVENT_TYPES = (0xFE, 0xFF)
+
 
 @dataclass(frozen=True)
 class Board:
@@ -61,8 +68,10 @@ class Board:
     device_type: int = 0  # 0x1000: no CiA device profile is implemented
 
 
-BOARDS = {"hydraulic": Board(product_code=1), "gyro": Board(product_code=2),
-          "electrostatic": Board(product_code=3)}
+def board(device: str) -> Board:
+    return Board(product_code=devices.get(device).product_code)
+
+
 VENDOR_ID = 0x00000000  # not CiA-assigned: an emulator
 REVISION = (lambda v: (int(v[0]) << 16) | int(v[1]))(__version__.split("."))
 
@@ -145,7 +154,11 @@ def pdo_layout(message: Any, data_index: int) -> list[tuple[int, int, int]]:
 def _pdo_objects(comm_index: int, map_index: int, data_index: int, message: Any,
                  default_node: int, what: str) -> list[Obj]:
     cob = f"$NODEID+0x{message.frame_id - default_node:X}"
-    comm = [_u32("COB-ID", cob), _u8("Transmission type", 0xFE, "ro")]
+    if comm_index == SYNC_TPDO:  # the cycle: 1 = on every SYNC, 0xFE = the board's own 1 ms clock
+        kind = Entry("Transmission type", UNSIGNED8, "rw", f"0x{DEVICE_CLOCKED:02X}", low=1, high=0xFF)
+    else:
+        kind = _u8("Transmission type", DEVICE_CLOCKED, "ro")
+    comm = [_u32("COB-ID", cob), kind]
     if comm_index >= 0x1800:
         comm += [Entry("Inhibit time", UNSIGNED16, "ro", "0", unit="100 us"),
                  Entry("Event timer", UNSIGNED16, "ro", str(message.cycle_time or 0), unit="ms",
@@ -170,8 +183,7 @@ def _pdo_objects(comm_index: int, map_index: int, data_index: int, message: Any,
 
 def _option_entries(device: str) -> list[Entry]:
     """The scenario's device options a board would have as settings (read-only here)."""
-    from rig import registry
-    options_cls = registry.device_module(device).DeviceOptions
+    options_cls = devices.get(device).board_module().DeviceOptions
     out = []
     for f in fields(options_cls):
         default = f.default if f.default is not MISSING else None
@@ -189,20 +201,21 @@ def _option_entries(device: str) -> list[Entry]:
 def objects(device: str) -> list[Obj]:
     """The object dictionary of ``device``, in index order."""
     from firmware_sim.firmware import FirmwareConfig, FirmwareCounters
-    default_node = DEFAULT_NODE_IDS[device]
+    default_node = devices.get(device).node_id
     db = load_database(device)
     by_role = {m.name.rsplit("_", 1)[-1]: m for m in db.messages}
     board_node = by_role["Sensors"].senders[0]
-    board = BOARDS[device]
+    ident = board(device)
     cfg = FirmwareConfig()
     objs = [
-        Obj(0x1000, "Device type", (_u32("Device type", board.device_type),)),
+        Obj(0x1000, "Device type", (_u32("Device type", ident.device_type),)),
         Obj(0x1001, "Error register", (Entry("Error register", UNSIGNED8, "ro", "0"),)),
         # sub 0 takes only 0 (which clears the history), as CiA 301 says
         Obj(0x1003, "Pre-defined error field",
             (Entry("Number of errors", UNSIGNED8, "rw", "0", low=0, high=0),
              *(_u32(f"Standard error field {i}", 0) for i in range(1, ERROR_HISTORY_LEN + 1))),
             ARRAY),
+        Obj(0x1005, "COB-ID SYNC", (_u32("COB-ID SYNC", SYNC_COB_ID),)),  # bit 30 clear: consumer
         Obj(0x1008, "Manufacturer device name",
             (Entry("Manufacturer device name", VISIBLE_STRING, "const", board_node),)),
         Obj(0x1009, "Manufacturer hardware version",
@@ -215,7 +228,7 @@ def objects(device: str) -> list[Obj]:
             (Entry("Producer heartbeat time", UNSIGNED16, "rw", str(by_role["Heartbeat"].cycle_time),
                    low=0, high=65535, unit="ms"),)),
         _record(0x1018, "Identity object",
-                [_u32("Vendor-ID", VENDOR_ID), _u32("Product code", board.product_code),
+                [_u32("Vendor-ID", VENDOR_ID), _u32("Product code", ident.product_code),
                  _u32("Revision number", REVISION), _u32("Serial number", 0)]),
         _record(0x1200, "SDO server parameter",
                 [_u32("COB-ID client to server", "$NODEID+0x600"),
@@ -273,7 +286,7 @@ def eds_text(device: str) -> str:
              "CreatedBy=python -m firmware_sim.od (from the DBC; do not edit)", "",
              "[DeviceInfo]", "VendorName=hilrig", f"VendorNumber=0x{VENDOR_ID:08X}",
              f"ProductName={db.nodes[1].comment or device}",
-             f"ProductNumber=0x{BOARDS[device].product_code:08X}",
+             f"ProductNumber=0x{board(device).product_code:08X}",
              f"RevisionNumber=0x{REVISION:08X}", "OrderCode=",
              *(f"BaudRate_{r}={int(r == 1000)}" for r in (10, 20, 50, 125, 250, 500, 800, 1000)),
              "SimpleBootUpMaster=0", "SimpleBootUpSlave=0", "Granularity=0",
@@ -297,17 +310,16 @@ def eds_text(device: str) -> str:
     return "\n".join(lines)
 
 
-def eds_path(device: str) -> Path:
-    """The EDS file of ``device``, beside its DBC."""
-    if device not in DEVICES:
-        raise ValueError(f"unknown device {device!r}")
-    return EDS_DIR / f"{device}.eds"
+def eds_path(device: str) -> Path | None:
+    """The EDS file of ``device`` (None: its spec ships none, :func:`load_od` generates it)."""
+    return devices.get(device).eds
 
 
 @lru_cache(maxsize=None)
 def load_od(device: str, node_id: int) -> ObjectDictionary:
     """``device``'s EDS parsed by ``canopen.import_od`` at ``node_id`` (shared: read only)."""
-    return canopen.import_od(str(eds_path(device)), node_id)
+    path = eds_path(device)
+    return canopen.import_od(str(path) if path is not None else io.StringIO(eds_text(device)), node_id)
 
 
 class BoardObjects:
@@ -336,6 +348,10 @@ class BoardObjects:
             return fw.error_history[sub - 1]
         if ix == 0x1017:
             return fw.heartbeat_ms
+        if ix == SYNC_TPDO and sub == 2:
+            return fw.tpdo_type
+        if ix == 0x1400 and sub == 2:  # the command acts at the next SYNC in sync mode
+            return 1 if fw.sync_mode else DEVICE_CLOCKED
         if ix == WATCHDOG_TIME:
             return fw.watchdog_ticks
         if ix == E2E_ERROR_LIMIT:
@@ -363,6 +379,10 @@ class BoardObjects:
             fw.error_history.clear()  # only 0 is in range (the EDS's limits)
         elif ix == 0x1017:
             fw.set_heartbeat_ms(int(value))
+        elif ix == SYNC_TPDO and var.subindex == 2:
+            if int(value) not in SYNC_TYPES and int(value) not in EVENT_TYPES:
+                raise canopen.SdoAbortedError(0x06090030)  # 241..253: reserved or RTR-only
+            fw.set_tpdo_type(int(value))
         elif ix == WATCHDOG_TIME:
             fw.watchdog_ticks = int(value)
         elif ix == E2E_ERROR_LIMIT:

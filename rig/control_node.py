@@ -8,12 +8,25 @@ counts; it watches the device's heartbeat and status.
 The tick index ``k`` handed to the law is recovered from the E2E alive
 counter (counting frames lost in between), so the law's model time follows the
 device's clock even when frames are lost.
+
+As a CANopen master (``configure``) it first sets the board up by SDO, from the
+board's EDS: producer heartbeat time (0x1017), watchdog (0x2000) and TPDO1
+transmission type (0x1800 sub 2: 1 for the SYNC cycle, 0xFE for the device's
+clock), each written, read back and checked, and only then sends the NMT
+start.  In the SYNC cycle it is the SYNC producer: :meth:`ControllerNode.sync`
+gives the frame its caller sends every 1 ms.  It consumes the heartbeat with a
+timeout of the producer time times :data:`HEARTBEAT_FACTOR`.
+
+The SDO client is a small expedited one of its own: python-canopen's client
+blocks on a network thread for each reply, and this node is sans-IO (lockstep
+steps it on simulated time).
 """
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass, field
-from typing import Mapping, Protocol as TypingProtocol
+from typing import Any, Mapping, Protocol as TypingProtocol
 
 import can
 
@@ -29,15 +42,29 @@ class Controller(TypingProtocol):
     def monitor(self) -> dict[str, float]: ...
 
 
+HEARTBEAT_FACTOR = 3.5   # heartbeat timeout = producer time x this (3 periods lost, half one late)
+SYNC_COB_ID = 0x080      # the SYNC (exactly 0x080; the board's EMCY is 0x080 + node)
+SDO_TIMEOUT_S = 0.5      # per request; a board answers within a tick or two
+SDO_TRIES = 4
+CYCLES = ("device", "sync")
+TPDO_TYPE = {"device": 0xFE, "sync": 1}  # TPDO1 transmission type of each cycle
+
+
 @dataclass(frozen=True)
 class ControllerConfig:
     node_id: int | None = None
-    heartbeat_timeout_s: float = 0.35   # 3.5 heartbeat periods of 100 ms
+    heartbeat_timeout_s: float | None = None  # None: the producer time x HEARTBEAT_FACTOR
     recover_after: int | None = None    # ResetFault after this many healthy periods in fail-safe (None: never)
+    cycle: str = "device"               # "sync": this node sends SYNC every 1 ms (the caller's clock)
+    configure: bool = False             # act as the master: configure the board by SDO, then start it
+    heartbeat_ms: int | None = None     # 0x1017 to write (None: the EDS's default)
+    watchdog_ms: int | None = None      # 0x2000 to write (None: the EDS's default)
 
     def __post_init__(self) -> None:
         if self.recover_after is not None and not 1 <= self.recover_after <= 1_000_000:
             raise ConfigError(f"recover_after must be 1..1000000 periods, got {self.recover_after}")
+        if self.cycle not in CYCLES:
+            raise ConfigError(f"cycle must be one of {', '.join(CYCLES)}, got {self.cycle!r}")
 
 
 @dataclass
@@ -55,6 +82,9 @@ class ControllerCounters:
     holds: int = 0
     heartbeat_timeouts: int = 0
     status_e2e_errors: int = 0  # status frames with a bad CRC or counter: not believed
+    syncs_sent: int = 0
+    sdo_requests: int = 0
+    sdo_timeouts: int = 0
     emcy: list[tuple[int, float]] = field(default_factory=list)  # (fault code, value)
 
 
@@ -81,12 +111,104 @@ class ControllerNode:
         self.enable = True
         self.events: list[tuple[float, str]] = []
         self._healthy = 0  # answered periods in a row while the device is fail-safe
+        self._sdo_rx = 0x580 + self.proto.node_id
+        self._sdo_tx = 0x600 + self.proto.node_id
+        from firmware_sim import od as board_od  # the EDS: what a master knows of the board
+        od = board_od.load_od(device, self.proto.node_id)
+        producer_ms = self.config.heartbeat_ms if self.config.configure and \
+            self.config.heartbeat_ms is not None else int(od[0x1017].default)
+        self.heartbeat_timeout_s = self.config.heartbeat_timeout_s if self.config.heartbeat_timeout_s \
+            is not None else (producer_ms * HEARTBEAT_FACTOR / 1000 if producer_ms else None)
+        self._steps: list[tuple[Any, int]] = []  # (OD variable, value) the master writes
+        if self.config.configure:
+            wanted = ((od[0x1017], self.config.heartbeat_ms), (od[board_od.WATCHDOG_TIME],
+                      self.config.watchdog_ms), (od[board_od.SYNC_TPDO][2], TPDO_TYPE[self.config.cycle]))
+            self._steps = [(var, int(var.default) if value is None else int(value)) for var, value in wanted]
+        self.configured = not self.config.configure
+        self.config_error = ""
+        self.readback: dict[str, int] = {}  # "0x1017" / "0x1800.2" -> the value read back
+        self._sdo_step: int | None = None   # 2 x step (+1 while reading back); None: idle
+        self._sdo_sent: float | None = None
+        self._sdo_tries = 0
 
     def start(self) -> list[can.Message]:
-        """The frames that bring the device up: NMT start for its node."""
+        """The frames that bring the device up: the SDO configuration (master), else NMT start."""
+        if not self.configured:
+            return self._begin_configuration()
         data = self.proto.nmt.encode({"Command": int(NmtCommand.START),
                                       "NodeId": self.proto.node_id})
         return [can.Message(arbitration_id=self.proto.nmt.frame_id, data=data, is_extended_id=False)]
+
+    def sync(self) -> can.Message:
+        """A SYNC frame to send now (the SYNC cycle's 1 ms; 0 bytes: no 0x1019 counter)."""
+        self.counters.syncs_sent += 1
+        return can.Message(arbitration_id=SYNC_COB_ID, data=b"", is_extended_id=False)
+
+    @property
+    def sdo_transfers(self) -> int:
+        """SDO transfers of the configuration (a write and a read back per object)."""
+        return 2 * len(self._steps)
+
+    # -- the master's SDO configuration -----------------------------------------
+    def _begin_configuration(self) -> list[can.Message]:
+        if self.config_error or self._sdo_step is not None:
+            return []  # failed for good, or under way
+        self._sdo_step = 0
+        return self._sdo_request()
+
+    def _sdo_request(self) -> list[can.Message]:
+        assert self._sdo_step is not None
+        var, value = self._steps[self._sdo_step // 2]
+        if self._sdo_step % 2 == 0:  # expedited download, size indicated
+            raw = var.encode_raw(value)
+            head = bytes([0x23 | ((4 - len(raw)) << 2)]) + struct.pack("<HB", var.index, var.subindex)
+            data = head + raw.ljust(4, b"\0")
+        else:
+            data = bytes([0x40]) + struct.pack("<HB", var.index, var.subindex) + bytes(4)
+        self._sdo_sent = None  # stamped by the next poll (this node is told the time there)
+        self.counters.sdo_requests += 1
+        return [can.Message(arbitration_id=self._sdo_tx, data=data, is_extended_id=False)]
+
+    @staticmethod
+    def _where(var: Any) -> str:
+        return f"0x{var.index:04X}" + (f".{var.subindex}" if var.subindex else "")
+
+    def _config_failed(self, now: float, text: str) -> list[can.Message]:
+        self.config_error = f"SDO configuration of node {self.proto.node_id} failed: {text}"
+        self._sdo_step = None
+        self._event(now, self.config_error)
+        return []
+
+    def _on_sdo_response(self, data: bytes, now: float) -> list[can.Message]:
+        if self._sdo_step is None or len(data) != 8:
+            return []
+        var, value = self._steps[self._sdo_step // 2]
+        cmd, index, sub = data[0], *struct.unpack_from("<HB", data, 1)
+        if (index, sub) != (var.index, var.subindex):
+            return []  # not the answer to this request
+        if cmd == 0x80:
+            code = struct.unpack_from("<L", data, 4)[0]
+            verb = "write" if self._sdo_step % 2 == 0 else "read"
+            return self._config_failed(now, f"{verb} of {self._where(var)} aborted 0x{code:08X}")
+        if self._sdo_step % 2 == 0:
+            if cmd != 0x60:
+                return self._config_failed(now, f"write of {self._where(var)}: reply 0x{cmd:02X}")
+        else:
+            if cmd & 0xE3 != 0x43:  # expedited upload, size indicated
+                return self._config_failed(now, f"read of {self._where(var)}: reply 0x{cmd:02X}")
+            got = var.decode_raw(data[4:8 - ((cmd >> 2) & 3)])
+            self.readback[self._where(var)] = int(got)
+            if got != value:
+                return self._config_failed(now, f"{self._where(var)} reads back {got}, {value} written")
+        self._sdo_step += 1
+        self._sdo_tries = 0
+        if self._sdo_step < 2 * len(self._steps):
+            return self._sdo_request()
+        self._sdo_step = None
+        self.configured = True
+        self._event(now, "board configured by SDO (read back): "
+                    + ", ".join(f"{k}={v}" for k, v in self.readback.items()))
+        return self.start()
 
     def stop(self) -> list[can.Message]:
         """Disable the device (Enable = 0), then NMT stop."""
@@ -111,6 +233,10 @@ class ControllerNode:
         fid = msg.arbitration_id
         if fid == self._sensors_id:
             return self._on_sensors(bytes(msg.data), now, answer)
+        if fid == self._sdo_rx:
+            return self._on_sdo_response(bytes(msg.data), now)
+        if fid == SYNC_COB_ID:
+            return []  # another master's SYNC (not the board's EMCY, 0x080 + node)
         try:
             if fid == self.proto.heartbeat.frame_id:
                 return self._on_heartbeat(bytes(msg.data), now)
@@ -131,13 +257,33 @@ class ControllerNode:
             self.counters.bad_frames += 1
         return []
 
-    def poll(self, now_s: float) -> None:
-        """Check the device's heartbeat; call at least every 100 ms."""
+    def poll(self, now_s: float) -> list[can.Message]:
+        """Check the device's heartbeat and the SDO reply due; call at least every 100 ms.
+
+        Returns the frames to send now (an SDO request repeated after a timeout).
+        """
         if self._last_heartbeat is not None and not self.device_lost \
-                and now_s - self._last_heartbeat > self.config.heartbeat_timeout_s:
+                and self.heartbeat_timeout_s is not None \
+                and now_s - self._last_heartbeat > self.heartbeat_timeout_s:
             self.device_lost = True
             self.counters.heartbeat_timeouts += 1
             self._event(now_s, "device heartbeat lost")
+        if self._sdo_step is None:
+            return []
+        if self._sdo_sent is None:
+            self._sdo_sent = now_s
+        if now_s - self._sdo_sent <= SDO_TIMEOUT_S:
+            return []
+        self.counters.sdo_timeouts += 1
+        self._sdo_tries += 1
+        if self._sdo_tries < SDO_TRIES:
+            return self._sdo_request()
+        var = self._steps[self._sdo_step // 2][0]
+        if self.device_nmt is None:  # never heard: not up yet; its boot-up heartbeat starts it over
+            self._sdo_step, self._sdo_tries = None, 0
+            return []
+        return self._config_failed(now_s, f"no SDO reply for {self._where(var)} in "
+                                          f"{SDO_TRIES} x {SDO_TIMEOUT_S:g} s")
 
     def _event(self, t: float, text: str) -> None:
         self.events.append((t, text))
@@ -153,6 +299,9 @@ class ControllerNode:
             self.device_nmt = state
             if state in (NmtState.BOOT_UP, NmtState.PRE_OPERATIONAL):
                 self.k = -1  # the device restarted: so does the law
+        if state == NmtState.BOOT_UP and self.config.configure:
+            self.configured = False  # a reset restores the power-on values: configure again
+            self._sdo_step, self._sdo_tries = None, 0
         if state == NmtState.PRE_OPERATIONAL and self.enable:
             return self.start()  # a board that (re)booted waits for its NMT start
         return []

@@ -9,7 +9,7 @@ simulated wall time; the device advances its model by its ``dt``.
 from __future__ import annotations
 
 import heapq
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Iterable
 
 import can
@@ -83,13 +83,17 @@ def run_lockstep(device: str, law: str | None = None, scenario: str | None = Non
                  keep_frames: bool = False, ticks: int | None = None,
                  on_tick: Callable[[int, DeviceFirmware, ControllerNode], Iterable[can.Message]] | None = None,
                  params: object | None = None, controller: Controller | None = None,
+                 cycle: str = "device", configure: bool = False,
                  ) -> RunResult:
     """Run ``device`` under ``law`` on ``scenario`` for the scenario's duration (model time).
 
     ``faults`` drop, delay, corrupt... frames between the nodes and may babble;
     ``on_tick`` may inject frames of its own each tick.  ``params``: the board's true
     parameters (default: nominal); ``controller``: a law object of one's own (then
-    ``law`` is only its label).
+    ``law`` is only its label).  ``cycle="sync"``: the controller sends SYNC each tick
+    and the board runs its cycle on it; ``configure``: the controller configures the
+    board by SDO first (the board boots device-clocked and is switched), else the board
+    boots in ``cycle``.
     """
     label = law
     law, scenario = registry.resolve(device, None if controller is not None else law, scenario)
@@ -97,12 +101,19 @@ def run_lockstep(device: str, law: str | None = None, scenario: str | None = Non
         law = label or type(controller).__qualname__
     sc = registry.scenarios(device)[scenario]
     dev = registry.make_device(device, scenario, seed=seed, options=device_options, params=params)
-    fw = DeviceFirmware(dev, firmware_config)
+    fw_config = firmware_config or FirmwareConfig()
+    if not configure:
+        fw_config = replace(fw_config, cycle=cycle)
+    fw = DeviceFirmware(dev, fw_config)
     node = ControllerNode(device, controller if controller is not None
                           else registry.make_controller(device, law, scenario),
-                          ControllerConfig(node_id=fw.node_id))
-    if ticks is None:
-        ticks = BOOT_TICKS + int(round((duration if duration is not None else sc.duration) / dev.dt))
+                          ControllerConfig(node_id=fw.node_id, cycle=cycle, configure=configure,
+                                           heartbeat_ms=fw_config.heartbeat_ticks,
+                                           watchdog_ms=fw_config.watchdog_ticks))
+    sync = cycle == "sync"
+    if ticks is None:  # an SDO transfer takes a tick: the loop starts as many later
+        ticks = BOOT_TICKS + node.sdo_transfers + int(round((duration if duration is not None
+                                                             else sc.duration) / dev.dt))
     monitor_rows: list[dict[str, float]] = []
     truth_rows: list[dict[str, float]] = []
     cmd_rows: list[dict[str, float]] = []
@@ -135,6 +146,9 @@ def run_lockstep(device: str, law: str | None = None, scenario: str | None = Non
     for tick in range(ticks):
         t = tick * TICK_S
         out = fw.tick()
+        if sync:  # the master's SYNC; the board's cycle answers it at once
+            deliver([node.sync()], t, to_device=True)
+            out.extend(fw.drain())
         if on_tick is not None:
             out.extend(on_tick(tick, fw, node))
         if faults is not None:
@@ -142,7 +156,7 @@ def run_lockstep(device: str, law: str | None = None, scenario: str | None = Non
             deliver(list(noise), t, to_device=True, keep=False)  # kept once, as the controller gets it
             out.extend(_copy_all(noise))
         replies = deliver(out, t, to_device=False)
-        node.poll(t)
+        replies += node.poll(t)
         # commands travel within the same tick period: the device applies them next tick
         deliver(replies, t + 0.5 * TICK_S, to_device=True)
     return RunResult(device=device, law=law, scenario=scenario, seed=seed, dt=dev.dt,

@@ -42,6 +42,12 @@ class RigSettings:
     view_url: str | None = None        # ... to this one (default: 127.0.0.1:9876, started if absent)
     view_save: Path | None = None      # ... to this .rrd file instead of a viewer
     recover_after: int | None = None   # the controller's ResetFault policy (None: off)
+    cycle: str = "device"              # "sync": the controller sends SYNC, the board runs on it
+    configure: bool | None = None      # the controller configures the board by SDO (None: in sync)
+
+    @property
+    def sdo_configure(self) -> bool:
+        return self.cycle == "sync" if self.configure is None else self.configure
 
     @property
     def embedded(self) -> bool:
@@ -184,18 +190,23 @@ class Rig:
                            "detail": {"device": s.device, "controller": s.law, "scenario": s.scenario,
                                       "duration_s": s.duration_s, "seed": s.seed,
                                       "watchdog_ms": s.watchdog_ms, "bus": self.bus_flags,
-                                      "faults": list(s.faults)}})
+                                      "faults": list(s.faults), "cycle": s.cycle}})
             if s.view or s.view_url or s.view_save:
                 self._start_live()
             device = self._child("device", rig_argv(
                 "device", s.device, *self.bus_flags, "--scenario", s.scenario, "--seed", str(s.seed),
                 "--watchdog-ms", str(s.watchdog_ms), "--report", str(self.tmp / "device.json"),
+                # a configuring master sets the cycle by SDO: the board boots device-clocked
+                "--cycle", "device" if s.sdo_configure else s.cycle,
                 "--realtime", s.realtime, *self._realtime_flags(), *self._fault_flags()))
             controller = self._child("controller", rig_argv(
                 "control", s.device, *self.bus_flags, "--controller", s.law, "--scenario", s.scenario,
                 "--duration", str(s.duration_s), "--report", str(self.tmp / "controller.json"),
                 "--realtime", s.realtime, *self._realtime_flags(), *self._fault_flags(),
-                *([] if s.recover_after is None else ["--recover-after", str(s.recover_after)])))
+                *([] if s.recover_after is None else ["--recover-after", str(s.recover_after)]),
+                "--cycle", s.cycle,
+                *(["--configure", "--watchdog-ms", str(s.watchdog_ms)] if s.sdo_configure
+                  else ["--no-configure"])))
             recorder.tell({"kind": "start", "source": "rig run",
                            "text": f"device pid {device.pid}, controller pid {controller.pid}"})
             progress = self._progress(t0)

@@ -24,7 +24,7 @@ import can
 import numpy as np
 
 from rig import registry
-from rig.control_node import ControllerConfig, ControllerNode
+from rig.control_node import SYNC_COB_ID, ControllerConfig, ControllerNode
 from rig.errors import RecordingError
 from rig.metrics import standard_tracking
 from rig.protocol import DEVICES, load_protocol
@@ -93,10 +93,11 @@ def read_skipped(path: Path) -> frozenset[int]:
 
 
 def side_ids(device: str, node_id: int | None = None) -> dict[str, set[int]]:
-    """Frame IDs sent by each side of one device's protocol."""
+    """Frame IDs sent by each side of one device's protocol (SDO: each side its half; SYNC: the master)."""
     p = load_protocol(device, node_id=node_id)
-    return {"device": {p.sensors.frame_id, p.status.frame_id, p.heartbeat.frame_id, p.emcy.frame_id},
-            "controller": {p.command.frame_id, p.nmt.frame_id}}
+    return {"device": {p.sensors.frame_id, p.status.frame_id, p.heartbeat.frame_id, p.emcy.frame_id,
+                       0x580 + p.node_id},
+            "controller": {p.command.frame_id, p.nmt.frame_id, SYNC_COB_ID, 0x600 + p.node_id}}
 
 
 def detect_device(frames: list[can.Message]) -> str:

@@ -1,7 +1,8 @@
 """Real-time loops: the device on its 1 kHz clock, the controller on its frames.
 
 Both block in ``bus.recv(timeout)`` when idle (the device until its next
-deadline), so neither spins.  Each returns a report (a JSON-able dict) that
+deadline; in the SYNC cycle the controller too, until its next SYNC), so
+neither spins.  Each returns a report (a JSON-able dict) that
 ``rig run`` gathers into its summary and the recording's events.
 """
 
@@ -15,8 +16,8 @@ from typing import Callable
 import can
 
 from firmware_sim.firmware import DeviceFirmware
-from rig.clock import TICK_S, StatsRing, TickClock, percentiles_us
-from rig.control_node import ControllerNode
+from rig.clock import TICK_NS, TICK_S, StatsRing, TickClock, percentiles_us
+from rig.control_node import SYNC_COB_ID, ControllerNode
 from rig.errors import BusError
 from rig.metrics import RunningIndices
 from rig.timeouts import scaled
@@ -46,13 +47,52 @@ def _send(bus: can.BusABC, msg: can.Message) -> None:
         raise BusError(f"sending 0x{msg.arbitration_id:03X} failed: {exc}") from exc
 
 
+class SyncWatch:
+    """The SYNCs as the board saw them: interval deviations from 1 ms and the cycle's work."""
+
+    def __init__(self) -> None:
+        self.deviation = StatsRing()  # |interval - 1 ms|, ns
+        self.work = StatsRing()
+        self.gaps = 0                 # intervals of 1.5 ms or more (a SYNC late or missing)
+        self._last: int | None = None
+
+    def seen(self, t_ns: int, work_ns: int) -> None:
+        if self._last is not None:
+            interval = t_ns - self._last
+            self.deviation.add(abs(interval - TICK_NS))
+            self.gaps += interval >= 1.5 * TICK_NS
+        self._last = t_ns
+        self.work.add(work_ns)
+
+    def report(self) -> dict:
+        d50, d99, dmax = percentiles_us(self.deviation.values_us(), (50, 99, 100))
+        w50, w99 = percentiles_us(self.work.values_us(), (50, 99))
+        return {"syncs": len(self.work), "deviation_p50_us": d50, "deviation_p99_us": d99,
+                "deviation_max_us": dmax, "gaps": self.gaps, "work_p50_us": w50, "work_p99_us": w99}
+
+
 def device_loop(bus: can.BusABC, fw: DeviceFirmware, *, duration_s: float | None,
                 stop: StopFlag, on_event: Callable[[str], None] | None = None,
                 clock: TickClock | None = None) -> dict:
-    """Run the board's firmware at 1 kHz until ``duration_s`` or a stop."""
+    """Run the board's firmware at 1 kHz until ``duration_s`` or a stop.
+
+    The 1 ms clock ticks the firmware; a received frame is taken at once and
+    what it made (a SYNC's TPDO, an SDO reply) is sent at once.
+    """
     clock = clock or TickClock(1_000_000)
     max_ticks = None if duration_s is None else int(round(duration_s * 1000))
     seen_events = 0
+    syncs = SyncWatch()
+
+    def take(msg: can.Message) -> None:
+        if msg.arbitration_id == SYNC_COB_ID and not msg.is_extended_id:
+            t_ns = time.perf_counter_ns()
+            fw.on_message(msg)
+            syncs.seen(t_ns, time.perf_counter_ns() - t_ns)
+        else:
+            fw.on_message(msg)
+        for frame in fw.drain():
+            _send(bus, frame)
     clock.start()
     waited = True
     while not stop.set:
@@ -61,11 +101,11 @@ def device_loop(bus: can.BusABC, fw: DeviceFirmware, *, duration_s: float | None
             waited = True
             msg = bus.recv(timeout=wait)
             if msg is not None:
-                fw.on_message(msg)
+                take(msg)
             continue
         if not waited:  # behind schedule (a slow machine): frames that arrived still count
             while (msg := bus.recv(timeout=0)) is not None:
-                fw.on_message(msg)
+                take(msg)
         waited = False
         clock.begin_tick()
         for frame in fw.tick():
@@ -79,6 +119,7 @@ def device_loop(bus: can.BusABC, fw: DeviceFirmware, *, duration_s: float | None
             break
     return {"role": "device", "device": fw.device.name, "node_id": fw.node_id,
             "stopped_by": stop.reason or "duration", "timing": clock.stats().as_dict(),
+            "cycle": "sync" if fw.sync_mode else "device", "sync": syncs.report(),
             "counters": asdict(fw.counters), "final_state": fw.status_values(),
             "events": [f"tick {k}: {text}" for k, text in fw.events[-200:]]}
 
@@ -106,15 +147,20 @@ def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float 
     The duration counts from the first sensor frame, so a device that starts
     later does not shorten the run; none within ``first_frame_timeout_s`` ends
     it.  Records the compute latency (frame received to command sent) and feeds
-    the law's monitor values to ``indices``.
+    the law's monitor values to ``indices``.  In the SYNC cycle it sends SYNC on
+    a 1 kHz clock of its own, waiting for frames in between.  A failed SDO
+    configuration (the node as master) ends the run.
     """
     first_frame_timeout_s = scaled(first_frame_timeout_s)
     max_age_s = scaled(max_age_s)  # a slower machine takes longer from the kernel's stamp to here
     compute = StatsRing()
     skipped_at: list[float] = []  # bus timestamps of skipped sensor frames (the first SKIPPED_KEEP)
     answered_age_max = 0.0
+    sync_clock = TickClock(1_000_000) if node.config.cycle == "sync" else None
     for frame in node.start():
         _send(bus, frame)
+    if sync_clock is not None:
+        sync_clock.start()
     t_open = time.perf_counter()
     t_start: float | None = None
     seen_events = 0
@@ -137,7 +183,19 @@ def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float 
                 break
         elif duration_s is not None and now - t_start >= duration_s:
             break
-        msg = bus.recv(timeout=0.05)
+        if node.config_error:
+            stop.reason = node.config_error
+            break
+        timeout = 0.05
+        if sync_clock is not None:
+            timeout = sync_clock.remaining_s()
+            if timeout <= 0:
+                sync_clock.begin_tick()
+                _send(bus, node.sync())
+                sync_clock.end_tick()
+                continue
+            timeout = min(timeout, 0.05)
+        msg = bus.recv(timeout=timeout)
         if msg is not None and msg.arbitration_id != sensors_id:
             take(msg)
         elif msg is not None:
@@ -163,7 +221,8 @@ def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float 
                     answered_age_max = max(answered_age_max, age)
                     if indices is not None and node.k != k_before:
                         indices.add(node.k, node.controller.monitor(), node.last_command or {})
-        node.poll(time.perf_counter())
+        for frame in node.poll(time.perf_counter()):
+            _send(bus, frame)
         if on_event is not None and len(node.events) > seen_events:
             for _t, text in node.events[seen_events:]:
                 on_event(text)
@@ -179,5 +238,7 @@ def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float 
     return {"role": "controller", "device": node.device_name, "stopped_by": stop.reason or "duration",
             "compute_us": {"p50": c50, "p99": c99, "max": cmax, "n": len(compute)},
             "answered_age_max_us": answered_age_max * 1e6, "max_age_us": max_age_s * 1e6,
-            "skipped_timestamps": skipped_at,
+            "skipped_timestamps": skipped_at, "cycle": node.config.cycle,
+            "sync_timing": sync_clock.stats().as_dict() if sync_clock is not None else None,
+            "sdo_readback": node.readback, "config_error": node.config_error,
             "counters": counters, "events": [text for _t, text in node.events[-200:]]}

@@ -37,11 +37,23 @@ def summary_rows(o: RunOutcome) -> list[tuple[str, str]]:
                      f"max {_fmt(t.get('late_max_us'), ' us', 3)}  ({t.get('ticks')} ticks)"))
         rows.append(("device work/tick", f"p50 {_fmt(t.get('work_p50_us'), ' us', 3)}  "
                      f"p99 {_fmt(t.get('work_p99_us'), ' us', 3)}"))
+    sy = dev.get("sync") or {}
+    if dev.get("cycle") == "sync" or sy.get("syncs"):
+        rows.append(("cycle", f"{dev.get('cycle', '?')} (SYNCs seen by the board {sy.get('syncs', 0)})"))
+        rows.append(("SYNC jitter", f"interval deviation from 1 ms p50 {_fmt(sy.get('deviation_p50_us'), ' us', 3)}  "
+                     f"p99 {_fmt(sy.get('deviation_p99_us'), ' us', 3)}  "
+                     f"max {_fmt(sy.get('deviation_max_us'), ' us', 3)}  (gaps >= 1.5 ms: {sy.get('gaps', 0)})"))
+        rows.append(("device work/SYNC", f"p50 {_fmt(sy.get('work_p50_us'), ' us', 3)}  "
+                     f"p99 {_fmt(sy.get('work_p99_us'), ' us', 3)}"))
     rt = next((r for r in rec.get("timing", ()) if r.get("device") == s.device), {})
     if rt:
         rows.append(("round trip", f"sensor->command on the bus p50 {_fmt(rt.get('round_trip_p50_us'), ' us', 3)}  "
                      f"p99 {_fmt(rt.get('round_trip_p99_us'), ' us', 3)}  "
                      f"max {_fmt(rt.get('round_trip_max_us'), ' us', 3)}"))
+    if ctl.get("sdo_readback"):
+        rows.append(("SDO configuration", "read back " + ", ".join(
+            f"{k}={v}" for k, v in ctl["sdo_readback"].items())
+            + (f"  FAILED: {ctl['config_error']}" if ctl.get("config_error") else "")))
     c = ctl.get("compute_us") or {}
     if c:
         rows.append(("controller compute", f"p50 {_fmt(c.get('p50'), ' us', 3)}  p99 {_fmt(c.get('p99'), ' us', 3)}"))

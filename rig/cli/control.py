@@ -24,6 +24,17 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="recovery policy: when the device is fail-safe, send ResetFault after N "
                         "healthy periods (answered sensor frames) in a row, and again after every "
                         "further N while it stays fail-safe (default: never; a fail-safe board stays so)")
+    p.add_argument("--cycle", choices=("device", "sync"), default="device",
+                   help="device = answer the board's own 1 ms cycle (default); sync = send SYNC "
+                        "(0x080) at 1 kHz, the board samples on each")
+    p.add_argument("--configure", action=argparse.BooleanOptionalAction, default=None,
+                   help="act as the CANopen master: set the board's heartbeat time (0x1017), "
+                        "watchdog (0x2000) and TPDO1 transmission type (0x1800 sub 2) by SDO, read "
+                        "each back and check it, then start it (default: on with --cycle sync)")
+    p.add_argument("--heartbeat-ms", type=int, default=None,
+                   help="with --configure: the board's heartbeat time to set (default: the EDS's)")
+    p.add_argument("--watchdog-ms", type=int, default=None,
+                   help="with --configure: the board's watchdog time to set (default: the EDS's)")
     p.add_argument("--quiet", action="store_true", help="do not log events")
     common.add_report_flag(p)
     common.add_fault_flags(p)
@@ -42,8 +53,15 @@ def run(args: argparse.Namespace) -> int:
     sc = registry.scenarios(args.device)[scenario]
     dt = registry.model_dt(args.device)
     duration = args.duration if args.duration is not None else sc.duration / dt / 1000.0
+    configure = args.cycle == "sync" if args.configure is None else args.configure
+    if args.watchdog_ms is not None:
+        args.watchdog_ms = common.check_watchdog_ms(args.watchdog_ms)
+    if args.heartbeat_ms is not None and not 0 <= args.heartbeat_ms <= 65535:
+        raise common.ConfigError(f"--heartbeat-ms must be 0..65535, got {args.heartbeat_ms}")
     node = ControllerNode(args.device, registry.make_controller(args.device, law, scenario),
-                          ControllerConfig(node_id=args.node_id, recover_after=args.recover_after))
+                          ControllerConfig(node_id=args.node_id, recover_after=args.recover_after,
+                                           cycle=args.cycle, configure=configure,
+                                           heartbeat_ms=args.heartbeat_ms, watchdog_ms=args.watchdog_ms))
     indices = RunningIndices(args.device, dt, sc.skip)
     from firmware_sim.sensor_faults import is_sensor_fault
     args.fault = [f for f in args.fault if not is_sensor_fault(f)]  # sensor faults are the device's
@@ -79,7 +97,10 @@ def run(args: argparse.Namespace) -> int:
     if c["sensor_skipped"]:
         log(f"skipped {c['sensor_skipped']} stale sensor frames (a newer one was queued, or older "
             f"than {report['max_age_us']:.0f} us): no command for them")
-    if c["sensor_ok"] == 0:
+    if node.config_error:
+        report["problem"] = node.config_error
+        log(report["problem"])
+    elif c["sensor_ok"] == 0:
         report["problem"] = _nothing_arrived(report, injected)
         log(report["problem"])
     common.write_report(args.report, report)

@@ -20,6 +20,10 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     common.add_watchdog_flag(p, "no valid command for this long (1..10000 ms) puts the device in "
                                 "fail-safe (default 20)")
     p.add_argument("--auto-start", action="store_true", help="go operational without an NMT start")
+    p.add_argument("--cycle", choices=("device", "sync"), default="device",
+                   help="the cycle at boot: device = sample and send on the board's own 1 ms clock "
+                        "(TPDO1 transmission type 0xFE, the default); sync = on each SYNC (0x080) "
+                        "from a master (type 1); a master may change it by SDO (0x1800 sub 2)")
     p.add_argument("--duration", type=common.positive_float, default=None,
                    help="stop after this many seconds (default: until Ctrl-C)")
     p.add_argument("--quiet", action="store_true", help="do not log state changes")
@@ -52,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
         dev = FaultySensors(dev, sensor_faults, seed=args.seed)
         log(f"sensor faults: " + ", ".join(f"{f.kind.value} {f.signal}" for f in sensor_faults))
     fw = DeviceFirmware(dev, FirmwareConfig(node_id=args.node_id, watchdog_ticks=args.watchdog_ms,
-                                            auto_start=args.auto_start))
+                                            auto_start=args.auto_start, cycle=args.cycle))
     specs = common.fault_specs_from_args(args)
     common.check_realtime_args(args)  # before the bus is opened
     stop = StopFlag().install()
@@ -74,6 +78,10 @@ def run(args: argparse.Namespace) -> int:
         report["sensor_fault_detections"] = [e for e in fw.events if "implausible" in e[1]]
     report["realtime"] = rt.summary() if rt else "off"
     t = report["timing"]
+    if report["sync"]["syncs"]:
+        sy = report["sync"]
+        log(f"{sy['syncs']} SYNCs, interval deviation p50 {sy['deviation_p50_us']:.0f} us "
+            f"p99 {sy['deviation_p99_us']:.0f} us max {sy['deviation_max_us']:.0f} us")
     log(f"stopped ({report['stopped_by']}): {t['ticks']} ticks, lateness p50 {t['late_p50_us']:.0f} us "
         f"p99 {t['late_p99_us']:.0f} us max {t['late_max_us']:.0f} us, "
         f"deadline misses {report['counters']['deadline_misses']}, "

@@ -44,6 +44,13 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--recover-after", type=int, default=None, metavar="N",
                    help="the controller's recovery policy: ResetFault after N healthy periods while "
                         "the device is fail-safe (default: off)")
+    p.add_argument("--cycle", choices=("device", "sync"), default="device",
+                   help="device = the board samples on its own 1 ms clock (default); sync = the "
+                        "controller sends SYNC (0x080) at 1 kHz and the board samples on each "
+                        "(synchronous PDOs, CiA 301)")
+    p.add_argument("--configure", action=argparse.BooleanOptionalAction, default=None,
+                   help="the controller configures the board by SDO first (heartbeat, watchdog, "
+                        "TPDO1 transmission type; read back and checked); default: on with --cycle sync")
     p.add_argument("--verbose", action="store_true", help="show the processes' logs")
     p.add_argument("--report", type=Path, default=None,
                    help="write the processes' reports, bus statistics and problems (JSON) to this file")
@@ -116,12 +123,13 @@ def run(args: argparse.Namespace) -> int:
                            cpu_latency_us=args.cpu_latency,
                            faults=tuple(args.fault), fault_file=args.faults, verbose=args.verbose,
                            view=args.view, view_url=args.view_url, view_save=args.view_save,
-                           recover_after=args.recover_after)
+                           recover_after=args.recover_after, cycle=args.cycle,
+                           configure=args.configure)
     result = Rig(settings).run()
     print(format_summary(result))
     common.write_report(args.report, {
         "settings": {"device": settings.device, "law": law, "scenario": scenario,
-                     "duration_s": settings.duration_s, "path": str(path),
+                     "duration_s": settings.duration_s, "path": str(path), "cycle": settings.cycle,
                      "bus_flags": list(settings.bus_flags)},
         "reports": result.reports, "bus_stats": result.bus_stats, "problems": result.problems,
         "wall_s": result.wall_s})
