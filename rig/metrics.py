@@ -4,7 +4,7 @@ The papers' indices: IAPE = max |e|, IMSE = mean(e^2), IMSC = mean(u^2)
 (servo valve paper, eqs. 31-33), and the RMS error; computed after the
 scenario's start-up ``skip`` (model time).
 
-Each device's law names its monitor values its own way; :data:`TRACKING`
+Each device's law names its monitor values its own way; :class:`rig.devices.DeviceSpec`'s ``tracking``
 says which are the reference and the tracking error (measured - reference)
 per axis, so the rig, the viewer and the summary speak of ``reference``,
 ``measured`` and ``error`` for every device.
@@ -17,14 +17,24 @@ from typing import Mapping
 
 import numpy as np
 
-# device -> ((axis suffix, reference key, error key), ...); errors are measured - reference
-TRACKING: dict[str, tuple[tuple[str, str, str], ...]] = {
-    "hydraulic": (("", "r", "e"),),                           # m
-    "gyro": (("_x", "ref_x", "err_x"), ("_y", "ref_y", "err_y")),  # normalised (q0 = 1 um)
-    "electrostatic": (("", "yd", "z1"),),                     # x1 = x / g0
-}
-# command signal -> factor to the paper's unit of IMSC (servo valve: +-1 = +-10 V, IMSC in V^2)
-INPUT_SCALE: dict[str, dict[str, float]] = {"hydraulic": {"SpoolCmd": 10.0}}
+from rig import devices
+from rig.errors import ConfigError
+
+def tracking(device: str) -> tuple[tuple[str, str, str], ...]:
+    """((axis suffix, reference key, error key), ...) of ``device``'s spec; errors are measured - reference."""
+    try:
+        spec = devices.get(device)
+    except ConfigError:  # a recording of a device this installation does not know: no indices
+        return ()
+    return tuple((a.suffix, a.reference, a.error) for a in spec.tracking)
+
+
+def input_scale(device: str) -> Mapping[str, float]:
+    """Command signal -> factor to the paper's unit of IMSC (servo valve: +-1 = +-10 V, IMSC in V^2)."""
+    try:
+        return devices.get(device).input_scale
+    except ConfigError:
+        return {}
 
 
 def stack_rows(rows: list[Mapping[str, float]]) -> dict[str, np.ndarray]:
@@ -36,7 +46,7 @@ def stack_rows(rows: list[Mapping[str, float]]) -> dict[str, np.ndarray]:
 def standard_tracking(device: str, values: Mapping[str, float]) -> dict[str, float]:
     """``reference``, ``measured``, ``error`` (per axis suffix) of one monitor row."""
     out: dict[str, float] = {}
-    for axis, ref, err in TRACKING.get(device, ()):
+    for axis, ref, err in tracking(device):
         if ref in values and err in values:
             out[f"reference{axis}"] = values[ref]
             out[f"error{axis}"] = values[err]
@@ -51,7 +61,7 @@ def tracking_indices(device: str, t: np.ndarray, monitor: Mapping[str, np.ndarra
     if t.size == 0:
         return out
     sel = t >= skip
-    for axis, _ref, err in TRACKING.get(device, ()):
+    for axis, _ref, err in tracking(device):
         if err not in monitor:
             continue
         e = monitor[err][sel]
@@ -60,7 +70,7 @@ def tracking_indices(device: str, t: np.ndarray, monitor: Mapping[str, np.ndarra
             out[f"IAPE{axis}"] = float(np.max(np.abs(e)))
             out[f"IMSE{axis}"] = float(np.mean(e * e))
             out[f"RMS{axis}"] = float(np.sqrt(np.mean(e * e)))
-    scale = INPUT_SCALE.get(device, {})
+    scale = input_scale(device)
     for key, series in commands.items():
         u = series[sel] * scale.get(key, 1.0)
         u = u[np.isfinite(u)]
@@ -80,8 +90,8 @@ class RunningIndices:
 
     def __init__(self, device: str, dt: float, skip: float) -> None:
         self.device, self.dt, self.skip = device, dt, skip
-        self._axes = TRACKING.get(device, ())
-        self._scale = INPUT_SCALE.get(device, {})
+        self._axes = tracking(device)
+        self._scale = input_scale(device)
         self._early_t: list[float] = []
         self._early_monitor: list[dict[str, float]] = []
         self._early_commands: list[dict[str, float]] = []

@@ -1,35 +1,30 @@
-"""Names to implementations: devices, controllers, scenarios (lazy imports)."""
+"""Names to implementations: devices, controllers, scenarios (lazy imports).
+
+What each device is comes from its :class:`rig.devices.DeviceSpec`; this module
+builds the objects.  A law is one of the device's own (``LAWS``), a
+``module:Class`` on the Python path, or a ``hilrig.controllers`` entry point.
+"""
 
 from __future__ import annotations
 
-import importlib
-from types import ModuleType
+from typing import Any
 
+from rig import devices as _devices
 from rig.errors import ConfigError
 
-DEVICES = ("hydraulic", "gyro", "electrostatic")
+DEVICES = _devices.BUILTIN_NAMES
 
 
-def _module(package: str, device: str) -> ModuleType:
-    if device not in DEVICES:
-        raise ConfigError(f"unknown device {device!r}: choose one of {', '.join(DEVICES)}")
-    return importlib.import_module(f"{package}.{device}")
+def device_module(device: str) -> Any:
+    return _devices.get(device).board_module()
 
 
-def device_module(device: str) -> ModuleType:
-    return _module("firmware_sim.devices", device)
-
-
-def controller_module(device: str) -> ModuleType:
-    return _module("controllers", device)
+def controller_module(device: str) -> Any:
+    return _devices.get(device).controller_module()
 
 
 def device_class(device: str) -> type:
-    mod = device_module(device)
-    cls = getattr(mod, "Device", None)
-    if cls is None:
-        raise ConfigError(f"firmware_sim.devices.{device} has no Device class")
-    return cls
+    return _devices.get(device).device_class()
 
 
 def laws(device: str) -> dict:
@@ -45,18 +40,29 @@ def resolve(device: str, law: str | None, scenario: str | None) -> tuple[str, st
     mod = controller_module(device)
     law = law or mod.DEFAULT_LAW
     scenario = scenario or mod.DEFAULT_SCENARIO
-    if law not in mod.LAWS:
+    if law not in mod.LAWS and _external_law(device, law) is None:
         raise ConfigError(f"unknown controller {law!r} for {device}: "
-                          f"choose one of {', '.join(mod.LAWS)}")
+                          f"choose one of {', '.join((*mod.LAWS, *_devices.controller_names()))}, "
+                          f"or give module:Class")
     if scenario not in mod.SCENARIOS:
         raise ConfigError(f"unknown scenario {scenario!r} for {device}: "
                           f"choose one of {', '.join(mod.SCENARIOS)}")
     return law, scenario
 
 
+def _external_law(device: str, law: str) -> Any | None:
+    factory = _devices.controller_factory(device, law)
+    if factory is not None:
+        _devices.check_controller_device(factory, device, law)
+    return factory
+
+
 def make_controller(device: str, law: str | None = None, scenario: str | None = None):
     law, scenario = resolve(device, law, scenario)
-    return controller_module(device).Controller(law=law, scenario=scenario)
+    mod = controller_module(device)
+    if law in mod.LAWS:
+        return mod.Controller(law=law, scenario=scenario)
+    return _devices.instantiate_controller(_external_law(device, law), mod.SCENARIOS[scenario])
 
 
 def make_device(device: str, scenario: str | None = None, *, seed: int = 0,
@@ -80,7 +86,7 @@ def device_frame_ids(node_ids: dict[str, int] | None = None) -> dict[str, list[i
     """Every frame ID each device's protocol uses (for faults by device)."""
     from rig.protocol import load_protocol
     out: dict[str, list[int]] = {}
-    for dev in DEVICES:
+    for dev in _devices.names():
         proto = load_protocol(dev, node_id=(node_ids or {}).get(dev))
         out[dev] = sorted(c.frame_id for c in (proto.sensors, proto.command, proto.status,
                                                proto.heartbeat, proto.emcy))

@@ -110,7 +110,7 @@ def test_canopen_master_drives_the_board(device: str, tmp_path: Path, monkeypatc
                 if var.access_type == "const":
                     assert uploaded[(var.index, var.subindex)] == var.default, (hex(var.index), var.subindex)
         assert uploaded[(0x1000, 0)] == 0 and uploaded[(0x1001, 0)] == 0
-        assert uploaded[(0x1018, 2)] == board_od.BOARDS[device].product_code
+        assert uploaded[(0x1018, 2)] == board_od.board(device).product_code
         assert uploaded[(0x1008, 0)] == db.nodes[1].name  # segmented (more than 4 bytes)
         assert uploaded[(0x1014, 0)] == emcy_id and uploaded[(0x1017, 0)] == 100
         assert (uploaded[(0x1400, 1)], uploaded[(0x1800, 1)], uploaded[(0x1801, 1)]) == \

@@ -22,10 +22,11 @@ from typing import Any, Mapping
 from firmware_sim.params.electrostatic import NOMINAL, ElectrostaticParams
 from firmware_sim.plants.electrostatic import Coefficients, Stepper
 from rig.errors import ConfigError
+from rig.states import FaultCode
 from firmware_sim.options import FromMapping
 
-FAULT_CONTACT = 2        # docs/ARCHITECTURE.md fault codes
-FAULT_COMMAND_RANGE = 5
+FAULT_CONTACT = FaultCode.ELECTRODE_CONTACT
+FAULT_COMMAND_RANGE = FaultCode.COMMAND_RANGE
 DISTURBANCES = ("none", "sine", "step")
 
 

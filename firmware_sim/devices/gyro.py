@@ -20,9 +20,10 @@ from typing import Any, Mapping
 from firmware_sim.params.gyro import NOMINAL, GyroParams
 from firmware_sim.plants.gyro import State, make_stepper, saturate
 from rig.errors import ConfigError, FrameError
+from rig.states import FaultCode
 from firmware_sim.options import FromMapping
 
-FAULT_COMMAND_RANGE = 5  # docs/ARCHITECTURE.md fault codes
+FAULT_COMMAND_RANGE = FaultCode.COMMAND_RANGE
 DISTURBANCES = ("none", "sine", "random")
 _SQRT3 = math.sqrt(3.0)  # uniform(-sqrt3, sqrt3): zero mean, unit variance
 

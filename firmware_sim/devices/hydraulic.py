@@ -17,10 +17,11 @@ from typing import Any, Mapping
 from firmware_sim.params.hydraulic import NOMINAL, HydraulicParams
 from firmware_sim.plants.hydraulic import HydraulicPlant, initial_state
 from rig.errors import ConfigError, FrameError
+from rig.states import FaultCode
 from firmware_sim.options import FromMapping
 
-FAULT_END_STOP = 3
-FAULT_OVER_PRESSURE = 4
+FAULT_END_STOP = FaultCode.END_STOP
+FAULT_OVER_PRESSURE = FaultCode.OVER_PRESSURE
 DISTURBANCES = ("none", "sine", "step")
 
 

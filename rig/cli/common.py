@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from rig.errors import ConfigError
-from rig.registry import DEVICES
+from rig.devices import BUILTIN_NAMES as DEVICES
 
 
 def positive_float(text: str) -> float:
@@ -49,7 +49,18 @@ def node_id(text: str) -> int:
 
 
 def add_device_argument(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("device", choices=DEVICES, help="which board")
+    parser.add_argument("device", type=device_name,
+                        help=f"which board: {', '.join(DEVICES)}, an installed plugin's "
+                             "(hilrig.devices entry point) or module:attr of a DeviceSpec")
+
+
+def device_name(text: str) -> str:
+    """A known device's name (``module:attr`` loads and registers the spec it names)."""
+    from rig import devices
+    try:
+        return devices.get(text).name
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def add_bus_flags(parser: argparse.ArgumentParser) -> None:

@@ -19,6 +19,7 @@ from typing import Any
 
 import cantools
 
+from rig import devices
 from rig.errors import ConfigError, UnknownFrameError
 from rig.protocol.codec import Codec
 from rig.protocol.e2e import (COUNTER_MODULUS, E2EReceiver, E2EResult, E2EStatus,
@@ -28,23 +29,24 @@ __all__ = ["Budget", "COUNTER_MODULUS", "DEFAULT_NODE_IDS", "DEVICES", "Codec", 
            "E2EResult", "E2EStatus", "Protocol", "bus_budget", "compile_protocol", "crc8_sae_j1850",
            "dbc_path", "e2e_crc", "is_stale", "load_database", "load_protocol", "protect"]
 
-DEVICES = ("hydraulic", "gyro", "electrostatic")
-DEFAULT_NODE_IDS = {"hydraulic": 1, "gyro": 2, "electrostatic": 3}
+DEVICES = devices.BUILTIN_NAMES
+DEFAULT_NODE_IDS = devices.default_node_ids()  # the built-in ones; any device: devices.get(name).node_id
 _ROLES = {"sensors": "Sensors", "command": "Command", "status": "Status",
           "heartbeat": "Heartbeat", "emcy": "EMCY"}
-_DBC_DIR = Path(__file__).resolve().parent / "dbc"
 
 
 def dbc_path(device: str) -> Path:
     """The DBC file of ``device`` (written with its default node ID)."""
-    if device not in DEVICES:
-        raise ConfigError(f"unknown device {device!r}; choose one of {', '.join(DEVICES)}")
-    return _DBC_DIR / f"{device}.dbc"
+    return devices.get(device).dbc
+
+
+def _parsed(device: str) -> Any:
+    return _parsed_file(str(dbc_path(device)))
 
 
 @lru_cache(maxsize=None)
-def _parsed(device: str) -> Any:
-    return cantools.database.load_file(str(dbc_path(device)))
+def _parsed_file(path: str) -> Any:
+    return cantools.database.load_file(path)
 
 
 def _node_relative(frame_id: int, default_node: int) -> bool:
@@ -54,7 +56,7 @@ def _node_relative(frame_id: int, default_node: int) -> bool:
 def load_database(device: str, node_id: int | None = None) -> Any:
     """A fresh cantools ``Database`` of ``device`` with its IDs moved to ``node_id``."""
     dbc_path(device)  # validates the name
-    default = DEFAULT_NODE_IDS[device]
+    default = devices.get(device).node_id
     node = default if node_id is None else node_id
     if not isinstance(node, int) or not 1 <= node <= 127:
         raise ConfigError(f"node ID {node_id!r} for {device}: must be 1..127")
@@ -80,7 +82,7 @@ class Protocol:
     def __init__(self, device: str, node_id: int | None = None, *, strict: bool = False) -> None:
         self.device = device
         self.database = load_database(device, node_id)
-        self.node_id = DEFAULT_NODE_IDS[device] if node_id is None else node_id
+        self.node_id = devices.get(device).node_id if node_id is None else node_id
         self.strict = strict
         self.codecs = tuple(Codec(m, m.frame_id, strict=strict) for m in self.database.messages)
         self._by_id = {c.frame_id: c for c in self.codecs}
@@ -145,7 +147,7 @@ def load_protocol(device: str, node_id: int | None = None, *, strict: bool = Fal
     private one.
     """
     dbc_path(device)  # validates the name
-    return _cached(device, DEFAULT_NODE_IDS[device] if node_id is None else node_id, strict)
+    return _cached(device, devices.get(device).node_id if node_id is None else node_id, strict)
 
 
 @lru_cache(maxsize=None)

@@ -13,12 +13,13 @@ import os
 from dataclasses import dataclass
 from typing import Any, Iterable, Mapping, Protocol, Sequence
 
+from rig import devices
 from rig.errors import ConfigError, FrameError
 from rig.recording.schemas import Schema, signal_schemas
 from rig.recording.topics import signal_topic
 
-DEVICES = ("hydraulic", "gyro", "electrostatic")
-DEFAULT_NODES = {"hydraulic": 1, "gyro": 2, "electrostatic": 3}
+DEVICES = devices.BUILTIN_NAMES
+DEFAULT_NODES = devices.default_node_ids()
 ROLES = ("sensors", "command", "status", "heartbeat", "emcy", "nmt")
 
 
@@ -90,10 +91,9 @@ def parse_devices(spec: str | Iterable[str] | Mapping[str, int] | None) -> dict[
             if not part:
                 continue
             name, _, node = part.partition(":")
-            if name not in DEFAULT_NODES:
-                raise ConfigError(f"unknown device {name!r} (expected one of {', '.join(DEVICES)})")
+            spec = devices.get(name)  # ConfigError naming the known ones
             try:
-                items.append((name, int(node, 0) if node else DEFAULT_NODES[name]))
+                items.append((name, int(node, 0) if node else spec.node_id))
             except ValueError:
                 raise ConfigError(f"bad node ID {node!r} for device {name}") from None
     for name, node in items:
