@@ -319,7 +319,11 @@ def eds_path(device: str) -> Path | None:
 def load_od(device: str, node_id: int) -> ObjectDictionary:
     """``device``'s EDS parsed by ``canopen.import_od`` at ``node_id`` (shared: read only)."""
     path = eds_path(device)
-    return canopen.import_od(str(path) if path is not None else io.StringIO(eds_text(device)), node_id)
+    if path is not None:
+        return canopen.import_od(str(path), node_id)
+    source = io.StringIO(eds_text(device))
+    source.name = f"{device}.eds"  # canopen picks the format by the name's suffix
+    return canopen.import_od(source, node_id)
 
 
 class BoardObjects:

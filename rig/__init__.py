@@ -1,3 +1,12 @@
 """hilrig: a hardware-in-the-loop test rig over CAN."""
 
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    # ``from rig import Rig``: the Python API (rig.api), imported on first use so that
+    # ``import rig`` stays light for the real-time processes
+    if name in ("Rig", "RunResult"):
+        from rig import api
+        return getattr(api, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
