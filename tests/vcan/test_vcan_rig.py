@@ -21,6 +21,7 @@ import shutil
 import socket
 import subprocess
 import sys
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,7 +33,7 @@ CHANNEL = os.environ.get("HILRIG_VCAN_CHANNEL", "vcan0")
 DEVICES = ("hydraulic", "gyro", "electrostatic")
 RUN_S = 3.0
 MARKER_ID = 0x7FF  # no device's protocol uses it: candump's readiness frame, then ignored
-LINE = re.compile(r"^\((\d+\.\d+)\) (\S+) ([0-9A-F]{3,8})#([0-9A-F]*)$")
+LINE = re.compile(r"^\((\d+\.\d+)\) (\S+) ([0-9A-F]{3,8})#([0-9A-F]*)( [RT])?$")  # T/R: direction
 
 
 def _vcan_missing() -> str | None:
@@ -112,9 +113,11 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, VcanRun]:
             # the run's own bound is its duration + 30 s (scaled); 120 s covers Python's
             # start-up of its four processes on a loaded host.  --realtime off: an emulated
             # guest cannot hold 1 kHz, and a SCHED_FIFO device always behind its ticks would
-            # starve the recorder (its socket then drops frames)
+            # starve the recorder (its socket then drops frames).  --watchdog-ms 10000 (the
+            # most): behind schedule, the device catches up at several ticks per controller
+            # answer, so 20 ticks pass in a few ms of wall time (the host's tests keep 20)
             proc = subprocess.run(_rig("run", device, "--interface", "socketcan", "--channel", CHANNEL,
-                                       "--realtime", "off",
+                                       "--realtime", "off", "--watchdog-ms", "10000",
                                        "--duration", str(RUN_S), "--out", str(folder / "run.mcap"),
                                        "--report", str(folder / "report.json")),
                                   capture_output=True, text=True, timeout=_limit(120))
@@ -136,7 +139,7 @@ def test_rig_run_on_vcan_prints_the_summary_and_exits_0(runs, device):
     run = runs[device]
     assert run.proc.returncode == 0, f"rig run {device}:\n{run.proc.stdout}\n{run.proc.stderr}"
     assert f"hilrig run: {device}" in run.proc.stdout
-    assert f"recording           {run.recording}" in run.proc.stdout
+    assert re.search(rf"^recording +{re.escape(str(run.recording))}$", run.proc.stdout, re.M)
     assert run.report["problems"] == []
 
 
@@ -144,10 +147,12 @@ def test_rig_run_on_vcan_prints_the_summary_and_exits_0(runs, device):
 def test_the_recording_holds_every_frame_candump_saw(runs, device):
     from rig.replay import read_frames
     run = runs[device]
-    recorded = [(m.arbitration_id, bytes(m.data)) for m in read_frames(run.recording)]
-    on_bus = [(ident, data) for _t, ident, data in run.dump]
-    assert len(on_bus) > 100, f"candump saw only {len(on_bus)} frames"
-    assert recorded == on_bus  # same frames, same order: nothing lost, nothing added
+    recorded = Counter((m.arbitration_id, bytes(m.data)) for m in read_frames(run.recording))
+    on_bus = Counter((ident, data) for _t, ident, data in run.dump)
+    assert on_bus.total() > 100, f"candump saw only {on_bus.total()} frames"
+    # the same frames, nothing lost, nothing added (two senders' frames stamped within
+    # microseconds on two CPUs may reach two sockets in either order)
+    assert recorded == on_bus
     assert run.report["reports"]["recorder"]["frames_written"] == len(on_bus)
 
 
@@ -156,8 +161,8 @@ def test_recorded_timestamps_are_the_kernels(runs, device):
     """SocketCAN stamps a frame once in the kernel: the recorder's and candump's agree."""
     from rig.replay import read_frames
     run = runs[device]
-    recorded = [m.timestamp for m in read_frames(run.recording)]
-    dumped = [t for t, _i, _d in run.dump]
+    recorded = sorted(m.timestamp for m in read_frames(run.recording))
+    dumped = sorted(t for t, _i, _d in run.dump)
     assert len(recorded) == len(dumped)
     worst = max(abs(a - b) for a, b in zip(recorded, dumped))
     assert worst < 2e-6, f"recorder and candump timestamps differ by up to {worst * 1e6:.1f} us"
