@@ -1,0 +1,74 @@
+"""``rig run DEVICE --cycle sync`` end to end in real time: bus, recorder, device and controller processes.
+
+The controller configures the board by SDO (it boots device-clocked and is
+switched to transmission type 1; each value read back), sends SYNC at 1 kHz,
+and the loop's tracking indices come out near the device-clocked run's; the
+recording replays bit-identically through the controller, and the summary
+gives the SYNC jitter the board saw.  The deterministic comparison (within
+10 %, in fact sample for sample) is tests/test_canopen_sync.py's lockstep one.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from rig.orchestra import Rig, RigSettings
+from rig.replay import read_frames, read_skipped, through_controller
+from rig.summary import format_summary
+
+pytestmark = pytest.mark.realtime
+LAWS = {"hydraulic": "bc-td", "gyro": "rbf-bs", "electrostatic": "blf-of"}
+SCENARIOS = {"hydraulic": "test2", "gyro": "sine", "electrostatic": "sine"}
+SECONDS = 3.0
+
+
+def _run(tmp: Path, device: str, cycle: str):
+    settings = RigSettings(device=device, law=LAWS[device], scenario=SCENARIOS[device],
+                           duration_s=SECONDS, seed=0, watchdog_ms=20,
+                           path=tmp / f"{device}-{cycle}.mcap", bus_flags=(), cycle=cycle)
+    return Rig(settings).run()
+
+
+@pytest.fixture(scope="module", params=sorted(LAWS))
+def runs(request, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp(request.param)
+    return request.param, _run(tmp, request.param, "device"), _run(tmp, request.param, "sync")
+
+
+def test_sync_run_configures_the_board_and_reports_the_sync_jitter(runs) -> None:
+    device, _device_clocked, synced = runs
+    assert synced.ok, synced.problems
+    dev, ctl = synced.reports["device"], synced.reports["controller"]
+    assert ctl["cycle"] == "sync" and not ctl["config_error"]
+    assert ctl["sdo_readback"] == {"0x1017": 100, "0x2000": 20, "0x1800.2": 1}
+    assert dev["cycle"] == "sync"
+    # 3 s of SYNC at 1 kHz; half of it is a bound a loaded machine holds (the clock catches up)
+    assert dev["sync"]["syncs"] > SECONDS * 500 and ctl["counters"]["sensor_ok"] > SECONDS * 500
+    assert dev["counters"]["watchdog_trips"] == 0 and ctl["counters"]["heartbeat_timeouts"] == 0
+    text = format_summary(synced)
+    assert "SYNC jitter" in text and "SDO configuration    read back 0x1017=100" in text
+    # every SYNC the board counted is in the recording
+    frames = read_frames(synced.settings.path)
+    assert sum(m.arbitration_id == 0x080 for m in frames) >= dev["counters"]["syncs"]
+
+
+def test_sync_run_tracks_as_the_device_clocked_run(runs) -> None:
+    device, device_clocked, synced = runs
+    a, b = device_clocked.reports["controller"]["indices"], synced.reports["controller"]["indices"]
+    assert a.keys() == b.keys() and a
+    # In lockstep the two cycles give the same samples; in real time a late cycle holds a
+    # command one more ms in either mode, which moves the indices by some % over 3 s (13 %
+    # on IAPE, 1 % on RMS measured here); a factor 2 either way holds on a loaded machine.
+    for key in a:
+        assert 0.5 <= b[key] / a[key] <= 2.0, (key, a[key], b[key])
+
+
+def test_sync_run_replays_bit_identically(runs) -> None:
+    device, _device_clocked, synced = runs
+    path = synced.settings.path
+    result = through_controller(read_frames(path), device, LAWS[device], SCENARIOS[device],
+                                skipped=read_skipped(path))
+    assert result.bit_identical, result.first_difference
+    assert result.pairs > SECONDS * 500
