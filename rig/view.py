@@ -9,10 +9,12 @@ trip, deadline misses / watchdog / E2E markers).  The events are a text log,
 the summary a markdown document; the law's internals have their own tab,
 one plot per physical quantity.
 
-Timelines: ``time`` (seconds since the run's first CAN frame), ``epoch``
-(absolute time) and ``tick`` (1 ms ticks since the first frame).  A
+Timelines: ``time`` (seconds since the run's start: its first sensor frame,
+the loop's first tick; boot frames and setup events come before 0),
+``epoch`` (absolute time) and ``tick`` (1 ms ticks since the start).  Runs
+compared on one plot start together, so their references line up.  A
 recording whose frames carry monotonic timestamps while its events carry
-epoch ones is aligned on the first frame of each clock.
+epoch ones is aligned on the first record of each clock.
 
 Entities (``<run>`` is empty for one recording, ``/runs/<label>`` when
 comparing): ``<run>/tracking/<device>/...``, ``<run>/inputs/<device>/<signal>``,
@@ -138,6 +140,7 @@ DISPLAY: dict[str, Display] = {
                                                           "innov_y": Quantity("y − ŷ", "µm")}),
             ("robust term", {"robust_x": Quantity("robust x", "1"), "robust_y": Quantity("robust y", "1")}),
             ("RBF disturbance estimate", {"fhat_x": Quantity("f̂_x", "1"), "fhat_y": Quantity("f̂_y", "1")}),
+            ("RBF adaptive weights", {"w_norm": Quantity("‖Ŵ‖ weight norm", "1")}),
         ),
         hidden=frozenset({"ref_x", "ref_y", "err_x", "err_y", "u_x", "u_y"})),
     "electrostatic": Display(
@@ -628,12 +631,16 @@ class _Clocks:
 
     def __init__(self) -> None:
         self.first: dict[bool, int] = {}
-        self.frame0: int | None = None
+        self.frame0: int | None = None  # the first sensor frame: the loop's first tick
+        self.any_frame: int | None = None
 
-    def see(self, t: int, frame: bool) -> None:
+    def see(self, t: int, frame: bool, start: bool = False) -> None:
+        """A record at ``t``; ``frame``: a CAN frame; ``start``: one that may start the run."""
         epoch = t >= EPOCH_MIN_NS
         self.first[epoch] = min(self.first.get(epoch, t), t)
         if frame:
+            self.any_frame = t if self.any_frame is None else min(self.any_frame, t)
+        if start:
             self.frame0 = t if self.frame0 is None else min(self.frame0, t)
 
     def to_frames(self, t: int) -> int:
@@ -655,7 +662,7 @@ def _load(mcap_path: str | os.PathLike, monitor: MonitorSeries | None) -> _Loade
     for rec in iter_recorded(mcap_path, truncation=Truncation.STOP):
         t = rec.log_time_ns
         dev_msg = split_signal_topic(rec.topic)
-        clocks.see(t, dev_msg is not None)
+        clocks.see(t, dev_msg is not None, dev_msg is not None and role_of(dev_msg[1]) == "sensors")
         if dev_msg is not None:
             device, message = dev_msg
             out.roles[device][role_of(message)] = message
@@ -668,6 +675,8 @@ def _load(mcap_path: str | os.PathLike, monitor: MonitorSeries | None) -> _Loade
         elif rec.topic == RAW_TOPIC:
             clocks.see(t, True)
             raw.append((t, "raw", frame_to_message(rec.decode())))
+    if clocks.frame0 is None:
+        clocks.frame0 = clocks.any_frame
     if clocks.frame0 is None:
         if not raw:
             raise RecordingError(f"recording {mcap_path} holds no messages")
