@@ -5,7 +5,9 @@ The board sends positions only (``PosX``, ``PosY``); velocities are estimated.
 
 Laws (``LAWS``):
 - ``rbf-bs`` (default, the paper's): backstepping on the states of the adaptive RBF
-  neural observer (:mod:`controllers.gyro_observer`), a1 = a2 = 5.
+  neural observer (:mod:`controllers.gyro_observer`), a1 = a2 = 5.  Its options are
+  the observer's (``ObserverGains``): ``gyro_observer.LEARNING`` gives a network
+  that learns f_m (nodes over the reference's torus, sigma-modification).
 - ``bs-lin``: the same backstepping and observer without its robust term and
   network (D = 0, F = 0): the paper's observer reduced to its linear gain K, for
   contrast (the disturbance then passes into the estimate).
@@ -121,7 +123,7 @@ class RbfBackstepping:
         return {"xhat": o.xhat[0], "yhat": o.xhat[1], "vxhat": o.xhat[2], "vyhat": o.xhat[3],
                 "innov_x": o.innov[0], "innov_y": o.innov[1],
                 "robust_x": o.robust[0], "robust_y": o.robust[1],
-                "fhat_x": o.fhat[0], "fhat_y": o.fhat[1]}
+                "fhat_x": o.fhat[0], "fhat_y": o.fhat[1], "w_norm": o.w_norm}
 
 
 class LinearObserverBackstepping(RbfBackstepping):

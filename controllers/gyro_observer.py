@@ -24,6 +24,22 @@ Choices where the text lost the equations (documented, not the paper's digits):
   all nodes have the same output, filter state and weight row at every step:
   the observer keeps one of each and multiplies by the node count (W^T sigma =
   n w sigma), the same numbers as n copies at a fraction of the 1 ms budget.
+  With these settings the Gaussian is about 1e-5 once the state moves (|X^ - c|
+  reaches 6, b = 0.3), the weights stay about 1e-10 and the robust term carries
+  the whole uncertainty.
+
+A network that learns (``grid`` > 0, :data:`LEARNING`, an option; the defaults stay
+the paper's): grid^2 nodes on the reference's torus, centre (i, j) at
+(Ax sin a_i, Ay sin b_j, Vx cos a_i, Vy cos b_j) with a_i, b_j = 2 pi i / grid and
+(Ax, Ay, Vx, Vy) = ``region`` (the references' amplitudes of x, y, x', y'), so every
+state the tracking loop visits has nodes near it.  Distances are taken per state in
+units of ``region``, so one width b serves positions and velocities.  The adaptation
+gets sigma-modification, W^' = F (sigma_bar y~^T - kappa W^): without it a large F
+lets W^ drift on what the network cannot represent (d(t), quantisation) and
+diverge (F = 1e7 does); with it W^ stays bounded by |sigma_bar| |y~| / kappa, and the
+leak rate F kappa grows with F (kappa = 5e-8: 0.05 per tau at F = 1e6, 0.5 at 1e7).
+A box projection of the weights alone (|W^_ij| <= 100) did not stop F = 1e7 from
+drifting to a useless estimate; sigma-modification did.
 
 Discretisation (a predictor over the tick h): u, v, W^T sigma and y~ are held, so
 the exact zero-order-hold solution is X^+ = Phi X^ + G (u + W^T sigma + v) + GK y~,
@@ -91,6 +107,13 @@ class ObserverGains:
     centre: float = 0.1     # [paper] c = 0.1 * ones
     width: float = 0.3      # [paper] b = 0.3 * ones
     filter_pole: float = 3.0  # [paper] L^-1(s) = 1 / (s + 3)
+    grid: int = 0           # [rec] 0: every node at ``centre`` (the paper); n: n x n nodes on the torus
+    region: tuple[float, float, float, float] = (1.0, 1.2, 4.17, 6.132)  # [lit] amplitudes of xd, yd, xd', yd'
+    kappa: float = 0.0      # [rec] sigma-modification, W^' = F (sigma_bar y~^T - kappa W^); 0: the paper's
+
+
+LEARNING = {"grid": 14, "width": 0.4, "f": 1e6, "kappa": 5e-8}
+"""[rec] Observer options for a network that learns f_m (module doc): 196 nodes."""
 
 
 class RbfObserver:
@@ -118,6 +141,8 @@ class RbfObserver:
                            for i in range(4)]
         self._centre = gains.centre  # every node's centre (see the module doc)
         self._inv2b2 = 1.0 / (2.0 * gains.width ** 2)
+        self._grid = _torus(gains.grid, gains.region) if gains.grid else None
+        self._inv_region = 1.0 / np.asarray(gains.region, float)
         self._lag = math.exp(-gains.filter_pole * h)
         self._lag_in = (1.0 - self._lag) / gains.filter_pole
         self.reset()
@@ -126,6 +151,9 @@ class RbfObserver:
         """X^ = 0 (the paper's X0), W^ = 0, filter state 0."""
         self.xhat = [0.0, 0.0, 0.0, 0.0]
         self._w = (0.0, 0.0)  # the weight row every node shares
+        if self._grid is not None:
+            n = len(self._grid)
+            self._wg, self._sigma_g, self._sbar_g = np.zeros((n, 2)), np.zeros(n), np.zeros(n)
         self._sigma = 0.0
         self._sbar = 0.0
         self.innov = (0.0, 0.0)
@@ -134,8 +162,17 @@ class RbfObserver:
 
     @property
     def weights(self) -> np.ndarray:
-        """W^, nodes x 2 (its rows are all the same)."""
+        """W^, nodes x 2 (with the paper's shared centre its rows are all the same)."""
+        if self._grid is not None:
+            return self._wg.copy()
         return np.tile(self._w, (self.gains.nodes, 1))
+
+    @property
+    def w_norm(self) -> float:
+        """Frobenius norm of W^."""
+        if self._grid is not None:
+            return float(np.sqrt(np.einsum("ij,ij->", self._wg, self._wg)))
+        return math.sqrt(self.gains.nodes) * math.hypot(*self._w)
 
     def correct(self, y: tuple[float, float]) -> None:
         """Take the measured positions: innovation, robust term, network output."""
@@ -149,6 +186,12 @@ class RbfObserver:
         else:
             self.robust = (math.copysign(g.robust, ex) if ex else 0.0,
                            math.copysign(g.robust, ey) if ey else 0.0)
+        if self._grid is not None:
+            d = (np.asarray(x) - self._grid) * self._inv_region
+            self._sigma_g = np.exp(-np.einsum("ij,ij->i", d, d) * self._inv2b2)
+            fx, fy = self._sigma_g @ self._wg
+            self.fhat = (float(fx), float(fy))
+            return
         c = self._centre
         dist2 = (x[0] - c) ** 2 + (x[1] - c) ** 2 + (x[2] - c) ** 2 + (x[3] - c) ** 2
         self._sigma = math.exp(-dist2 * self._inv2b2)
@@ -168,6 +211,14 @@ class RbfObserver:
     def predict(self, u: tuple[float, float]) -> None:
         """Advance X^ over the tick with the held drive; adapt W^ (eq. (29))."""
         self.xhat = self._propagate(self._rows, u, self.innov)
+        if self._grid is not None:
+            g = self.gains
+            self._wg += self.h * g.f * (np.outer(self._sbar_g, self.innov) - g.kappa * self._wg)
+            self._sbar_g = self._lag * self._sbar_g + self._lag_in * self._sigma_g
+            return
+        if self.gains.kappa:
+            keep = 1.0 - self.h * self.gains.f * self.gains.kappa
+            self._w = (self._w[0] * keep, self._w[1] * keep)
         if self.gains.f:
             step = self.h * self.gains.f * self._sbar
             self._w = (self._w[0] + step * self.innov[0], self._w[1] + step * self.innov[1])
@@ -176,3 +227,11 @@ class RbfObserver:
     def coast(self, u: tuple[float, float]) -> None:
         """Advance X^ over a tick with no measurement (a lost sensor frame)."""
         self.xhat = self._propagate(self._rows, u, (0.0, 0.0))
+
+
+def _torus(n: int, region: tuple[float, float, float, float]) -> np.ndarray:
+    """n^2 centres on the references' torus (module doc), rows [x, y, x', y']."""
+    a = 2.0 * math.pi * np.arange(n) / n
+    ai, bj = (m.ravel() for m in np.meshgrid(a, a, indexing="ij"))
+    ax, ay, vx, vy = region
+    return np.column_stack([ax * np.sin(ai), ay * np.sin(bj), vx * np.cos(ai), vy * np.cos(bj)])

@@ -6,7 +6,8 @@ import copy
 
 import pytest
 
-from rig.reproduce.hydraulic import FINDINGS, SPREAD_SEEDS, checks_of
+from rig.reproduce.hydraulic import CONTESTANTS, FINDINGS, SPREAD_SEEDS, checks_of
+from rig.sweep import CONDITIONS
 
 TASKS = ("test1", "test2", "test3", "load", *(f"spread{s}" for s in SPREAD_SEEDS))
 
@@ -26,13 +27,29 @@ def holding() -> dict[str, dict[str, float]]:
     return i
 
 
+# PI / BC-TD IMSE per grid value of each condition, for which every condition claim holds
+HOLDING_RATIOS = {"noise": (1.2, 1.3, 1.4, 1.5, 1.6), "valve": (1.0,) * 5, "friction": (1.3, 1.2, 1.3, 1.4, 1.6),
+                  "spread": (1.3, 1.2, 1.1, 1.0), "rate": (1.3, 1.1, 0.9)}
+
+
+def sweeps(ratios: dict[str, tuple[float, ...]] | None = None) -> dict:
+    """Condition sweeps with BC-TD's IMSE 1e-9 everywhere and PI's the given multiple of it."""
+    r = {**HOLDING_RATIOS, **(ratios or {})}
+    return {c: {CONTESTANTS[0]: [{"IMSE": q * 1e-9} for q in r[c]],
+                CONTESTANTS[1]: [{"IMSE": 1e-9} for _ in r[c]]} for c in CONDITIONS}
+
+
+def test_the_holding_ratios_cover_every_grid():
+    assert all(len(HOLDING_RATIOS[c]) == len(grid) for c, (_, grid) in CONDITIONS.items())
+
+
 def test_all_claims_hold_on_the_holding_result():
-    assert all(checks_of(holding()).values())
-    assert set(checks_of(holding())) == set(FINDINGS)
+    assert all(checks_of(holding(), sweeps()).values())
+    assert set(checks_of(holding(), sweeps())) == set(FINDINGS)
 
 
-def _fails(i: dict, claim_start: str) -> None:
-    out = checks_of(i)
+def _fails(i: dict, claim_start: str, sw: dict | None = None) -> None:
+    out = checks_of(i, sw or sweeps())
     claim = next(c for c in out if c.startswith(claim_start))
     assert not out[claim], claim
 
@@ -77,3 +94,15 @@ def test_noise_claim_fails_when_noise_adds_equally_to_both():
     i = copy.deepcopy(holding())
     i["bc noise"]["IMSE"] = i["bc clean"]["IMSE"] + 1e-7
     _fails(i, "noise:")
+
+
+@pytest.mark.parametrize("condition,ratios,claim", [
+    # what the rig measured without noise and at 40 um: the advantage shrinks a little
+    ("noise", (1.29, 1.29, 1.28, 1.25, 1.18), "conditions: LVDT noise grows"),
+    ("friction", (1.3, 1.3, 1.3, 1.3, 1.3), "conditions: BC-TD's advantage grows with seal friction"),
+    ("friction", (1.3, 1.3, 1.3, 1.2, 1.6), "conditions: BC-TD's advantage grows with seal friction"),
+    ("spread", (1.3, 0.93, 0.54, 0.40), "conditions: BC-TD keeps its advantage under"),
+    ("rate", (1.3, 1.3, 1.25), "conditions: the advantage needs the fast loop"),
+])
+def test_condition_claims_fail_on_a_counter_example(condition, ratios, claim):
+    _fails(holding(), claim, sweeps({condition: ratios}))

@@ -2,8 +2,10 @@
 
 Each device's ``checks`` tests a paper claim so that it can fail (tests/test_claims_*.py
 feed each a counter-example); ``FINDINGS`` says which claims this model reproduces and
-which it does not (the paper's gains lose to PI on the servo valve, tuned alike BC-TD wins tests 1-2 only; the barrier contrast
-holds in a small region only; the random disturbance is no worse for the gyroscope).
+which it does not (the paper's gains lose to PI on the servo valve, tuned alike BC-TD wins tests 1-2 only,
+its advantage grows with seal friction and not with noise; the barrier contrast holds in a small region
+only; the gyroscope's paper observer learns nothing, a learning one does, the random disturbance is no
+worse and the drive is not smooth).
 """
 
 from __future__ import annotations
@@ -13,7 +15,9 @@ import pytest
 from rig.cli.main import main
 from rig.reproduce import module, run_cases
 
-DEVICES = (pytest.param("hydraulic", marks=pytest.mark.slow), "gyro", "electrostatic")
+# the hydraulic reproduction adds 44 condition-sweep runs, the gyro 13 runs of 30 tau (two minutes)
+DEVICES = (pytest.param("hydraulic", marks=pytest.mark.slow), pytest.param("gyro", marks=pytest.mark.slow),
+           "electrostatic")
 
 
 @pytest.fixture(scope="module", params=DEVICES)

@@ -21,21 +21,35 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    from controllers.hydraulic import PAPER_GAINS
+    from rig.errors import ConfigError
     from rig.reproduce import format_table
     from rig.sweep import frequency_response, linearised_response
     from rig.tune import load_gains
 
-    gains = load_gains(args.gains).gains if args.gains else {}
+    if args.device != "hydraulic":
+        raise ConfigError(f"rig sweep measures the servo valve board only (position in m), not {args.device}")
+    gains = {}
+    if args.gains:
+        g = load_gains(args.gains)
+        if (g.device, g.controller) != (args.device, args.controller):
+            raise ConfigError(f"gains file {args.gains} is for {g.device} {g.controller}, "
+                              f"not {args.device} {args.controller}")
+        gains = g.gains
     m = frequency_response(args.device, args.controller, args.freqs, gains=gains, friction=args.friction)
     rows = [[f, db, ph] for f, db, ph in zip(m.freq, m.magnitude_db, m.phase_deg)]
     headers = ["f (Hz)", "|T| (dB)", "phase (deg)"]
     if args.controller == "pi":
-        g = {"kp": 90.0, "ki": 10.0, **gains}
+        g = {**PAPER_GAINS["pi"], **gains}
         lin = linearised_response(args.freqs, g["kp"], g["ki"])
         rows = [r + [a, b] for r, a, b in zip(rows, lin.magnitude_db, lin.phase_deg)]
         headers += ["linearised dB", "linearised deg"]
-        print(f"bandwidth: measured {m.bandwidth():.2f} Hz, linearised {lin.bandwidth():.2f} Hz")
+        print(f"bandwidth: measured {_bw(m.bandwidth(), args.freqs)}, linearised {_bw(lin.bandwidth(), args.freqs)}")
     else:
-        print(f"bandwidth: measured {m.bandwidth():.2f} Hz")
+        print(f"bandwidth: measured {_bw(m.bandwidth(), args.freqs)}")
     print(format_table(headers, rows))
     return 0
+
+
+def _bw(hz: float, freqs: list[float]) -> str:
+    return f"{hz:.2f} Hz" if hz == hz else f"above {max(freqs):g} Hz (|T| never fell to -3 dB; add --freqs)"

@@ -7,13 +7,18 @@ project's earlier hand-grid gains (the law's defaults, which ``rig run`` uses). 
 variant is evaluated on tasks none was tuned on: tests 1-3 (seal friction), the noisy
 simulation task, +-20 % parameter spread (two seeded plants) and a 50 N load.
 
-Each paper claim is a function of the indices (:func:`checks`), so a crafted result
-can show that it fails (tests/test_claims_hydraulic.py).  :data:`FINDINGS` is what this
+The condition sweeps (``rig.sweep.condition_sweep``: LVDT noise, valve bandwidth, seal
+friction, parameter spread, control rate, one at a time on test 2) say where BC-TD's
+advantage over the tuned PI appears or grows (:func:`conditions_table` names it).
+
+Each paper claim is a function of the indices and the sweeps (:func:`checks_of`), so a
+crafted result can show that it fails (tests/test_claims_hydraulic.py).  :data:`FINDINGS` is what this
 model says about each claim; the tests hold the reproduction to it.
 """
 
 from __future__ import annotations
 
+from functools import lru_cache
 from pathlib import Path
 from typing import Mapping
 
@@ -39,6 +44,8 @@ PAPER = {  # Table 4 [paper]: IAPE (m), IMSE (m^2), IMSC (V^2) for BC-TD / PI
     "test3": (1.0e-2, 1.0e-2, 2.37e-6, 3.49e-6, 2.17, 5.99),
 }
 EDGE_PERIOD = 2.5  # s: test 3's square wave, 0.2 Hz, an edge every 2.5 s
+CONTESTANTS = ("pi tuned", "bc-td tuned")  # the condition sweeps compare the laws tuned alike
+RIG_FRICTION = 20.0  # N, the seal friction of tests 1-3 (the sweeps' baseline)
 
 
 def variants(gains_files: list[Path] | None = None) -> dict[str, tuple[str, dict[str, float]]]:
@@ -83,7 +90,49 @@ def noise_sensitivity(i: Indices, law: str) -> float:
     return noisy - i[f"{law} clean"]["IMSE"]
 
 
-def checks_of(i: Indices) -> dict[str, bool]:
+Sweeps = Mapping[str, Mapping[str, list[Mapping[str, float]]]]
+
+
+@lru_cache(maxsize=4)
+def _conditions(contestants: tuple[tuple[str, str, tuple[tuple[str, float], ...]], ...]) -> dict:
+    from rig.sweep import condition_sweep
+    return condition_sweep({label: (law, dict(g)) for label, law, g in contestants})
+
+
+def conditions(r: Mapping[str, CaseResult]) -> Sweeps:
+    """The condition sweeps (``rig.sweep.CONDITIONS``, test 2 for 4 s) of the laws in :data:`CONTESTANTS`,
+    with the gains the results ran with (cached per gains)."""
+    return _conditions(tuple((v, r[f"{v} test1"].case.law, tuple(sorted(r[f"{v} test1"].case.gains.items())))
+                             for v in CONTESTANTS))
+
+
+def ratios(sweeps: Sweeps, condition: str) -> list[float]:
+    """PI's IMSE over BC-TD's at each grid value of ``condition`` (>1: BC-TD better)."""
+    pi, bc = (sweeps[condition][v] for v in CONTESTANTS)
+    return [p["IMSE"] / b["IMSE"] for p, b in zip(pi, bc)]
+
+
+def _at(condition: str, value: float) -> int:
+    from rig.sweep import CONDITIONS
+    return CONDITIONS[condition][1].index(value)
+
+
+def condition_checks(sweeps: Sweeps) -> dict[str, bool]:
+    """Where BC-TD's advantage over PI (tuned alike) appears or grows, as checks that can fail."""
+    fr, noise, spread, rate = (ratios(sweeps, c) for c in ("friction", "noise", "spread", "rate"))
+    at20 = _at("friction", RIG_FRICTION)
+    return {
+        "conditions: BC-TD's advantage grows with seal friction (each step from 20 N up, x1.1 or more at 80 N)":
+            all(b >= a for a, b in zip(fr[at20:], fr[at20 + 1:])) and fr[-1] > 1.1 * fr[at20],
+        "conditions: LVDT noise grows BC-TD's advantage (40 um: x1.1 or more over no noise)":
+            noise[-1] > 1.1 * noise[_at("noise", 0.0)],
+        "conditions: BC-TD keeps its advantage under +-20 % parameter spread": spread[_at("spread", 0.2)] > 1.0,
+        "conditions: the advantage needs the fast loop (at 250 Hz below 0.9 x its 1 kHz value)":
+            rate[_at("rate", 250.0)] < 0.9 * rate[_at("rate", 1000.0)],
+    }
+
+
+def checks_of(i: Indices, sweeps: Sweeps) -> dict[str, bool]:
     """The paper's claims as tests that a result can fail (module docstring)."""
     tuned = "pi tuned" in {k.rsplit(" ", 1)[0] for k in i} and "bc-td tuned" in {k.rsplit(" ", 1)[0] for k in i}
     a, b = ("bc-td tuned", "pi tuned") if tuned else ("bc-td grid", "pi paper")
@@ -99,11 +148,12 @@ def checks_of(i: Indices) -> dict[str, bool]:
         "noise: the LVDT noise adds x3 more IMSE to BC than to BC-TD":
             noise_sensitivity(i, "bc") > 3.0 * max(noise_sensitivity(i, "bc-td"), 0.0)
             and noise_sensitivity(i, "bc") > 0.0,
+        **condition_checks(sweeps),
     }
 
 
 def checks(r: dict[str, CaseResult]) -> dict[str, bool]:
-    return checks_of({k: v.indices for k, v in r.items()})
+    return checks_of({k: v.indices for k, v in r.items()}, conditions(r))
 
 
 FINDINGS = {  # what this model says about each claim (the tests hold reproduce to it)
@@ -114,6 +164,10 @@ FINDINGS = {  # what this model says about each claim (the tests hold reproduce 
     "tuned alike: BC-TD beats PI under +-20 % parameter spread": False,
     "tuned alike: BC-TD beats PI with a 50 N load": False,
     "noise: the LVDT noise adds x3 more IMSE to BC than to BC-TD": False,
+    "conditions: BC-TD's advantage grows with seal friction (each step from 20 N up, x1.1 or more at 80 N)": True,
+    "conditions: LVDT noise grows BC-TD's advantage (40 um: x1.1 or more over no noise)": False,
+    "conditions: BC-TD keeps its advantage under +-20 % parameter spread": False,
+    "conditions: the advantage needs the fast loop (at 250 Hz below 0.9 x its 1 kHz value)": True,
 }
 
 
@@ -165,7 +219,50 @@ def table(r: dict[str, CaseResult]) -> str:
                              [["BC-TD", i["bc-td grid sim"]["IMSE"], i["bc-td clean"]["IMSE"],
                                noise_sensitivity(i, "bc-td")],
                               ["BC", i["bc noise"]["IMSE"], i["bc clean"]["IMSE"], noise_sensitivity(i, "bc")]])]
+    if all(f"{v} test1" in r for v in CONTESTANTS):
+        out += ["", conditions_table(conditions(r))]
     return "\n".join(out)
+
+
+def conditions_table(sweeps: Sweeps) -> str:
+    """Per condition: each grid value, both laws' IMSE and PI / BC-TD; then the finding it names."""
+    from rig.sweep import CONDITIONS
+    out = ["Conditions (test 2, 4 s, one condition varied from the rig's: 20 N friction, no noise, 141 Hz "
+           "valve, nominal plant, 1 kHz): IMSE (m^2) of the laws tuned alike"]
+    for cond, (what, grid) in CONDITIONS.items():
+        rows = [[f"{v:g}", *[sweeps[cond][c][n]["IMSE"] for c in CONTESTANTS], q]
+                for n, (v, q) in enumerate(zip(grid, ratios(sweeps, cond)))]
+        out += ["", format_table([what, *CONTESTANTS, "PI / BC-TD"], rows)]
+    fr, sp, rt, nz = (ratios(sweeps, c) for c in ("friction", "spread", "rate", "noise"))
+    ok = list(condition_checks(sweeps).values())
+    out += ["", f"Finding: BC-TD's advantage over the tuned PI {'grows' if ok[0] else 'does not grow'} with seal "
+            f"friction, x{fr[_at('friction', RIG_FRICTION)]:.2f} at the rig's {RIG_FRICTION:g} N to x{fr[-1]:.2f} "
+            "at 80 N: friction is a force step at every velocity reversal, which BC-TD's velocity (TD) and "
+            "pressure feedback oppose as the piston decelerates, where PI must first build a position error.  "
+            f"It {'needs' if ok[3] else 'does not need'} the 1 kHz loop (x{rt[_at('rate', 1000.0)]:.2f} at 1 kHz, "
+            f"x{rt[_at('rate', 250.0)]:.2f} at 250 Hz) and {'survives' if ok[2] else 'needs'} the nominal model "
+            f"(x{sp[_at('spread', 0.2)]:.2f} under +-20 % spread); LVDT noise {'grows' if ok[1] else 'does not grow'} "
+            f"it (x{nz[_at('noise', 0.0)]:.2f} without, x{nz[-1]:.2f} at 40 um).  The paper's rig, a 1 kHz board "
+            "with real seals on a cylinder it identified, sits where the advantage is."]
+    return "\n".join(out)
+
+
+def conditions_plots(sweeps: Sweeps, out: Path) -> list[Path]:
+    from rig.sweep import CONDITIONS
+    paths = []
+    for cond, (what, grid) in CONDITIONS.items():
+        fig, axes = figure(1, 2)
+        for c in CONTESTANTS:
+            axes[0][0].semilogy(grid, [x["IMSE"] for x in sweeps[cond][c]], "o-", label=c)
+        axes[0][0].set_ylabel("IMSE test 2 (m^2)")
+        axes[0][0].legend(fontsize=7)
+        axes[0][1].plot(grid, ratios(sweeps, cond), "o-k")
+        axes[0][1].axhline(1.0, color="0.6", lw=0.8)
+        axes[0][1].set_ylabel("PI / BC-TD IMSE (>1: BC-TD better)")
+        for ax in axes[0]:
+            ax.set_xlabel(what)
+        paths.append(save(fig, out / f"reproduce-hydraulic-conditions-{cond}.png"))
+    return paths
 
 
 def plots(r: dict[str, CaseResult], out: Path) -> list[Path]:
@@ -198,4 +295,6 @@ def plots(r: dict[str, CaseResult], out: Path) -> list[Path]:
             ax.set_xlabel("t (s)")
             ax.legend(fontsize=7)
         paths.append(save(fig, out / "reproduce-hydraulic-fig4.png"))
+    if all(f"{v} test1" in r for v in CONTESTANTS):
+        paths += conditions_plots(conditions(r), out)
     return paths
