@@ -15,6 +15,9 @@ runs, in an order rotated per round, each contestant for ``--seconds/--rounds``:
   controller as processes), its figures read from ``rig run --report``;
 - ``rig DEVICE (python)`` (with ``--python-path``): the same with the embedded
   bus's per-frame path in Python (``HILRIG_PURE_PYTHON=1``), interleaved;
+- ``rig DEVICE sync`` (with ``--cycle sync`` or ``both``): ``rig run --cycle sync``, the
+  controller sending SYNC at 1 kHz and the board sampling on each (``--cycle sync``
+  alone drops the device-clocked rows);
 - ``rig DEVICE +QoS`` (with ``--cpu-latency US``): the same with ``rig run
   --cpu-latency US``, device and controller holding that CPU wake-up latency
   target (PM QoS; 0 us is what cyclictest holds), interleaved with the rest.
@@ -55,6 +58,7 @@ DEVICES = ("hydraulic", "gyro", "electrostatic")
 BITRATE = 1_000_000
 QOS = " +QoS"  # the suffix of a rig contestant run with --cpu-latency
 PY = " (python)"  # ... and of one run with the bus's per-frame path in Python
+SYNC = " sync"  # ... and of one run in the SYNC cycle (rig run --cycle sync)
 SETTLE_S = 2.0  # CPU is counted from this long after a process appears (imports, start-up)
 
 
@@ -266,16 +270,18 @@ class CpuSampler(threading.Thread):
         return out
 
 
-def _rig_contestant(name: str) -> tuple[str, bool, bool]:
-    """``rig DEVICE[ +QoS| (python)]`` -> (DEVICE, holds the CPU latency target, Python path)."""
+def _rig_contestant(name: str) -> tuple[str, bool, bool, str]:
+    """``rig DEVICE[ +QoS| (python)| sync]`` -> (DEVICE, CPU latency target, Python path, cycle)."""
     device = name[4:]
-    return device.removesuffix(QOS).removesuffix(PY), device.endswith(QOS), device.endswith(PY)
+    return (device.removesuffix(QOS).removesuffix(PY).removesuffix(SYNC), device.endswith(QOS),
+            device.endswith(PY), "sync" if device.endswith(SYNC) else "device")
 
 
 def run_rig(device: str, seconds: float, realtime: bool, timing: str, tmp: Path,
-            cpu_latency_us: int | None = None, pure: bool = False) -> dict[str, float]:
+            cpu_latency_us: int | None = None, pure: bool = False, cycle: str = "device") -> dict[str, float]:
     report = tmp / f"rig-{device}-{time.monotonic_ns()}.json"
     argv = [sys.executable, "-m", "rig.cli.main", "run", device, "--duration", f"{seconds:g}",
+            "--cycle", cycle,
             "--out", str(tmp / "logs"), "--report", str(report), "--timing", timing,
             "--bitrate", str(BITRATE), "--realtime", "auto" if realtime else "off"]
     if cpu_latency_us is not None:
@@ -300,6 +306,13 @@ def run_rig(device: str, seconds: float, realtime: bool, timing: str, tmp: Path,
            "rtt_p50": rt.get("round_trip_p50_us", float("nan")),
            "rtt_p99": rt.get("round_trip_p99_us", float("nan")),
            "late_p99": dev["timing"]["late_p99_us"], "ticks": float(ticks)}
+    sync = dev.get("sync") or {}
+    if cycle == "sync":  # the board's cycle work is the SYNC's; the 1 ms clock only keeps time
+        row.update(work_p99=sync.get("work_p99_us", float("nan")),
+                   sync_dev_p50=sync.get("deviation_p50_us", float("nan")),
+                   sync_dev_p99=sync.get("deviation_p99_us", float("nan")))
+    else:
+        row["work_p99"] = dev["timing"]["work_p99_us"]
     on_bus, recorded = (r.get("bus_stats") or {}).get("frames"), rec.get("frames_written")
     row["recorder_loss"] = float(on_bus - recorded) if on_bus is not None and recorded is not None \
         else float("nan")
@@ -337,6 +350,11 @@ def report(timing: str, results: dict[str, list[dict[str, float]]], check: bool)
         total = sum(v for k, v in cpu.items() if k not in ("conductor", "other"))
         print(f"  CPU {name:<20} " + ", ".join(f"{k} {v:.1f} %" for k, v in sorted(cpu.items()))
               + (f"  (total {total:.1f} % of one core)" if len(cpu) > 1 else ""))
+    for name, m in med.items():
+        if "work_p99" in m:
+            print(f"  board cycle work p99 {name:<16} {m['work_p99']:.0f} us"
+                  + (f"; SYNC interval deviation p50 {m['sync_dev_p50']:.0f} us, p99 {m['sync_dev_p99']:.0f} us"
+                     if "sync_dev_p99" in m else ""))
     if timing == "bitrate":
         for name in med:
             if name.startswith("rig "):
@@ -369,6 +387,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--short", action="store_true", help="10 s per contestant in 2 rounds")
     ap.add_argument("--cpu-latency", type=int, default=None, metavar="US",
                     help="also run each rig DEVICE with rig run --cpu-latency US (+QoS rows)")
+    ap.add_argument("--cycle", choices=("device", "sync", "both"), default="device",
+                    help="the rig rows' cycle: device-clocked (default), SYNC-driven ('sync' rows), "
+                         "or both, interleaved")
     ap.add_argument("--python-path", action="store_true",
                     help="also run each rig DEVICE with the bus's per-frame path in Python "
                          "(HILRIG_PURE_PYTHON=1; '(python)' rows)")
@@ -382,7 +403,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="hilrig-bench-rig-"))
     os.environ["HILRIG_RUNTIME_DIR"] = str(tmp)  # private bus servers, inherited by every child
     ctx = mp.get_context("spawn")
-    names = ["floor", "naive"] + [f"rig {d}" for d in args.devices]
+    names = ["floor", "naive"] + [f"rig {d}" for d in args.devices if args.cycle != "sync"]
+    if args.cycle != "device":
+        names += [f"rig {d}{SYNC}" for d in args.devices]
     if args.cpu_latency is not None:
         names += [f"rig {d}{QOS}" for d in args.devices]
     if args.python_path:
@@ -396,9 +419,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             for name in bc.rotated(names, r):
                 steal0 = bc.steal_seconds()
                 if name.startswith("rig "):
-                    device, qos, pure = _rig_contestant(name)
+                    device, qos, pure, cycle = _rig_contestant(name)
                     row = run_rig(device, per, realtime, timing, tmp,
-                                  args.cpu_latency if qos else None, pure)
+                                  args.cpu_latency if qos else None, pure, cycle)
                 else:
                     row = (run_floor if name == "floor" else run_naive)(ctx, n, realtime, timing)
                 row["steal_ms"] = (bc.steal_seconds() - steal0) * 1e3
