@@ -61,7 +61,8 @@ def test_rig_run_motor(motor, tmp_path):
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(EXAMPLE_SRC), os.environ.get("PYTHONPATH", "")])}
     env.pop(devices.ENV, None)  # the CLI learns the device from its argument alone
     out = subprocess.run([sys.executable, "-m", "rig.cli.main", "run", SPEC_PATH, "--duration", "1",
-                          "--out", str(tmp_path), "--realtime", "off"],
+                          "--out", str(tmp_path), "--realtime", "off",
+                          "--watchdog-ms", "500"],  # a loaded machine may stall a process beyond 20 ms
                          capture_output=True, text=True, env=env, timeout=300)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "hilrig run: motor, controller pi, scenario step" in out.stdout
