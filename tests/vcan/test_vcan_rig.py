@@ -153,7 +153,7 @@ def test_the_recording_holds_every_frame_candump_saw(runs, device):
     # the same frames, nothing lost, nothing added (two senders' frames stamped within
     # microseconds on two CPUs may reach two sockets in either order)
     assert recorded == on_bus
-    assert run.report["reports"]["recorder"]["frames_written"] == len(on_bus)
+    assert run.report["reports"]["recorder"]["frames_written"] == on_bus.total()
 
 
 @pytest.mark.parametrize("device", DEVICES)
