@@ -237,8 +237,9 @@ def conditions_table(sweeps: Sweeps) -> str:
     ok = list(condition_checks(sweeps).values())
     out += ["", f"Finding: BC-TD's advantage over the tuned PI {'grows' if ok[0] else 'does not grow'} with seal "
             f"friction, x{fr[_at('friction', RIG_FRICTION)]:.2f} at the rig's {RIG_FRICTION:g} N to x{fr[-1]:.2f} "
-            "at 80 N: friction is a force step at every velocity reversal, which BC-TD's velocity (TD) and "
-            "pressure feedback oppose as the piston decelerates, where PI must first build a position error.  "
+            "at 80 N.  Reason (inferred, not isolated by a run): friction is a force step at every velocity "
+            "reversal; BC-TD feeds back the velocity (TD) and the pressures, so it opposes the step as the "
+            "piston decelerates, where PI must first build a position error.  "
             f"It {'needs' if ok[3] else 'does not need'} the 1 kHz loop (x{rt[_at('rate', 1000.0)]:.2f} at 1 kHz, "
             f"x{rt[_at('rate', 250.0)]:.2f} at 250 Hz) and {'survives' if ok[2] else 'needs'} the nominal model "
             f"(x{sp[_at('spread', 0.2)]:.2f} under +-20 % spread); LVDT noise {'grows' if ok[1] else 'does not grow'} "
