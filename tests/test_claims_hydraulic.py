@@ -6,7 +6,7 @@ import copy
 
 import pytest
 
-from rig.reproduce.hydraulic import CONTESTANTS, FINDINGS, SPREAD_SEEDS, checks_of
+from rig.reproduce.hydraulic import CONTESTANTS, FINDINGS, SPREAD_SEEDS, TD_NOISE_UM, checks_of
 from rig.sweep import CONDITIONS
 
 TASKS = ("test1", "test2", "test3", "load", *(f"spread{s}" for s in SPREAD_SEEDS))
@@ -39,17 +39,30 @@ def sweeps(ratios: dict[str, tuple[float, ...]] | None = None) -> dict:
                 CONTESTANTS[1]: [{"IMSE": 1e-9} for _ in r[c]]} for c in CONDITIONS}
 
 
+TUNED_WT = 34.0
+
+
+def td(noisy: tuple[float, ...] = (1.0, 2.0, 30.0), clean: tuple[float, ...] = (1.0, 1.0, 1.2)) -> dict:
+    """IMSE (x1e-9) at wt = tuned, 300, 1000 per noise level, for which both Result 1 claims hold."""
+    return {n: [{"wt": wt, "IMSE": q * 1e-9} for wt, q in zip((TUNED_WT, 300.0, 1000.0), v)]
+            for n, v in zip(TD_NOISE_UM, (clean, noisy))}
+
+
+def _checks(i: dict, sw: dict | None = None, t: dict | None = None) -> dict:
+    return checks_of(i, sw or sweeps(), t or td(), TUNED_WT)
+
+
 def test_the_holding_ratios_cover_every_grid():
     assert all(len(HOLDING_RATIOS[c]) == len(grid) for c, (_, grid) in CONDITIONS.items())
 
 
 def test_all_claims_hold_on_the_holding_result():
-    assert all(checks_of(holding(), sweeps()).values())
-    assert set(checks_of(holding(), sweeps())) == set(FINDINGS)
+    assert all(_checks(holding()).values())
+    assert set(_checks(holding())) == set(FINDINGS)
 
 
-def _fails(i: dict, claim_start: str, sw: dict | None = None) -> None:
-    out = checks_of(i, sw or sweeps())
+def _fails(i: dict, claim_start: str, sw: dict | None = None, t: dict | None = None) -> None:
+    out = _checks(i, sw, t)
     claim = next(c for c in out if c.startswith(claim_start))
     assert not out[claim], claim
 
@@ -106,3 +119,13 @@ def test_noise_claim_fails_when_noise_adds_equally_to_both():
 ])
 def test_condition_claims_fail_on_a_counter_example(condition, ratios, claim):
     _fails(holding(), claim, sweeps({condition: ratios}))
+
+
+@pytest.mark.parametrize("t,claim", [
+    (td(noisy=(1.0, 2.0, 5.0)), "Result 1: a larger TD bandwidth worsens"),      # only x5
+    (td(noisy=(1.0, 0.5, 30.0)), "Result 1: a larger TD bandwidth worsens"),     # not monotone
+    # what the rig measures: the same rise without noise, so noise is not how it worsens
+    (td(noisy=(1.0, 1500.0, 26000.0), clean=(1.0, 1500.0, 26000.0)), "Result 1 through the noise"),
+])
+def test_td_bandwidth_claims_fail_on_a_counter_example(t, claim):
+    _fails(holding(), claim, t=t)

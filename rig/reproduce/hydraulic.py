@@ -117,6 +117,44 @@ def _at(condition: str, value: float) -> int:
     return CONDITIONS[condition][1].index(value)
 
 
+TD_BANDWIDTHS = (10.0, 100.0, 300.0, 1000.0)  # rad/s, beside the tuned wt (Result 1)
+TD_NOISE_UM = (0.0, 10.0)
+
+
+@lru_cache(maxsize=4)
+def _td_sweep(gains: tuple[tuple[str, float], ...]) -> dict[float, list[dict[str, float]]]:
+    from rig.sweep import condition_run
+    g = dict(gains)
+    wts = sorted({*TD_BANDWIDTHS, g["wt"]})
+    return {n: [{"wt": wt, **condition_run("bc-td", {**g, "wt": wt}, "noise", n)} for wt in wts] for n in TD_NOISE_UM}
+
+
+def td_sweep(r: Mapping[str, CaseResult]) -> dict[float, list[dict[str, float]]]:
+    """Result 1: tuned BC-TD on test 2 (4 s) with its TD bandwidth wt varied, per LVDT noise (um)."""
+    return _td_sweep(tuple(sorted(r["bc-td tuned test1"].case.gains.items())))
+
+
+def td_checks(td: Mapping[float, list[Mapping[str, float]]], tuned_wt: float) -> dict[str, bool]:
+    def rises(rows: list) -> bool:
+        up = [x["IMSE"] for x in rows if x["wt"] >= tuned_wt]
+        return all(b > a for a, b in zip(up, up[1:])) and up[-1] > 10 * up[0]
+    return {"Result 1: a larger TD bandwidth worsens tracking (IMSE rises with wt above the tuned one, "
+            "x10 or more at 1000 rad/s), with LVDT noise": rises(td[max(TD_NOISE_UM)]),
+            "Result 1 through the noise: the rise is x3 or more smaller without LVDT noise":
+                td[0.0][-1]["IMSE"] / td[0.0][0]["IMSE"] * 3 < td[max(TD_NOISE_UM)][-1]["IMSE"] / td[max(TD_NOISE_UM)][0]["IMSE"]}
+
+
+def td_table(td: Mapping[float, list[Mapping[str, float]]]) -> str:
+    rows = [[f"{x['wt']:.4g}", *[td[n][i]["IMSE"] for n in TD_NOISE_UM], td[max(TD_NOISE_UM)][i]["IMSC_SpoolCmd"]]
+            for i, x in enumerate(td[0.0])]
+    return "\n".join(["Result 1: tuned BC-TD, test 2 (4 s), TD bandwidth wt varied",
+                       format_table(["wt (rad/s)", *[f"IMSE, noise {n:g} um" for n in TD_NOISE_UM],
+                                     f"IMSC, noise {max(TD_NOISE_UM):g} um (V^2)"], rows),
+                       "Finding (Result 1): the IMSE rises with wt alike with and without LVDT noise, so a "
+                       "faster TD worsens tracking here through the loop itself (the valve effort IMSC "
+                       "rises with it), not through the noise it passes."])
+
+
 def condition_checks(sweeps: Sweeps) -> dict[str, bool]:
     """Where BC-TD's advantage over PI (tuned alike) appears or grows, as checks that can fail."""
     fr, noise, spread, rate = (ratios(sweeps, c) for c in ("friction", "noise", "spread", "rate"))
@@ -132,7 +170,8 @@ def condition_checks(sweeps: Sweeps) -> dict[str, bool]:
     }
 
 
-def checks_of(i: Indices, sweeps: Sweeps) -> dict[str, bool]:
+def checks_of(i: Indices, sweeps: Sweeps, td: Mapping[float, list[Mapping[str, float]]],
+              tuned_wt: float) -> dict[str, bool]:
     """The paper's claims as tests that a result can fail (module docstring)."""
     tuned = "pi tuned" in {k.rsplit(" ", 1)[0] for k in i} and "bc-td tuned" in {k.rsplit(" ", 1)[0] for k in i}
     a, b = ("bc-td tuned", "pi tuned") if tuned else ("bc-td grid", "pi paper")
@@ -149,11 +188,13 @@ def checks_of(i: Indices, sweeps: Sweeps) -> dict[str, bool]:
             noise_sensitivity(i, "bc") > 3.0 * max(noise_sensitivity(i, "bc-td"), 0.0)
             and noise_sensitivity(i, "bc") > 0.0,
         **condition_checks(sweeps),
+        **td_checks(td, tuned_wt),
     }
 
 
 def checks(r: dict[str, CaseResult]) -> dict[str, bool]:
-    return checks_of({k: v.indices for k, v in r.items()}, conditions(r))
+    return checks_of({k: v.indices for k, v in r.items()}, conditions(r), td_sweep(r),
+                     r["bc-td tuned test1"].case.gains["wt"])
 
 
 FINDINGS = {  # what this model says about each claim (the tests hold reproduce to it)
@@ -168,6 +209,9 @@ FINDINGS = {  # what this model says about each claim (the tests hold reproduce 
     "conditions: LVDT noise grows BC-TD's advantage (40 um: x1.1 or more over no noise)": False,
     "conditions: BC-TD keeps its advantage under +-20 % parameter spread": False,
     "conditions: the advantage needs the fast loop (at 250 Hz below 0.9 x its 1 kHz value)": True,
+    "Result 1: a larger TD bandwidth worsens tracking (IMSE rises with wt above the tuned one, "
+    "x10 or more at 1000 rad/s), with LVDT noise": True,
+    "Result 1 through the noise: the rise is x3 or more smaller without LVDT noise": False,
 }
 
 
@@ -220,7 +264,7 @@ def table(r: dict[str, CaseResult]) -> str:
                                noise_sensitivity(i, "bc-td")],
                               ["BC", i["bc noise"]["IMSE"], i["bc clean"]["IMSE"], noise_sensitivity(i, "bc")]])]
     if all(f"{v} test1" in r for v in CONTESTANTS):
-        out += ["", conditions_table(conditions(r))]
+        out += ["", conditions_table(conditions(r)), "", td_table(td_sweep(r))]
     return "\n".join(out)
 
 
