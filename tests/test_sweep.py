@@ -45,3 +45,15 @@ def test_decimated_controller_runs_the_law_every_nth_frame():
     d = Decimated(Law(), 4)
     out = [d.step({}, k)["u"] for k in range(1, 10)]
     assert calls == [1, 4, 8] and out == [1, 1, 1, 4, 4, 4, 4, 8, 8]
+
+
+def test_cli_refuses_other_devices_and_a_gains_file_of_another_law(capsys):
+    from pathlib import Path
+
+    from rig.cli.main import main
+
+    assert main(["sweep", "gyro"]) == 2
+    assert "servo valve board only" in capsys.readouterr().err
+    pi_file = Path(__file__).parents[1] / "rig/reproduce/gains/hydraulic-pi.toml"
+    assert main(["sweep", "hydraulic", "--controller", "bc-td", "--gains", str(pi_file), "--freqs", "1"]) == 2
+    assert "is for hydraulic pi, not hydraulic bc-td" in capsys.readouterr().err
