@@ -25,7 +25,8 @@ from typing import TYPE_CHECKING, Any, Iterator
 import canopen
 from canopen.objectdictionary import ODVariable, ObjectDictionary
 
-from rig import __version__, devices
+from rig import devices
+from rig.version import __version__
 from rig.protocol import DEVICES, load_database
 from rig.states import FAIL_SAFE_FAULTS, fault_bits
 

@@ -17,24 +17,15 @@ from __future__ import annotations
 import math
 import random
 from dataclasses import dataclass
-from enum import Enum
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 from rig.clock import TICK_S
 from rig.errors import ConfigError
-from rig.faults import flag_mapping, read_fault_tables
+from rig.faults import SENSOR_KINDS, SensorFaultKind, flag_mapping, read_fault_tables
+from rig.states import FaultCode
 
-FAULT_SENSOR = 7  # docs/ARCHITECTURE.md fault codes
-
-
-class SensorFaultKind(str, Enum):
-    STUCK = "stuck"
-    BIAS = "bias"
-    NOISE = "noise"
-
-
-SENSOR_KINDS = frozenset(k.value for k in SensorFaultKind)
+FAULT_SENSOR = FaultCode.SENSOR
 
 
 @dataclass(frozen=True)

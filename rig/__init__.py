@@ -1,6 +1,6 @@
 """hilrig: a hardware-in-the-loop test rig over CAN."""
 
-__version__ = "0.1.0"
+from rig.version import __version__
 
 
 def __getattr__(name: str):

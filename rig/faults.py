@@ -36,6 +36,18 @@ class FaultKind(str, Enum):
     BUS_OFF = "bus-off"
 
 
+class SensorFaultKind(str, Enum):
+    """Faults inside the board's sensors (firmware_sim.sensor_faults injects them); a fault
+    file holds both kinds, so its reader knows both names."""
+
+    STUCK = "stuck"
+    BIAS = "bias"
+    NOISE = "noise"
+
+
+SENSOR_KINDS = frozenset(k.value for k in SensorFaultKind)
+
+
 @dataclass(frozen=True)
 class FaultSpec:
     """One fault: what, on which frames, how often, when.
@@ -168,7 +180,6 @@ def read_fault_tables(path: Path) -> list:
 def load_fault_file(path: Path, device_ids: Mapping[str, Iterable[int]] | None = None) -> list[FaultSpec]:
     """The bus faults of a TOML file of ``[[fault]]`` tables."""
     tables = read_fault_tables(path)
-    from firmware_sim.sensor_faults import SENSOR_KINDS  # the device's faults, read by load_sensor_faults
     return [spec_from_mapping(t, device_ids) for t in tables
             if not (isinstance(t, dict) and t.get("kind") in SENSOR_KINDS)]
 

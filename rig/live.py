@@ -19,21 +19,17 @@ shows its monitor values under ``/tracking/<device>``.  Bus load and loop
 timing come from the recorder's :class:`PassiveTiming` once per ``window_s``;
 EMCY frames and NMT state changes go to ``/events``.
 
-Run it as ``python -m rig.live DEVICE [bus flags] (--connect URL | --save FILE.rrd)``.
+Its process: ``python -m rig.cli.live DEVICE [bus flags] (--connect URL | --save FILE.rrd)``.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
-import signal
 import socket
 import subprocess
 import threading
 import time
 from collections import defaultdict
-from pathlib import Path
 from typing import Any
 
 import can
@@ -269,62 +265,3 @@ def stream(bus: can.BusABC, view: LiveView, stop: threading.Event, *, flush_s: f
             view.flush()
             next_flush = time.monotonic() + flush_s
     view.flush()
-
-
-def _parser() -> argparse.ArgumentParser:
-    from rig.cli import common
-
-    p = argparse.ArgumentParser(prog="python -m rig.live", description=__doc__.split("\n\n")[0])
-    common.add_device_argument(p)
-    p.add_argument("--node-id", type=common.node_id, default=None)
-    common.add_bus_flags(p)
-    sink = p.add_mutually_exclusive_group(required=True)
-    sink.add_argument("--connect", metavar="URL", help="stream to this viewer, e.g. " + viewer_url())
-    sink.add_argument("--save", type=Path, metavar="RRD", help="stream to this .rrd file")
-    p.add_argument("--controller", default=None, help="run this law offline for /tracking")
-    p.add_argument("--scenario", default=None)
-    p.add_argument("--rate", type=common.positive_float, default=200.0,
-                   help="rows per second per frame ID at most (default 200)")
-    p.add_argument("--flush", type=common.positive_float, default=0.1,
-                   help="seconds between sends (default 0.1)")
-    p.add_argument("--recording-id", default=None, help="Rerun recording ID (default: a new one)")
-    p.add_argument("--ready", type=Path, default=None, help="touch this file once subscribed")
-    common.add_report_flag(p)
-    return p
-
-
-def main(argv: list[str] | None = None) -> int:
-    import rerun as rr
-
-    from rig.cli import common
-
-    args = _parser().parse_args(argv)
-    stop = threading.Event()
-    for s in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(s, lambda *_: stop.set())  # the loop ends within one flush period
-    rec = rr.RecordingStream("hilrig", recording_id=args.recording_id)
-    bus = common.open_bus_from_args(args)
-    view = LiveView(rec, args.device, node_id=args.node_id, law=args.controller,
-                    scenario=args.scenario, rate_hz=args.rate,
-                    bitrate=float(getattr(args, "bitrate", None) or 1_000_000))
-    if args.save is not None:
-        rec.save(str(args.save), default_blueprint=view.blueprint())
-    else:
-        rec.connect_grpc(args.connect, default_blueprint=view.blueprint())
-    cpu_before = time.process_time()  # CPU time of the whole process so far (imports, setup)
-    try:
-        stream(bus, view, stop, flush_s=args.flush,
-               on_ready=None if args.ready is None else args.ready.touch)
-    finally:
-        bus.shutdown()
-        cpu = time.process_time()
-        # the report first: a viewer that went away must not cost it (flush waits for the viewer)
-        common.write_report(args.report, {**view.report(), "cpu_s": cpu, "cpu_stream_s": cpu - cpu_before})
-        rec.flush(timeout_sec=2.0)
-        rec.disconnect()
-    print(json.dumps(view.report()["rows"]))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

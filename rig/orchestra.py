@@ -247,7 +247,7 @@ class Rig:
             sink = ["--connect", url]
         ready = self.tmp / "live.ready"
         live = self._child("live", [
-            sys.executable, "-m", "rig.live", s.device, *self.bus_flags, *sink,
+            sys.executable, "-m", "rig.cli.live", s.device, *self.bus_flags, *sink,
             "--controller", s.law, "--scenario", s.scenario, "--recording-id", f"{s.path.stem}-live",
             "--ready", str(ready), "--report", str(self.tmp / "live.json")])
         live.expected_exit = True  # a dead viewer must not stop the run; _finish says so
