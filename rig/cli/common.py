@@ -54,9 +54,14 @@ def add_device_argument(parser: argparse.ArgumentParser) -> None:
                              "(hilrig.devices entry point) or module:attr of a DeviceSpec")
 
 
+FMU_DEVICE = "fmu"
+
+
 def device_name(text: str) -> str:
     """A known device's name (``module:attr`` loads and registers the spec it names)."""
     from rig import devices
+    if text == FMU_DEVICE:
+        return text  # `rig device fmu`: its spec comes from --fmu and --map (rig.fmu)
     try:
         return devices.get(text).name
     except ConfigError as exc:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from rig.cli import common
 
@@ -27,6 +28,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--duration", type=common.positive_float, default=None,
                    help="stop after this many seconds (default: until Ctrl-C)")
     p.add_argument("--quiet", action="store_true", help="do not log state changes")
+    p.add_argument("--fmu", type=Path, default=None, help="with device fmu: the FMI 2.0 co-simulation FMU")
+    p.add_argument("--map", type=Path, default=None, metavar="TOML",
+                   help="with device fmu: which FMU variables are the sensors and commands (rig/fmu.py)")
     common.add_report_flag(p)
     common.add_fault_flags(p)
     common.add_realtime_flags(p, default_priority=60)
@@ -38,6 +42,11 @@ def run(args: argparse.Namespace) -> int:
     from rig import registry
     from rig.runtime import StopFlag, device_loop
 
+    if args.device == common.FMU_DEVICE:
+        if args.map is None:
+            raise common.ConfigError("rig device fmu needs --map (and --fmu unless the map names it)")
+        from rig import fmu
+        args.device = fmu.register(args.map, args.fmu).name
     log = common.Log(f"device {args.device}", args.quiet)
     args.watchdog_ms = common.check_watchdog_ms(args.watchdog_ms)
     if args.scenario is not None:
