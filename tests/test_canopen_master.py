@@ -48,6 +48,35 @@ class Recorder(can.Listener):
             return len(self.frames)
 
 
+def start_board(device: str, name: str, tmp_path: Path, monkeypatch,
+                ) -> tuple[canopen.Network, canopen.RemoteNode, Recorder, subprocess.Popen]:
+    """``rig device DEVICE`` in its own process on a private bus, and a canopen master on it."""
+    run_dir = tmp_path / "rt"
+    run_dir.mkdir(mode=0o700)  # the bus refuses a directory others may enter
+    monkeypatch.setenv("HILRIG_RUNTIME_DIR", str(run_dir))
+    channel = f"{name}-{device}-{os.getpid()}"
+    rec = Recorder()
+    network = canopen.Network()
+    network.listeners.append(rec)
+    network.connect(interface="hilrig", channel=channel)
+    node = network.add_node(DEFAULT_NODE_IDS[device], str(board_od.eds_path(device)))
+    proc = subprocess.Popen([sys.executable, "-m", "rig.cli.main", "device", device, "--channel",
+                             channel, "--realtime", "off", "--quiet"], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    return network, node, rec, proc
+
+
+def stop_board(network: canopen.Network, proc: subprocess.Popen) -> None:
+    network.disconnect()
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
 def _abort_code(fn) -> int:
     with pytest.raises(canopen.SdoAbortedError) as info:
         fn()
@@ -56,23 +85,11 @@ def _abort_code(fn) -> int:
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_canopen_master_drives_the_board(device: str, tmp_path: Path, monkeypatch) -> None:
-    run_dir = tmp_path / "rt"
-    run_dir.mkdir(mode=0o700)  # the bus refuses a directory others may enter
-    monkeypatch.setenv("HILRIG_RUNTIME_DIR", str(run_dir))
-    channel = f"co-{device}-{os.getpid()}"
-    n = DEFAULT_NODE_IDS[device]
     proto = load_protocol(device)
     db = load_database(device)
     hb_id, tpdo1, tpdo2, emcy_id = (proto.heartbeat.frame_id, proto.sensors.frame_id,
                                     proto.status.frame_id, proto.emcy.frame_id)
-    rec = Recorder()
-    network = canopen.Network()
-    network.listeners.append(rec)
-    network.connect(interface="hilrig", channel=channel)
-    node = network.add_node(n, str(board_od.eds_path(device)))
-    proc = subprocess.Popen([sys.executable, "-m", "rig.cli.main", "device", device, "--channel",
-                             channel, "--realtime", "off", "--quiet"], cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    network, node, rec, proc = start_board(device, "co", tmp_path, monkeypatch)
 
     def state_seen(start: int, state: int, what: str) -> int:
         """Wait for a heartbeat of ``state`` after frame ``start``; the frame index after it."""
@@ -232,11 +249,4 @@ def test_canopen_master_drives_the_board(device: str, tmp_path: Path, monkeypatc
             assert node.sdo.upload(0x1017, 0) == (100).to_bytes(2, "little")
         assert not rec.since(start, tpdo1)
     finally:
-        network.disconnect()
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=20)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+        stop_board(network, proc)

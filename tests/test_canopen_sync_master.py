@@ -9,45 +9,25 @@ through the master's PDO map as through the DBC.
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import sys
 import threading
-import time
 from pathlib import Path
 
-import canopen
 import pytest
 
 from conftest import wait_for
-from firmware_sim import od as board_od
-from rig.protocol import DEFAULT_NODE_IDS, DEVICES, load_database, load_protocol
-from test_canopen_master import Recorder
+from rig.protocol import DEVICES, load_database, load_protocol
+from test_canopen_master import start_board, stop_board
 
 pytestmark = pytest.mark.realtime
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_canopen_sync_master_gets_one_tpdo_per_sync(device: str, tmp_path: Path, monkeypatch) -> None:
-    run_dir = tmp_path / "rt"
-    run_dir.mkdir(mode=0o700)  # the bus refuses a directory others may enter
-    monkeypatch.setenv("HILRIG_RUNTIME_DIR", str(run_dir))
-    channel = f"cosync-{device}-{os.getpid()}"
-    n = DEFAULT_NODE_IDS[device]
     proto = load_protocol(device)
     message = load_database(device).get_message_by_frame_id(proto.sensors.frame_id)
     hb_id, tpdo1, tpdo2 = proto.heartbeat.frame_id, proto.sensors.frame_id, proto.status.frame_id
-    rec = Recorder()
-    network = canopen.Network()
-    network.listeners.append(rec)
-    network.connect(interface="hilrig", channel=channel)
-    node = network.add_node(n, str(board_od.eds_path(device)))
     # the board boots device-clocked (0xFE): the master makes it synchronous
-    proc = subprocess.Popen([sys.executable, "-m", "rig.cli.main", "device", device, "--channel",
-                             channel, "--realtime", "off", "--quiet"], cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    network, node, rec, proc = start_board(device, "cosync", tmp_path, monkeypatch)
 
     def heartbeat_seen(start: int, state: int, what: str) -> None:
         # a heartbeat every 100 ms; 20 s is for a loaded machine
@@ -61,6 +41,7 @@ def test_canopen_sync_master_gets_one_tpdo_per_sync(device: str, tmp_path: Path,
 
     received: list[dict[str, int]] = []
     try:
+        node.sdo.RESPONSE_TIMEOUT = 5.0  # a loaded machine's board answers late, not never
         heartbeat_seen(0, 127, "a PRE-OPERATIONAL heartbeat")
         assert node.sdo[0x1800][2].raw == 0xFE
         node.sdo[0x1800][2].raw = 1                      # TPDO1 on every SYNC
@@ -85,15 +66,18 @@ def test_canopen_sync_master_gets_one_tpdo_per_sync(device: str, tmp_path: Path,
                      watch=[proc])
         finally:
             network.sync.stop()
-        # the SYNCs in flight answered (no TPDO1 for 0.1 s: bus timestamps are epoch seconds),
-        # then none: the SYNCs stopped, so did TPDO1
-        wait_for(lambda: time.time() - rec.since(start, tpdo1)[-1][0] > 0.1, "the last SYNC's TPDO1",
-                 20.0, watch=[proc])
-        assert quiet(tpdo1, 0.3) == 0
-        syncs = node.sdo[0x2020]["syncs"].raw - syncs_before
+        # The SDO reply queues behind every SYNC the board had received (a loaded board works
+        # off a backlog), so each count read is matched by the TPDOs recorded before its reply.
+        syncs_stopped = node.sdo[0x2020]["syncs"].raw
         tpdos = rec.since(start, tpdo1)
-        assert len(tpdos) == syncs >= 500                # exactly one per SYNC the board took
-        assert len(received) == len(tpdos)
+        assert len(tpdos) == syncs_stopped - syncs_before >= 500  # exactly one per SYNC taken
+        # then, over a 0.3 s window, none (but for one SYNC the producer's thread may send
+        # after its stop), counted up to the next SDO reply
+        quiet(tpdo1, 0.3)
+        late_syncs = node.sdo[0x2020]["syncs"].raw - syncs_stopped
+        late = len(rec.since(start, tpdo1)) - len(tpdos)
+        assert late == late_syncs <= 1
+        assert len(received) == len(tpdos) + late     # the master's PDO map got every one
         for values, (_t, _id, data) in zip(received[:100], tpdos):
             assert values == message.decode(data, decode_choices=False, scaling=False)
 
@@ -103,11 +87,4 @@ def test_canopen_sync_master_gets_one_tpdo_per_sync(device: str, tmp_path: Path,
         wait_for(lambda: len(rec.since(start, tpdo1)) >= 100, "device-clocked TPDO1 again", 30.0,
                  watch=[proc])
     finally:
-        network.disconnect()
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=20)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+        stop_board(network, proc)

@@ -72,3 +72,18 @@ def test_sync_run_replays_bit_identically(runs) -> None:
                                 skipped=read_skipped(path))
     assert result.bit_identical, result.first_difference
     assert result.pairs > SECONDS * 500
+
+
+def test_sync_run_with_lost_syncs(tmp_path: Path) -> None:
+    """Faults in the SYNC cycle: 2 % of SYNCs dropped; the loop runs on, the board counts fewer."""
+    settings = RigSettings(device="hydraulic", law=LAWS["hydraulic"], scenario=SCENARIOS["hydraulic"],
+                           duration_s=2.0, seed=0, watchdog_ms=20, path=tmp_path / "lossy.mcap",
+                           bus_flags=(), cycle="sync", faults=("drop:ids=0x080,rate=0.02",))
+    outcome = Rig(settings).run()
+    assert outcome.ok, outcome.problems
+    dev, ctl = outcome.reports["device"], outcome.reports["controller"]
+    dropped = sum(n for r in (dev, ctl) for n in (r.get("faults_injected") or {}).values())
+    assert dropped > 0
+    # the board saw fewer SYNCs than were sent, a 2 ms gap for each lost one
+    assert dev["counters"]["syncs"] <= ctl["counters"]["syncs_sent"] - dropped // 2
+    assert dev["sync"]["gaps"] > 0 and dev["counters"]["watchdog_trips"] == 0
