@@ -93,6 +93,20 @@ def test_timestamps_are_epoch_seconds_and_sof_shares_the_offset(rt):
         rx.shutdown()
 
 
+@pytest.mark.parametrize("timing", ["ideal", "bitrate"])
+def test_every_node_stamps_a_frame_with_the_same_float(nodes, timing):
+    """The server hands its epoch offset to every node: two processes receiving one frame
+    give bit-identical timestamps (a recorder and a live viewer must agree with each other)."""
+    from conftest import std
+    a, b, tx = nodes(channel="t", timing=timing), nodes(channel="t"), nodes(channel="t")
+    nodes.ready(a, b, tx)
+    tx.do("send", [std(0x100 + k) for k in range(20)])
+    for n in (a, b):
+        n.do("recv", [20, 20.0])
+    assert len(a.rx) == len(b.rx) == 20
+    assert [(r[0], r[7], r[8]) for r in a.rx] == [(r[0], r[7], r[8]) for r in b.rx]
+
+
 def test_a_bus_that_cannot_open_is_can_initialization_error(rt):
     with pytest.raises(can.CanInitializationError, match="rig bus serve") as info:
         EmbeddedBus("nobody", start_server=False)

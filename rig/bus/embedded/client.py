@@ -4,8 +4,9 @@ Received messages are :class:`EmbeddedMessage`: ``timestamp`` is the end of
 the frame's bus slot (its EOF plus the 3-bit intermission, when the bus is
 free again) and ``sof_timestamp`` its start of frame, both seconds since the
 epoch as python-can defines them (and SocketCAN stamps them).  The bus itself
-runs on CLOCK_MONOTONIC, shared by every process on the host; a node maps it
-to the epoch once, when it opens the bus (:func:`messages.epoch_offset`), so
+runs on CLOCK_MONOTONIC, shared by every process on the host; its server
+reads the offset to the epoch once (:func:`messages.epoch_offset`) and hands it
+to every node, so all nodes stamp a frame with the same float, and
 differences of timestamps are the model's, to the 0.24 us resolution of a
 float of epoch seconds: ``timestamp - sof_timestamp`` is the frame's
 ``bitlen.message_bits(msg).duration_s(bitrate, data_bitrate)`` in
@@ -116,13 +117,14 @@ class EmbeddedBus(can.BusABC):
         self._own = bool(receive_own_messages)
         self._direct = None
         self._sender = self._receiver = None  # the C path's, in ideal timing
-        self._offset = messages.epoch_offset()  # bus time (monotonic) -> epoch, once per bus
+        self._offset = messages.epoch_offset()  # until the server says the bus's (WELCOME)
         self._min_time = max(0.0, time.monotonic() - messages.JOIN_SLACK_S)
-        self._frames = messages.c_parser(self._offset, self._min_time)
+        self._frames = None
         self._skipping, self._bad = False, 0  # the Python parser's (split_frames)
         try:
             self._sock = self._connect(bitrate, data_bitrate, fd, timing, linger, start_server,
                                        connect_timeout)
+            self._frames = messages.c_parser(self._offset, self._min_time)
             if self._offered_direct:
                 self._join_direct()
         except BusOpenError:
@@ -168,9 +170,11 @@ class EmbeddedBus(can.BusABC):
                                            f"but cannot be reached: {exc}") from exc
             try:
                 self.fd, self.timing, self.bitrate, self.data_bitrate, \
-                    self._offered_direct = connect.hello(sock, self._buf, ch, bitrate=bitrate,
-                                                  data_bitrate=data_bitrate, fd=fd,
-                                                  timing=timing, own=self._own, monitor=False)
+                    self._offered_direct, offset = connect.hello(
+                        sock, self._buf, ch, bitrate=bitrate, data_bitrate=data_bitrate, fd=fd,
+                        timing=timing, own=self._own, monitor=False)
+                if offset is not None:
+                    self._offset = offset
                 return sock
             except (ConnectionError, BrokenPipeError):
                 sock.close()
@@ -382,7 +386,7 @@ class EmbeddedBus(can.BusABC):
 
     @property
     def epoch_offset(self) -> float:
-        """``time.time() - time.monotonic()`` as this node read it at open."""
+        """``time.time() - time.monotonic()`` as the bus's server read it when it started."""
         return self._offset
 
     def stats(self) -> dict:

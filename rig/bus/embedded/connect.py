@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import select
 import socket
@@ -60,8 +61,11 @@ def hello(sock: socket.socket, buf: bytearray, channel: str, *, bitrate: int | N
                        f"(see `rig bus stats --channel {channel}`) or stop its server")
     if kind != wire.WELCOME:
         raise BusError(f"embedded bus channel {channel!r}: unexpected answer {kind}")
+    offset = wire.EPOCH.unpack(payload)[0] if len(payload) == wire.EPOCH.size else None
+    if offset is not None and not (math.isfinite(offset) and 0 <= offset < 1e11):
+        offset = None  # not an offset any clock gives: stamp with our own
     return bool(flags & wire.H_FD), "ideal" if flags & wire.H_IDEAL else "bitrate", rate, \
-        int(data_rate), bool(flags & wire.H_DIRECT)
+        int(data_rate), bool(flags & wire.H_DIRECT), offset
 
 
 def start_server(channel: str, bitrate: int, data_bitrate: int | None, fd: bool, timing: str,

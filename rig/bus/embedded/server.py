@@ -95,6 +95,8 @@ class BusServer:
         self._durations: dict[tuple, float] = {}
         self._exit_at: float | None = None
         self.started = time.monotonic()
+        # one bus time -> epoch offset for every node, so that all stamp a frame alike
+        self.epoch_offset = messages.epoch_offset()
         self.frames = 0
         self.busy = 0.0
         self.per_id: Counter[str] = Counter()
@@ -370,7 +372,7 @@ class BusServer:
         self._send(client, wire.WELCOME, (wire.H_FD if self.fd else 0) |
                    (wire.H_IDEAL if self.ideal else 0) |
                    (wire.H_DIRECT if self._port is not None else 0), self.bitrate, self.data_bitrate,
-                   self.started)
+                   self.started, wire.EPOCH.pack(self.epoch_offset))
         return True
 
     # -- the per-frame path -------------------------------------------------

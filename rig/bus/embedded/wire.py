@@ -11,11 +11,13 @@ Every record on a connection is one fixed header, :data:`HEADER`, followed by
   data bitrate (0: any), ``t2`` = protocol version, flags ``H_*``.
 - ``WELCOME`` server -> client: the bus settings, same fields; ``REFUSE``:
   payload is the reason (UTF-8); flag ``H_DIRECT``: frames go node to node
-  (:mod:`rig.bus.embedded.direct`). ``JOIN`` client -> server: payload = the
+  (:mod:`rig.bus.embedded.direct`); payload :data:`EPOCH`: the server's
+  offset from bus time to epoch seconds, the same for every node, so that all
+  nodes stamp one frame with one float. ``JOIN`` client -> server: payload = the
   node's 8-byte FIFO token, after it joined the direct table. ``STATS``:
   request (empty) / reply (JSON).
 
-Times are CLOCK_MONOTONIC seconds (``time.monotonic()``, the same clock as
+Times on the wire are CLOCK_MONOTONIC seconds (``time.monotonic()``, the same clock as
 ``time.perf_counter()`` on Linux), shared by every process on the host.
 """
 
@@ -42,6 +44,7 @@ from rig.errors import BusDeadError, BusError, ConfigError, FrameError
 
 VERSION = 1
 HEADER = struct.Struct("<BBBHIdd")
+EPOCH = struct.Struct("<d")  # WELCOME's payload: epoch seconds minus bus time
 _HSIZE = HEADER.size
 MAX_PAYLOAD = 64
 MAX_CONTROL_PAYLOAD = 60000
