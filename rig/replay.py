@@ -224,12 +224,19 @@ def through_controller(frames: list[can.Message], device: str, law: str | None =
     return result
 
 
-def monitor_series(path: Path) -> Iterator[tuple[int, str, dict[str, float]]]:
-    """``(log_time_ns, device, values)`` of the recorded run's controller, recomputed offline."""
+def monitor_series(path: Path, *, honour_skips: bool = True
+                   ) -> Iterator[tuple[int, str, dict[str, float]]]:
+    """``(log_time_ns, device, values)`` of the recorded run's controller, recomputed offline.
+
+    ``honour_skips``: leave unanswered the stale sensor frames the live controller
+    skipped (the recording's ``skip`` events), as it did; else answer every one, as the
+    live view does (it cannot know in real time which frames the controller skipped).
+    """
     frames = read_frames(path, Truncation.STOP)
     settings = read_settings(path)
     device = settings.get("device") or detect_device(frames)
     law, scenario = settings.get("controller"), settings.get("scenario")
-    replay = through_controller(frames, device, law, scenario, skipped=read_skipped(path))
+    replay = through_controller(frames, device, law, scenario,
+                                skipped=read_skipped(path) if honour_skips else frozenset())
     for t_ns, values in replay.monitor:
         yield t_ns, device, {**values, **standard_tracking(device, values)}

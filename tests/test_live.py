@@ -99,7 +99,9 @@ def test_live_rows_are_decimated_to_200_hz(saved):
 def test_live_tracking_equals_the_offline_replay(saved):
     tmp, rrd, outcome = saved
     live = _columns(rrd)
-    offline = {t: v for t, _, v in monitor_series(outcome.settings.path)}
+    # the live node steps the law on every sensor frame; a loaded machine makes the controller
+    # skip stale ones, so compare with the replay that answers every frame as well
+    offline = {t: v for t, _, v in monitor_series(outcome.settings.path, honour_skips=False)}
     ref = live["/tracking/hydraulic/reference"]
     common = sorted(set(ref) & set(offline))
     assert len(common) >= len(ref) - 5 and len(common) > 300  # the replay stops at the last command
