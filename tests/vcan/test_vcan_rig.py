@@ -82,9 +82,11 @@ class CanDump:
         self.file = open(path, "w")
         self.proc = subprocess.Popen(["candump", "-L", CHANNEL], stdout=self.file,
                                      stderr=subprocess.PIPE, text=True)
-        subprocess.run(["cansend", CHANNEL, f"{MARKER_ID:03X}#"], check=True, timeout=_limit(10))
-        wait_for(lambda: f"{MARKER_ID:03X}#" in path.read_text(), "candump to see the marker frame",
-                 timeout=10, watch=[self.proc])
+
+        def seen() -> bool:  # sent again each poll: candump may not have bound its socket yet
+            subprocess.run(["cansend", CHANNEL, f"{MARKER_ID:03X}#"], check=True, timeout=_limit(10))
+            return f"{MARKER_ID:03X}#" in path.read_text()
+        wait_for(seen, "candump to see the marker frame", timeout=10, watch=[self.proc], poll=1.0)
 
     def stop(self) -> list[tuple[float, int, bytes]]:
         self.proc.terminate()
