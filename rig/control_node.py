@@ -186,14 +186,16 @@ class ControllerNode:
         cmd, index, sub = data[0], *struct.unpack_from("<HB", data, 1)
         if (index, sub) != (var.index, var.subindex):
             return []  # not the answer to this request
+        writing = self._sdo_step % 2 == 0
         if cmd == 0x80:
             code = struct.unpack_from("<L", data, 4)[0]
-            verb = "write" if self._sdo_step % 2 == 0 else "read"
+            verb = "write" if writing else "read"
             return self._config_failed(now, f"{verb} of {self._where(var)} aborted 0x{code:08X}")
-        if self._sdo_step % 2 == 0:
-            if cmd != 0x60:
-                return self._config_failed(now, f"write of {self._where(var)}: reply 0x{cmd:02X}")
-        else:
+        if (cmd != 0x60) if writing else (cmd & 0xE0 != 0x40):
+            # the reply to an earlier request: a retry's twin, or one sent as the board booted
+            # (its boot-up started the configuration over while the reply was on its way)
+            return []
+        if not writing:
             if cmd & 0xE3 != 0x43:  # expedited upload, size indicated
                 return self._config_failed(now, f"read of {self._where(var)}: reply 0x{cmd:02X}")
             got = var.decode_raw(data[4:8 - ((cmd >> 2) & 3)])

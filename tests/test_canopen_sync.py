@@ -277,3 +277,24 @@ def test_heartbeat_timeout_from_the_eds() -> None:
     (lost,) = [t for t, text in r.node.events if text == "device heartbeat lost"]
     assert lost == pytest.approx(0.28 + 0.070, abs=0.0025)
     assert math.isclose(r.node.heartbeat_timeout_s, 0.070)
+
+
+def test_master_ignores_the_reply_to_a_request_sent_as_the_board_booted() -> None:
+    """The first write is answered after the boot-up restarted the configuration: no error."""
+    node = ControllerNode("hydraulic", registry.make_controller("hydraulic"),
+                          ControllerConfig(cycle="sync", configure=True))
+    fw = DeviceFirmware(registry.make_device("hydraulic"))
+    boot = fw.tick()                                   # boot-up and PRE-OPERATIONAL heartbeats
+    (first,) = node.start()                            # sent before the master read them
+    fw.on_message(first)
+    stale = fw.drain()                                 # its reply, still on its way
+    pending = [r for f in boot for r in node.on_message(f, now=0.0)]  # boot-up: start over
+    assert [bytes(f.data)[:4] for f in pending] == [bytes(first.data)[:4]]
+    pending += [r for f in stale for r in node.on_message(f, now=0.0)]
+    for k in range(20):
+        for f in pending:
+            fw.on_message(f)
+        pending = [r for f in fw.drain() + fw.tick() for r in node.on_message(f, now=0.001 * k)]
+    assert not node.config_error and node.configured
+    assert node.readback == {"0x1017": 100, "0x2000": 20, "0x1800.2": 1}
+    assert fw.nmt == NmtState.OPERATIONAL and fw.sync_mode
