@@ -282,7 +282,7 @@ def run_rig(device: str, seconds: float, realtime: bool, timing: str, tmp: Path,
     report = tmp / f"rig-{device}-{time.monotonic_ns()}.json"
     argv = [sys.executable, "-m", "rig.cli.main", "run", device, "--duration", f"{seconds:g}",
             "--cycle", cycle,
-            "--out", str(tmp / "logs"), "--report", str(report), "--timing", timing,
+            "--out", str(tmp / "logs"), "--report", str(report), "--bus-timing", timing,
             "--bitrate", str(BITRATE), "--realtime", "auto" if realtime else "off"]
     if cpu_latency_us is not None:
         argv += ["--cpu-latency", str(cpu_latency_us)]
@@ -352,7 +352,7 @@ def report(timing: str, results: dict[str, list[dict[str, float]]], check: bool)
               + (f"  (total {total:.1f} % of one core)" if len(cpu) > 1 else ""))
     for name, m in med.items():
         if "work_p99" in m:
-            print(f"  board cycle work p99 {name:<16} {m['work_p99']:.0f} us"
+            print(f"  board cycle work p99 {name:<24} {m['work_p99']:.0f} us"
                   + (f"; SYNC interval deviation p50 {m['sync_dev_p50']:.0f} us, p99 {m['sync_dev_p99']:.0f} us"
                      if "sync_dev_p99" in m else ""))
     if timing == "bitrate":

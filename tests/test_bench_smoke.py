@@ -34,7 +34,12 @@ CASES: dict[str, tuple[tuple[str, ...], str]] = {
     "soak": ((), r"frames on the bus \d+, recorded \d+[\s\S]*goals: .*RSS growth"),
     "rig": (("--seconds", "2", "--rounds", "1", "--devices", "hydraulic", "--timing", "ideal"),
             r"rig hydraulic\s+\d+\s+[\d.]+\s+[\d.]+\s+[\d.]+\s+0"),
+    "tune": (("--budget", "10"), r"evaluations per CPU second\s+[\d.]+"),
+    "campaign": (("--runs", "4", "--ticks", "500"), r"2 workers\s+[\d.]+\s+[\d.]+\s+[\d.]+%"),
+    "memory": (("--duration", "12", "--every", "4"), r"baseline: python -c 'import can, numpy'\s+[\d.]+ MB"),
 }
+# needs a kernel with vcan: run inside the QEMU guest by .ci/vcan/run-group.sh --bench
+GUEST_ONLY = {"vcan"}
 
 
 def _env() -> dict[str, str]:
@@ -42,7 +47,7 @@ def _env() -> dict[str, str]:
 
 
 def test_every_bench_script_has_a_case() -> None:
-    assert set(rig_bench.available(BENCH)) == set(CASES)
+    assert set(rig_bench.available(BENCH)) == set(CASES) | GUEST_ONLY
 
 
 @pytest.mark.parametrize("name", sorted(CASES))

@@ -119,7 +119,7 @@ def test_missing_vcan_device_gives_the_commands():
     ([], {}),
     (["--interface", "socketcan", "--channel", "vcan0", "--bitrate", "500000", "--fd"],
      {"interface": "socketcan", "channel": "vcan0", "bitrate": 500_000, "fd": True}),
-    (["--timing", "ideal", "--data-bitrate", "2e6", "--no-fd"],
+    (["--bus-timing", "ideal", "--data-bitrate", "2e6", "--no-fd"],
      {"timing": "ideal", "data_bitrate": 2_000_000, "fd": False}),
 ])
 def test_bus_flags_round_trip_to_open_bus_arguments(argv, expected):
@@ -129,7 +129,7 @@ def test_bus_flags_round_trip_to_open_bus_arguments(argv, expected):
 
 
 @pytest.mark.parametrize("argv", [["--bitrate", "fast"], ["--bitrate", "-1"],
-                                  ["--timing", "exact"]])
+                                  ["--bus-timing", "exact"]])
 def test_bad_bus_flags_are_usage_errors(argv, capsys):
     parser = argparse.ArgumentParser()
     add_bus_arguments(parser)
@@ -144,8 +144,8 @@ def _rig(*argv: str, env: dict) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.realtime
-@pytest.mark.parametrize("extra,delivery", [((), "server"), (("--timing", "ideal"), "direct"),
-                                            (("--timing", "ideal", "--relay"), "server")])
+@pytest.mark.parametrize("extra,delivery", [((), "server"), (("--bus-timing", "ideal"), "direct"),
+                                            (("--bus-timing", "ideal", "--relay"), "server")])
 def test_rig_bus_serve_and_stats(tmp_path, extra, delivery):
     env = dict(os.environ, PYTHONPATH=str(ROOT), HILRIG_RUNTIME_DIR=str(tmp_path / "rt"))
     assert _rig("bus", "stats", "--channel", "cli", env=env).returncode == 1

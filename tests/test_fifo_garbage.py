@@ -104,7 +104,7 @@ def test_the_e2e_check_of_any_length_is_plain_code():
 
 
 RECORDER = [sys.executable, "-m", "rig.cli.main", "record", "--interface", "hilrig",
-            "--channel", "g", "--timing", "ideal", "--quiet", "--devices", "hydraulic"]
+            "--channel", "g", "--bus-timing", "ideal", "--quiet", "--devices", "hydraulic"]
 
 
 @pytest.mark.realtime

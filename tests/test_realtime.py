@@ -62,7 +62,7 @@ def test_negative_cpu_latency_is_an_error() -> None:
 
 @pytest.mark.parametrize("command", [["device", "hydraulic"], ["control", "hydraulic"],
                                      ["run", "hydraulic", "--duration", "0.1"],
-                                     ["bus", "serve", "--timing", "ideal"], ["bus", "serve"]])
+                                     ["bus", "serve", "--bus-timing", "ideal"], ["bus", "serve"]])
 def test_cli_refuses_a_negative_cpu_latency(command: list[str], tmp_path, capsys,
                                             monkeypatch) -> None:
     from rig.cli.main import main

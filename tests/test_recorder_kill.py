@@ -25,7 +25,7 @@ def test_kill_9_of_the_recorder_loses_at_most_half_a_second(tmp_path):
     channel = f"kill{os.getpid()}"
     path = tmp_path / "k.mcap"
     server = subprocess.Popen([sys.executable, "-m", "rig.cli.main", "bus", "serve", "--channel", channel,
-                               "--timing", "ideal"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                               "--bus-timing", "ideal"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     recorder = None
     try:
         wait_bus(channel, server)

@@ -48,7 +48,7 @@ def test_onto_a_bus_with_the_recorded_timing(recording, tmp_path):
     channel = f"replay{os.getpid()}"
     out = tmp_path / "again.mcap"
     server = subprocess.Popen([sys.executable, "-m", "rig.cli.main", "bus", "serve", "--channel", channel,
-                               "--timing", "ideal"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                               "--bus-timing", "ideal"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     recorder = None
     ids = side_ids("hydraulic")["device"]
     original = [m for m in read_frames(recording) if m.arbitration_id in ids]
@@ -61,7 +61,7 @@ def test_onto_a_bus_with_the_recorded_timing(recording, tmp_path):
         wait_for(out.exists, "the recorder's file", 30.0, watch=[recorder])
         started = time.monotonic()
         assert main(["replay", str(recording), "--onto-bus", "--side", "device", "--channel", channel,
-                     "--timing", "ideal"]) == 0
+                     "--bus-timing", "ideal"]) == 0
         replay_s = time.monotonic() - started
         # frames in flight reach the file: it is flushed every 0.1 s while the recorder runs
         wait_for(lambda: len(list(read_messages(out, truncation=Truncation.STOP))) >= len(original),

@@ -98,7 +98,8 @@ def test_view_builds_an_rrd_with_tracking(run, tmp_path):
     written = build_rrd(outcome.settings.path, rrd, monitor=monitor_series(outcome.settings.path))
     rows: Counter = Counter()
     for chunk in rr_chunk.RrdReader(str(rrd)).stream():
-        rows[chunk.entity_path] += chunk.num_rows
+        if not chunk.is_static:  # the legends' styles are not rows on a timeline
+            rows[chunk.entity_path] += chunk.num_rows
     sensors = load_protocol(device).sensors
     first = sensors.signal_names[-1]
     assert rows[f"/signals/{device}/{sensors.name}/{first}"] > 1500

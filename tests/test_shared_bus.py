@@ -14,7 +14,7 @@ DEVICES = ("hydraulic", "gyro", "electrostatic")
 
 def test_three_devices_and_controllers_on_one_bus(tmp_path):
     channel = f"shared{os.getpid()}"
-    flags = ["--channel", channel, "--timing", "ideal"]
+    flags = ["--channel", channel, "--bus-timing", "ideal"]
     children: list[Child] = []
 
     def start(name: str, *argv: str) -> Child:

@@ -181,7 +181,8 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
                    help="CAN FD")
     g.add_argument("--data-bitrate", type=bitrate_arg, default=None,
                    help="CAN FD data-phase bitrate, bit/s")
-    g.add_argument("--timing", choices=("ideal", "bitrate"), default=None,
+    # not --timing: python-can's tools use that name for bit-timing parameters
+    g.add_argument("--bus-timing", dest="timing", choices=("ideal", "bitrate"), default=None,
                    help="embedded bus: frames take their bit time (bitrate, default) or "
                         "arrive at once (ideal)")
 

@@ -24,7 +24,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                        description=_SERVE_HELP)
     s.add_argument("--channel", default="rig0", help="bus name (default rig0)")
     _add_rate_flags(s)
-    s.add_argument("--timing", choices=("bitrate", "ideal"), default="bitrate",
+    s.add_argument("--bus-timing", dest="timing", choices=("bitrate", "ideal"), default="bitrate",
                    help="frames hold the bus for their bit time (default) or arrive at once")
     s.add_argument("--relay", action="store_true",
                    help="ideal timing: pass every frame through the server instead of node to "

@@ -149,16 +149,17 @@ class Log:
                   flush=True)
 
 
-_BUS_VALUE_FLAGS = ("interface", "channel", "bitrate", "data_bitrate", "timing", "config")
+_BUS_VALUE_FLAGS = {"interface": "--interface", "channel": "--channel", "bitrate": "--bitrate",
+                    "data_bitrate": "--data-bitrate", "timing": "--bus-timing", "config": "--config"}
 
 
 def bus_flags_from_args(args: argparse.Namespace) -> tuple[str, ...]:
     """The bus flags as given, to hand the same bus to child processes."""
     out: list[str] = []
-    for name in _BUS_VALUE_FLAGS:
+    for name, flag in _BUS_VALUE_FLAGS.items():
         value = getattr(args, name, None)
         if value is not None:
-            out += [f"--{name.replace('_', '-')}", str(value)]
+            out += [flag, str(value)]
     if getattr(args, "fd", False):
         out.append("--fd")
     return tuple(out)
