@@ -98,8 +98,10 @@ def test_every_node_stamps_a_frame_with_the_same_float(nodes, timing):
     """The server hands its epoch offset to every node: two processes receiving one frame
     give bit-identical timestamps (a recorder and a live viewer must agree with each other)."""
     from conftest import std
-    a, b, tx = nodes(channel="t", timing=timing), nodes(channel="t"), nodes(channel="t")
-    nodes.ready(a, b, tx)
+    a = nodes(channel="t", timing=timing)
+    nodes.ready(a)  # its server is up with this timing before the others join
+    b, tx = nodes(channel="t"), nodes(channel="t")
+    nodes.ready(b, tx)
     tx.do("send", [std(0x100 + k) for k in range(20)])
     for n in (a, b):
         n.do("recv", [20, 20.0])

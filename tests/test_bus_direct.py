@@ -72,8 +72,11 @@ def test_a_socket_node_and_direct_nodes_share_the_order(nodes):
     buf = b""
     while len(buf) < wire.HEADER.size:
         buf += raw.recv(4096)
-    assert wire.HEADER.unpack_from(buf)[0] == wire.WELCOME
-    buf = buf[wire.HEADER.size:]
+    welcome = wire.HEADER.unpack_from(buf)
+    assert welcome[0] == wire.WELCOME and welcome[3] == wire.EPOCH.size  # payload: the epoch offset
+    while len(buf) < wire.HEADER.size + welcome[3]:
+        buf += raw.recv(4096)
+    buf = buf[wire.HEADER.size + welcome[3]:]
     raw.sendall(wire.HEADER.pack(wire.FRAME, 0, 2, 2, 0x33, time.monotonic(), 0.0) + b"\x01\x02")
     a.do("recv", [1, 10])
     assert [(r[0], r[5]) for r in a.rx] == [(0x33, "0102")]
