@@ -3,7 +3,7 @@
 Units: the laws work in x1 = x/g0 and tau = w0 t with the NOMINAL design constants
 G0, W0 (what the engineer knows; the plant's true values may differ).  One tick is
 DT = 1e-2 of tau (the device's dt: slow motion by about 7,250).  The laws' input v
-is PLANTS.md's aggregate u at the nominal input gain B0:
+is docs/models.md's aggregate u at the nominal input gain B0:
 v = B0 (Vb^2/(2 - x1)^2 - Va^2/x1^2), so that x1'' = ... + beta v with beta = 1 nominally.
 
 Allocation (eq. 23): one non-zero voltage at a time.  By eq. (2)-(3) Vb (bottom
@@ -60,7 +60,7 @@ def allocate(v: float, y: float) -> tuple[float, float]:
 
 
 def _barrier_options(lo: float, hi: float) -> dict[str, float]:
-    """ka = yd_min - d/g0, kb = (2 - d/g0) - yd_max (PLANTS.md, Assumption 1)."""
+    """ka = yd_min - d/g0, kb = (2 - d/g0) - yd_max (docs/models.md, Assumption 1)."""
     return {"ka": lo - D_G0, "kb": 2.0 - D_G0 - hi}
 
 

@@ -1,7 +1,7 @@
 """Adaptive barrier-Lyapunov backstepping laws of Tee, Ge, Tay (IEEE TCST 2009).
 
 The laws work in the paper's scaled model (x1 = x/g0, tau = w0 t, g0 and w0 the
-NOMINAL design constants), with an aggregate input v (PLANTS.md's u at the
+NOMINAL design constants), with an aggregate input v (docs/models.md's u at the
 nominal input gain b0, see :mod:`controllers.electrostatic`):
 
     x1' = x2,   x2' = -a1 (x1 - 1) - a2 D(x1) x2 + beta v,   D(x) = 1/x^3 + 1/(2 - x)^3

@@ -31,7 +31,7 @@ from controllers.gyro_observer import NOMINAL_C, NOMINAL_K, ObserverGains, RbfOb
 from controllers.references import RefSample, Sine
 from controllers.scenario import Scenario
 
-DT = 1e-3            # model time per 1 ms tick (PLANTS.md: dtau = 1e-3)
+DT = 1e-3            # model time per 1 ms tick (docs/models.md: dtau = 1e-3)
 U_MAX = 3000.0       # drive range of GYR_Command ForceX/ForceY (DBC: LSB 0.1)
 Refs = Sequence[RefSample]
 

@@ -5,7 +5,7 @@ Laws (``controllers/hydraulic_laws.py``): ``bc-td`` (the paper's TD-based backst
 
 Tuning of BC-TD for the emulated rig (beta = 1.5e8, 1 ms tick, 16-bit LVDT, 12-bit
 pressures, velocity from a TD on the position).  The paper's rig gains (k1, k2, k3, wt)
-= (60, 40, 120, 80) track but lose to PI on this plant (PLANTS.md's check: 2.9 mm vs
+= (60, 40, 120, 80) track but lose to PI on this plant (docs/models.md's check: 2.9 mm vs
 2.3 mm IAPE on test 2); its simulation gains (150, 80, 1200, 100) put k3 * dt = 1.2,
 past what a 1 ms zero-order hold with the valve's ~2.3 ms lag tolerates (k3 = 400
 already limit-cycles with a 300 rad/s velocity TD).  The defaults (400, 200, 300, 100)

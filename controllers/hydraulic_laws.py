@@ -20,7 +20,7 @@ RefSample = Sequence[float]
 
 @dataclass(frozen=True)
 class PlantModel:
-    """The nominal plant the laws know (the paper's numbers; PLANTS.md section 1).
+    """The nominal plant the laws know (the paper's numbers; docs/models.md section 1).
 
     The same values as ``firmware_sim.params.hydraulic.NOMINAL`` (a test checks it);
     repeated here because a law must not import the emulator, and because a real
@@ -172,7 +172,7 @@ class PI:
     """PI position law: u = Kp e + Ki int e dt, e = r - xp in metres, u in -1..1 [paper gains].
 
     The paper gives Kp = 90, Ki = 10 for the elbow without units; read with the error
-    in metres and u normalised (PLANTS.md), they give errors of Table 4's order.  The
+    in metres and u normalised (docs/models.md), they give errors of Table 4's order.  The
     integrator stops while u is saturated (conditional integration: no wind-up).
     """
 

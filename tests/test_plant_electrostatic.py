@@ -117,7 +117,7 @@ def test_spread_is_seeded_and_bounded() -> None:
 
 
 def test_scaled_constants() -> None:
-    """w0 = 7.25e4 rad/s, slow motion ~7,250, damping ratio ~0.5 at g0 (PLANTS.md)."""
+    """w0 = 7.25e4 rad/s, slow motion ~7,250, damping ratio ~0.5 at g0 (docs/models.md)."""
     assert NOMINAL.w0 == pytest.approx(7.25e4, rel=1e-2)
     assert NOMINAL.slow_motion == pytest.approx(7254.8, rel=1e-3)
     zeta = NOMINAL.damping_gain * (1.0 + 1.0) / 2.0  # x'' + cd D(1) x' + x: D(1) = 2, w = 1

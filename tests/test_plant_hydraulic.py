@@ -132,7 +132,7 @@ def test_dynamics_is_pure_and_matches_the_model() -> None:
 
 
 def test_hydraulic_frequency_of_plants_md() -> None:
-    """PLANTS.md: about 1,050 rad/s at mid stroke with beta = 6e8 (half of it at 1.5e8)."""
+    """docs/models.md: about 1,050 rad/s at mid stroke with beta = 6e8 (half of it at 1.5e8)."""
     assert replace(NOMINAL, beta=BETA_SIM).hydraulic_frequency() == pytest.approx(1050, rel=0.01)
     assert NOMINAL.hydraulic_frequency() == pytest.approx(1050 / 2, rel=0.01)
 

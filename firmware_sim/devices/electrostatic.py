@@ -42,7 +42,7 @@ class DeviceOptions(FromMapping):
 
     sense_velocity: bool = True      # full-state configuration: the board sends Velocity
     noise: bool = False              # n * uniform(-1, 1) on x1
-    noise_level: float = NOMINAL.noise_level  # n (PLANTS.md [rec]: 0.005 or 0.01)
+    noise_level: float = NOMINAL.noise_level  # n (docs/models.md [rec]: 0.005 or 0.01)
     disturbance: str = "none"        # "none" | "sine" | "step": a scaled force on x1''
     disturbance_amplitude: float = 0.05
     disturbance_omega: float = 1.0   # rad per unit tau

@@ -1,10 +1,10 @@
 """Parameters of the bidirectional parallel-plate electrostatic microactuator.
 
-Tee, Ge, Tay, IEEE TCST 2009 (papers/000_ae5dc01fd5fff586.txt); PLANTS.md section 3.
+Tee, Ge, Tay, IEEE TCST 2009 ; docs/models.md section 3.
 No number survived in the paper's text: the physical numbers are RECONSTRUCTED
 ([rec]), physically consistent but not the paper's.  Correct them here, in one
 place.  Sources: [paper] stands in the paper's text, [lit] standard physics or
-the group's other work, [rec] reconstructed for the rig (PLANTS.md).
+the group's other work, [rec] reconstructed for the rig (docs/models.md).
 
 Physical units (SI) throughout; the scaled model (x1 = x/g0, tau = w0 t) is
 derived by :mod:`firmware_sim.plants.electrostatic`.
@@ -43,7 +43,7 @@ class ElectrostaticParams:
     m: float = 1.9e-10       # [rec] plate mass, kg: w0 = sqrt(k/m) = 7.25e4 rad/s
     xi: float = 1.1e-22      # [rec] squeeze-film coefficient of eq. (5), N s m^2 (zeta ~ 0.5 at g0)
     v_max: float = 20.0      # [rec] drive range per electrode, V (16-bit DAC)
-    dtau: float = 1e-2       # [rec] model time tau = w0 t per 1 ms tick (PLANTS.md time scale)
+    dtau: float = 1e-2       # [rec] model time tau = w0 t per 1 ms tick (docs/models.md time scale)
     velocity_range: float = 0.65  # [rec] velocity pick-off range, m/s (DBC int16)
     noise_level: float = 0.005    # [rec] n of "n * uniform(-1, 1)" on x1 (paper Figs. 11-12; 0.005 or 0.01)
 
@@ -59,7 +59,7 @@ class ElectrostaticParams:
 
     @property
     def input_gain(self) -> float:
-        """eps A / (2 m w0^2 g0^3): scaled force per V^2 at unit scaled gap (PLANTS.md u)."""
+        """eps A / (2 m w0^2 g0^3): scaled force per V^2 at unit scaled gap (docs/models.md u)."""
         return self.eps * self.area / (2.0 * self.m * self.w0 ** 2 * self.g0 ** 3)
 
     @property

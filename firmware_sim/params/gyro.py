@@ -1,4 +1,4 @@
-"""Parameters of the z-axis MEMS vibratory gyroscope (Lu & Fei 2017; PLANTS.md section 2).
+"""Parameters of the z-axis MEMS vibratory gyroscope (Lu & Fei 2017; docs/models.md section 2).
 
 Everything is in the paper's normalised units: lengths in q0 = 1 um, time
 tau = w0 t with w0 = 1000 rad/s, forces divided by m q0 w0^2.  Each field says
@@ -39,7 +39,7 @@ class GyroParams:
     dxy: float = 0.002      # [lit] dxy / (m w0) = 3.6e-7 / 1.8e-4
     omega_z: float = 0.1    # [paper] Omega_z / w0 = 100 rad/s / 1000 rad/s
     q0: float = 1e-6        # [paper] reference length, m (1 um)
-    w0: float = 1000.0      # [paper] reference frequency, rad/s ("1 kHz" read as 1000 rad/s, PLANTS.md)
+    w0: float = 1000.0      # [paper] reference frequency, rad/s ("1 kHz" read as 1000 rad/s, docs/models.md)
     dtau: float = 1e-3      # [rec] model time per 1 ms tick: slow motion by w0 * 1e-3 s = 1000
     drive_limit: float = 3000.0  # [rec] ASIC drive saturation, normalised force (DBC: LSB 0.1)
     pos_lsb: float = 1e-4   # [rec] pick-off resolution, normalised position (DBC LSB; 0.1 nm)

@@ -1,7 +1,7 @@
 """Parameters of the servo valve board's plant: valve-controlled single-rod cylinder.
 
-Source: Wang et al., ISA Trans. 2022 (../shared/papers/001_f75061d9611c01fa.txt) and
-../shared/PLANTS.md section 1.  Every field says where its number comes from:
+Source: Wang et al., ISA Trans. 2022 (Wang et al., ISA Trans. 119 (2022)) and
+docs/models.md section 1.  Every field says where its number comes from:
 
 - [paper]  stands in the paper's text (Tables 1 and 3, section 5),
 - [lit]    the standard value of the literature,

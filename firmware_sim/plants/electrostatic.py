@@ -1,6 +1,6 @@
 """The electrostatic microactuator plant: pure dynamics and a per-tick RK4 stepper.
 
-Model (paper eqs. (1)-(5), PLANTS.md section 3), integrated in the scaled form of
+Model (paper eqs. (1)-(5), docs/models.md section 3), integrated in the scaled form of
 the paper's eq. (6): x1 = x / g0n, v1 = dx1/dtau, tau = w0n t, where g0n, w0n are
 the NOMINAL gap and natural frequency (the rig's fixed time scale).  With the true
 (possibly spread) parameters:

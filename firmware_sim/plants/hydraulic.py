@@ -1,4 +1,4 @@
-"""Plant of the servo valve board: valve-controlled single-rod cylinder (PLANTS.md section 1).
+"""Plant of the servo valve board: valve-controlled single-rod cylinder (docs/models.md section 1).
 
 Time scale: physical seconds.  One 1 ms tick of the rig advances the model by 1e-3 s,
 so the slow-motion factor is 1 (the emulation runs in real time).
