@@ -70,18 +70,44 @@ def _reserve(path: Path) -> bool:
         return False
 
 
+def _folder(folder: Path) -> None:
+    """The recording's folder: made if only it is missing (and said so), else an error."""
+    if folder.is_dir():
+        return
+    if folder.exists():
+        raise common.ConfigError(f"--out: {folder} is not a folder")
+    if not folder.parent.is_dir():
+        raise common.ConfigError(f"--out: no folder {folder.parent}; create it or give another --out")
+    folder.mkdir()
+    print(f"created {folder} for the recording", file=sys.stderr)
+
+
+def _check_interface(name: str | None) -> None:
+    """Refuse, before anything starts, an interface the rig's separate processes cannot share."""
+    import can.interfaces
+
+    if name is None:
+        return
+    if name == "virtual":
+        raise common.ConfigError("python-can's 'virtual' bus lives inside one process, and rig run's "
+                                 "bus, recorder, device and controller are separate processes: use the "
+                                 "embedded bus (the default, --interface hilrig) or SocketCAN vcan")
+    if name not in can.interfaces.VALID_INTERFACES:
+        raise common.ConfigError(f"unknown CAN interface {name!r}; known: "
+                                 f"{', '.join(sorted(can.interfaces.VALID_INTERFACES))}")
+
+
 def _recording_path(out: Path, device: str, law: str, scenario: str) -> Path:
     """A new recording file, created exclusively: two runs never write one file.
 
     In a folder the name carries the time, the PID and, if taken all the same, a
     number; an explicit ``.mcap`` that exists is refused.
     """
+    _folder(out.parent if out.suffix == ".mcap" else out)
     if out.suffix == ".mcap":
-        out.parent.mkdir(parents=True, exist_ok=True)
         if not _reserve(out):
             raise common.ConfigError(f"{out} exists: give a new --out (a recording is never overwritten)")
         return out
-    out.mkdir(parents=True, exist_ok=True)
     stem = f"{device}-{law}-{scenario}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
     for n in range(1000):
         path = out / (f"{stem}.mcap" if n == 0 else f"{stem}-{n}.mcap")
@@ -96,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
     from rig.orchestra import Rig, RigSettings
     from rig.summary import format_summary
 
+    _check_interface(args.interface or os.environ.get("CAN_INTERFACE"))
     law, scenario = registry.resolve(args.device, args.controller, args.scenario)
     args.watchdog_ms = common.check_watchdog_ms(args.watchdog_ms)
     common.check_cpu_latency(args.cpu_latency)
