@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import logging
 import os
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
@@ -37,6 +38,7 @@ from rig.errors import ConfigError
 
 DEVICE_GROUP = "hilrig.devices"
 CONTROLLER_GROUP = "hilrig.controllers"
+log = logging.getLogger(__name__)
 ENV = "HILRIG_DEVICES"  # comma-separated ``module:attr`` device specs loaded by path
 
 _PROTOCOL_DIR = Path(__file__).resolve().parent / "protocol"
@@ -212,7 +214,11 @@ def load_path(ref: str) -> DeviceSpec:
 def _load_env() -> None:
     for ref in filter(None, os.environ.get(ENV, "").split(",")):
         if ref not in _env_loaded:
-            load_path(ref)
+            try:
+                load_path(ref)
+            except ConfigError as exc:  # a stale entry must not take the other devices with it
+                _env_loaded.add(ref)
+                log.warning("%s names a device that does not load: %s", ENV, exc)
 
 
 def _entry_point(group: str, name: str) -> Any | None:

@@ -341,7 +341,7 @@ class Rig:
                     outcome.problems.append(f"{name} wrote no report: {by_name[name].why()}\n"
                                             f"{by_name[name].tail()}")
         if not self.hurry:
-            time.sleep(0.1)  # frames in flight reach the recorder
+            time.sleep(scaled(0.1))  # frames in flight reach the recorder (a slow machine: longer)
         if "live" in by_name:
             self._stop_live(by_name["live"], outcome)
         if self.s.embedded and "bus" in by_name and by_name["bus"].alive() and not self.hurry:

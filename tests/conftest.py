@@ -267,3 +267,10 @@ def nodes(tmp_path, monkeypatch):
 
 def std(ident: int, data: bytes = b"\x00" * 8) -> list:
     return [ident, False, False, False, False, data.hex()]
+
+
+@pytest.fixture(autouse=True)
+def _device_paths_do_not_leak(monkeypatch):
+    """A device loaded by path is named in HILRIG_DEVICES for child processes: only for this test."""
+    from rig.devices import ENV
+    monkeypatch.setenv(ENV, os.environ.get(ENV, ""))

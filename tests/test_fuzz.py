@@ -94,6 +94,7 @@ def test_random_traffic_never_raises(batch):
         fw, node = _nodes(dev)
         own_ids = {c.frame_id for c in (fw.proto.command, fw.proto.sensors, fw.proto.nmt,
                                         fw.proto.heartbeat, fw.proto.status, fw.proto.emcy)}
+        own_ids.add(0x080)  # SYNC: every board listens to it, and counts one of a wrong length
         for i, msg in enumerate(batch):
             foreign = msg.is_extended_id or msg.is_remote_frame or msg.arbitration_id not in own_ids
             before = (_fw_errors(fw), _ctl_errors(node), fw.counters.commands_ok, node.counters.sensor_ok)
