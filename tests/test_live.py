@@ -30,9 +30,12 @@ SECONDS = 2.0
 SENSOR_ID, COMMAND_ID = 0x181, 0x201
 
 
+# the view is the subject, not the watchdog: 500 ms rides out a stall of a loaded machine
+
+
 def _run(tmp: Path, **view) -> object:
     settings = RigSettings(device="hydraulic", law="bc-td", scenario="test2", duration_s=SECONDS,
-                           seed=0, watchdog_ms=20, path=tmp / "run.mcap", bus_flags=(), **view)
+                           seed=0, watchdog_ms=500, path=tmp / "run.mcap", bus_flags=(), **view)
     return Rig(settings).run()
 
 

@@ -27,9 +27,13 @@ LAWS = {"hydraulic": "bc-td", "gyro": "rbf-bs", "electrostatic": "blf-of"}
 SCENARIOS = {"hydraulic": "test2", "gyro": "sine", "electrostatic": "sine"}
 
 
+# the recording and the view are the subject, not the watchdog: 500 ms rides out a stall of a
+# loaded machine (tests/test_killed_controller.py and test_robust_stall.py test the 20 ms one)
+
+
 def run_rig(tmp_path: Path, device: str, seconds: float = 2.0, **extra):
     settings = RigSettings(device=device, law=LAWS[device], scenario=SCENARIOS[device],
-                           duration_s=seconds, seed=0, watchdog_ms=20,
+                           duration_s=seconds, seed=0, watchdog_ms=500,
                            path=tmp_path / f"{device}.mcap", bus_flags=(), **extra)
     return Rig(settings).run()
 
