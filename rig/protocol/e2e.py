@@ -64,31 +64,6 @@ def e2e_crc(data_id: int, data: bytes) -> int:
     return crc8_sae_j1850(bytes(data[1:]), _data_id_state(data_id))
 
 
-def crc_expression(data_id: int, length: int, var: str = "v") -> str:
-    """Python source of an expression that computes the frame's CRC from ``var``.
-
-    ``var`` holds the whole frame as ``int.from_bytes(data, "little")`` (byte 0
-    ignored).  The expression uses the tables ``T, TX, U, UX`` (see
-    :func:`crc_namespace`); the data ID's contribution is a constant.
-    """
-    if length < 2:
-        raise ConfigError(f"E2E frame 0x{data_id:03X} needs at least 2 bytes, has {length}")
-    expr = str(_data_id_state(data_id))
-    pos = 1  # byte index into the frame
-    while pos < length:
-        two = length - pos >= 2
-        last = pos + (2 if two else 1) >= length
-        table = ("UX" if last else "U") if two else ("TX" if last else "T")
-        expr = f"{table}[({var} >> {8 * pos} & {0xFFFF if two else 0xFF}) ^ {expr}]"
-        pos += 2 if two else 1
-    return expr
-
-
-def crc_namespace() -> dict[str, bytes]:
-    """The tables that :func:`crc_expression` refers to."""
-    return dict(_tables())
-
-
 @lru_cache(maxsize=1024)  # bounded: a babbling node may send any ID and length
 def crc_function(data_id: int, length: int) -> Callable[[bytes], int]:
     """``f(data) -> crc`` for frames of ``length`` bytes with ``data_id`` (byte 0 skipped).
