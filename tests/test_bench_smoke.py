@@ -37,6 +37,7 @@ CASES: dict[str, tuple[tuple[str, ...], str]] = {
     "tune": (("--budget", "10"), r"evaluations per CPU second\s+[\d.]+"),
     "campaign": (("--runs", "4", "--ticks", "500"), r"2 workers\s+[\d.]+\s+[\d.]+\s+[\d.]+%"),
     "memory": (("--duration", "12", "--every", "4"), r"baseline: python -c 'import can, numpy'\s+[\d.]+ MB"),
+    "stall": ((), r"round 0\s+20\s+\S+\s+\S+[\s\S]*goal fail-safe within watchdog \+ 1 tick"),
 }
 # needs a kernel with vcan: run inside the QEMU guest by .ci/vcan/run-group.sh --bench
 GUEST_ONLY = {"vcan"}
