@@ -44,6 +44,8 @@ class RigSettings:
     recover_after: int | None = None   # the controller's ResetFault policy (None: off)
     cycle: str = "device"              # "sync": the controller sends SYNC, the board runs on it
     configure: bool | None = None      # the controller configures the board by SDO (None: in sync)
+    gains_file: Path | None = None     # a gains file of ``rig tune``, passed to ``rig control --gains``
+    gains: dict[str, float] | None = None  # its gains, for the recording's settings
 
     @property
     def sdo_configure(self) -> bool:
@@ -190,7 +192,8 @@ class Rig:
                            "detail": {"device": s.device, "controller": s.law, "scenario": s.scenario,
                                       "duration_s": s.duration_s, "seed": s.seed,
                                       "watchdog_ms": s.watchdog_ms, "bus": self.bus_flags,
-                                      "faults": list(s.faults), "cycle": s.cycle}})
+                                      "faults": list(s.faults), "cycle": s.cycle,
+                                      "gains": s.gains}})
             if s.view or s.view_url or s.view_save:
                 self._start_live()
             device = self._child("device", rig_argv(
@@ -205,6 +208,7 @@ class Rig:
                 "--realtime", s.realtime, *self._realtime_flags(), *self._fault_flags(),
                 *([] if s.recover_after is None else ["--recover-after", str(s.recover_after)]),
                 "--cycle", s.cycle,
+                *([] if s.gains_file is None else ["--gains", str(Path(s.gains_file).resolve())]),
                 *(["--configure", "--watchdog-ms", str(s.watchdog_ms)] if s.sdo_configure
                   else ["--no-configure"])))
             recorder.tell({"kind": "start", "source": "rig run",

@@ -169,7 +169,8 @@ class ControllerReplay:
 
 def through_controller(frames: list[can.Message], device: str, law: str | None = None,
                        scenario: str | None = None, node_id: int | None = None,
-                       skipped: frozenset[int] = frozenset()) -> ControllerReplay:
+                       skipped: frozenset[int] = frozenset(),
+                       controller: object | None = None) -> ControllerReplay:
     """Run a controller over the recorded device frames; compare with the recorded commands.
 
     The controller answers every device frame it takes with at most one
@@ -179,10 +180,11 @@ def through_controller(frames: list[can.Message], device: str, law: str | None =
     twin; device frames after the live controller stopped reading are answered
     offline only; neither counts as a difference.  The sensor frames at the bus
     timestamps (ns) in ``skipped`` (:func:`read_skipped`) are taken unanswered,
-    as the live controller took them.
+    as the live controller took them.  ``controller``: the law object to run (default: the
+    registry's ``law`` on ``scenario``, e.g. another with tuned gains).
     """
     law, scenario = registry.resolve(device, law, scenario)
-    node = ControllerNode(device, registry.make_controller(device, law, scenario),
+    node = ControllerNode(device, controller or registry.make_controller(device, law, scenario),
                           ControllerConfig(node_id=node_id))
     ids = side_ids(device, node_id)
     sensors_id, command_id = node.proto.sensors.frame_id, node.proto.command.frame_id

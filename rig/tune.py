@@ -84,9 +84,14 @@ def closed_loop(device: str, law: str, gains: Mapping[str, float], scenario: str
                 duration: float | None = None, device_options: dict | None = None,
                 params: object | None = None) -> RunResult:
     """One lockstep run of ``law`` with ``gains`` (the law's keyword options) on ``scenario``."""
-    ctrl = registry.controller_module(device).Controller(law=law, scenario=scenario, **dict(gains))
+    ctrl = tuned_controller(device, law, scenario, gains)
     return run_lockstep(device, law, scenario, seed=seed, duration=duration,
                         device_options=device_options, params=params, controller=ctrl)
+
+
+def tuned_controller(device: str, law: str, scenario: str, gains: Mapping[str, float]):
+    """The device's built-in ``law`` on ``scenario`` with ``gains`` (its keyword options)."""
+    return registry.controller_module(device).Controller(law=law, scenario=scenario, **dict(gains))
 
 
 def true_errors(res: RunResult) -> list[np.ndarray]:
@@ -192,3 +197,20 @@ def load_gains(path: Path | str) -> Gains:
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"gains file {path}: {exc}") from None
     return Gains(device, law, {k: float(v) for k, v in gains.items()}, dict(data.get("tuning", {})))
+
+
+def gains_for(path: Path | str, device: str, law: str | None) -> Gains:
+    """The gains file ``path`` for ``device`` and ``law`` (None: the file's law); another's raises.
+
+    The ConfigError is one line naming the file's device and law and the run's.
+    """
+    g = load_gains(path)
+    if g.device != device or (law is not None and g.controller != law):
+        raise ConfigError(f"gains file {path} is for {g.device} law {g.controller}, not "
+                          f"{device}{'' if law is None else ' law ' + law}")
+    return g
+
+
+def gains_text(gains: Mapping[str, float]) -> str:
+    """``k1 = 1891, k2 = 545.9``: a law's gains in one line."""
+    return ", ".join(f"{k} = {v:.4g}" for k, v in gains.items())

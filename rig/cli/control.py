@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from rig.cli import common
 
@@ -17,6 +18,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     common.add_bus_flags(p)
     p.add_argument("--controller", default=None, help="control law (default: the paper's)")
     p.add_argument("--scenario", default=None, help="reference task (default: the device's first)")
+    p.add_argument("--gains", type=Path, default=None, metavar="FILE",
+                   help="a gains file of `rig tune`: the law runs with its tuned gains (the law is "
+                        "the file's unless --controller names it; another device's or law's is refused)")
     p.add_argument("--node-id", type=common.node_id, default=None, help="the device's node ID")
     p.add_argument("--duration", type=common.positive_float, default=None,
                    help="wall-clock seconds (default: the scenario's length at 1 kHz)")
@@ -47,9 +51,12 @@ def run(args: argparse.Namespace) -> int:
     from rig.control_node import ControllerConfig, ControllerNode
     from rig.metrics import RunningIndices
     from rig.runtime import StopFlag, controller_loop
+    from rig.tune import gains_for, gains_text, tuned_controller
 
     log = common.Log(f"control {args.device}", args.quiet)
-    law, scenario = registry.resolve(args.device, args.controller, args.scenario)
+    gains = None if args.gains is None else gains_for(args.gains, args.device, args.controller)
+    law, scenario = registry.resolve(args.device, args.controller or (gains and gains.controller),
+                                     args.scenario)
     sc = registry.scenarios(args.device)[scenario]
     dt = registry.model_dt(args.device)
     duration = args.duration if args.duration is not None else sc.duration / dt / 1000.0
@@ -58,7 +65,9 @@ def run(args: argparse.Namespace) -> int:
         args.watchdog_ms = common.check_watchdog_ms(args.watchdog_ms)
     if args.heartbeat_ms is not None and not 0 <= args.heartbeat_ms <= 65535:
         raise common.ConfigError(f"--heartbeat-ms must be 0..65535, got {args.heartbeat_ms}")
-    node = ControllerNode(args.device, registry.make_controller(args.device, law, scenario),
+    law_object = (registry.make_controller(args.device, law, scenario) if gains is None
+                  else tuned_controller(args.device, law, scenario, gains.gains))
+    node = ControllerNode(args.device, law_object,
                           ControllerConfig(node_id=args.node_id, recover_after=args.recover_after,
                                            cycle=args.cycle, configure=configure,
                                            heartbeat_ms=args.heartbeat_ms, watchdog_ms=args.watchdog_ms))
@@ -76,6 +85,8 @@ def run(args: argparse.Namespace) -> int:
     with bus:
         log(f"{law} on {scenario} for {duration:g} s, device node {node.proto.node_id} "
             f"on {raw_bus.channel_info}")
+        if gains is not None:
+            log(f"tuned gains from {args.gains}: {gains_text(gains.gains)}")
         rt = common.apply_realtime_from_args(args, log)
         report = controller_loop(bus, node, duration_s=duration, stop=stop, indices=indices,
                                  on_event=log)
@@ -84,6 +95,8 @@ def run(args: argparse.Namespace) -> int:
         report["faults_log"] = [[i.t, i.kind.value, i.frame_id, i.detail] for i in injector.log[:2000]]
         report["faults_t0_ns"] = t0_ns  # epoch ns of the injector's time 0
     report.update(law=law, scenario=scenario, realtime=rt.summary() if rt else "off")
+    if gains is not None:
+        report.update(gains=gains.gains, gains_file=str(args.gains))
     report["indices"], skip = indices.result()
     if skip != sc.skip:
         log(f"run shorter than the scenario's {sc.skip:g} start-up skip: indices over t >= {skip:g}")

@@ -27,6 +27,10 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     common.add_device_argument(p)
     p.add_argument("--controller", default=None, help="control law (default: the paper's)")
     p.add_argument("--scenario", default=None, help="reference task (default: the device's first)")
+    p.add_argument("--gains", type=Path, default=None, metavar="FILE",
+                   help="a gains file of `rig tune`: the controller runs its law with the tuned gains "
+                        "(the law is the file's unless --controller names it; another device's or "
+                        "law's is refused)")
     p.add_argument("--duration", type=common.positive_float, default=10.0,
                    help="wall-clock seconds of control (default 10)")
     p.add_argument("--out", type=Path, default=Path("logs"), help="folder for the recording (default logs/)")
@@ -121,9 +125,12 @@ def run(args: argparse.Namespace) -> int:
     from rig.faults import load_fault_file, parse_fault_flag
     from rig.orchestra import Rig, RigSettings
     from rig.summary import format_summary
+    from rig.tune import gains_for, gains_text
 
     _check_interface(args.interface or os.environ.get("CAN_INTERFACE"))
-    law, scenario = registry.resolve(args.device, args.controller, args.scenario)
+    gains = None if args.gains is None else gains_for(args.gains, args.device, args.controller)
+    law, scenario = registry.resolve(args.device, args.controller or (gains and gains.controller),
+                                     args.scenario)
     args.watchdog_ms = common.check_watchdog_ms(args.watchdog_ms)
     common.check_cpu_latency(args.cpu_latency)
     # validate fault specs here, so a typo fails before anything starts
@@ -151,13 +158,17 @@ def run(args: argparse.Namespace) -> int:
                            faults=tuple(args.fault), fault_file=args.faults, verbose=args.verbose,
                            view=args.view, view_url=args.view_url, view_save=args.view_save,
                            recover_after=args.recover_after, cycle=args.cycle,
-                           configure=args.configure)
+                           configure=args.configure, gains_file=args.gains,
+                           gains=None if gains is None else gains.gains)
     result = Rig(settings).run()
     print(format_summary(result))
+    if gains is not None:
+        print(f"tuned gains ({args.gains}): {gains_text(gains.gains)}")
     common.write_report(args.report, {
         "settings": {"device": settings.device, "law": law, "scenario": scenario,
                      "duration_s": settings.duration_s, "path": str(path), "cycle": settings.cycle,
-                     "bus_flags": list(settings.bus_flags)},
+                     "bus_flags": list(settings.bus_flags), "gains": settings.gains,
+                     "gains_file": None if args.gains is None else str(args.gains)},
         "reports": result.reports, "bus_stats": result.bus_stats, "problems": result.problems,
         "wall_s": result.wall_s})
     return 0 if result.ok else 1

@@ -15,7 +15,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                                    "scipy's differential evolution: every evaluation is a lockstep "
                                    "run through the real frames; the cost, bounds, population and "
                                    "seed are the same for every law (rig/tune.py). Writes a TOML "
-                                   "gains file that `rig reproduce --gains` reads.")
+                                   "gains file that `rig run/control/reproduce --gains` read.")
     common.add_device_argument(p)
     p.add_argument("--controller", required=True, help="the law to tune, e.g. pi or bc-td")
     p.add_argument("--budget", type=int, default=80,
@@ -27,7 +27,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rig.tune import COST_TEXT, space, training_scenario, tune, write_gains
+    from rig.tune import COST_TEXT, gains_text, space, training_scenario, tune, write_gains
 
     bounds = space(args.device, args.controller)
     scenario = training_scenario(args.device)
@@ -40,8 +40,8 @@ def run(args: argparse.Namespace) -> int:
 
     res = tune(args.device, args.controller, budget=args.budget, seed=args.seed, progress=progress)
     write_gains(args.out, res)
-    gains = ", ".join(f"{k} = {v:.4g}" for k, v in res.gains.items())
-    print(f"{args.device} {args.controller}: {gains}; cost {res.cost:.4g} after {res.evaluations} "
+    print(f"{args.device} {args.controller}: {gains_text(res.gains)}; cost {res.cost:.4g} after "
+          f"{res.evaluations} "
           f"evaluations ({res.population} x {res.generations}) in {res.seconds:.1f} s "
           f"({res.evaluations / res.seconds:.2f} evaluations/s)")
     print(f"gains: {args.out}")
