@@ -10,13 +10,15 @@ the MCAP recording's bus timestamps (no wall clock is compared with a bus clock)
 - stall on the bus: the longest gap between two commands (the controller stopped);
 - trip: from the last command before that gap to the first EMCY with the watchdog fault
   code after it (the device going fail-safe), and that minus the watchdog in ticks (1 ms);
+  device ticks: the device's ticks over the same span (its sensor frames, the EMCY's tick's too);
 - after CONT: for each command in the 50 ms after the gap, its bus time minus the newest
   sensor frame's before it (the sample it can answer, plus the controller's compute);
 
 and from the controller's report the oldest sample age it answered (its own bus-age check,
 the whole run, so an upper bound on after-CONT), with ``rig run``'s exit code and its line
-naming the trip.  Goals per round: fail-safe within watchdog + 1 tick; no answered sample
-older than 1 ms; a non-zero exit naming the trip.  ``--check``: exit 1 when one is not met.
+naming the trip.  Goals per round: fail-safe within watchdog + 1 tick (in time from the last
+command, and in the device's ticks); no answered sample older than 1 ms; a non-zero exit
+naming the trip.  ``--check``: exit 1 when one is not met.
 """
 
 from __future__ import annotations
@@ -98,17 +100,21 @@ def measure(path: Path, watchdog_ms: int) -> dict[str, float]:
     gaps = [(b - a, i) for i, (a, b) in enumerate(zip(commands, commands[1:]))]
     nan = float("nan")
     if not gaps:
-        return {"stall_ms": nan, "trip_ms": nan, "over_ticks": nan, "after_us": nan}
+        return {"stall_ms": nan, "trip_ms": nan, "over_ticks": nan, "trip_ticks": nan, "after_us": nan}
     gap, i = max(gaps)
     last, resumed = commands[i], commands[i + 1]
     trip = next((t for t in emcy if t > last), None)
     trip_ms = (trip - last) * 1e3 if trip is not None else nan
+    # the device's own count: its ticks from the last command to the EMCY's (which sends the
+    # EMCY after that tick's sensor frame)
+    ticks = sum(1 for s in sensors if last < s < trip) if trip is not None else nan
     after = []
     for t in (t for t in commands[i + 1:] if t <= resumed + AFTER_S):
         newest = max((s for s in sensors if s < t), default=None)
         if newest is not None:
             after.append((t - newest) * 1e6)
     return {"stall_ms": gap * 1e3, "trip_ms": trip_ms, "over_ticks": (trip_ms - watchdog_ms) / TICK_MS,
+            "trip_ticks": float(ticks),
             "after_us": max(after) if after else nan}
 
 
@@ -145,12 +151,13 @@ def goals(row: dict[str, float], named: bool) -> dict[str, bool]:
     """Each goal met or not (a figure missing from the round: not met)."""
     nan = float("nan")
     return {"fail-safe within watchdog + 1 tick": row.get("trip_ms", nan) <= row["watchdog_ms"] + TICK_MS,
+            "... in device ticks": row.get("trip_ticks", nan) <= row["watchdog_ms"] / TICK_MS + 1,
             "no answered sample older than 1 ms": row["answered_us"] <= MAX_AGE_US,
             "exit non-zero naming the trip": row["exit"] != 0 and named}
 
 
 COLUMNS = (("watchdog ms", "watchdog_ms", 0), ("stall ms", "stall_ms", 1), ("trip ms", "trip_ms", 2),
-           ("over wd ticks", "over_ticks", 2), ("answered us", "answered_us", 0),
+           ("over wd ticks", "over_ticks", 2), ("device ticks", "trip_ticks", 0), ("answered us", "answered_us", 0),
            ("after CONT us", "after_us", 0), ("skipped", "skipped", 0), ("exit", "exit", 0))
 
 
@@ -192,7 +199,8 @@ def main() -> int:
     print(f"goal fail-safe within watchdog + 1 tick ({a.watchdog_ms + TICK_MS:g} ms): "
           f"{sum(t <= a.watchdog_ms + TICK_MS for t in trips)} of {len(rows)} rounds; trip median "
           f"{bc.fmt(statistics.median(trips) if trips else float('nan'), 2)} ms, max "
-          f"{bc.fmt(max(trips) if trips else float('nan'), 2)} ms; {bc.load_text()}"
+          f"{bc.fmt(max(trips) if trips else float('nan'), 2)} ms, device ticks "
+          f"{' '.join(bc.fmt(r.get('trip_ticks', float('nan')), 0) for r in rows)}; {bc.load_text()}"
           + ("" if a.check else " (not checked: --check)"))
     return 1 if a.check and not met_all else 0
 
