@@ -18,9 +18,7 @@ from typing import Any
 
 import pytest
 from mcap.reader import make_reader
-from mcap.writer import IndexType
 
-import rig.recording.writer as recording_writer
 from conftest import timeout_scale
 from rig.lockstep import run_lockstep
 from rig.orchestra import Rig, RigSettings
@@ -40,11 +38,6 @@ pytestmark = [
                               "(npm ci --prefix tests/foxglove)"),
 ]
 DURATION_S = 1.0
-# @mcap/core's McapIndexedReader needs each chunk's message index records; the recorder
-# writes none (rig/recording/writer.py INDEXES), so Foxglove opens the file, shows its
-# summary and then fails to play it
-NO_MESSAGE_INDEX = ("the recorder writes chunks without message indexes: Foxglove's reader "
-                    "throws 'Encountered a chunk index without message indexes'")
 
 
 def utc_date(epoch_s: float) -> str:
@@ -80,27 +73,23 @@ def rig_run(tmp_path_factory) -> Recorded:
     return Recorded(path, {utc_date(began), utc_date(time.time())}, outcome.wall_s)
 
 
-def with_message_indexes(path: Path) -> Recorded:
-    """A lockstep run's frames at today's epoch times, written with message indexes too."""
+def lockstep_recording(path: Path) -> Recorded:
+    """A lockstep run's frames at today's epoch times, written by the recorder's writer."""
     run = run_lockstep("hydraulic", "bc-td", "test2", duration=0.3, keep_frames=True)
     began = time.time()
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(recording_writer, "INDEXES", IndexType.ALL)
-        with McapRecorder(path, decoders=SignalDecoders.for_devices({"hydraulic": 1})) as rec:
-            for m in run.frames:
-                m.timestamp += began
-                rec.write_frame(m)
+    with McapRecorder(path, decoders=SignalDecoders.for_devices({"hydraulic": 1})) as rec:
+        for m in run.frames:
+            m.timestamp += began
+            rec.write_frame(m)
     return Recorded(path, {utc_date(began), utc_date(time.time())}, time.time() - began)
 
 
 @pytest.fixture(scope="module", params=[
-    pytest.param("rig run", marks=[pytest.mark.realtime,
-                                   pytest.mark.xfail(strict=True, reason=NO_MESSAGE_INDEX)]),
-    "with message indexes"])
+    pytest.param("rig run", marks=pytest.mark.realtime), "lockstep"])
 def read_back(request, tmp_path_factory) -> Recorded:
     if request.param == "rig run":
         return request.getfixturevalue("rig_run")
-    return with_message_indexes(tmp_path_factory.mktemp("foxglove") / "indexed.mcap")
+    return lockstep_recording(tmp_path_factory.mktemp("foxglove") / "lockstep.mcap")
 
 
 def python_summary(path: Path) -> Any:

@@ -25,7 +25,9 @@ from rig.recording.signals import SignalDecoders
 from rig.recording.topics import EVENTS_TOPIC, RAW_TOPIC, TIMING_TOPIC
 
 PROFILE = "hilrig"
-INDEXES = IndexType.CHUNK | IndexType.ATTACHMENT | IndexType.METADATA
+# every index MCAP has: Foxglove's reader (@mcap/core McapIndexedReader) refuses to play chunks
+# without message index records (tests/test_foxglove_reader.py)
+INDEXES = IndexType.ALL
 DBC_MEDIA_TYPE = "application/x-dbc"  # no registered type exists; the common one
 
 
@@ -89,9 +91,6 @@ class McapRecorder:
             self._stream = open(self.path, "wb")
         except OSError as exc:
             raise RecordingError(f"cannot create recording {self.path}: {exc}") from exc
-        # no per-chunk message index records: optional in MCAP (readers scan a chunk they
-        # open), they were 60 % of the file, and their offsets kept in memory for the summary
-        # grew the recorder by ~3 kB/s; the chunk, attachment and metadata indexes stay
         w = self._writer = Writer(self._stream, chunk_size=self.chunk_size,
                                   compression=self.compression.value, index_types=INDEXES)
         w.start(profile=PROFILE, library="hilrig")
