@@ -29,6 +29,7 @@ import socket
 import subprocess
 import threading
 import time
+import uuid
 from collections import defaultdict
 from typing import Any
 
@@ -52,6 +53,16 @@ DEFAULT_PORT = 9876  # Rerun's default gRPC port
 def viewer_url(port: int = DEFAULT_PORT) -> str:
     """The URL an SDK streams to, of a viewer on 127.0.0.1."""
     return f"rerun+http://127.0.0.1:{port}/proxy"
+
+
+def recording_id(stem: str) -> str:
+    """A Rerun recording ID for one run's live stream: ``stem`` (the recording's name) and a new suffix.
+
+    A viewer merges every stream of one recording ID into one recording, so two runs
+    of one file name (``--out a/run.mcap`` then ``--out b/run.mcap``) would share
+    the plots; with its own ID each run is a new recording, which the viewer selects.
+    """
+    return f"{stem}-live-{uuid.uuid4().hex[:8]}"
 
 
 def _listening(port: int) -> bool:

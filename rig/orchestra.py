@@ -239,7 +239,7 @@ class Rig:
 
     def _start_live(self) -> None:
         """The live viewer node on the run's bus, streaming to a viewer or a file."""
-        from rig.live import ensure_viewer
+        from rig.live import ensure_viewer, recording_id
         s = self.s
         if s.view_save is not None:
             sink = ["--save", str(s.view_save)]
@@ -252,7 +252,7 @@ class Rig:
         ready = self.tmp / "live.ready"
         live = self._child("live", [
             sys.executable, "-m", "rig.cli.live", s.device, *self.bus_flags, *sink,
-            "--controller", s.law, "--scenario", s.scenario, "--recording-id", f"{s.path.stem}-live",
+            "--controller", s.law, "--scenario", s.scenario, "--recording-id", recording_id(s.path.stem),
             "--ready", str(ready), "--report", str(self.tmp / "live.json")])
         live.expected_exit = True  # a dead viewer must not stop the run; _finish says so
         self._wait_file(live, ready)

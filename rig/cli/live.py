@@ -55,7 +55,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.save is not None:
         rec.save(str(args.save), default_blueprint=view.blueprint())
     else:
-        rec.connect_grpc(args.connect, default_blueprint=view.blueprint())
+        rec.connect_grpc(args.connect)
+        # active, not just the default: a viewer already showing another device's layout
+        # (of an earlier run, same application ID) keeps it for a new default
+        rec.send_blueprint(view.blueprint(), make_active=True, make_default=True)
     cpu_before = time.process_time()  # CPU time of the whole process so far (imports, setup)
     try:
         stream(bus, view, stop, flush_s=args.flush,
