@@ -100,7 +100,8 @@ def measure(path: Path, watchdog_ms: int) -> dict[str, float]:
     gaps = [(b - a, i) for i, (a, b) in enumerate(zip(commands, commands[1:]))]
     nan = float("nan")
     if not gaps:
-        return {"stall_ms": nan, "trip_ms": nan, "over_ticks": nan, "trip_ticks": nan, "after_us": nan}
+        return {"stall_ms": nan, "trip_ms": nan, "over_ticks": nan, "trip_ticks": nan, "after_us": nan,
+                "emcy_ms": []}
     gap, i = max(gaps)
     last, resumed = commands[i], commands[i + 1]
     trip = next((t for t in emcy if t > last), None)
@@ -114,7 +115,7 @@ def measure(path: Path, watchdog_ms: int) -> dict[str, float]:
         if newest is not None:
             after.append((t - newest) * 1e6)
     return {"stall_ms": gap * 1e3, "trip_ms": trip_ms, "over_ticks": (trip_ms - watchdog_ms) / TICK_MS,
-            "trip_ticks": float(ticks),
+            "trip_ticks": float(ticks), "emcy_ms": [(t - last) * 1e3 for t in emcy],
             "after_us": max(after) if after else nan}
 
 
@@ -144,7 +145,8 @@ def one_round(k: int, a: argparse.Namespace, tmp: Path) -> dict:
                skipped=float((ctl.get("counters") or {}).get("sensor_skipped", float("nan"))))
     if run.returncode not in (0, 1):
         print(f"round {k}: rig run exit {run.returncode}\n{err[-1500:]}", file=sys.stderr)
-    return {"row": row, "trip_line": trip_line.strip(), "named": TRIP_TEXT in trip_line}
+    return {"row": row, "trip_line": trip_line.strip(), "named": TRIP_TEXT in trip_line,
+            "emcy_ms": row.pop("emcy_ms", [])}
 
 
 def goals(row: dict[str, float], named: bool) -> dict[str, bool]:
@@ -195,7 +197,11 @@ def main() -> int:
         met_all &= all(g.values())
         print(f"round {k}: " + ", ".join(f"{name} {'met' if ok else 'NOT met'}" for name, ok in g.items())
               + f"; exit {r['exit']:.0f}: {info['trip_line']}")
-    trips = [r["trip_ms"] for r in rows if r["trip_ms"] == r["trip_ms"]]
+        if r.get("trip_ms", float("nan")) != r.get("trip_ms", float("nan")):  # none after the stop
+            print(f"  watchdog EMCYs at {', '.join(f'{t:+.1f}' for t in info['emcy_ms']) or 'none'} ms from the "
+                  f"stall's last command (negative: a delay of the machine tripped it before the stop, and the "
+                  f"fail-safe latched)")
+    trips = [r["trip_ms"] for r in rows if r.get("trip_ms", float("nan")) == r.get("trip_ms", float("nan"))]
     print(f"goal fail-safe within watchdog + 1 tick ({a.watchdog_ms + TICK_MS:g} ms): "
           f"{sum(t <= a.watchdog_ms + TICK_MS for t in trips)} of {len(rows)} rounds; trip median "
           f"{bc.fmt(statistics.median(trips) if trips else float('nan'), 2)} ms, max "
