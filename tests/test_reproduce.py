@@ -13,7 +13,7 @@ from __future__ import annotations
 import pytest
 
 from rig.cli.main import main
-from rig.reproduce import module, run_cases
+from rig.reproduce import _cell, module, run_cases
 
 # the hydraulic reproduction adds 44 condition-sweep runs, the gyro 13 runs of 30 tau (two minutes)
 DEVICES = (pytest.param("hydraulic", marks=pytest.mark.slow), pytest.param("gyro", marks=pytest.mark.slow),
@@ -54,3 +54,38 @@ def test_cli_prints_the_table_and_checks(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "Table 4" in out and "[does not hold] tuned alike: BC-TD beats PI with a 50 N load" in out
     assert "differs from the documented finding" not in out
+
+
+def test_adaptive_estimates_and_observer_errors_against_the_truth(reproduced, tmp_path):
+    """The adaptation plots' series: estimates against the plant's own values, observer errors."""
+    device, mod, results = reproduced
+    if device == "electrostatic":
+        from controllers.electrostatic import NOMINAL
+        r = results["blf-of sine"]
+        true = mod.true_parameters(r)
+        assert [true[n] for n in ("a1", "a2", "beta")] == pytest.approx(NOMINAL)  # an unspread unit
+        for label in ("blf-fs sine", "blf-of sine"):
+            err = mod.parameter_error(results[label])
+            assert 0.2 < err[0] < 0.4  # the estimates start 30 % off, alternately up and down
+            assert err[-1] < err[0]  # and adapt towards the plant's values
+        v = mod.velocity_error(r)
+        half = r.run.t >= r.run.t[-1] / 2
+        # the observer's velocity error is a small fraction of the velocity (RMS 8.4e-4 against 0.21)
+        assert (v[half] ** 2).mean() < 0.05 ** 2 * (r.run.truth["v1"][half] ** 2).mean()
+        assert mod.adaptation_plot(results, tmp_path / "a.png").stat().st_size > 10_000
+    elif device == "gyro":
+        r = results["rbf-bs sine"]
+        t, err = mod.observer_errors(r)
+        assert set(err) == {"x", "y", "vx", "vy"} and all(e.size == t.size for e in err.values())
+        sel = t >= mod.SKIP
+        assert mod.observer_error(r) == max(abs(err["x"][sel]).max(), abs(err["y"][sel]).max())
+        assert mod.estimation_plot(results, tmp_path / "e.png").stat().st_size > 10_000
+    else:
+        text = mod.table(results)
+        for key, first in (("IAPE (m)", 0), ("IMSE (m^2)", 2), ("IMSC (V^2)", 4)):
+            section = text.split(f"\n{key}\n", 1)[1].split("\n\n", 1)[0]
+            for j, law in enumerate(("BC-TD", "PI")):
+                (row,) = [line for line in section.splitlines() if line.startswith(f"paper Table 4 {law} ")]
+                cells = row.split()[4:]
+                # the paper's Table 4 beside the rig's tests 1-3; blank ("-") for the rig's own tasks
+                assert cells == [_cell(mod.PAPER[t][first + j]) for t in mod.TESTS] + ["-"] * 3, row

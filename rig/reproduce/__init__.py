@@ -141,5 +141,41 @@ def save(fig, path: Path) -> Path:
     return path
 
 
+def plot_estimates(ax, t: np.ndarray, estimates: dict[str, np.ndarray], truths: dict[str, float],
+                   title: str) -> None:
+    """Each adaptive estimate over its true value against time (1: the true value)."""
+    for name, est in estimates.items():
+        ax.plot(t, est / truths[name], lw=0.9, label=name)
+    ax.axhline(1.0, color="k", ls=":", lw=1, label="true value")
+    ax.set_ylabel("estimate / true value")
+    ax.set_title(title, fontsize=9)
+
+
+def window_rms(t: np.ndarray, err: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray]:
+    """RMS of ``err`` over consecutive windows of ``width`` (time units): (window ends, RMS)."""
+    edges = np.arange(t[0], t[-1], width)
+    idx = np.searchsorted(t, edges)
+    rms = [float(np.sqrt(np.mean(err[a:b] ** 2))) for a, b in zip(idx, np.append(idx[1:], t.size)) if b > a]
+    return edges[:len(rms)] + width, np.array(rms)
+
+
+def plot_errors(ax, errors: dict[str, tuple[np.ndarray, np.ndarray]], ylabel: str, title: str, *,
+                window: float, styles: dict[str, str] | None = None) -> None:
+    """Each estimate's error (name -> (time, error)) as its RMS per ``window``, on a log scale:
+    its decay and its floor alike, without the per-tick ripple; ``styles``: a line style per name."""
+    for name, (t, err) in errors.items():
+        ax.plot(*window_rms(t, err, window), (styles or {}).get(name, "-"), lw=0.9, label=name)
+    ax.set_yscale("log")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=9)
+
+
+def finish_axes(axes, xlabel: str) -> None:
+    """The time label and a small legend on every panel."""
+    for ax in axes.ravel():
+        ax.set_xlabel(xlabel)
+        ax.legend(fontsize=6)
+
+
 def after(res: RunResult, skip: float) -> np.ndarray:
     return res.t >= skip

@@ -14,7 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from rig.reproduce import Case, CaseResult, figure, format_table, save
+from controllers.electrostatic import B0
+from firmware_sim.plants.electrostatic import Coefficients
+from rig.reproduce import (Case, CaseResult, figure, finish_axes, format_table, plot_errors, plot_estimates,
+                           save)
 from rig.states import FaultCode
 
 LAYER = 0.1          # d / g0: the insulating layer, in x1 = x / g0
@@ -57,6 +60,44 @@ def in_barrier(r: CaseResult) -> bool:
         return not contact(r)
     z1 = r.run.monitor["z1"]
     return bool(np.all((z1 > -(gains.ka - gains.margin)) & (z1 < gains.kb - gains.margin)))
+
+
+ESTIMATES = {  # law family -> the law's estimates (monitor key -> what it estimates)
+    "fs": {"theta1": "a1/beta", "theta2": "a2/beta", "theta3": "1/beta"},
+    "of": {"a1_hat": "a1", "a2_hat": "a2", "beta_hat": "beta", "rho_hat": "1/beta"},
+}
+ADAPTATION_TASKS = ("sine", "sp1.4", "noise0.01")
+WINDOW_TAU = 1.0  # the error plots' RMS window
+
+
+def true_parameters(r: CaseResult) -> dict[str, float]:
+    """The plant's a1, a2, beta in the laws' scaled model (controllers.electrostatic_laws).
+
+    a1 = k/(m w0^2), a2 = xi/(2 m w0 g0^3), beta = (eps A/(2 m w0^2 g0^3)) / B0 on the
+    nominal scale; exact while the unit's gap is the nominal one (no spread).
+    """
+    dev = r.run.firmware.device
+    c = Coefficients.of(dev.params, dev.scale)
+    a1, a2, beta = c.ck, c.cd, c.ce / B0
+    return {"a1": a1, "a2": a2, "beta": beta, "a1/beta": a1 / beta, "a2/beta": a2 / beta, "1/beta": 1 / beta}
+
+
+def estimates(r: CaseResult) -> dict[str, np.ndarray]:
+    """The law's parameter estimates over time, by what they estimate."""
+    keys = ESTIMATES[r.case.law.split("-")[1]]
+    return {name: r.run.monitor[key] for key, name in keys.items()}
+
+
+def parameter_error(r: CaseResult) -> np.ndarray:
+    """|theta^ - theta| / |theta| over time, theta the law's own parametrisation."""
+    true, est = true_parameters(r), estimates(r)
+    num = np.sqrt(sum((e - true[n]) ** 2 for n, e in est.items()))
+    return num / np.sqrt(sum(true[n] ** 2 for n in est))
+
+
+def velocity_error(r: CaseResult) -> np.ndarray:
+    """Output feedback: the observer's x2^ minus the true x2, at each sample (both at sample k)."""
+    return r.run.monitor["x2_hat"] - r.run.truth["v1"]
 
 
 REGION_LOADS = (0.0, 0.1, 0.15, 0.2, 0.25, 0.3, 0.5)  # unmodelled load, of the spring force at full gap
@@ -147,4 +188,25 @@ def plots(r: dict[str, CaseResult], out: Path) -> list[Path]:
         ax.set_title(f"{law}: min margin (g0), red = contact", fontsize=9)
         fig.colorbar(im, ax=ax)
     paths.append(save(fig, out / "reproduce-electrostatic-region.png"))
+    paths.append(adaptation_plot(r, out / "reproduce-electrostatic-adaptation.png"))
     return paths
+
+
+def adaptation_plot(r: dict[str, CaseResult], path: Path) -> Path:
+    """The adaptive laws' estimates against the plant's values, and the observer's velocity error."""
+    fig, axes = figure(2, 2)
+    for ax, law in zip(axes[0], ("blf-fs", "blf-of")):
+        res = r[f"{law} sine"]
+        plot_estimates(ax, res.run.t, estimates(res), true_parameters(res),
+                       f"{law} sine: estimates (start 30 % off)")
+    laws = {"blf-fs": "--", "blf-of": "-"}
+    plot_errors(axes[1][0], {f"{law} {sc}": (r[f"{law} {sc}"].run.t, parameter_error(r[f"{law} {sc}"]))
+                             for law in laws for sc in ADAPTATION_TASKS},
+                "|theta^ - theta| / |theta|", "parameter estimation error (dashed: blf-fs)",
+                window=WINDOW_TAU, styles={f"{law} {sc}": ls for law, ls in laws.items() for sc in ADAPTATION_TASKS})
+    plot_errors(axes[1][1], {f"blf-of {sc}": (r[f"blf-of {sc}"].run.t, velocity_error(r[f"blf-of {sc}"]))
+                             for sc in ADAPTATION_TASKS},
+                f"x2^ - x2, RMS per {WINDOW_TAU:g} tau (g0 per tau)", "blf-of: the observer's velocity error",
+                window=WINDOW_TAU)
+    finish_axes(axes, "tau")
+    return save(fig, path)

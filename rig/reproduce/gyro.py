@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from controllers.gyro_observer import LEARNING, NOMINAL_C, NOMINAL_K
-from rig.reproduce import Case, CaseResult, after, figure, format_table, save
+from rig.reproduce import Case, CaseResult, after, figure, finish_axes, format_table, plot_errors, save
 
 AMPLITUDE = {"x": 1.0, "y": 1.2}  # xd = sin(4.17 tau), yd = 1.2 sin(5.11 tau) [lit]
 WIDE_PHI = 1e-2  # the robust term's boundary layer, 5x the paper law's 2e-3
@@ -91,20 +91,27 @@ def drive_step(r: CaseResult) -> float:
     return float(np.sqrt(np.mean([np.mean(np.diff(m[f"u_{a}"][sel]) ** 2) for a in "xy"])))
 
 
-def observer_error(r: CaseResult) -> float:
-    """max |q - q^| over the second half.
+OBSERVED = {"x": "xhat", "y": "yhat", "vx": "vxhat", "vy": "vyhat"}  # true state -> observer's estimate
+
+
+def observer_errors(r: CaseResult) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """The observer's errors q - q^, q' - q'^ per state, at the samples 1.. (time, state -> error).
 
     The observer's ``xhat`` after step k is its prediction for the next sample
     (it propagates over the held drive), so it is compared with the true
-    position at sample k + 1.
+    state at sample k + 1.
     """
     res = r.run
-    if "xhat" not in res.monitor:
+    return res.t[1:], {s: res.truth[s][1:] - res.monitor[key][:-1] for s, key in OBSERVED.items()}
+
+
+def observer_error(r: CaseResult) -> float:
+    """max |q - q^| over the second half (NaN: no observer)."""
+    if "xhat" not in r.run.monitor:
         return float("nan")
-    sel = after(res, SKIP)[:-1]
-    ex = np.abs(res.truth["x"][1:] - res.monitor["xhat"][:-1])[sel]
-    ey = np.abs(res.truth["y"][1:] - res.monitor["yhat"][:-1])[sel]
-    return float(max(ex.max(), ey.max()))
+    t, err = observer_errors(r)
+    sel = t >= SKIP
+    return float(max(np.abs(err["x"][sel]).max(), np.abs(err["y"][sel]).max()))
 
 
 def rms_percent(r: CaseResult, axis: str) -> float:
@@ -223,8 +230,20 @@ def plots(r: dict[str, CaseResult], out: Path) -> list[Path]:
         res = r[f"{v} sine"].run
         axes[1][1].plot(res.t[sel][1:], np.diff(res.monitor["u_x"][sel]), lw=0.5, label=v)
     axes[1][1].set_ylabel("drive change per tick, x")
-    for ax in axes.ravel():
-        ax.set_xlabel("tau")
-        ax.legend(fontsize=6)
+    finish_axes(axes, "tau")
     paths.append(save(fig, out / "reproduce-gyro-observer.png"))
+    paths.append(estimation_plot(r, out / "reproduce-gyro-estimation.png"))
     return paths
+
+
+def estimation_plot(r: dict[str, CaseResult], path: Path) -> Path:
+    """The neural observer's position and velocity errors over time, per disturbance and network."""
+    fig, axes = figure(2, 2)
+    for col, sc in enumerate(("sine", "random")):
+        errs = {v: observer_errors(r[f"{v} {sc}"]) for v in ("rbf-bs", "rbf-learn", "rbf-smooth")}
+        for row, (states, unit) in enumerate(((("x", "y"), "|q - q^|"), (("vx", "vy"), "|q' - q'^|"))):
+            plot_errors(axes[row][col], {v: (t, np.hypot(*(e[s] for s in states))) for v, (t, e) in errs.items()},
+                        f"{unit}, RMS per {EV_WINDOW / 5:g} tau", f"observer error, {sc} disturbance",
+                        window=EV_WINDOW / 5)
+    finish_axes(axes, "tau")
+    return save(fig, path)

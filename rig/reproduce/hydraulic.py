@@ -38,7 +38,10 @@ TASKS: dict[str, tuple[str, dict, int]] = {  # label -> scenario, device options
     "load": ("test2", {"load": LOAD_N}, 0),
 }
 HELD_OUT = ("sim", "spread", "load")
-PAPER = {  # Table 4 [paper]: IAPE (m), IMSE (m^2), IMSC (V^2) for BC-TD / PI
+# Table 4 [paper]: IAPE (m), IMSE (m^2), IMSC (V^2) for BC-TD / PI, tests 1-3 (Figs. 6-8); the
+# paper gives no index for the rig's other tasks.  Its text after Table 4 says PI's test-3 IMSE
+# is 3.94e-6, the table 3.49e-6: the table's is used.
+PAPER = {
     "test1": (1.7e-3, 3.2e-3, 8.21e-7, 4.91e-6, 1.24, 22.4),
     "test2": (1.1e-3, 4.2e-3, 3.31e-7, 8.63e-6, 5.09, 10.1),
     "test3": (1.0e-2, 1.0e-2, 2.37e-6, 3.49e-6, 2.17, 5.99),
