@@ -18,6 +18,12 @@ runs, in an order rotated per round, each contestant for ``--seconds/--rounds``:
 - ``rig DEVICE sync`` (with ``--cycle sync`` or ``both``): ``rig run --cycle sync``, the
   controller sending SYNC at 1 kHz and the board sampling on each (``--cycle sync``
   alone drops the device-clocked rows);
+- ``rig DEVICE +SDO`` (with ``--sdo other`` or ``both``): the device-clocked run with a
+  python-canopen master (a process of its own on the run's channel, SCHED_OTHER as a tool a
+  user starts) uploading 0x1001 and 0x1018 from the board's SDO server, a pair every 10 ms;
+  beside the ``rig DEVICE`` row, its tick work; ``rig DEVICE +SDO fifo`` (``--sdo fifo`` or
+  ``both``): the same master at SCHED_FIFO 50, below the loops (the bus's send lock is one
+  lock for every sender: a preempted SCHED_OTHER sender holding it delays the board's send);
 - ``rig DEVICE +QoS`` (with ``--cpu-latency US``): the same with ``rig run
   --cpu-latency US``, device and controller holding that CPU wake-up latency
   target (PM QoS; 0 us is what cyclictest holds), interleaved with the rest.
@@ -27,7 +33,10 @@ no command), round trip p50/p99 (rig and naive: sensor end of frame to command
 end of frame on the bus; floor: send to echo received), tick lateness p99
 (naive: each interval's excess over 1 ms), CPU of each process (% of one core,
 steady state), recorder loss (frames on the bus minus recorded). Medians of
-the rounds; goals checked on the ``ideal`` medians.
+the rounds; goals checked on the ``ideal`` medians.  With both cycles, the paper's tracking
+indices of each SYNC run over its round's device-clocked run (goal: the median ratio within
+10 %); with ``--sdo``, the board's tick work p50/p99 with SDO traffic over without (goal: p99
+not 10 % higher).
 """
 
 from __future__ import annotations
@@ -59,6 +68,12 @@ BITRATE = 1_000_000
 QOS = " +QoS"  # the suffix of a rig contestant run with --cpu-latency
 PY = " (python)"  # ... and of one run with the bus's per-frame path in Python
 SYNC = " sync"  # ... and of one run in the SYNC cycle (rig run --cycle sync)
+SDO = " +SDO"  # ... and of one with a canopen master uploading from the board's SDO server
+FIFO = " fifo"  # ... that master at SCHED_FIFO (after SDO: " +SDO fifo")
+SDO_MASTER_PRIORITY = 50  # below the device (60) and the controller (59)
+SDO_PERIOD_S = 0.01  # one upload of 0x1001 and one of 0x1018 per period
+INDEX_GOAL = 0.10  # the SYNC run's tracking indices within 10 % of the device-clocked run's
+WORK_GOAL = 1.10  # the tick work p99 with SDO traffic at most 10 % over without
 SETTLE_S = 2.0  # CPU is counted from this long after a process appears (imports, start-up)
 
 
@@ -217,6 +232,66 @@ def run_naive(ctx, n: int, realtime: bool, timing: str) -> dict[str, float]:
     return row
 
 
+# -- a canopen master beside the rig: SDO uploads from the board's server -----------------------
+def _sdo_master(channel: str, device: str, fifo: bool, stop, out) -> None:
+    """Upload 0x1001 and 0x1018.1-4 (in turn) every ``SDO_PERIOD_S`` until ``stop`` or the bus ends."""
+    import logging
+    import canopen
+    from firmware_sim import od as board_od
+    from rig.bus.embedded.wire import channel_in_use
+    from rig.protocol import DEFAULT_NODE_IDS
+    # the bus ending under the notifier's thread is this process's expected end, not an error
+    logging.disable(logging.CRITICAL)
+    threading.excepthook = lambda _args: None
+    node_id = DEFAULT_NODE_IDS[device]
+    deadline = time.monotonic() + 60
+    while not channel_in_use(channel):  # rig run starts the channel's server: join, never start one
+        if stop.wait(0.02) or time.monotonic() > deadline:
+            out.put({"sdo uploads": 0.0, "sdo errors": 0.0})
+            return
+    if fifo:  # before the notifier's thread starts: it inherits the policy
+        _rt(SDO_MASTER_PRIORITY, True)
+    network = canopen.Network()
+    # only the SDO replies and the heartbeat reach the master's notifier
+    network.connect(interface="hilrig", channel=channel, start_server=False,
+                    can_filters=[{"can_id": 0x580 + node_id, "can_mask": 0x7FF},
+                                 {"can_id": 0x700 + node_id, "can_mask": 0x7FF}])
+    node = network.add_node(node_id, str(board_od.eds_path(device)))
+    uploads = errors = 0
+    latency = StatsRing()
+    t0 = c0 = 0.0
+    try:
+        node.nmt.wait_for_heartbeat(timeout=30)  # the board is up
+        t0, c0 = time.perf_counter(), time.process_time()
+        k, due = 0, time.perf_counter()
+        while not stop.is_set():
+            for index, sub in ((0x1001, 0), (0x1018, 1 + k % 4)):
+                s0 = time.perf_counter_ns()
+                try:
+                    node.sdo.upload(index, sub)
+                    uploads += 1
+                    latency.add(time.perf_counter_ns() - s0)
+                except canopen.SdoError:
+                    errors += 1
+            k += 1
+            due += SDO_PERIOD_S
+            stop.wait(max(0.0, due - time.perf_counter()))
+    except Exception:  # noqa: BLE001 - the run ended and its bus with it
+        pass
+    finally:
+        wall = time.perf_counter() - t0 if t0 else 0.0
+        row = {"sdo uploads": float(uploads), "sdo errors": float(errors),
+               "sdo rate": uploads / wall if wall > 0 else float("nan"),
+               "cpu sdo master": 100 * (time.process_time() - c0) / wall if wall > 0 else float("nan")}
+        if uploads:
+            row["sdo_p50"], row["sdo_p99"] = percentiles_us(latency.values_us(), (50, 99))
+        out.put(row)
+        try:
+            network.disconnect()
+        except Exception:  # noqa: BLE001 - the bus is gone already
+            pass
+
+
 # -- the rig itself: rig run, its CPU sampled from /proc ----------------------------------------
 _ROLES = {"bus": "bus server", "record": "recorder", "device": "device", "control": "controller"}
 
@@ -270,18 +345,23 @@ class CpuSampler(threading.Thread):
         return out
 
 
-def _rig_contestant(name: str) -> tuple[str, bool, bool, str]:
-    """``rig DEVICE[ +QoS| (python)| sync]`` -> (DEVICE, CPU latency target, Python path, cycle)."""
+def _rig_contestant(name: str) -> tuple[str, bool, bool, str, str | None]:
+    """``rig DEVICE[ +QoS| (python)| sync| +SDO| +SDO fifo]`` -> (DEVICE, CPU latency target,
+    Python path, cycle, SDO master's scheduling: None (no master), "other" or "fifo")."""
     device = name[4:]
-    return (device.removesuffix(QOS).removesuffix(PY).removesuffix(SYNC), device.endswith(QOS),
-            device.endswith(PY), "sync" if device.endswith(SYNC) else "device")
+    sdo = "fifo" if device.endswith(SDO + FIFO) else "other" if device.endswith(SDO) else None
+    return (device.removesuffix(QOS).removesuffix(PY).removesuffix(SYNC).removesuffix(FIFO)
+            .removesuffix(SDO), device.endswith(QOS), device.endswith(PY),
+            "sync" if device.endswith(SYNC) else "device", sdo)
 
 
 def run_rig(device: str, seconds: float, realtime: bool, timing: str, tmp: Path,
-            cpu_latency_us: int | None = None, pure: bool = False, cycle: str = "device") -> dict[str, float]:
+            cpu_latency_us: int | None = None, pure: bool = False, cycle: str = "device",
+            sdo: str | None = None) -> dict[str, float]:
     report = tmp / f"rig-{device}-{time.monotonic_ns()}.json"
+    channel = f"bench{os.getpid()}-{time.monotonic_ns() % 10**9}"
     argv = [sys.executable, "-m", "rig.cli.main", "run", device, "--duration", f"{seconds:g}",
-            "--cycle", cycle,
+            "--cycle", cycle, "--channel", channel,
             "--out", str(tmp / "logs"), "--report", str(report), "--bus-timing", timing,
             "--bitrate", str(BITRATE), "--realtime", "auto" if realtime else "off"]
     if cpu_latency_us is not None:
@@ -289,12 +369,26 @@ def run_rig(device: str, seconds: float, realtime: bool, timing: str, tmp: Path,
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
     if pure:
         env[wire.PURE_ENV] = "1"
+    master = None
+    if sdo is not None:
+        ctx = mp.get_context("spawn")
+        stop, out = ctx.Event(), ctx.Queue()
+        master = ctx.Process(target=_sdo_master, args=(channel, device, sdo == "fifo" and realtime,
+                                                       stop, out))
+        master.start()
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, cwd=REPO)
     sampler = CpuSampler(proc.pid)
     sampler.start()
-    text, _ = proc.communicate(timeout=seconds + 90)
-    sampler.done.set()
-    sampler.join(2)
+    try:
+        text, _ = proc.communicate(timeout=seconds + 90)
+    finally:
+        sampler.done.set()
+        sampler.join(2)
+        traffic: dict[str, float] = {}
+        if master is not None:
+            stop.set()
+            traffic = out.get(timeout=60)
+            master.join(10)
     if not report.exists():
         raise RuntimeError(f"rig run {device} wrote no report (exit {proc.returncode}):\n{text.decode()[-2000:]}")
     r = json.loads(report.read_text())
@@ -313,6 +407,9 @@ def run_rig(device: str, seconds: float, realtime: bool, timing: str, tmp: Path,
                    sync_dev_p99=sync.get("deviation_p99_us", float("nan")))
     else:
         row["work_p99"] = dev["timing"]["work_p99_us"]
+        row["work_p50"] = dev["timing"]["work_p50_us"]
+    row.update({f"index {k}": v for k, v in ctl.get("indices", {}).items()})
+    row.update(traffic)
     on_bus, recorded = (r.get("bus_stats") or {}).get("frames"), rec.get("frames_written")
     row["recorder_loss"] = float(on_bus - recorded) if on_bus is not None and recorded is not None \
         else float("nan")
@@ -334,6 +431,62 @@ def wire_us(device: str) -> tuple[float, float]:
 
 
 # -- report -------------------------------------------------------------------------------------
+def _ratios(num: list[dict[str, float]], den: list[dict[str, float]], key: str) -> list[float]:
+    return [a[key] / b[key] if b.get(key) and key in a else float("nan") for a, b in zip(num, den)]
+
+
+def paired(results: dict[str, list[dict[str, float]]], check: bool) -> bool:
+    """Per device, SYNC over device-clocked tracking indices and +SDO over plain tick work, per
+    round (the rounds pair runs close in time) and their medians; whether the goals hold."""
+    ok = True
+    for name in results:
+        if not name.startswith("rig ") or _rig_contestant(name)[1:] != (False, False, "device", None):
+            continue
+        base = results[name]
+        if (sync := results.get(name + SYNC)) is not None:
+            keys = sorted(k for k in base[0] if k.startswith("index "))
+            print(f"  tracking indices {name[4:]}: SYNC run / device-clocked run, per round "
+                  f"(ticks device-clocked / SYNC: "
+                  + ", ".join(f"{a['ticks']:.0f}/{b['ticks']:.0f}" for a, b in zip(base, sync)) + ")")
+            worst = 0.0
+            for key in keys:
+                ratios = _ratios(sync, base, key)
+                med = bc.median_ratio(sync, base, key)
+                worst = max(worst, abs(med - 1))
+                rounds = "; ".join(f"{a.get(key, float('nan')):.4g} / {b.get(key, float('nan')):.4g} = {r:.3f}"
+                                   for a, b, r in zip(sync, base, ratios))
+                print(f"    {key[6:]:<16} {rounds};  median {med:.3f}")
+            met = bool(keys) and worst <= INDEX_GOAL
+            print(f"  goal {name[4:]}: SYNC tracking indices within {INDEX_GOAL:.0%} of the device-clocked "
+                  f"run's (median ratio, every index) {'met' if met else 'NOT met'}"
+                  f" (worst {worst:.1%})")
+            ok &= met or not check
+        for suffix in (SDO, SDO + FIFO):
+            if (sdo := results.get(name + suffix)) is None:
+                continue
+            policy = "SCHED_FIFO" if suffix.endswith(FIFO) else "SCHED_OTHER"
+            print(f"  board tick work {name[4:]}: with SDO traffic (master {policy}) / without, per round")
+            for key in ("work_p50", "work_p99", "late_p99"):
+                ratios = _ratios(sdo, base, key)
+                rounds = "; ".join(f"{a[key]:.0f} / {b[key]:.0f} us = {r:.3f}"
+                                   for a, b, r in zip(sdo, base, ratios))
+                print(f"    {key.replace('_', ' '):<10} {rounds};  "
+                      f"median {bc.median_ratio(sdo, base, key):.3f}")
+            print("    SDO traffic per round: " + "; ".join(
+                f"{r.get('sdo uploads', 0):.0f} uploads ({r.get('sdo rate', float('nan')):.0f}/s), "
+                f"{r.get('sdo errors', 0):.0f} errors, latency p50 {r.get('sdo_p50', float('nan')):.0f} us "
+                f"p99 {r.get('sdo_p99', float('nan')):.0f} us" for r in sdo))
+            print("    device CPU without / with: " + "; ".join(
+                f"{b.get('cpu device', float('nan')):.1f} / {a.get('cpu device', float('nan')):.1f} %"
+                for a, b in zip(sdo, base)))
+            med = bc.median_ratio(sdo, base, "work_p99")
+            met = med <= WORK_GOAL and all(r.get("sdo uploads", 0) > 0 for r in sdo)
+            print(f"  goal {name[4:]}{suffix}: tick work p99 with SDO traffic at most "
+                  f"{WORK_GOAL - 1:.0%} over without (median ratio {med:.3f}) {'met' if met else 'NOT met'}")
+            ok &= met or not check
+    return ok
+
+
 def report(timing: str, results: dict[str, list[dict[str, float]]], check: bool) -> bool:
     """Print one timing's table; return whether the goals hold (checked for ``ideal`` only)."""
     med = {name: bc.medians(rows) for name, rows in results.items()}
@@ -361,10 +514,10 @@ def report(timing: str, results: dict[str, list[dict[str, float]]], check: bool)
                 s, c = wire_us(_rig_contestant(name)[0])
                 print(f"  wire time {name[4:]}: sensor frame {s:.0f} us, command frame {c:.0f} us "
                       f"(the bus round trip includes the command's)")
+    ok = paired(results, check)
     if not check:
         return True
     floor = med["floor"]
-    ok = True
     for name, m in med.items():
         if not name.startswith("rig "):
             continue
@@ -393,6 +546,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--python-path", action="store_true",
                     help="also run each rig DEVICE with the bus's per-frame path in Python "
                          "(HILRIG_PURE_PYTHON=1; '(python)' rows)")
+    ap.add_argument("--sdo", choices=("other", "fifo", "both"), default=None,
+                    help="also run each rig DEVICE device-clocked with a canopen master uploading "
+                         "0x1001 and 0x1018 every 10 ms, the master SCHED_OTHER ('+SDO' rows), "
+                         "SCHED_FIFO 50 ('+SDO fifo') or both; adds the device-clocked rows")
     args = ap.parse_args(argv)
     seconds, rounds = (10.0, 2) if args.short else (args.seconds, args.rounds)
     if seconds <= 0 or rounds < 1:
@@ -410,6 +567,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         names += [f"rig {d}{QOS}" for d in args.devices]
     if args.python_path:
         names += [f"rig {d}{PY}" for d in args.devices]
+    if args.sdo:
+        names += [f"rig {d}" for d in args.devices if f"rig {d}" not in names]
+        names += [f"rig {d}{SDO}" for d in args.devices if args.sdo != "fifo"]
+        names += [f"rig {d}{SDO}{FIFO}" for d in args.devices if args.sdo != "other"]
     ok = True
     print(f"rig benchmark: 1 kHz, {rounds} rounds of {per:g} s per contestant; realtime {args.realtime}")
     for timing in (("ideal", "bitrate") if args.timing == "both" else (args.timing,)):
@@ -419,9 +580,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             for name in bc.rotated(names, r):
                 steal0 = bc.steal_seconds()
                 if name.startswith("rig "):
-                    device, qos, pure, cycle = _rig_contestant(name)
+                    device, qos, pure, cycle, sdo = _rig_contestant(name)
                     row = run_rig(device, per, realtime, timing, tmp,
-                                  args.cpu_latency if qos else None, pure, cycle)
+                                  args.cpu_latency if qos else None, pure, cycle, sdo)
                 else:
                     row = (run_floor if name == "floor" else run_naive)(ctx, n, realtime, timing)
                 row["steal_ms"] = (bc.steal_seconds() - steal0) * 1e3
