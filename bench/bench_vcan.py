@@ -117,8 +117,8 @@ def main() -> int:
     pp = dict(zip(("p50", "p99", "max"), percentiles_us(rtt, (50, 99, 100))))
     rig = {"p50": rec["round_trip_p50_us"], "p99": rec["round_trip_p99_us"], "max": rec["round_trip_max_us"]}
     print("vcan in a QEMU guest (software emulation): absolute times mean nothing; only the ratio does")
-    print(f"| contestant | round trip p50 us | p99 us | max us | n | deadline misses |")
-    print(f"|---|---|---|---|---|---|")
+    print("| contestant | round trip p50 us | p99 us | max us | n | deadline misses |")
+    print("|---|---|---|---|---|---|")
     up = dict(zip(("p50", "p99", "max"), percentiles_us(user, (50, 99, 100))))
     print(f"| python-can ping-pong (2 processes), ping->pong (kernel stamps) | {pp['p50']:.0f} "
           f"| {pp['p99']:.0f} | {pp['max']:.0f} | {rtt.size} ({lost} lost) | - |")

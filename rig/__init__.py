@@ -2,6 +2,8 @@
 
 from rig.version import __version__
 
+__all__ = ["__version__"]
+
 
 def __getattr__(name: str):
     # ``from rig import Rig``: the Python API (rig.api), imported on first use so that

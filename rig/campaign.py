@@ -204,7 +204,10 @@ def format_rows(rows: list[Row]) -> str:
              "-" if r.latency_ms is None else f"{r.latency_ms[0]:.0f} / {r.latency_ms[1]:.0f}",
              r.reaction, f"{r.frames_bus}/{r.frames_recorded}", str(r.events_recorded)) for r in rows]
     widths = [max(len(x[i]) for x in [head, *body]) for i in range(len(head))]
-    line = lambda cells: "| " + " | ".join(c.ljust(w) for c, w in zip(cells, widths)) + " |"
+
+    def line(cells: list[str]) -> str:
+        return "| " + " | ".join(c.ljust(w) for c, w in zip(cells, widths)) + " |"
+
     return "\n".join([line(head), "|" + "|".join("-" * (w + 2) for w in widths) + "|",
                       *map(line, body)])
 

@@ -166,9 +166,11 @@ def test_resume_after_kill_9_gives_the_same_table(reference, tmp_path):
     journal = out / runner.JOURNAL
     cmd = [sys.executable, "-m", "rig.cli.main", "campaign", "run", str(path), "--workers", "1",
            "--out", str(out), "--no-plots"]
+    def lines() -> int:
+        return journal.read_bytes().count(b"\n") if journal.exists() else 0
+
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        lines = lambda: journal.read_bytes().count(b"\n") if journal.exists() else 0
         _wait(lambda: lines() >= 12, "12 journal lines", 120, [proc])
         os.kill(proc.pid, signal.SIGKILL)
     finally:

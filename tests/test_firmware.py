@@ -134,7 +134,8 @@ def test_watchdog_trips_after_the_configured_time_within_one_tick(device, watchd
 @pytest.mark.parametrize("device", DEVICES)
 def test_fail_safe_is_latched_until_reset_fault(device):
     fw, spy, m = started(device, watchdog_ticks=5)
-    fw.tick(); fw.on_message(m.command())
+    fw.tick()
+    fw.on_message(m.command())
     for _ in range(10):
         fw.tick()
     assert fw.fail_safe
@@ -153,8 +154,10 @@ def test_fail_safe_is_latched_until_reset_fault(device):
 @pytest.mark.parametrize("device", DEVICES)
 def test_missed_command_holds_the_previous_one_and_counts_a_miss(device):
     fw, spy, m = started(device)
-    fw.tick(); fw.on_message(m.command())
-    fw.tick(); fw.on_message(m.command())
+    fw.tick()
+    fw.on_message(m.command())
+    fw.tick()
+    fw.on_message(m.command())
     fw.tick()  # applies the second command
     applied = len(spy.applied)
     fw.tick()  # no command arrived in time

@@ -42,7 +42,7 @@ def test_the_vcan_group_passes_in_the_guest():
         pytest.skip(problem)
     proc = subprocess.run([str(GROUP)], capture_output=True, text=True, cwd=ROOT,
                           timeout=GUEST_LIMIT_S + 300)
-    line = next((l for l in proc.stdout.splitlines() if l.startswith("vcan group: ")), None)
+    line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("vcan group: ")), None)
     print(proc.stdout[-4000:])
     assert line is not None, f"no group line (exit {proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
     assert proc.returncode == 0, f"{line}\n{proc.stdout[-6000:]}"

@@ -168,7 +168,7 @@ def test_two_runs_share_the_plots_aligned_on_their_start(tmp_path, recordings):
     # both runs start at time 0 and last as long as they ran, whatever their frames' clock
     for run in ("bc-td", "pi"):
         ld = _load(a if run == "bc-td" else b, None)
-        assert ld.t0 <= min(ld.series[f"/signals/hydraulic/HYD_Sensors"].times)
+        assert ld.t0 <= min(ld.series["/signals/hydraulic/HYD_Sensors"].times)
         assert 1.4 < (ld.t_end - ld.t0) / 1e9 < 1.6  # a 1.5 s lockstep run
 
 

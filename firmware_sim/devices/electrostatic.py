@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import random
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Mapping
 
 from firmware_sim.params.electrostatic import NOMINAL, ElectrostaticParams
 from firmware_sim.plants.electrostatic import Coefficients, Stepper

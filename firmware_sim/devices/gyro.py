@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import random
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Mapping
 
 from firmware_sim.params.gyro import NOMINAL, GyroParams
 from firmware_sim.plants.gyro import State, make_stepper, saturate

@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import random
 from dataclasses import dataclass, replace
-from typing import Any, Mapping
+from typing import Mapping
 
 from firmware_sim.params.hydraulic import NOMINAL, HydraulicParams
 from firmware_sim.plants.hydraulic import HydraulicPlant, initial_state

@@ -63,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     dev = registry.make_device(args.device, args.scenario, seed=args.seed)
     if sensor_faults:
         dev = FaultySensors(dev, sensor_faults, seed=args.seed)
-        log(f"sensor faults: " + ", ".join(f"{f.kind.value} {f.signal}" for f in sensor_faults))
+        log("sensor faults: " + ", ".join(f"{f.kind.value} {f.signal}" for f in sensor_faults))
     fw = DeviceFirmware(dev, FirmwareConfig(node_id=args.node_id, watchdog_ticks=args.watchdog_ms,
                                             auto_start=args.auto_start, cycle=args.cycle))
     specs = common.fault_specs_from_args(args)

@@ -9,10 +9,8 @@ or when one dies, saying which and why) and prints the summary.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
