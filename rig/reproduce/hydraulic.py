@@ -49,6 +49,15 @@ PAPER = {
 EDGE_PERIOD = 2.5  # s: test 3's square wave, 0.2 Hz, an edge every 2.5 s
 CONTESTANTS = ("pi tuned", "bc-td tuned")  # the condition sweeps compare the laws tuned alike
 RIG_FRICTION = 20.0  # N, the seal friction of tests 1-3 (the sweeps' baseline)
+# Remark 7: BC-TD's IMSC may exceed PI's by this much and still count as "not increased": a law that
+# tracks the same reference commands nearly the same valve flow, so a few % is the same effort; the
+# paper's own ratios (Table 4) are 0.06-0.5, far below it.
+IMSC_TIE = 1.05
+# Remark 8: a stage's steady part is its last half (1.25 s), x8 the tuned laws' 2 % settling (~0.16 s)
+# so the edge's transient is out, and long enough to average PI's friction hunting; "upper worse"
+# needs x1.1 or more, so a tie within the averaging spread does not count as an asymmetry.
+STEADY_PART = 0.5
+ASYMMETRY = 1.1
 
 
 def variants(gains_files: list[Path] | None = None) -> dict[str, tuple[str, dict[str, float]]]:
@@ -75,6 +84,7 @@ def cases(gains_files: list[Path] | None = None) -> list[Case]:
 CASES = cases()
 
 Indices = Mapping[str, Mapping[str, float]]
+Stages = Mapping[str, Mapping[str, float]]  # variant -> test 3's steady error, "upper" / "lower" (m)
 
 
 def beats(i: Indices, a: str, b: str, tests: tuple[str, ...]) -> bool:
@@ -85,6 +95,47 @@ def beats(i: Indices, a: str, b: str, tests: tuple[str, ...]) -> bool:
 def advantage(i: Indices, a: str, b: str, test: str) -> float:
     """How many times lower ``a``'s IMSE is than ``b``'s on ``test`` (>1: ``a`` better)."""
     return i[f"{b} {test}"]["IMSE"] / i[f"{a} {test}"]["IMSE"]
+
+
+def imsc_not_larger(i: Indices, a: str, b: str, tests: tuple[str, ...]) -> bool:
+    """``a``'s IMSC is at most :data:`IMSC_TIE` x ``b``'s on every task of ``tests`` (Remark 7)."""
+    return all(i[f"{a} {t}"]["IMSC_SpoolCmd"] <= IMSC_TIE * i[f"{b} {t}"]["IMSC_SpoolCmd"] for t in tests)
+
+
+def stage_errors(t: np.ndarray, r: np.ndarray, e: np.ndarray) -> dict[str, float]:
+    """Test 3's steady error: mean |e| over the last :data:`STEADY_PART` of each constant stage,
+    pooled over the upper stages and over the lower ones (m)."""
+    tails: dict[str, list[np.ndarray]] = {"upper": [], "lower": []}
+    mid = 0.5 * (float(np.max(r)) + float(np.min(r)))
+    for n in range(int(round(t[-1] / EDGE_PERIOD))):
+        sel = (t >= (n + 1 - STEADY_PART) * EDGE_PERIOD) & (t < (n + 1) * EDGE_PERIOD)
+        tails["upper" if np.mean(r[sel]) > mid else "lower"].append(np.abs(e[sel]))
+    return {k: float(np.mean(np.concatenate(v))) for k, v in tails.items()}
+
+
+@lru_cache(maxsize=1)
+def position_step() -> float:
+    """The position's resolution on the frames (m): the DBC's scale of ``HYD_Sensors.Position``."""
+    import cantools
+    from rig.protocol import dbc_path
+    db = cantools.database.load_file(dbc_path("hydraulic"))
+    return float(db.get_message_by_name("HYD_Sensors").get_signal_by_name("Position").scale)
+
+
+def upper_worse(stages: Stages, v: str) -> bool:
+    """Remark 8 for variant ``v``: its upper stages' steady error x :data:`ASYMMETRY` or more its lower's,
+    and one the frames resolve (a tenth of the position step or more: one step on a tenth of the samples)."""
+    up = stages[v]["upper"]
+    return up >= ASYMMETRY * stages[v]["lower"] and up >= 0.1 * position_step()
+
+
+def remark7(gains: str) -> str:
+    return f"Remark 7, {gains}: BC-TD's IMSC not above PI's (x{IMSC_TIE:g}) in tests 1-3"
+
+
+def remark8(gains: str) -> str:
+    return (f"Remark 8, {gains}: test 3's steady error x{ASYMMETRY:g} or more at the upper stages than at "
+            "the lower, both laws")
 
 
 def noise_sensitivity(i: Indices, law: str) -> float:
@@ -174,7 +225,7 @@ def condition_checks(sweeps: Sweeps) -> dict[str, bool]:
 
 
 def checks_of(i: Indices, sweeps: Sweeps, td: Mapping[float, list[Mapping[str, float]]],
-              tuned_wt: float) -> dict[str, bool]:
+              tuned_wt: float, stages: Stages) -> dict[str, bool]:
     """The paper's claims as tests that a result can fail (module docstring)."""
     tuned = "pi tuned" in {k.rsplit(" ", 1)[0] for k in i} and "bc-td tuned" in {k.rsplit(" ", 1)[0] for k in i}
     a, b = ("bc-td tuned", "pi tuned") if tuned else ("bc-td grid", "pi paper")
@@ -186,6 +237,10 @@ def checks_of(i: Indices, sweeps: Sweeps, td: Mapping[float, list[Mapping[str, f
             advantage(i, a, b, "test2") > max(1.0, advantage(i, a, b, "test1")),
         "tuned alike: BC-TD's IMSE lower than PI's on the square wave (test 3)": advantage(i, a, b, "test3") > 1.0,
         "tuned alike: BC-TD beats PI under +-20 % parameter spread": beats(i, a, b, spread),
+        remark7("paper's gains"): imsc_not_larger(i, "bc-td paper", "pi paper", TESTS),
+        remark7("tuned alike"): imsc_not_larger(i, a, b, TESTS),
+        remark8("paper's gains"): upper_worse(stages, "bc-td paper") and upper_worse(stages, "pi paper"),
+        remark8("tuned alike"): upper_worse(stages, a) and upper_worse(stages, b),
         "tuned alike: BC-TD beats PI with a 50 N load": beats(i, a, b, ("load",)),
         "noise: the LVDT noise adds x3 more IMSE to BC than to BC-TD":
             noise_sensitivity(i, "bc") > 3.0 * max(noise_sensitivity(i, "bc-td"), 0.0)
@@ -197,7 +252,13 @@ def checks_of(i: Indices, sweeps: Sweeps, td: Mapping[float, list[Mapping[str, f
 
 def checks(r: dict[str, CaseResult]) -> dict[str, bool]:
     return checks_of({k: v.indices for k, v in r.items()}, conditions(r), td_sweep(r),
-                     r["bc-td tuned test1"].case.gains["wt"])
+                     r["bc-td tuned test1"].case.gains["wt"], stages_of(r))
+
+
+def stages_of(r: Mapping[str, CaseResult]) -> dict[str, dict[str, float]]:
+    """Variant -> :func:`stage_errors` of its test 3 run, from the error the controller saw (the frames)."""
+    return {k.rsplit(" ", 1)[0]: stage_errors(c.run.t, c.run.monitor["r"], c.run.monitor["e"])
+            for k, c in r.items() if k.endswith(" test3")}
 
 
 FINDINGS = {  # what this model says about each claim (the tests hold reproduce to it)
@@ -215,6 +276,10 @@ FINDINGS = {  # what this model says about each claim (the tests hold reproduce 
     "Result 1: a larger TD bandwidth worsens tracking (IMSE rises with wt above the tuned one, "
     "x10 or more at 1000 rad/s), with LVDT noise": True,
     "Result 1 through the noise: the rise is x3 or more smaller without LVDT noise": False,
+    remark7("paper's gains"): True,  # BC-TD's paper gains spend less by not tracking (mm errors)
+    remark7("tuned alike"): True,
+    remark8("paper's gains"): False,  # PI's lower stages are the worse; test 3 has no gravity load
+    remark8("tuned alike"): False,
 }
 
 
@@ -259,6 +324,13 @@ def table(r: dict[str, CaseResult]) -> str:
     out += ["", "Step response, test 3's 10 mm edges (mean of three; true position)",
             format_table(["law, gains", "rise 10-90 % (ms)", "overshoot (%)", "settling 2 % (ms)",
                           "ss error (um)"], step_table(r, labels))]
+    st = stages_of(r)
+    out += ["", f"Remark 8, test 3's steady error: mean |e| through the frames over the last "
+            f"{STEADY_PART:.0%} of each constant stage (um; position step {position_step() * 1e6:g} um)",
+            format_table(["law, gains", "upper stages", "lower stages", "upper / lower"],
+                         [[v, st[v]["upper"] * 1e6, st[v]["lower"] * 1e6,
+                           st[v]["upper"] / st[v]["lower"] if st[v]["lower"] > 0 else float("nan")]
+                          for v in labels])]
     i = {k: v.indices for k, v in r.items()}
     if "bc noise" in r:
         out += ["", "Fig. 4, simulation reference 40 + 20 sin(4 pi t) mm: LVDT noise (1e-5 m) vs quantisation only",
