@@ -9,11 +9,15 @@ from __future__ import annotations
 import argparse
 import json
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
 
-from rig.live import LiveView, stream, viewer_url
+if __name__ == "__main__":  # as rig.cli.main does for its subcommands: this process writes no MF4
+    sys.modules.setdefault("asammdf", None)
+
+from rig.live import LiveView, stream, viewer_url  # noqa: E402
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -21,12 +21,13 @@ signal.signal(signal.SIGINT, _interrupted_early)  # first thing: start-up import
 
 import sys
 
-# The rig's long-running processes never read or write MF4; python-can's can.io imports
-# asammdf when installed (sympy, pandas: seconds of start-up and ~200 MB that mlockall locks
-# in the real-time ones), so they keep it out.  ``rig export`` to .mf4 still has it.
-_LEAN = (["device"], ["control"], ["record"], ["bus", "serve"])
-_words = [w for w in sys.argv[1:4] if not w.startswith("-")]
-if any(_words[:len(lean)] == lean for lean in _LEAN):
+# Only ``rig export`` writes MF4; python-can's can.io imports asammdf when installed (sympy,
+# pandas: 0.7 s of start-up per process and ~200 MB that mlockall locks in the real-time ones),
+# so every other subcommand of the rig's own CLI keeps it out.  Python code that imports this
+# module (a test, a user's script) is left alone.
+_words = [w for w in sys.argv[1:3] if not w.startswith("-")]
+_cli = os.path.basename(sys.argv[0]) in ("rig", "main.py")
+if _cli and _words[:1] != ["export"]:
     sys.modules.setdefault("asammdf", None)  # import asammdf -> ImportError: MF4 support off
 
 import argparse
