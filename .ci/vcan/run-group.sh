@@ -25,7 +25,7 @@ exec "$HERE/run-in-guest.sh" bash -c '
   export PATH="$(dirname "$2"):$PATH" PYTHONPATH="$1/.ci/vcan/guest-site${PYTHONPATH:+:$PYTHONPATH}"
   export HILRIG_TEST_TIMEOUT_SCALE="$HILRIG_TIMEOUT_SCALE"
   t0=$(date +%s)
-  "$2" -m pytest -m vcan -p no:cacheprovider -p no:hypothesispytest -q -rs \
+  "$2" -m pytest -m vcan -n 0 -p no:cacheprovider -p no:hypothesispytest -q -rs \
     tests/test_bus_open.py tests/vcan 2>&1 | tee /tmp/vcan-group.out
   rc=${PIPESTATUS[0]}
   echo "vcan group: $(grep -E "(passed|failed|error|skipped|no tests ran)" /tmp/vcan-group.out | tail -1) (exit $rc, $(( $(date +%s) - t0 )) s in the guest)"
