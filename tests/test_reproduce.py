@@ -50,9 +50,12 @@ def test_plots_are_written(reproduced, tmp_path):
 
 @pytest.mark.slow
 def test_cli_prints_the_table_and_checks(tmp_path, capsys):
-    assert main(["reproduce", "hydraulic", "--out", str(tmp_path), "--no-plots"]) == 0
+    # the shortest reproduction: the command's table and verdicts are the subject, not the paper
+    assert main(["reproduce", "electrostatic", "--out", str(tmp_path), "--no-plots"]) == 0
     out = capsys.readouterr().out
-    assert "Table 4" in out and "[does not hold] tuned alike: BC-TD beats PI with a 50 N load" in out
+    assert "Electrostatic actuator, 100 tau per task" in out
+    assert ("[does not hold] region: the barrier law keeps its margin where the quadratic law touches, "
+            "in 3 cells or more") in out
     assert "differs from the documented finding" not in out
 
 
