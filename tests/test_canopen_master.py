@@ -168,10 +168,12 @@ def test_canopen_master_drives_the_board(device: str, tmp_path: Path, monkeypatc
         for pdo_map, frame_id in ((node.tpdo[1], tpdo1), (node.tpdo[2], tpdo2)):
             message = db.get_message_by_frame_id(frame_id)
             for _t, _id, data in rec.since(start, frame_id)[:50]:
-                pdo_map.data = bytearray(data)
-                ours = {v.od.name: v.raw for v in pdo_map if v.index >= 0x1000}  # not dummies
+                # the network's thread writes every received TPDO into the map under this lock
+                with pdo_map.receive_condition:
+                    pdo_map.data = bytearray(data)
+                    ours = {v.od.name: v.raw for v in pdo_map if v.index >= 0x1000}  # not dummies
+                    phys = {v.od.name: v.phys for v in pdo_map if v.index >= 0x1000}
                 assert ours == message.decode(data, decode_choices=False, scaling=False)
-                phys = {v.od.name: v.phys for v in pdo_map if v.index >= 0x1000}
                 assert phys == pytest.approx(message.decode(data, decode_choices=False))
 
         # 0x2000 watchdog time: one enabling command, then none: the watchdog EMCY after 50 ms

@@ -532,6 +532,16 @@ def _idle_priority() -> None:
             pass
 
 
+def _normal_priority() -> None:
+    """Back to the fair scheduler from :func:`_idle_priority` (a process may raise itself from
+    SCHED_IDLE to SCHED_OTHER; the nice value it may not lower stays)."""
+    try:
+        if os.sched_getscheduler(0) == os.SCHED_IDLE:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m rig.bus.embedded.server",
                                 description="Serve one channel of the embedded CAN bus.")
@@ -554,6 +564,7 @@ def build_parser() -> argparse.ArgumentParser:
 def run_server(server: BusServer, ready_fd: int | None = None) -> None:
     """Bind (under the channel lock unless a starter holds it) and serve until stopped."""
     def _stop(signum: int, _frame: object) -> None:
+        _normal_priority()  # counting waits for idle CPU; stopping must not (a busy machine has none)
         raise SystemExit(0)
 
     signal.signal(signal.SIGTERM, _stop)
