@@ -433,5 +433,7 @@ class Rig:
     def _judge_recording(self, outcome: RunOutcome) -> None:
         on_bus = (outcome.bus_stats or {}).get("frames")
         recorded = (outcome.reports.get("recorder") or {}).get("frames_written")
-        if on_bus is not None and recorded is not None and on_bus != recorded:
+        # more recorded than counted is no loss: a node outside the run (a CANopen master, a
+        # logger) still sent after the counters were read, before the recorder stopped
+        if on_bus is not None and recorded is not None and on_bus > recorded:
             self._flag_problem(outcome, f"{on_bus - recorded} frame(s) on the bus NOT recorded")

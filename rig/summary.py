@@ -81,7 +81,8 @@ def summary_rows(o: RunOutcome) -> list[tuple[str, str]]:
     recorded = rec.get("frames_written")
     if on_bus is not None or recorded is not None:
         verdict = "" if on_bus is None or recorded is None else (
-            "  (all recorded)" if on_bus == recorded else f"  ({on_bus - recorded} NOT recorded)")
+            "  (all recorded)" if on_bus == recorded else f"  ({on_bus - recorded} NOT recorded)"
+            if on_bus > recorded else f"  (all recorded, and {recorded - on_bus} sent after the bus's count)")
         rows.append(("frames", f"on the bus {_fmt(on_bus)}, recorded {_fmt(recorded)}{verdict}"))
     rows.append(("recording", str(s.path)))
     return rows
