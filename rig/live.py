@@ -27,6 +27,7 @@ from __future__ import annotations
 import os
 import socket
 import subprocess
+import sys
 import threading
 import time
 import uuid
@@ -48,6 +49,7 @@ from rig.states import FaultCode, NmtState
 from rig.view import HIDDEN_SIGNALS, Scene, Series, blueprint, error_bounds, open_viewer, role_of, timing_series
 
 DEFAULT_PORT = 9876  # Rerun's default gRPC port
+DISPLAY_VARIABLES = ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET")  # what the viewer's window needs
 
 
 def viewer_url(port: int = DEFAULT_PORT) -> str:
@@ -131,6 +133,10 @@ def ensure_viewer(port: int | None = None, timeout: float = 15.0) -> tuple[str, 
     if _listening(port):
         _check_listener(port, None)
         return viewer_url(port), None
+    if sys.platform.startswith("linux") and not any(os.environ.get(v) for v in DISPLAY_VARIABLES):
+        # up front: without a display the viewer serves its port for a moment, then dies
+        raise RigError(f"no display for the Rerun viewer ({', '.join(DISPLAY_VARIABLES)} unset): "
+                       f"use --view-save FILE.rrd, or --view-url to stream to a viewer elsewhere")
     proc = open_viewer(port=port)
     deadline = time.monotonic() + timeout
     while not _listening(port):

@@ -11,6 +11,7 @@ tests/test_canopen_sync.py's lockstep one.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -56,7 +57,9 @@ def test_sync_run_configures_the_board_and_reports_the_sync_jitter(runs) -> None
     assert dev["sync"]["syncs"] > SECONDS * 500 and ctl["counters"]["sensor_ok"] > SECONDS * 500
     assert dev["counters"]["watchdog_trips"] == 0 and ctl["counters"]["heartbeat_timeouts"] == 0
     text = format_summary(synced)
-    assert "SYNC jitter" in text and "SDO configuration    read back 0x1017=100" in text
+    # the label column is as wide as the longest label present, and which rows are present
+    # depends on the run (a stale-sample row only when samples were skipped)
+    assert "SYNC jitter" in text and re.search(r"^SDO configuration +read back 0x1017=100", text, re.M)
     # every SYNC the board counted is in the recording
     frames = read_frames(synced.settings.path)
     assert sum(m.arbitration_id == 0x080 for m in frames) >= dev["counters"]["syncs"]

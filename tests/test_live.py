@@ -138,9 +138,7 @@ def test_view_without_a_display_stops_the_run_cleanly(tmp_path, monkeypatch):
     port = _free_port()
     monkeypatch.setattr("rig.live.DEFAULT_PORT", port)
     outcome = _run(tmp_path, view=True)
-    if outcome.ok or "device" in outcome.reports:  # a viewer came up after all: not this test's case
-        pytest.skip("the Rerun viewer started without a display")
-    assert any("Rerun viewer" in p for p in outcome.problems), outcome.problems
+    assert any("no display for the Rerun viewer" in p for p in outcome.problems), outcome.problems
     assert "device" not in outcome.reports  # nothing was driven without the asked-for view
 
 
