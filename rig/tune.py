@@ -211,6 +211,15 @@ def gains_for(path: Path | str, device: str, law: str | None) -> Gains:
     return g
 
 
+def resolve_with_gains(device: str, law: str | None, scenario: str | None,
+                       path: Path | str | None) -> tuple[str, str, Gains | None]:
+    """``registry.resolve`` for a run that may take a gains file: the law is the file's unless
+    ``law`` names it (and then must match it)."""
+    gains = None if path is None else gains_for(path, device, law)
+    law, scenario = registry.resolve(device, law or (gains and gains.controller), scenario)
+    return law, scenario, gains
+
+
 def gains_text(gains: Mapping[str, float]) -> str:
     """``k1 = 1891, k2 = 545.9``: a law's gains in one line."""
     return ", ".join(f"{k} = {v:.4g}" for k, v in gains.items())

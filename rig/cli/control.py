@@ -51,12 +51,10 @@ def run(args: argparse.Namespace) -> int:
     from rig.control_node import ControllerConfig, ControllerNode
     from rig.metrics import RunningIndices
     from rig.runtime import StopFlag, controller_loop
-    from rig.tune import gains_for, gains_text, tuned_controller
+    from rig.tune import gains_text, resolve_with_gains, tuned_controller
 
     log = common.Log(f"control {args.device}", args.quiet)
-    gains = None if args.gains is None else gains_for(args.gains, args.device, args.controller)
-    law, scenario = registry.resolve(args.device, args.controller or (gains and gains.controller),
-                                     args.scenario)
+    law, scenario, gains = resolve_with_gains(args.device, args.controller, args.scenario, args.gains)
     sc = registry.scenarios(args.device)[scenario]
     dt = registry.model_dt(args.device)
     duration = args.duration if args.duration is not None else sc.duration / dt / 1000.0

@@ -9,13 +9,14 @@ from __future__ import annotations
 import argparse
 import json
 import signal
-import sys
 import threading
 import time
 from pathlib import Path
 
-if __name__ == "__main__":  # as rig.cli.main does for its subcommands: this process writes no MF4
-    sys.modules.setdefault("asammdf", None)
+from rig.lean import keep_mf4_out
+
+if __name__ == "__main__":  # this process writes no MF4
+    keep_mf4_out()
 
 from rig.live import LiveView, stream, viewer_url  # noqa: E402
 

@@ -21,14 +21,12 @@ signal.signal(signal.SIGINT, _interrupted_early)  # first thing: start-up import
 
 import sys
 
-# Only ``rig export`` writes MF4; python-can's can.io imports asammdf when installed (sympy,
-# pandas: 0.7 s of start-up per process and ~200 MB that mlockall locks in the real-time ones),
-# so every other subcommand of the rig's own CLI keeps it out.  Python code that imports this
-# module (a test, a user's script) is left alone.
+from rig.lean import keep_mf4_out
+
+# every subcommand of the rig's own CLI but export (rig.lean); code importing this module is left alone
 _words = [w for w in sys.argv[1:3] if not w.startswith("-")]
-_cli = os.path.basename(sys.argv[0]) in ("rig", "main.py")
-if _cli and _words[:1] != ["export"]:
-    sys.modules.setdefault("asammdf", None)  # import asammdf -> ImportError: MF4 support off
+if os.path.basename(sys.argv[0]) in ("rig", "main.py") and _words[:1] != ["export"]:
+    keep_mf4_out()
 
 import argparse
 import importlib

@@ -123,12 +123,10 @@ def run(args: argparse.Namespace) -> int:
     from rig.faults import load_fault_file, parse_fault_flag
     from rig.orchestra import Rig, RigSettings
     from rig.summary import format_summary
-    from rig.tune import gains_for, gains_text
+    from rig.tune import gains_text, resolve_with_gains
 
     _check_interface(args.interface or os.environ.get("CAN_INTERFACE"))
-    gains = None if args.gains is None else gains_for(args.gains, args.device, args.controller)
-    law, scenario = registry.resolve(args.device, args.controller or (gains and gains.controller),
-                                     args.scenario)
+    law, scenario, gains = resolve_with_gains(args.device, args.controller, args.scenario, args.gains)
     args.watchdog_ms = common.check_watchdog_ms(args.watchdog_ms)
     common.check_cpu_latency(args.cpu_latency)
     # validate fault specs here, so a typo fails before anything starts

@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+from rig import lean
 from rig.bus.embedded import wire
 from rig.errors import BusError
 
@@ -68,16 +69,10 @@ def hello(sock: socket.socket, buf: bytearray, channel: str, *, bitrate: int | N
         int(data_rate), bool(flags & wire.H_DIRECT), offset
 
 
-# ``python -m rig.bus.embedded.server`` with python-can's optional asammdf import kept out: the
-# server writes no MF4, and asammdf costs every auto-started server 0.7 s and ~200 MB
-_SERVER_MAIN = ("import sys, runpy; sys.modules.setdefault('asammdf', None); "
-                "runpy.run_module('rig.bus.embedded.server', run_name='__main__', alter_sys=True)")
-
-
 def start_server(channel: str, bitrate: int, data_bitrate: int | None, fd: bool, timing: str,
                   linger: float, timeout: float) -> None:
     """Start a detached server for ``channel`` and wait until it listens."""
-    cmd = [sys.executable, "-c", _SERVER_MAIN, "--channel", channel,
+    cmd = [sys.executable, "-c", lean.SERVER_MAIN, "--channel", channel,
            "--bitrate", str(bitrate), "--timing", timing, "--auto", "--linger", str(linger)]
     if fd:
         cmd.append("--fd")
