@@ -116,10 +116,8 @@ def stage_errors(t: np.ndarray, r: np.ndarray, e: np.ndarray) -> dict[str, float
 @lru_cache(maxsize=1)
 def position_step() -> float:
     """The position's resolution on the frames (m): the DBC's scale of ``HYD_Sensors.Position``."""
-    import cantools
-    from rig.protocol import dbc_path
-    db = cantools.database.load_file(dbc_path("hydraulic"))
-    return float(db.get_message_by_name("HYD_Sensors").get_signal_by_name("Position").scale)
+    from rig.protocol import load_database
+    return float(load_database("hydraulic").get_message_by_name("HYD_Sensors").get_signal_by_name("Position").scale)
 
 
 def upper_worse(stages: Stages, v: str) -> bool:
