@@ -20,9 +20,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
-from rig.clock import TICK_S
+from rig.states import TICK_S
 from rig.errors import ConfigError
-from rig.faults import SENSOR_KINDS, SensorFaultKind, flag_mapping, read_fault_tables
+from rig.faults.specs import SENSOR_KINDS, SensorFaultKind, flag_mapping, read_fault_tables
 from rig.states import FaultCode
 
 FAULT_SENSOR = FaultCode.SENSOR
@@ -81,7 +81,7 @@ def parse_sensor_fault(text: str) -> SensorFault:
 
 
 def load_sensor_faults(path: Path) -> list[SensorFault]:
-    """The sensor-fault ``[[fault]]`` tables of a fault file (bus faults are rig.faults')."""
+    """The sensor-fault ``[[fault]]`` tables of a fault file (bus faults are rig.faults.specs')."""
     return [sensor_fault_from_mapping(t) for t in read_fault_tables(path)
             if isinstance(t, dict) and t.get("kind") in SENSOR_KINDS]
 

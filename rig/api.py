@@ -8,12 +8,12 @@
 
 Two modes, one result:
 
-- ``realtime=False`` (default): lockstep, in this process (:mod:`rig.lockstep`):
+- ``realtime=False`` (default): lockstep, in this process (:mod:`rig.sim.lockstep`):
   the board's firmware and the controller node exchange the same encoded
   frames as on the bus, on simulated time; deterministic for a seed.  The
   frames are written to the MCAP recording afterwards.
 - ``realtime=True``: ``rig run``'s processes on the wall clock
-  (:mod:`rig.orchestra`); the controller is then a law name or a
+  (:mod:`rig.realtime.conductor`); the controller is then a law name or a
   ``module:Class`` path, since it runs in a process of its own.
 
 ``controller`` is a law name of the device, a ``module:Class`` path, a
@@ -46,7 +46,7 @@ class RunResult:
         fail_safe: whether the board was in its fail-safe state at any time.
         faults: fault codes the board raised (EMCY).
         recording: the MCAP file (None when no ``out`` was given in lockstep).
-        outcome: the :class:`rig.orchestra.RunOutcome` the summary is formatted from.
+        outcome: the :class:`rig.realtime.conductor.RunOutcome` the summary is formatted from.
     """
 
     device: str
@@ -61,7 +61,7 @@ class RunResult:
     recording: Path | None
     summary: str
     outcome: Any = None
-    lockstep: Any = field(default=None, repr=False)  # rig.lockstep.RunResult (series), lockstep only
+    lockstep: Any = field(default=None, repr=False)  # rig.sim.lockstep.RunResult (series), lockstep only
 
     @property
     def ok(self) -> bool:
@@ -134,17 +134,17 @@ class Rig:
     def _injector(self):
         if not self.faults:
             return None
-        from rig.faults import FaultInjector, parse_fault_flag
+        from rig.faults.specs import FaultInjector, parse_fault_flag
         ids = registry.device_frame_ids()
         return FaultInjector([parse_fault_flag(text, ids) for text in self.faults], seed=self.seed)
 
     def _lockstep(self, seconds: float | None) -> RunResult:
-        from firmware_sim.firmware import FirmwareConfig
-        from rig.clock import TICK_S
-        from rig.lockstep import BOOT_TICKS, run_lockstep
+        from rig.nodes.device import FirmwareConfig
+        from rig.states import TICK_S
+        from rig.sim.lockstep import BOOT_TICKS, run_lockstep
         from rig.metrics import RunningIndices
-        from rig.orchestra import RigSettings, RunOutcome
-        from rig.summary import format_summary
+        from rig.realtime.conductor import RigSettings, RunOutcome
+        from rig.realtime.summary import format_summary
 
         t0 = time.perf_counter()
         obj = self.controller if self.controller is not None and not isinstance(self.controller, str) else None
@@ -200,8 +200,8 @@ class Rig:
     def _realtime(self, seconds: float | None) -> RunResult:
         import tempfile
 
-        from rig.orchestra import Rig as Processes, RigSettings
-        from rig.summary import format_summary
+        from rig.realtime.conductor import Rig as Processes, RigSettings
+        from rig.realtime.summary import format_summary
 
         if seconds is None:
             # the scenario's model time in 1 ms ticks of wall time
@@ -240,5 +240,5 @@ def _lockstep_summary(text: str) -> str:
 
 
 def _went_fail_safe(events: Any) -> bool:
-    """Whether the firmware's event log has it enter fail-safe (its event text, firmware_sim/firmware.py)."""
+    """Whether the firmware's event log has it enter fail-safe (its event text, rig/nodes/device.py)."""
     return any("fail-safe:" in text for text in events)

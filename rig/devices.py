@@ -154,7 +154,7 @@ def _builtin(name: str, node_id: int, product_code: int, tracking: tuple[Axis, .
                       eds=_PROTOCOL_DIR / "eds" / f"{name}.eds", board=f"firmware_sim.devices.{name}",
                       controllers=f"controllers.{name}", plant=f"firmware_sim.plants.{name}:{plant}",
                       params=f"firmware_sim.params.{name}:NOMINAL", tracking=tracking, units=units,
-                      product_code=product_code, reproduce=f"rig.reproduce.{name}",
+                      product_code=product_code, reproduce=f"rig.sim.reproduce.{name}",
                       description=description, **extra)
 
 

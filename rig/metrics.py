@@ -1,4 +1,4 @@
-"""Tracking indices of a run, from the controller's monitor series.
+"""A run's figures: tracking indices from the controller's monitor series, and per-tick timing samples.
 
 The papers' indices: IAPE = max |e|, IMSE = mean(e^2), IMSC = mean(u^2)
 (servo valve paper, eqs. 31-33), and the RMS error; computed after the
@@ -135,3 +135,30 @@ class RunningIndices:
         for key, (sq, n) in self._cmd.items():
             out[f"IMSC_{key}"] = sq / n
         return out, self.skip
+
+
+class StatsRing:
+    """A bounded record of per-tick samples (ns), so a long run does not grow memory."""
+
+    def __init__(self, capacity: int = 1 << 20) -> None:
+        self._buf = np.zeros(capacity, dtype=np.int64)
+        self._n = 0
+
+    def add(self, value_ns: int) -> None:
+        self._buf[self._n % len(self._buf)] = value_ns
+        self._n += 1
+
+    def __len__(self) -> int:
+        return self._n
+
+    def values_ns(self) -> np.ndarray:
+        return self._buf[: min(self._n, len(self._buf))]
+
+    def values_us(self) -> np.ndarray:
+        return self.values_ns() / 1000.0
+
+
+def percentiles_us(values_us: np.ndarray, qs: tuple[float, ...]) -> list[float]:
+    if values_us.size == 0:
+        return [float("nan")] * len(qs)
+    return [float(v) for v in np.percentile(values_us, qs)]

@@ -108,8 +108,8 @@ class EmulatedDevice:
 
     # --- real time ------------------------------------------------------------------------
     def _start(self) -> None:
-        from rig.processes import Child, rig_argv
-        from rig.timeouts import scaled
+        from rig.realtime.processes import Child, rig_argv
+        from rig.realtime.timeouts import scaled
 
         bus = ["--interface", self.interface, "--channel", self.channel]
         server = Child("bus", rig_argv("bus", "serve", "--channel", self.channel),

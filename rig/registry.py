@@ -91,3 +91,13 @@ def device_frame_ids(node_ids: dict[str, int] | None = None) -> dict[str, list[i
         out[dev] = sorted(c.frame_id for c in (proto.sensors, proto.command, proto.status,
                                                proto.heartbeat, proto.emcy))
     return out
+
+
+def side_ids(device: str, node_id: int | None = None) -> dict[str, set[int]]:
+    """Frame IDs sent by each side of one device's protocol (SDO: each side its half; SYNC: the master)."""
+    from rig.protocol import load_protocol
+    from rig.states import SYNC_COB_ID
+    p = load_protocol(device, node_id=node_id)
+    return {"device": {p.sensors.frame_id, p.status.frame_id, p.heartbeat.frame_id, p.emcy.frame_id,
+                       0x580 + p.node_id},
+            "controller": {p.command.frame_id, p.nmt.frame_id, SYNC_COB_ID, 0x600 + p.node_id}}

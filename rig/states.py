@@ -1,4 +1,4 @@
-"""Device states and fault codes shared by the firmware, the controller and the DBCs.
+"""The cycle, device states and fault codes shared by the firmware, the controller and the DBCs.
 
 The DBCs' value tables carry the same numbers (a test checks they agree).
 """
@@ -6,6 +6,10 @@ The DBCs' value tables carry the same numbers (a test checks they agree).
 from __future__ import annotations
 
 from enum import IntEnum
+
+TICK_NS = 1_000_000  # the firmware's 1 kHz cycle: one sensor frame (TPDO1) per tick
+TICK_S = TICK_NS / 1e9
+SYNC_COB_ID = 0x080  # CiA 301 SYNC: exactly 0x080 (a board's EMCY is 0x080 + node)
 
 
 class NmtState(IntEnum):

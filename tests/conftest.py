@@ -50,7 +50,7 @@ def timeout_scale() -> float:
 
 
 def _exited(proc: object) -> str | None:
-    """Why a watched process (``subprocess.Popen`` or ``rig.processes.Child``) is gone, or None."""
+    """Why a watched process (``subprocess.Popen`` or ``rig.realtime.processes.Child``) is gone, or None."""
     popen = getattr(proc, "proc", proc)
     code = popen.poll() if popen is not None else None
     if code is None:

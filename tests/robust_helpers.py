@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 from rig.errors import RigError
-from rig.orchestra import Rig, RigSettings
+from rig.realtime.conductor import Rig, RigSettings
 from rig.protocol import load_protocol
 from rig.recording.reader import Truncation, read_messages
 

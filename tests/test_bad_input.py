@@ -12,7 +12,7 @@ import pytest
 
 from conftest import wait_bus, wait_frames
 from rig.cli.main import main
-from rig.lockstep import run_lockstep
+from rig.sim.lockstep import run_lockstep
 from rig.protocol import load_protocol
 from rig.recording import McapRecorder
 from rig.recording.reader import Truncation, read_messages

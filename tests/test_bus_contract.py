@@ -136,8 +136,8 @@ def test_receive_on_a_dead_bus_is_can_operation_error(rt, timing):
 
 def test_the_fault_wrapper_timer_survives_a_dead_bus(rt):
     """A delayed frame sent after the bus died is lost, as on a real bus; the timer goes on."""
-    from rig.faultbus import FaultBus
-    from rig.faults import FaultInjector, parse_fault_flag
+    from rig.faults.bus import FaultBus
+    from rig.faults.specs import FaultInjector, parse_fault_flag
 
     server = _serve("f", "bitrate")
     bus = FaultBus(EmbeddedBus("f", start_server=False),

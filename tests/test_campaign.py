@@ -8,7 +8,7 @@ import pytest
 from firmware_sim.sensor_faults import (FaultySensors, SensorFault, SensorFaultKind, is_sensor_fault,
                                         load_sensor_faults, parse_sensor_fault)
 from rig import registry
-from rig.campaign import cases, electrostatic_study, format_rows, run_campaign
+from rig.sim.faultcampaign import cases, electrostatic_study, format_rows, run_campaign
 from rig.cli.main import main
 from rig.errors import ConfigError
 

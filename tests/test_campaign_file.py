@@ -13,10 +13,10 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
-from rig.campaign import electrostatic_study
-from rig.campaigns import runner
-from rig.campaigns.execute import run_one
-from rig.campaigns.spec import load_campaign, parse_campaign, wilson
+from rig.sim.faultcampaign import electrostatic_study
+from rig.sim.campaigns import runner
+from rig.sim.campaigns.execute import run_one
+from rig.sim.campaigns.spec import load_campaign, parse_campaign, wilson
 from rig.cli.main import main
 from rig.errors import ConfigError
 
@@ -231,7 +231,7 @@ def test_run_is_a_function_of_its_spec():
 
 
 def test_electrostatic_study_file_is_the_study(tmp_path):
-    """examples/campaigns/electrostatic-study.toml and rig.campaign.electrostatic_study agree."""
+    """examples/campaigns/electrostatic-study.toml and rig.sim.faultcampaign.electrostatic_study agree."""
     text = (ROOT / "examples/campaigns/electrostatic-study.toml").read_text()
     text = text.replace("runs = 200", "runs = 3").replace("seed = 0", "seed = 0\nduration = 20.0")
     c = parse_campaign(text)

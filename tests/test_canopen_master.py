@@ -20,7 +20,7 @@ import canopen
 import pytest
 
 from conftest import wait_for
-from firmware_sim import od as board_od
+from rig.nodes import od as board_od
 from rig.protocol import DEFAULT_NODE_IDS, DEVICES, load_database, load_protocol
 from rig.states import EMCY_ERROR_CODE, FaultCode
 

@@ -9,16 +9,16 @@ import canopen
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from firmware_sim import od as board_od
-from firmware_sim.firmware import DeviceFirmware, FirmwareConfig
-from firmware_sim.sdo import SdoServer
+from rig.nodes import od as board_od
+from rig.nodes.device import DeviceFirmware, FirmwareConfig
+from rig.nodes.sdo import SdoServer
 from rig import registry
 from rig.protocol import DEVICES, load_database, load_protocol
 from rig.states import NmtCommand, NmtState
 
 
 def test_eds_files_are_what_the_generator_makes() -> None:
-    assert board_od.main(["--check"]) == 0, "run python -m firmware_sim.od"
+    assert board_od.main(["--check"]) == 0, "run python -m rig.nodes.od"
 
 
 @pytest.mark.parametrize("device", DEVICES)

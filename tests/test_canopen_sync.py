@@ -15,12 +15,13 @@ import can
 import numpy as np
 import pytest
 
-from firmware_sim import od as board_od
-from firmware_sim.firmware import DeviceFirmware, FirmwareConfig
+from rig.nodes import od as board_od
+from rig.nodes.device import DeviceFirmware, FirmwareConfig
 from rig import registry
-from rig.control_node import ControllerConfig, ControllerNode, SYNC_COB_ID
-from rig.faults import FaultInjector, FaultKind, FaultSpec
-from rig.lockstep import run_lockstep
+from rig.nodes.controller import ControllerConfig, ControllerNode
+from rig.states import SYNC_COB_ID
+from rig.faults.specs import FaultInjector, FaultKind, FaultSpec
+from rig.sim.lockstep import run_lockstep
 from rig.metrics import tracking_indices
 from rig.protocol import DEVICES
 from rig.states import FaultCode, NmtCommand, NmtState

@@ -17,11 +17,11 @@ from pathlib import Path
 import pytest
 
 from rig import registry
-from rig.lockstep import run_lockstep
+from rig.sim.lockstep import run_lockstep
 from rig.metrics import tracking_indices
-from rig.orchestra import Rig, RigSettings
-from rig.replay import read_frames, read_skipped, through_controller
-from rig.summary import format_summary
+from rig.realtime.conductor import Rig, RigSettings
+from rig.sim.replay import read_frames, read_skipped, through_controller
+from rig.realtime.summary import format_summary
 
 pytestmark = pytest.mark.realtime
 LAWS = {"hydraulic": "bc-td", "gyro": "rbf-bs", "electrostatic": "blf-of"}

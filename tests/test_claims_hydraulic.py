@@ -7,9 +7,9 @@ import copy
 import numpy as np
 import pytest
 
-from rig.reproduce.hydraulic import (CONTESTANTS, EDGE_PERIOD, FINDINGS, IMSC_TIE, SPREAD_SEEDS, TD_NOISE_UM,
+from rig.sim.reproduce.hydraulic import (CONTESTANTS, EDGE_PERIOD, FINDINGS, IMSC_TIE, SPREAD_SEEDS, TD_NOISE_UM,
                                      checks_of, remark7, remark8, stage_errors)
-from rig.sweep import CONDITIONS
+from rig.sim.sweep import CONDITIONS
 
 TASKS = ("test1", "test2", "test3", "load", *(f"spread{s}" for s in SPREAD_SEEDS))
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from rig.reproduce import electrostatic as es
-from rig.reproduce import gyro
+from rig.sim.reproduce import electrostatic as es
+from rig.sim.reproduce import gyro
 
 
 def _gyro_ok():

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from rig import clock as clock_mod
-from rig.clock import StatsRing, TickClock
+from rig.realtime import clock as clock_mod
+from rig.realtime.clock import TickClock
+from rig.metrics import StatsRing
 
 MS = 1_000_000
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import can
 import pytest
 
-from rig.lockstep import run_lockstep
+from rig.sim.lockstep import run_lockstep
 from rig.protocol import dbc_path, load_protocol
 from rig.recording import McapRecorder
 from rig.recording.reader import read_messages

@@ -6,7 +6,7 @@ import can
 import pytest
 
 from rig.errors import ConfigError
-from rig.faults import FaultInjector, FaultKind, FaultSpec, load_fault_file, parse_fault_flag
+from rig.faults.specs import FaultInjector, FaultKind, FaultSpec, load_fault_file, parse_fault_flag
 
 
 def frame(fid: int = 0x181, data: bytes = b"\x01\x02\x03\x04") -> can.Message:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import can
 import pytest
 
-from firmware_sim.firmware import DeviceFirmware, FirmwareConfig
+from rig.nodes.device import DeviceFirmware, FirmwareConfig
 from rig import registry
 from rig.protocol import load_protocol, protect
 from rig.states import EMCY_ERROR_CODE, FaultCode, NmtCommand, NmtState, faults_from_bits
@@ -208,7 +208,7 @@ def test_garbage_frames_never_raise(device):
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_controller_believes_only_intact_status_frames(device):
-    from rig.control_node import ControllerNode
+    from rig.nodes.controller import ControllerNode
     fw, _, _ = started(device)
     node = ControllerNode(device, registry.make_controller(device))
     status = [f for _ in range(200) for f in fw.tick() if f.arbitration_id == fw.proto.status.frame_id]

@@ -202,8 +202,8 @@ def test_map_errors(fmu_file, tmp_path):
 def test_rig_device_fmu_on_a_bus(fmu_file, tmp_path):
     """``rig device fmu --fmu --map`` boots on a bus and answers NMT and commands."""
     from rig.bus import open_bus
-    from rig.processes import Child, rig_argv
-    from rig.timeouts import scaled
+    from rig.realtime.processes import Child, rig_argv
+    from rig.realtime.timeouts import scaled
     (tmp_path / "map.toml").write_text(MAP)
     channel = f"fmu{id(tmp_path) & 0xFFFF:x}"
     server = Child("bus", rig_argv("bus", "serve", "--channel", channel), tmp_path / "bus.log").start()

@@ -20,8 +20,8 @@ import pytest
 from mcap.reader import make_reader
 
 from conftest import timeout_scale
-from rig.lockstep import run_lockstep
-from rig.orchestra import Rig, RigSettings
+from rig.sim.lockstep import run_lockstep
+from rig.realtime.conductor import Rig, RigSettings
 from rig.protocol import load_database
 from rig.recording import McapRecorder
 from rig.recording.reader import read_messages

@@ -10,9 +10,9 @@ import can
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from firmware_sim.firmware import DeviceFirmware, FirmwareConfig
+from rig.nodes.device import DeviceFirmware, FirmwareConfig
 from rig import registry
-from rig.control_node import ControllerConfig, ControllerNode
+from rig.nodes.controller import ControllerConfig, ControllerNode
 from rig.errors import FrameError
 from rig.protocol import load_protocol
 from rig.protocol.e2e import COUNTER_MODULUS, e2e_crc

@@ -1,6 +1,6 @@
 """``rig run/control --gains FILE``: the controller runs the law with a gains file's tuned gains.
 
-The gains file is one written as ``rig tune`` writes it (:func:`rig.tune.write_gains`), with
+The gains file is one written as ``rig tune`` writes it (:func:`rig.sim.tune.write_gains`), with
 gains far from the law's defaults, so that a run with the defaults answers differently.
 """
 
@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from rig.replay import read_frames, read_settings, read_skipped, through_controller
-from rig.tune import TuneResult, tuned_controller, write_gains
+from rig.sim.replay import read_frames, read_settings, read_skipped, through_controller
+from rig.sim.tune import TuneResult, tuned_controller, write_gains
 
 GAINS = {"kp": 40.0, "ki": 900.0}  # hydraulic pi, far from its defaults
 
@@ -82,7 +82,7 @@ def test_rig_tune_output_is_what_rig_control_takes(tmp_path):
     out = rig("tune", "hydraulic", "--controller", "pi", "--budget", "10", "--out", str(path), "--quiet",
               timeout=600.0)
     assert out.returncode == 0, out.stderr
-    from rig.tune import gains_for
+    from rig.sim.tune import gains_for
     g = gains_for(path, "hydraulic", None)
     assert g.controller == "pi" and set(g.gains) == {"kp", "ki"}
     law = tuned_controller("hydraulic", g.controller, "test2", g.gains).law

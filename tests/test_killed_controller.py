@@ -12,7 +12,7 @@ import signal
 from pathlib import Path
 
 from conftest import bus_stats, wait_bus, wait_for, wait_frames
-from rig.processes import Child, rig_argv
+from rig.realtime.processes import Child, rig_argv
 from rig.protocol import load_protocol
 from rig.recording.reader import Truncation, read_messages
 from rig.states import FaultCode

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
@@ -19,3 +20,26 @@ def test_import_contracts_are_kept():
     out = subprocess.run([exe, "--no-cache"], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout[-6000:] + out.stderr[-2000:]
     assert "0 broken" in out.stdout
+
+
+def _lint(root: Path) -> subprocess.CompletedProcess:
+    exe = shutil.which("lint-imports") or str(Path(sys.executable).with_name("lint-imports"))
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    return subprocess.run([exe, "--no-cache"], cwd=root, capture_output=True, text=True, timeout=300, env=env)
+
+
+@pytest.mark.parametrize("module, line, contract", [
+    ("rig/protocol/codec.py", "import rig.sim.lockstep", "the rig's layers"),
+    ("firmware_sim/devices/hydraulic.py", "import rig.protocol", "boards know the shared vocabulary"),
+    ("controllers/hydraulic_laws.py", "import rig.errors", "controllers are laws"),
+])
+def test_a_wrong_import_breaks_a_contract(tmp_path, module, line, contract):
+    # the contracts can fail: the same tree with one upward import added
+    for pkg in ("rig", "firmware_sim", "controllers"):
+        shutil.copytree(ROOT / pkg, tmp_path / pkg, ignore=shutil.ignore_patterns("__pycache__", "*.so"))
+    shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
+    target = tmp_path / module
+    target.write_text(target.read_text() + f"\n{line}  # noqa\n")
+    out = _lint(tmp_path)
+    assert out.returncode != 0, out.stdout[-3000:]
+    assert f"{contract}" in out.stdout and "BROKEN" in out.stdout, out.stdout[-3000:]

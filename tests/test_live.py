@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rig.live import ensure_viewer, viewer_url
-from rig.orchestra import Rig, RigSettings
-from rig.replay import monitor_series, read_frames
-from rig.view import display
+from rig.viewing.live import ensure_viewer, viewer_url
+from rig.realtime.conductor import Rig, RigSettings
+from rig.sim.replay import monitor_series, read_frames
+from rig.viewing.view import display
 
 rr_chunk = pytest.importorskip("rerun.chunk")
 SECONDS = 2.0
@@ -136,7 +136,7 @@ def test_view_without_a_display_stops_the_run_cleanly(tmp_path, monkeypatch):
     for name in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"):
         monkeypatch.delenv(name, raising=False)
     port = _free_port()
-    monkeypatch.setattr("rig.live.DEFAULT_PORT", port)
+    monkeypatch.setattr("rig.viewing.live.DEFAULT_PORT", port)
     outcome = _run(tmp_path, view=True)
     assert any("no display for the Rerun viewer" in p for p in outcome.problems), outcome.problems
     assert "device" not in outcome.reports  # nothing was driven without the asked-for view

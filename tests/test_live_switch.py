@@ -19,10 +19,10 @@ from pathlib import Path
 import pytest
 
 from conftest import wait_for
-from rig.live import LiveView, viewer_url
-from rig.orchestra import Rig, RigSettings
-from rig.screenshot import SIZE, blank_views, ink, missing
-from rig.view import contents_of
+from rig.viewing.live import LiveView, viewer_url
+from rig.realtime.conductor import Rig, RigSettings
+from rig.viewing.screenshot import SIZE, blank_views, ink, missing
+from rig.viewing.view import contents_of
 
 rr = pytest.importorskip("rerun")
 pytestmark = [pytest.mark.screenshot, pytest.mark.realtime]

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from controllers.gyro_observer import LEARNING, ObserverGains, RbfObserver
-from rig.reproduce import CaseResult, Case, run_case
-from rig.reproduce.gyro import WIDE_PHI, explained_over_time
+from rig.sim.reproduce import CaseResult, Case, run_case
+from rig.sim.reproduce.gyro import WIDE_PHI, explained_over_time
 
 
 def test_the_paper_settings_stay_the_default():

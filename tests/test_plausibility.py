@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from firmware_sim.firmware import DeviceFirmware, FirmwareConfig
+from rig.nodes.device import DeviceFirmware, FirmwareConfig
 from firmware_sim.plausibility import SensorPlausibility
 from firmware_sim.sensor_faults import FaultySensors, SensorFault, SensorFaultKind
 from rig import registry
@@ -22,7 +22,7 @@ def test_jump_and_frozen_values_are_flagged_once_moving():
 
 @pytest.mark.parametrize("device", registry.DEVICES)
 def test_noise_free_closed_loop_raises_no_false_alarm(device):
-    from rig.lockstep import run_lockstep
+    from rig.sim.lockstep import run_lockstep
     r = run_lockstep(device, ticks=3000)
     assert FaultCode.SENSOR not in r.firmware.faults and not r.firmware.fail_safe
 

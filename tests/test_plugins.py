@@ -11,7 +11,7 @@ import pytest
 
 from rig import devices, registry
 from rig.errors import ConfigError
-from rig.lockstep import run_lockstep
+from rig.sim.lockstep import run_lockstep
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "hilrig-example"
 EXAMPLE_SRC = EXAMPLE / "src"

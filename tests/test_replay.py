@@ -12,10 +12,11 @@ import pytest
 
 from conftest import timeout_scale, wait_bus, wait_for
 from rig.cli.main import main
-from rig.lockstep import run_lockstep
+from rig.sim.lockstep import run_lockstep
 from rig.recording import McapRecorder, SignalDecoders
 from rig.recording.reader import Truncation, read_messages
-from rig.replay import read_frames, side_ids
+from rig.registry import side_ids
+from rig.sim.replay import read_frames
 
 
 @pytest.fixture(scope="module")

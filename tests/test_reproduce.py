@@ -13,7 +13,7 @@ from __future__ import annotations
 import pytest
 
 from rig.cli.main import main
-from rig.reproduce import _cell, module, run_cases
+from rig.sim.reproduce import _cell, module, run_cases
 
 # the hydraulic reproduction adds 44 condition-sweep runs, the gyro 13 runs of 30 tau (two minutes)
 DEVICES = (pytest.param("hydraulic", marks=pytest.mark.slow), pytest.param("gyro", marks=pytest.mark.slow),

@@ -16,11 +16,11 @@ import pytest
 from mcap.reader import make_reader
 
 from conftest import timeout_scale, wait_for, wait_frames
-from rig.orchestra import Rig, RigSettings
+from rig.realtime.conductor import Rig, RigSettings
 from rig.protocol import load_database, load_protocol
 from rig.recording.reader import read_messages
-from rig.replay import read_frames, read_skipped, through_controller
-from rig.summary import format_summary
+from rig.sim.replay import read_frames, read_skipped, through_controller
+from rig.realtime.summary import format_summary
 
 rr_chunk = pytest.importorskip("rerun.chunk")
 LAWS = {"hydraulic": "bc-td", "gyro": "rbf-bs", "electrostatic": "blf-of"}
@@ -95,8 +95,8 @@ def test_replay_through_the_same_controller_is_bit_identical(run):
 
 
 def test_view_builds_an_rrd_with_tracking(run, tmp_path):
-    from rig.replay import monitor_series
-    from rig.view import build_rrd
+    from rig.sim.replay import monitor_series
+    from rig.viewing.view import build_rrd
     device, outcome = run
     rrd = tmp_path / "x.rrd"
     written = build_rrd(outcome.settings.path, rrd, monitor=monitor_series(outcome.settings.path))

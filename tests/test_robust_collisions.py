@@ -15,8 +15,8 @@ import pytest
 from rig.bus.embedded.client import stats
 from rig.cli.run import _recording_path
 from rig.errors import BusError, ConfigError
-from rig.orchestra import Rig
-from rig.processes import Child, rig_argv
+from rig.realtime.conductor import Rig
+from rig.realtime.processes import Child, rig_argv
 from robust_helpers import settings
 
 

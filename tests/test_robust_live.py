@@ -6,7 +6,7 @@ import socket
 
 import pytest
 
-from rig import live
+from rig.viewing import live
 from rig.errors import RigError
 from robust_helpers import settings
 
@@ -47,7 +47,7 @@ def test_ensure_viewer_refuses_a_listener_that_is_not_our_viewer(squatter):
 
 @pytest.mark.realtime
 def test_rig_run_view_refuses_the_squatted_port(squatter, tmp_path, monkeypatch):
-    from rig.orchestra import Rig
+    from rig.realtime.conductor import Rig
     monkeypatch.setenv("HILRIG_RUNTIME_DIR", str(tmp_path / "rt"))
     monkeypatch.setattr(live, "DEFAULT_PORT", squatter.getsockname()[1])
     rig = Rig(settings(tmp_path, 2.0, view=True))

@@ -10,9 +10,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from firmware_sim.firmware import DeviceFirmware, FirmwareConfig
+from rig.nodes.device import DeviceFirmware, FirmwareConfig
 from rig import registry
-from rig.control_node import ControllerConfig, ControllerNode
+from rig.nodes.controller import ControllerConfig, ControllerNode
 from rig.errors import ConfigError
 from rig.metrics import RunningIndices, tracking_indices
 

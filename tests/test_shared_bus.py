@@ -6,7 +6,7 @@ import json
 import os
 
 from conftest import wait_bus, wait_frames
-from rig.processes import Child, rig_argv
+from rig.realtime.processes import Child, rig_argv
 from rig.protocol import load_protocol
 
 DEVICES = ("hydraulic", "gyro", "electrostatic")

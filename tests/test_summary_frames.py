@@ -7,8 +7,8 @@ from types import SimpleNamespace
 
 import pytest
 
-from rig.orchestra import Rig, RigSettings, RunOutcome
-from rig.summary import summary_rows
+from rig.realtime.conductor import Rig, RigSettings, RunOutcome
+from rig.realtime.summary import summary_rows
 
 
 def _outcome(on_bus: int, recorded: int) -> RunOutcome:

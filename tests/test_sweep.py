@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rig.sweep import Decimated, frequency_response, linearised_response
+from rig.sim.sweep import Decimated, frequency_response, linearised_response
 
 FREQS = (0.5, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0)
 
@@ -54,6 +54,6 @@ def test_cli_refuses_other_devices_and_a_gains_file_of_another_law(capsys):
 
     assert main(["sweep", "gyro"]) == 2
     assert "servo valve board only" in capsys.readouterr().err
-    pi_file = Path(__file__).parents[1] / "rig/reproduce/gains/hydraulic-pi.toml"
+    pi_file = Path(__file__).parents[1] / "rig/sim/reproduce/gains/hydraulic-pi.toml"
     assert main(["sweep", "hydraulic", "--controller", "bc-td", "--gains", str(pi_file), "--freqs", "1"]) == 2
     assert "is for hydraulic pi, not hydraulic bc-td" in capsys.readouterr().err

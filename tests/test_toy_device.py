@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from rig import devices, registry
-from rig.lockstep import run_lockstep
+from rig.sim.lockstep import run_lockstep
 from rig.metrics import tracking_indices
 
 EXAMPLE_SRC = Path(__file__).resolve().parents[1] / "examples" / "hilrig-example" / "src"
@@ -38,7 +38,7 @@ def test_spec_by_path_registers_the_name(motor):
 
 
 def test_protocol_and_generated_eds(motor):
-    from firmware_sim import od
+    from rig.nodes import od
     from rig.protocol import load_protocol
     proto = load_protocol("motor")
     assert (proto.node_id, proto.sensors.frame_id, proto.command.frame_id) == (4, 0x184, 0x204)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from rig.errors import ConfigError
-from rig.tune import load_gains, population_size, tune, write_gains
+from rig.sim.tune import load_gains, population_size, tune, write_gains
 
 # a small budget on a shortened training task: 10 lockstep runs of 1.2 s each per tuning
 SMALL = {"budget": 10, "duration": 1.2}
@@ -56,14 +56,14 @@ def test_gains_file_round_trip_and_refusals(tmp_path, tuned_pi):
 
 @pytest.mark.slow
 def test_cli_writes_a_gains_file_that_reproduce_takes(tmp_path, monkeypatch, capsys):
-    import rig.tune
+    import rig.sim.tune
     from rig.cli.main import main
 
-    real = rig.tune.tune
-    monkeypatch.setattr(rig.tune, "tune", lambda *a, **k: real(*a, **{**k, "duration": 1.2}))
+    real = rig.sim.tune.tune
+    monkeypatch.setattr(rig.sim.tune, "tune", lambda *a, **k: real(*a, **{**k, "duration": 1.2}))
     out = tmp_path / "pi.toml"
     assert main(["tune", "hydraulic", "--controller", "pi", "--budget", "10", "--out", str(out),
                  "--quiet"]) == 0
     assert "10 evaluations" in capsys.readouterr().out
-    from rig.reproduce.hydraulic import variants
+    from rig.sim.reproduce.hydraulic import variants
     assert variants([out])["pi tuned"] == ("pi", load_gains(out).gains)

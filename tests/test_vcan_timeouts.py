@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from rig.errors import ConfigError
-from rig.timeouts import ENV, scale, scaled
+from rig.realtime.timeouts import ENV, scale, scaled
 
 
 def test_default_is_the_host_speed(monkeypatch):

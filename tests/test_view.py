@@ -12,7 +12,7 @@ import cantools
 import pytest
 
 from rig.recording import McapRecorder, SignalDecoders
-from rig.view import build_rrd
+from rig.viewing.view import build_rrd
 
 rr_chunk = pytest.importorskip("rerun.chunk")
 DBC = Path(__file__).resolve().parents[1] / "rig" / "protocol" / "dbc" / "hydraulic.dbc"

@@ -12,13 +12,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rig.lockstep import run_lockstep
+from rig.sim.lockstep import run_lockstep
 from rig.protocol import load_protocol
 from rig.recording import McapRecorder, SignalDecoders
 from rig.recording.node import e2e_checker
 from rig.recording.timing import PassiveTiming
-from rig.replay import monitor_series
-from rig.view import _load, build_rrd, contents_of, layout
+from rig.sim.replay import monitor_series
+from rig.viewing.view import _load, build_rrd, contents_of, layout
 
 rr = pytest.importorskip("rerun")
 rr_chunk = pytest.importorskip("rerun.chunk")
@@ -81,7 +81,7 @@ def _static_names(rrd: Path) -> dict[str, str]:
 
 def _blueprint_of(rrd: Path, mcaps, **kw):
     """The layout ``build_rrd`` wrote, rebuilt from the same inputs (the .rrd keeps it opaque)."""
-    from rig.view import internal_quantity
+    from rig.viewing.view import internal_quantity
 
     loaded = [_load(m, monitor_series(m)) for m in mcaps]
     devices = {}
@@ -207,7 +207,7 @@ def test_rerun_own_mcap_import_shows_messages_not_plots(tmp_path, recordings):
 def test_the_viewer_draws_every_view(tmp_path, recordings, device):
     """The real viewer, in software under Xvfb: every view of the device tab and of the
     internals tab has data in the shown range and is drawn with something on it."""
-    from rig.screenshot import blank_views, ink, missing, render
+    from rig.viewing.screenshot import blank_views, ink, missing, render
 
     reason = missing()
     if reason:

@@ -1,6 +1,6 @@
 """A generic board whose plant is an FMI 2.0 co-simulation FMU (fmpy).
 
-The firmware around it (:mod:`firmware_sim.firmware`) is the same as every
+The firmware around it (:mod:`rig.nodes.device`) is the same as every
 board's: NMT, watchdog, E2E, fail-safe.  This module only maps the board's
 signals to the FMU's variables: each tick sets the held command inputs,
 advances the FMU by ``dt`` (``fmi2DoStep``) and reads the sensor outputs.

@@ -77,7 +77,7 @@ def _serve(args: argparse.Namespace) -> int:
         Log("bus")("ideal timing: nodes deliver frames directly; the server counts them "
                    "in idle time (SCHED_IDLE)")
         if args.cpu_latency is not None:  # system-wide: it helps the nodes, whoever holds it
-            from rig.realtime import apply_realtime
+            from rig.realtime.sched import apply_realtime
             report = apply_realtime(priority=None, lock_memory=False, freeze_gc=False,
                                     cpu_latency_us=args.cpu_latency)
             Log("bus")(f"real-time: {report.summary()}")

@@ -63,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
         return run_file(args)
     if args.file is not None:
         raise common.ConfigError(f"unexpected argument {args.file}: did you mean `rig campaign run {args.file}`?")
-    from rig.campaign import electrostatic_study, format_rows, realtime_row, run_campaign
+    from rig.sim.faultcampaign import electrostatic_study, format_rows, realtime_row, run_campaign
     if args.study_runs < 0:
         raise common.ConfigError(f"--study-runs must be >= 0, got {args.study_runs}")
     rows = run_campaign(args.device, seed=args.seed, seconds=args.seconds)
@@ -85,8 +85,8 @@ def run(args: argparse.Namespace) -> int:
 
 def run_file(args: argparse.Namespace) -> int:
     """Exit 0 when every run passed, 1 when some failed (the summary says which)."""
-    from rig.campaigns import report, runner
-    from rig.campaigns.spec import load_campaign
+    from rig.sim.campaigns import report, runner
+    from rig.sim.campaigns.spec import load_campaign
     if args.file is None:
         raise common.ConfigError("rig campaign run needs a campaign FILE (see examples/campaigns/)")
     if args.workers is not None and args.scheduler is not None:

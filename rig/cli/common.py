@@ -112,7 +112,7 @@ def check_realtime_args(args: argparse.Namespace) -> None:
 
 
 def apply_realtime_from_args(args: argparse.Namespace, log) -> Any:
-    from rig.realtime import apply_realtime
+    from rig.realtime.sched import apply_realtime
     check_realtime_args(args)
     if args.realtime == "off":
         return None
@@ -175,7 +175,7 @@ def add_fault_flags(parser: argparse.ArgumentParser) -> None:
 
 
 def fault_specs_from_args(args: argparse.Namespace) -> list:
-    from rig.faults import load_fault_file, parse_fault_flag
+    from rig.faults.specs import load_fault_file, parse_fault_flag
     from rig.registry import device_frame_ids
     ids = device_frame_ids()
     specs = [parse_fault_flag(text, ids) for text in getattr(args, "fault", [])]
@@ -185,11 +185,11 @@ def fault_specs_from_args(args: argparse.Namespace) -> list:
 
 
 def wrap_faults(bus, specs: list, seed: int, log):
-    """The bus itself, or a :class:`rig.faultbus.FaultBus` over it when faults are asked for."""
+    """The bus itself, or a :class:`rig.faults.bus.FaultBus` over it when faults are asked for."""
     if not specs:
         return bus, None
-    from rig.faultbus import FaultBus
-    from rig.faults import FaultInjector
+    from rig.faults.bus import FaultBus
+    from rig.faults.specs import FaultInjector
     injector = FaultInjector(specs, seed=seed)
     log(f"injecting {len(specs)} fault(s): " + ", ".join(s.kind.value for s in specs))
     return FaultBus(bus, tx=injector), injector

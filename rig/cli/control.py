@@ -48,10 +48,10 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from rig import registry
-    from rig.control_node import ControllerConfig, ControllerNode
+    from rig.nodes.controller import ControllerConfig, ControllerNode
     from rig.metrics import RunningIndices
-    from rig.runtime import StopFlag, controller_loop
-    from rig.tune import gains_text, resolve_with_gains, tuned_controller
+    from rig.realtime.loops import StopFlag, controller_loop
+    from rig.sim.tune import gains_text, resolve_with_gains, tuned_controller
 
     log = common.Log(f"control {args.device}", args.quiet)
     law, scenario, gains = resolve_with_gains(args.device, args.controller, args.scenario, args.gains)

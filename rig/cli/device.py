@@ -38,9 +38,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from firmware_sim.firmware import DeviceFirmware, FirmwareConfig
+    from rig.nodes.device import DeviceFirmware, FirmwareConfig
     from rig import registry
-    from rig.runtime import StopFlag, device_loop
+    from rig.realtime.loops import StopFlag, device_loop
 
     if args.device == common.FMU_DEVICE:
         if args.map is None:

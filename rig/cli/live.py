@@ -1,6 +1,6 @@
 """``python -m rig.cli.live DEVICE [bus flags] (--connect URL | --save FILE.rrd)``: the live view's process.
 
-``rig run --view`` starts it; it streams what :mod:`rig.live` makes of the bus to a
+``rig run --view`` starts it; it streams what :mod:`rig.viewing.live` makes of the bus to a
 Rerun viewer or an .rrd file.
 """
 
@@ -18,7 +18,7 @@ from rig.lean import keep_mf4_out
 if __name__ == "__main__":  # this process writes no MF4
     keep_mf4_out()
 
-from rig.live import LiveView, stream, viewer_url  # noqa: E402
+from rig.viewing.live import LiveView, stream, viewer_url  # noqa: E402
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -31,9 +31,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rig.replay import (detect_device, onto_bus, read_frames, read_settings, read_skipped,
-                            side_ids, through_controller)
-    from rig.runtime import StopFlag
+    from rig.registry import side_ids
+    from rig.sim.replay import detect_device, onto_bus, read_frames, read_settings, read_skipped, through_controller
+    from rig.realtime.loops import StopFlag
 
     if not args.path.is_file():
         raise common.ConfigError(f"no such recording: {args.path}")

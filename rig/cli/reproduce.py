@@ -24,7 +24,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    "docs/images the README's reproduce-*.png)")
     p.add_argument("--gains", type=Path, action="append", default=[], metavar="FILE",
                    help="a gains file of `rig tune` (repeatable): its law's tuned gains replace the "
-                        "committed ones in rig/reproduce/gains/")
+                        "committed ones in rig/sim/reproduce/gains/")
     p.add_argument("--strict", action="store_true",
                    help="exit 1 when a paper claim does not hold (default: exit 1 only when a claim's "
                         "outcome differs from what this model is documented to show)")
@@ -32,8 +32,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rig.reproduce import module, run_cases
-    from rig.tune import load_gains
+    from rig.sim.reproduce import module, run_cases
+    from rig.sim.tune import load_gains
 
     for path in args.gains:
         load_gains(path)  # a bad file fails before any run

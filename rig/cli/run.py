@@ -120,10 +120,10 @@ def _recording_path(out: Path, device: str, law: str, scenario: str) -> Path:
 
 def run(args: argparse.Namespace) -> int:
     from rig import registry
-    from rig.faults import load_fault_file, parse_fault_flag
-    from rig.orchestra import Rig, RigSettings
-    from rig.summary import format_summary
-    from rig.tune import gains_text, resolve_with_gains
+    from rig.faults.specs import load_fault_file, parse_fault_flag
+    from rig.realtime.conductor import Rig, RigSettings
+    from rig.realtime.summary import format_summary
+    from rig.sim.tune import gains_text, resolve_with_gains
 
     _check_interface(args.interface or os.environ.get("CAN_INTERFACE"))
     law, scenario, gains = resolve_with_gains(args.device, args.controller, args.scenario, args.gains)

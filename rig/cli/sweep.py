@@ -23,9 +23,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from controllers.hydraulic import PAPER_GAINS
     from rig.errors import ConfigError
-    from rig.reproduce import format_table
-    from rig.sweep import frequency_response, linearised_response
-    from rig.tune import load_gains
+    from rig.sim.reproduce import format_table
+    from rig.sim.sweep import frequency_response, linearised_response
+    from rig.sim.tune import load_gains
 
     if args.device != "hydraulic":
         raise ConfigError(f"rig sweep measures the servo valve board only (position in m), not {args.device}")

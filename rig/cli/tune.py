@@ -14,7 +14,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                        description="Tune the law's gains on the device's training task with "
                                    "scipy's differential evolution: every evaluation is a lockstep "
                                    "run through the real frames; the cost, bounds, population and "
-                                   "seed are the same for every law (rig/tune.py). Writes a TOML "
+                                   "seed are the same for every law (rig/sim/tune.py). Writes a TOML "
                                    "gains file that `rig run/control/reproduce --gains` read.")
     common.add_device_argument(p)
     p.add_argument("--controller", required=True, help="the law to tune, e.g. pi or bc-td")
@@ -27,7 +27,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rig.tune import COST_TEXT, gains_text, space, training_scenario, tune, write_gains
+    from rig.sim.tune import COST_TEXT, gains_text, space, training_scenario, tune, write_gains
 
     bounds = space(args.device, args.controller)
     scenario = training_scenario(args.device)

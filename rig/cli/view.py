@@ -29,7 +29,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rig.view import build_rrd, open_viewer
+    from rig.viewing.view import build_rrd, open_viewer
 
     mcaps = args.mcap
     base = mcaps[0] if len(mcaps) == 1 else mcaps[0].with_name(f"{mcaps[0].stem}-vs-{len(mcaps) - 1}.mcap")
@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
                          tooltips=args.screenshot is None)
         print(f"{len(rows)} series, {sum(rows.values())} rows -> {rrd}")
         if args.screenshot is not None:
-            from rig.screenshot import render
+            from rig.viewing.screenshot import render
             print(f"screenshot -> {render(rrd, args.screenshot)}")
         elif args.save is None:
             open_viewer(rrd)
@@ -51,6 +51,6 @@ def run(args: argparse.Namespace) -> int:
 
 def _monitor(mcap: Path):
     """The controller's monitor series, recomputed offline from the recording."""
-    from rig.replay import monitor_series
+    from rig.sim.replay import monitor_series
 
     return monitor_series(mcap)

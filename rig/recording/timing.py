@@ -17,7 +17,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from rig.bus.bitlen import frame_bits, worst_case_bits
-from rig.clock import StatsRing, percentiles_us
+from rig.metrics import StatsRing, percentiles_us
 
 
 @lru_cache(maxsize=512)

@@ -158,7 +158,7 @@ def test_rig_run_on_vcan_prints_the_summary_and_exits_0(runs, device):
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_the_recording_holds_every_frame_candump_saw(runs, device):
-    from rig.replay import read_frames
+    from rig.sim.replay import read_frames
     run = runs[device]
     recorded = Counter((m.arbitration_id, bytes(m.data)) for m in read_frames(run.recording))
     on_bus = Counter((ident, data) for _t, ident, data in run.dump)
@@ -172,7 +172,7 @@ def test_the_recording_holds_every_frame_candump_saw(runs, device):
 @pytest.mark.parametrize("device", DEVICES)
 def test_recorded_timestamps_are_the_kernels(runs, device):
     """SocketCAN stamps a frame once in the kernel: the recorder's and candump's agree."""
-    from rig.replay import read_frames
+    from rig.sim.replay import read_frames
     run = runs[device]
     recorded = sorted(m.timestamp for m in read_frames(run.recording))
     dumped = sorted(t for t, _i, _d in run.dump)
@@ -204,7 +204,7 @@ def test_the_recording_replays_through_the_controller_bit_identically(runs, devi
 
 def test_canplayer_of_an_exported_log_drives_the_controller(runs, tmp_path):
     """``rig export --to x.log`` of the device's frames, played by canplayer, gets commands back."""
-    from rig.replay import side_ids
+    from rig.registry import side_ids
     device = "hydraulic"
     exported = tmp_path / "run.log"
     proc = subprocess.run(_rig("export", str(runs[device].recording), "--to", str(exported),

@@ -1,0 +1,247 @@
+"""Real-time loops: the device on its 1 kHz clock, the controller on its frames.
+
+Both block in ``bus.recv(timeout)`` when idle (the device until its next
+deadline; in the SYNC cycle the controller too, until its next SYNC), so
+neither spins.  Each returns a report (a JSON-able dict) that
+``rig run`` gathers into its summary and the recording's events.
+"""
+
+from __future__ import annotations
+
+import signal
+import time
+from dataclasses import asdict
+from typing import Callable
+
+import can
+
+from rig.nodes.device import DeviceFirmware
+from rig.realtime.clock import TickClock
+from rig.states import TICK_NS, TICK_S
+from rig.metrics import StatsRing, percentiles_us
+from rig.nodes.controller import ControllerNode
+from rig.states import SYNC_COB_ID
+from rig.errors import BusError
+from rig.metrics import RunningIndices
+from rig.realtime.timeouts import scaled
+
+
+class StopFlag:
+    """Set by SIGINT/SIGTERM (or by the caller); checked once per loop turn."""
+
+    def __init__(self) -> None:
+        self.set = False
+        self.reason = ""
+
+    def __call__(self, signum: int, _frame: object) -> None:
+        self.set = True
+        self.reason = signal.Signals(signum).name
+
+    def install(self) -> "StopFlag":
+        signal.signal(signal.SIGINT, self)
+        signal.signal(signal.SIGTERM, self)
+        return self
+
+
+def _send(bus: can.BusABC, msg: can.Message) -> None:
+    try:
+        bus.send(msg)
+    except can.CanError as exc:
+        raise BusError(f"sending 0x{msg.arbitration_id:03X} failed: {exc}") from exc
+
+
+class SyncWatch:
+    """The SYNCs as the board saw them: interval deviations from 1 ms and the cycle's work."""
+
+    def __init__(self) -> None:
+        self.deviation = StatsRing()  # |interval - 1 ms|, ns
+        self.work = StatsRing()
+        self.gaps = 0                 # intervals of 1.5 ms or more (a SYNC late or missing)
+        self._last: int | None = None
+
+    def seen(self, t_ns: int, work_ns: int) -> None:
+        if self._last is not None:
+            interval = t_ns - self._last
+            self.deviation.add(abs(interval - TICK_NS))
+            self.gaps += interval >= 1.5 * TICK_NS
+        self._last = t_ns
+        self.work.add(work_ns)
+
+    def report(self) -> dict:
+        d50, d99, dmax = percentiles_us(self.deviation.values_us(), (50, 99, 100))
+        w50, w99 = percentiles_us(self.work.values_us(), (50, 99))
+        return {"syncs": len(self.work), "deviation_p50_us": d50, "deviation_p99_us": d99,
+                "deviation_max_us": dmax, "gaps": self.gaps, "work_p50_us": w50, "work_p99_us": w99}
+
+
+def device_loop(bus: can.BusABC, fw: DeviceFirmware, *, duration_s: float | None,
+                stop: StopFlag, on_event: Callable[[str], None] | None = None,
+                clock: TickClock | None = None) -> dict:
+    """Run the board's firmware at 1 kHz until ``duration_s`` or a stop.
+
+    The 1 ms clock ticks the firmware; a received frame is taken at once and
+    what it made (a SYNC's TPDO, an SDO reply) is sent at once.
+    """
+    clock = clock or TickClock(1_000_000)
+    max_ticks = None if duration_s is None else int(round(duration_s * 1000))
+    seen_events = 0
+    syncs = SyncWatch()
+
+    def take(msg: can.Message) -> None:
+        if msg.arbitration_id == SYNC_COB_ID and not msg.is_extended_id:
+            t_ns = time.perf_counter_ns()
+            fw.on_message(msg)
+            syncs.seen(t_ns, time.perf_counter_ns() - t_ns)
+        else:
+            fw.on_message(msg)
+        for frame in fw.drain():
+            _send(bus, frame)
+    clock.start()
+    waited = True
+    while not stop.set:
+        wait = clock.remaining_s()
+        if wait > 0:
+            waited = True
+            msg = bus.recv(timeout=wait)
+            if msg is not None:
+                take(msg)
+            continue
+        if not waited:  # behind schedule (a slow machine): frames that arrived still count
+            while (msg := bus.recv(timeout=0)) is not None:
+                take(msg)
+        waited = False
+        clock.begin_tick()
+        for frame in fw.tick():
+            _send(bus, frame)
+        clock.end_tick()
+        if on_event is not None and len(fw.events) > seen_events:
+            for _tick, text in fw.events[seen_events:]:
+                on_event(text)
+            seen_events = len(fw.events)
+        if max_ticks is not None and clock.k >= max_ticks:
+            break
+    return {"role": "device", "device": fw.device.name, "node_id": fw.node_id,
+            "stopped_by": stop.reason or "duration", "timing": clock.stats().as_dict(),
+            "cycle": "sync" if fw.sync_mode else "device", "sync": syncs.report(),
+            "counters": asdict(fw.counters), "final_state": fw.status_values(),
+            "events": [f"tick {k}: {text}" for k, text in fw.events[-200:]]}
+
+
+def bus_age_s(timestamp: float) -> float:
+    """Seconds since a frame's bus timestamp: epoch seconds (python-can) or CLOCK_MONOTONIC."""
+    return (time.time() if timestamp > 1e9 else time.monotonic()) - timestamp
+
+
+SKIPPED_KEEP = 5000  # skipped sensor frames whose timestamps the report lists (for replay)
+
+
+def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float | None,
+                    stop: StopFlag, indices: RunningIndices | None = None,
+                    on_event: Callable[[str], None] | None = None,
+                    first_frame_timeout_s: float = 15.0, max_age_s: float = TICK_S) -> dict:
+    """Answer the newest sensor frame with a command for ``duration_s`` (wall) or until a stop.
+
+    Latest-value semantics, as a CAN controller's receive mailbox: on a sensor
+    frame the queue is drained without waiting; only the newest sensor frame is
+    answered, the others (and one older than ``max_age_s`` by its bus
+    timestamp) are taken unanswered and counted as skipped.  Other frames
+    (heartbeat, status, EMCY) all reach the node.
+
+    The duration counts from the first sensor frame, so a device that starts
+    later does not shorten the run; none within ``first_frame_timeout_s`` ends
+    it.  Records the compute latency (frame received to command sent) and feeds
+    the law's monitor values to ``indices``.  In the SYNC cycle it sends SYNC on
+    a 1 kHz clock of its own, waiting for frames in between.  A failed SDO
+    configuration (the node as master) ends the run.
+    """
+    first_frame_timeout_s = scaled(first_frame_timeout_s)
+    max_age_s = scaled(max_age_s)  # a slower machine takes longer from the kernel's stamp to here
+    compute = StatsRing()
+    skipped_at: list[float] = []  # bus timestamps of skipped sensor frames (the first SKIPPED_KEEP)
+    answered_age_max = 0.0
+    sync_clock = TickClock(1_000_000) if node.config.cycle == "sync" else None
+    for frame in node.start():
+        _send(bus, frame)
+    if sync_clock is not None:
+        sync_clock.start()
+    t_open = time.perf_counter()
+    t_start: float | None = None
+    seen_events = 0
+    sensors_id = node.proto.sensors.frame_id
+
+    def take(msg: can.Message) -> None:
+        for reply in node.on_message(msg, now=time.perf_counter()):
+            _send(bus, reply)
+
+    def skip(msg: can.Message) -> None:
+        node.on_message(msg, now=time.perf_counter(), answer=False)
+        if len(skipped_at) < SKIPPED_KEEP:
+            skipped_at.append(msg.timestamp)
+
+    while not stop.set:
+        now = time.perf_counter()
+        if t_start is None:
+            if now - t_open >= first_frame_timeout_s:
+                stop.reason = f"no sensor frame within {first_frame_timeout_s:g} s"
+                break
+        elif duration_s is not None and now - t_start >= duration_s:
+            break
+        if node.config_error:
+            stop.reason = node.config_error
+            break
+        timeout = 0.05
+        if sync_clock is not None:
+            timeout = sync_clock.remaining_s()
+            if timeout <= 0:
+                sync_clock.begin_tick()
+                _send(bus, node.sync())
+                sync_clock.end_tick()
+                continue
+            timeout = min(timeout, 0.05)
+        msg = bus.recv(timeout=timeout)
+        if msg is not None and msg.arbitration_id != sensors_id:
+            take(msg)
+        elif msg is not None:
+            while (nxt := bus.recv(timeout=0)) is not None:  # the mailbox: keep the newest sample
+                if nxt.arbitration_id == sensors_id:
+                    skip(msg)
+                    msg = nxt
+                else:
+                    take(nxt)
+            t_rx = time.perf_counter_ns()
+            age = bus_age_s(msg.timestamp)
+            if age > max_age_s:
+                skip(msg)  # never command for a sample older than one period
+            else:
+                k_before = node.k
+                replies = node.on_message(msg, now=t_rx / 1e9)
+                for reply in replies:
+                    _send(bus, reply)
+                if replies:
+                    if t_start is None:
+                        t_start = t_rx / 1e9
+                    compute.add(time.perf_counter_ns() - t_rx)
+                    answered_age_max = max(answered_age_max, age)
+                    if indices is not None and node.k != k_before:
+                        indices.add(node.k, node.controller.monitor(), node.last_command or {})
+        for frame in node.poll(time.perf_counter()):
+            _send(bus, frame)
+        if on_event is not None and len(node.events) > seen_events:
+            for _t, text in node.events[seen_events:]:
+                on_event(text)
+            seen_events = len(node.events)
+    for frame in node.stop():
+        try:
+            _send(bus, frame)
+        except BusError:
+            break  # the bus went away first: the device's watchdog takes over
+    c50, c99, cmax = percentiles_us(compute.values_us(), (50, 99, 100))
+    counters = asdict(node.counters)
+    counters["emcy"] = counters["emcy"][-50:]
+    return {"role": "controller", "device": node.device_name, "stopped_by": stop.reason or "duration",
+            "compute_us": {"p50": c50, "p99": c99, "max": cmax, "n": len(compute)},
+            "answered_age_max_us": answered_age_max * 1e6, "max_age_us": max_age_s * 1e6,
+            "skipped_timestamps": skipped_at, "cycle": node.config.cycle,
+            "sync_timing": sync_clock.stats().as_dict() if sync_clock is not None else None,
+            "sdo_readback": node.readback, "config_error": node.config_error,
+            "counters": counters, "events": [text for _t, text in node.events[-200:]]}

@@ -1,0 +1,102 @@
+"""The end-of-run summary table of ``rig run``."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from rig.realtime.conductor import RunOutcome
+
+
+def _get(d: Any, *keys: str, default: Any = None) -> Any:
+    for key in keys:
+        if not isinstance(d, dict) or key not in d:
+            return default
+        d = d[key]
+    return d
+
+
+def _fmt(value: Any, unit: str = "", digits: int = 4) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.{digits}g}{unit}"
+    return f"{value}{unit}"
+
+
+def summary_rows(o: RunOutcome) -> list[tuple[str, str]]:
+    s = o.settings
+    dev, ctl, rec = (o.reports.get(n, {}) for n in ("device", "controller", "recorder"))
+    rows: list[tuple[str, str]] = []
+    indices = ctl.get("indices") or {}
+    if indices:
+        rows.append(("tracking", "  ".join(f"{k} {_fmt(v)}" for k, v in indices.items())))
+    t = dev.get("timing") or {}
+    if t:
+        rows.append(("tick lateness", f"p50 {_fmt(t.get('late_p50_us'), ' us', 3)}  p99 "
+                     f"{_fmt(t.get('late_p99_us'), ' us', 3)}  p99.9 {_fmt(t.get('late_p999_us'), ' us', 3)}  "
+                     f"max {_fmt(t.get('late_max_us'), ' us', 3)}  ({t.get('ticks')} ticks)"))
+        rows.append(("device work/tick", f"p50 {_fmt(t.get('work_p50_us'), ' us', 3)}  "
+                     f"p99 {_fmt(t.get('work_p99_us'), ' us', 3)}"))
+    sy = dev.get("sync") or {}
+    if dev.get("cycle") == "sync" or sy.get("syncs"):
+        rows.append(("cycle", f"{dev.get('cycle', '?')} (SYNCs seen by the board {sy.get('syncs', 0)})"))
+        rows.append(("SYNC jitter", f"interval deviation from 1 ms p50 {_fmt(sy.get('deviation_p50_us'), ' us', 3)}  "
+                     f"p99 {_fmt(sy.get('deviation_p99_us'), ' us', 3)}  "
+                     f"max {_fmt(sy.get('deviation_max_us'), ' us', 3)}  (gaps >= 1.5 ms: {sy.get('gaps', 0)})"))
+        rows.append(("device work/SYNC", f"p50 {_fmt(sy.get('work_p50_us'), ' us', 3)}  "
+                     f"p99 {_fmt(sy.get('work_p99_us'), ' us', 3)}"))
+    rt = next((r for r in rec.get("timing", ()) if r.get("device") == s.device), {})
+    if rt:
+        rows.append(("round trip", f"sensor->command on the bus p50 {_fmt(rt.get('round_trip_p50_us'), ' us', 3)}  "
+                     f"p99 {_fmt(rt.get('round_trip_p99_us'), ' us', 3)}  "
+                     f"max {_fmt(rt.get('round_trip_max_us'), ' us', 3)}"))
+    if ctl.get("sdo_readback"):
+        rows.append(("SDO configuration", "read back " + ", ".join(
+            f"{k}={v}" for k, v in ctl["sdo_readback"].items())
+            + (f"  FAILED: {ctl['config_error']}" if ctl.get("config_error") else "")))
+    c = ctl.get("compute_us") or {}
+    if c:
+        rows.append(("controller compute", f"p50 {_fmt(c.get('p50'), ' us', 3)}  p99 {_fmt(c.get('p99'), ' us', 3)}"))
+    dc = dev.get("counters") or {}
+    if dc:
+        ticks = max(int(t.get("ticks") or 0), 1)
+        misses = dc.get("deadline_misses", 0)
+        rows.append(("deadline misses", f"{misses} ({misses / ticks * 1e5:.0f} per 1e5 ticks)"))
+        rows.append(("watchdog", f"trips {dc.get('watchdog_trips', 0)}, EMCY sent {dc.get('emcy_sent', 0)}"))
+        rows.append(("E2E at device", f"command errors {dc.get('e2e_errors', 0)}, lost {dc.get('e2e_lost', 0)}, "
+                     f"bad frames {dc.get('bad_frames', 0)}"))
+    cc = ctl.get("counters") or {}
+    if cc:
+        rows.append(("E2E at controller", f"sensor ok {cc.get('sensor_ok', 0)}, lost {cc.get('sensor_lost', 0)}, "
+                     f"repeated {cc.get('sensor_repeated', 0)}, CRC errors {cc.get('sensor_crc_errors', 0)}, "
+                     f"heartbeat timeouts {cc.get('heartbeat_timeouts', 0)}"))
+        if cc.get("sensor_skipped"):
+            rows.append(("stale sensor frames", f"skipped {cc['sensor_skipped']} (no command for a sample "
+                         f"older than {_fmt(ctl.get('max_age_us'), ' us', 3)} or superseded)"))
+    b = o.bus_stats or {}
+    if b:
+        rows.append(("bus load", f"mean {_fmt(b.get('load_total'), '', 3)}  last {b.get('window_s', 1):g} s {_fmt(b.get('load_window'), '', 3)}  "
+                     f"({b.get('timing', '?')} timing, {b.get('bitrate', '?')} bit/s)"))
+    on_bus = b.get("frames")
+    recorded = rec.get("frames_written")
+    if on_bus is not None or recorded is not None:
+        verdict = "" if on_bus is None or recorded is None else (
+            "  (all recorded)" if on_bus == recorded else f"  ({on_bus - recorded} NOT recorded)"
+            if on_bus > recorded else f"  (all recorded, and {recorded - on_bus} sent after the bus's count)")
+        rows.append(("frames", f"on the bus {_fmt(on_bus)}, recorded {_fmt(recorded)}{verdict}"))
+    rows.append(("recording", str(s.path)))
+    return rows
+
+
+def format_summary(o: RunOutcome) -> str:
+    s = o.settings
+    head = (f"hilrig run: {s.device}, controller {s.law}, scenario {s.scenario}, "
+            f"{s.duration_s:g} s ({o.wall_s:.1f} s wall)")
+    rows = summary_rows(o)
+    width = max(len(k) for k, _ in rows)
+    lines = [head, "-" * len(head)] + [f"{k:<{width}}  {v}" for k, v in rows]
+    for n in o.notes:
+        lines.append(f"note: {n}")
+    for p in o.problems:
+        lines.append(f"problem: {p}")
+    return "\n".join(lines)
