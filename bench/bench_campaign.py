@@ -24,9 +24,9 @@ from pathlib import Path
 import common  # noqa: F401  (puts the checkout on sys.path)
 
 from rig import registry  # noqa: E402
-from rig.campaigns import runner  # noqa: E402
-from rig.campaigns.spec import load_campaign, parse_campaign  # noqa: E402
-from rig.lockstep import run_lockstep  # noqa: E402
+from rig.sim.campaigns import runner  # noqa: E402
+from rig.sim.campaigns.spec import load_campaign, parse_campaign  # noqa: E402
+from rig.sim.lockstep import run_lockstep  # noqa: E402
 from rig.protocol.e2e import E2EReceiver  # noqa: E402
 
 STUDY = Path(__file__).resolve().parents[1] / "examples" / "campaigns" / "electrostatic-study.toml"

@@ -7,7 +7,7 @@ rounds; every round runs all of them one after the other (order rotated per
 round), each in a fresh process, so drifting noise hits all alike. Figures are
 medians over rounds; the ratio is the median of the per-round ratios.
 
-- ``clock``: :class:`rig.clock.TickClock` (absolute deadlines, sleep to each,
+- ``clock``: :class:`rig.realtime.clock.TickClock` (absolute deadlines, sleep to each,
   the wake-up advanced by the least wake-up latency it measured; its
   ``|wake-ups|`` view counts early starts as much as late ones);
 - ``clock-plain``: the same clock with ``wake_advance=False``;
@@ -18,7 +18,7 @@ medians over rounds; the ratio is the median of the per-round ratios.
   (``/dev/cpu_dma_latency``): idle CPUs poll rather than halt, so its timer
   wakes it at once.  ``cyclictest --laptop`` runs it without that request.
 
-The Python loops run with :func:`rig.realtime.apply_realtime` at SCHED_FIFO
+The Python loops run with :func:`rig.realtime.sched.apply_realtime` at SCHED_FIFO
 priority 90 (cyclictest's) and again without SCHED_FIFO (timer slack, locked
 memory and frozen GC kept); ``+QoS`` rows also hold cyclictest's 0 us latency
 target, so they stand on its footing and are compared with it, the others
@@ -41,8 +41,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import common as bc  # noqa: E402
-from rig.clock import TickClock  # noqa: E402
-from rig.realtime import apply_realtime  # noqa: E402
+from rig.realtime.clock import TickClock  # noqa: E402
+from rig.realtime.sched import apply_realtime  # noqa: E402
 
 PERIOD_NS = 1_000_000
 FIFO_PRIORITY = 90  # cyclictest's -p 90: the same footing

@@ -6,7 +6,7 @@ Per timing (embedded bus ``ideal``, then ``bitrate`` at 1 Mbit/s), each round
 runs, in an order rotated per round, each contestant for ``--seconds/--rounds``:
 
 - ``floor``: two processes over a Unix socket pair (``multiprocessing.Pipe``):
-  a :class:`rig.clock.TickClock` ticker sends a record each tick, an echo sends
+  a :class:`rig.realtime.clock.TickClock` ticker sends a record each tick, an echo sends
   it back; no bus, no codec, no law;
 - ``naive``: two processes over the embedded bus, cantools' generic
   ``encode_message``/``decode_message`` per frame (the hydraulic DBC), the
@@ -60,7 +60,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import common as bc  # noqa: E402
 from rig.bus.embedded import wire  # noqa: E402
-from rig.clock import StatsRing, TickClock, percentiles_us  # noqa: E402
+from rig.realtime.clock import TickClock  # noqa: E402
+from rig.metrics import StatsRing, percentiles_us  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 DEVICES = ("hydraulic", "gyro", "electrostatic")
@@ -79,7 +80,7 @@ SETTLE_S = 2.0  # CPU is counted from this long after a process appears (imports
 
 def _rt(priority: int, realtime: bool) -> None:
     if realtime:
-        from rig.realtime import apply_realtime
+        from rig.realtime.sched import apply_realtime
         apply_realtime(priority=priority)  # the device's and controller's priorities in rig run
 
 
@@ -237,7 +238,7 @@ def _sdo_master(channel: str, device: str, fifo: bool, stop, out) -> None:
     """Upload 0x1001 and 0x1018.1-4 (in turn) every ``SDO_PERIOD_S`` until ``stop`` or the bus ends."""
     import logging
     import canopen
-    from firmware_sim import od as board_od
+    from rig.nodes import od as board_od
     from rig.bus.embedded.wire import channel_in_use
     from rig.protocol import DEFAULT_NODE_IDS
     # the bus ending under the notifier's thread is this process's expected end, not an error

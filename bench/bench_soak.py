@@ -25,7 +25,7 @@ import psutil
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from rig.bus.embedded.client import stats  # noqa: E402
 from rig.errors import BusError  # noqa: E402
-from rig.processes import Child, rig_argv  # noqa: E402
+from rig.realtime.processes import Child, rig_argv  # noqa: E402
 from rig.registry import DEVICES  # noqa: E402
 
 GROWTH_MB = 20.0

@@ -41,7 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common as bc  # noqa: E402
 from rig.bus.embedded.client import stats  # noqa: E402
 from rig.errors import BusError  # noqa: E402
-from rig.processes import rig_argv  # noqa: E402
+from rig.realtime.processes import rig_argv  # noqa: E402
 from rig.protocol import load_protocol  # noqa: E402
 from rig.recording.reader import read_messages  # noqa: E402
 from rig.states import FaultCode  # noqa: E402

@@ -19,7 +19,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import load_text, table  # noqa: E402
-from rig.tune import closed_loop, tune  # noqa: E402
+from rig.sim.tune import closed_loop, tune  # noqa: E402
 
 
 def main() -> int:

@@ -31,7 +31,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout
 
-from rig.clock import percentiles_us  # noqa: E402
+from rig.metrics import percentiles_us  # noqa: E402
 
 PING, PONG, BYE = 0x100, 0x101, 0x1FF
 

@@ -17,7 +17,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout
 
-from rig.clock import percentiles_us  # noqa: E402
+from rig.metrics import percentiles_us  # noqa: E402
 
 T = TypeVar("T")
 LATE_QS = (50.0, 99.0, 99.9, 100.0)
