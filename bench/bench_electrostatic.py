@@ -20,9 +20,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from scipy.integrate import solve_ivp  # noqa: E402
 
 from controllers.electrostatic import LAWS, Controller  # noqa: E402
-from firmware_sim.devices.electrostatic import Device, DeviceOptions  # noqa: E402
-from firmware_sim.params.electrostatic import NOMINAL  # noqa: E402
-from firmware_sim.plants.electrostatic import dynamics  # noqa: E402
+from firmware_sim.electrostatic.board import Device, DeviceOptions  # noqa: E402
+from firmware_sim.electrostatic.params import NOMINAL  # noqa: E402
+from firmware_sim.electrostatic.plant import dynamics  # noqa: E402
 
 
 def record(law: str, ticks: int) -> tuple[list[dict[str, float]], list[dict[str, float]], list[list[float]]]:

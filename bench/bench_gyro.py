@@ -22,8 +22,8 @@ if __package__ in (None, ""):   # run as a script: make the repository importabl
 from scipy.integrate import solve_ivp  # noqa: E402
 
 from controllers.gyro import LAWS, Controller  # noqa: E402
-from firmware_sim.devices.gyro import Device, DeviceOptions  # noqa: E402
-from firmware_sim.plants.gyro import dynamics  # noqa: E402
+from firmware_sim.gyro.board import Device, DeviceOptions  # noqa: E402
+from firmware_sim.gyro.plant import dynamics  # noqa: E402
 
 PERIOD_US = 1000.0
 

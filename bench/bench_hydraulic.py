@@ -23,8 +23,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from scipy.integrate import solve_ivp  # noqa: E402
 
 from controllers.hydraulic import LAWS, Controller  # noqa: E402
-from firmware_sim.devices.hydraulic import Device  # noqa: E402
-from firmware_sim.plants.hydraulic import dynamics  # noqa: E402
+from firmware_sim.hydraulic.board import Device  # noqa: E402
+from firmware_sim.hydraulic.plant import dynamics  # noqa: E402
 
 PERIOD_US = 1000.0
 

@@ -44,7 +44,7 @@ def decoders() -> tuple[SignalDecoders, str]:
     try:
         return SignalDecoders.for_devices(DEFAULT_NODES), "rig.protocol"
     except ImportError:
-        parts = [SignalDecoders.from_dbc(d, ROOT / "rig" / "protocol" / "dbc" / f"{d}.dbc")
+        parts = [SignalDecoders.from_dbc(d, ROOT / "firmware_sim" / d / f"{d}.dbc")
                  for d in DEFAULT_NODES]
         return SignalDecoders([e for p in parts for e in p.entries()]), "cantools (DBC)"
 

@@ -41,7 +41,8 @@ CONTROLLER_GROUP = "hilrig.controllers"
 log = logging.getLogger(__name__)
 ENV = "HILRIG_DEVICES"  # comma-separated ``module:attr`` device specs loaded by path
 
-_PROTOCOL_DIR = Path(__file__).resolve().parent / "protocol"
+# the built-in boards' folders (firmware_sim/<device>/), found without importing firmware_sim
+_BOARDS_DIR = Path(__file__).resolve().parents[1] / "firmware_sim"
 
 
 @dataclass(frozen=True)
@@ -150,10 +151,13 @@ def load_object(ref: Any, what: str) -> Any:
 
 def _builtin(name: str, node_id: int, product_code: int, tracking: tuple[Axis, ...], units: str,
              plant: str, description: str, **extra: Any) -> DeviceSpec:
-    return DeviceSpec(name=name, node_id=node_id, dbc=_PROTOCOL_DIR / "dbc" / f"{name}.dbc",
-                      eds=_PROTOCOL_DIR / "eds" / f"{name}.eds", board=f"firmware_sim.devices.{name}",
-                      controllers=f"controllers.{name}", plant=f"firmware_sim.plants.{name}:{plant}",
-                      params=f"firmware_sim.params.{name}:NOMINAL", tracking=tracking, units=units,
+    # one folder per board: firmware_sim/<name>/ holds board.py, plant.py, params.py, the DBC and the EDS;
+    # its laws are controllers/<name>/
+    folder = _BOARDS_DIR / name
+    return DeviceSpec(name=name, node_id=node_id, dbc=folder / f"{name}.dbc", eds=folder / f"{name}.eds",
+                      board=f"firmware_sim.{name}.board", controllers=f"controllers.{name}",
+                      plant=f"firmware_sim.{name}.plant:{plant}", params=f"firmware_sim.{name}.params:NOMINAL",
+                      tracking=tracking, units=units,
                       product_code=product_code, reproduce=f"rig.sim.reproduce.{name}",
                       description=description, **extra)
 

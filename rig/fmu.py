@@ -45,7 +45,7 @@ _FAULT_TABLE = ('7 "SensorFault" 6 "E2EErrors" 5 "CommandOutOfRange" 4 "OverPres
 
 
 def _channels(tables: Any, what: str, command: bool) -> tuple:
-    from firmware_sim.devices.fmu import Channel
+    from firmware_sim.fmu.board import Channel
     if not isinstance(tables, list) or not tables:
         raise ConfigError(f"the map needs [[{what}]] tables")
     if len(tables) > MAX_SIGNALS:
@@ -180,7 +180,7 @@ def _laws_module(cfg: Any, doc: Mapping[str, Any]) -> SimpleNamespace:
 
 def load_map(map_path: str | os.PathLike, fmu: str | os.PathLike | None = None) -> devices.DeviceSpec:
     """The DeviceSpec of an FMU board from its map file (and the FMU, if not named in the map)."""
-    from firmware_sim.devices import fmu as board_mod
+    from firmware_sim.fmu import board as board_mod
 
     map_path = Path(map_path)
     try:

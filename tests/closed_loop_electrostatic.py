@@ -1,6 +1,6 @@
 """Closed loop without a bus: the electrostatic Device and a Controller stepped tick by tick.
 
-Sensor and command values are quantised to the DBC's LSBs (rig/protocol/dbc/electrostatic.dbc),
+Sensor and command values are quantised to the DBC's LSBs (firmware_sim/electrostatic/electrostatic.dbc),
 as the codec would.  ``python tests/closed_loop_electrostatic.py`` prints the paper-style table.
 """
 
@@ -16,7 +16,7 @@ if __package__ in (None, ""):  # run as a script from anywhere
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from controllers.electrostatic import SCENARIOS, Controller
-from firmware_sim.devices.electrostatic import Device, DeviceOptions
+from firmware_sim.electrostatic.board import Device, DeviceOptions
 
 # DBC LSBs (checked against the DBC by tests/test_law_electrostatic.py)
 LSB = {"Gap": 1e-10, "Velocity": 2e-5, "Va": 0.0003125, "Vb": 0.0003125}

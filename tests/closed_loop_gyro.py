@@ -17,8 +17,8 @@ if __package__ in (None, ""):   # run as a script: make the repository importabl
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from controllers.gyro import SCENARIOS, Controller  # noqa: E402
-from firmware_sim.devices.gyro import Device, DeviceOptions  # noqa: E402
-from firmware_sim.params.gyro import NOMINAL  # noqa: E402
+from firmware_sim.gyro.board import Device, DeviceOptions  # noqa: E402
+from firmware_sim.gyro.params import NOMINAL  # noqa: E402
 
 POS_LSB, FORCE_LSB = NOMINAL.pos_lsb, NOMINAL.force_lsb
 

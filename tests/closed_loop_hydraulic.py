@@ -18,7 +18,7 @@ from typing import Any, Mapping
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from controllers.hydraulic import SCENARIOS, Controller, indices  # noqa: E402
-from firmware_sim.devices.hydraulic import Device, DeviceOptions  # noqa: E402
+from firmware_sim.hydraulic.board import Device, DeviceOptions  # noqa: E402
 
 POS_LSB = 0.1 / 65535
 P_LSB = 4e6 / 4095

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from firmware_sim.devices.electrostatic import Device, DeviceOptions
-from firmware_sim.params.electrostatic import NOMINAL
+from firmware_sim.electrostatic.board import Device, DeviceOptions
+from firmware_sim.electrostatic.params import NOMINAL
 from rig.errors import ConfigError
 
 

@@ -9,8 +9,8 @@ from dataclasses import asdict
 
 import pytest
 
-from firmware_sim.devices.gyro import Device, DeviceOptions
-from firmware_sim.params.gyro import NOMINAL, SPREAD_FIELDS
+from firmware_sim.gyro.board import Device, DeviceOptions
+from firmware_sim.gyro.params import NOMINAL, SPREAD_FIELDS
 from rig.errors import ConfigError, FrameError
 
 

@@ -7,8 +7,8 @@ from dataclasses import asdict
 
 import pytest
 
-from firmware_sim.devices.hydraulic import FAULT_END_STOP, FAULT_OVER_PRESSURE, Device, DeviceOptions
-from firmware_sim.params.hydraulic import BETA_SIM, NOMINAL
+from firmware_sim.hydraulic.board import FAULT_END_STOP, FAULT_OVER_PRESSURE, Device, DeviceOptions
+from firmware_sim.hydraulic.params import BETA_SIM, NOMINAL
 from rig.errors import ConfigError, FrameError
 
 

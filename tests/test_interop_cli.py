@@ -32,7 +32,7 @@ from conftest import ROOT, wait_for
 pytestmark = [pytest.mark.realtime,
               pytest.mark.skipif(not direct.available(), reason="no named pipes here")]
 
-DBC = ROOT / "rig" / "protocol" / "dbc" / "hydraulic.dbc"
+DBC = ROOT / "firmware_sim" / "hydraulic" / "hydraulic.dbc"
 SENSORS = load_protocol("hydraulic").sensors  # 0x181 HYD_Sensors: Position, P1, P2
 
 

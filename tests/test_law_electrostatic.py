@@ -10,13 +10,13 @@ import pytest
 from hypothesis import given, strategies as st
 
 from controllers.electrostatic import (B0, DT, LAWS, SCENARIOS, V_MAX, Controller, allocate, limits)
-from controllers.electrostatic_laws import Barrier
-from firmware_sim.devices.electrostatic import Device
-from firmware_sim.params.electrostatic import NOMINAL
-from firmware_sim.plants.electrostatic import dynamics
+from controllers.electrostatic.laws import Barrier
+from firmware_sim.electrostatic.board import Device
+from firmware_sim.electrostatic.params import NOMINAL
+from firmware_sim.electrostatic.plant import dynamics
 from tests.closed_loop_electrostatic import LSB, run
 
-DBC = Path(__file__).resolve().parents[1] / "rig" / "protocol" / "dbc" / "electrostatic.dbc"
+DBC = Path(__file__).resolve().parents[1] / "firmware_sim" / "electrostatic" / "electrostatic.dbc"
 
 
 def blf(z: float, ka: float, kb: float) -> float:

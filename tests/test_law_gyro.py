@@ -10,10 +10,10 @@ import scipy.linalg
 
 from closed_loop_gyro import run
 from controllers import gyro
-from controllers.gyro_observer import (NOMINAL_C, NOMINAL_K, ObserverGains, RbfObserver,
+from controllers.gyro.observer import (NOMINAL_C, NOMINAL_K, ObserverGains, RbfObserver,
                                        expm, model_matrix)
-from firmware_sim.params.gyro import NOMINAL
-from firmware_sim.plants.gyro import make_stepper
+from firmware_sim.gyro.params import NOMINAL
+from firmware_sim.gyro.plant import make_stepper
 
 DURATION = 20.0   # model units: the a1 = a2 = 5 transient (rate ~5) is gone after the first half
 

@@ -9,8 +9,8 @@ import pytest
 
 from controllers.hydraulic import (DEFAULT_LAW, DEFAULT_SCENARIO, FRICTION, LAWS, SCENARIOS, Controller,
                                    indices)
-from controllers.hydraulic_laws import PI, BackwardDifference, PlantModel, TrackingDifferentiator
-from firmware_sim.params.hydraulic import FC_REC, NOMINAL
+from controllers.hydraulic.laws import PI, BackwardDifference, PlantModel, TrackingDifferentiator
+from firmware_sim.hydraulic.params import FC_REC, NOMINAL
 from tests.closed_loop_hydraulic import run, table
 
 SENSORS = {"Position": 0.055, "P1": 6.09e5, "P2": 9.95e5}

@@ -30,8 +30,8 @@ def _lint(root: Path) -> subprocess.CompletedProcess:
 
 @pytest.mark.parametrize("module, line, contract", [
     ("rig/protocol/codec.py", "import rig.sim.lockstep", "the rig's layers"),
-    ("firmware_sim/devices/hydraulic.py", "import rig.protocol", "boards know the shared vocabulary"),
-    ("controllers/hydraulic_laws.py", "import rig.errors", "controllers are laws"),
+    ("firmware_sim/hydraulic/board.py", "import rig.protocol", "boards know the shared vocabulary"),
+    ("controllers/hydraulic/laws.py", "import rig.errors", "controllers are laws"),
 ])
 def test_a_wrong_import_breaks_a_contract(tmp_path, module, line, contract):
     # the contracts can fail: the same tree with one upward import added

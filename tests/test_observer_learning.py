@@ -1,11 +1,11 @@
-"""The gyroscope's neural observer as an option that learns f_m (controllers/gyro_observer.py LEARNING)."""
+"""The gyroscope's neural observer as an option that learns f_m (controllers/gyro/observer.py LEARNING)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from controllers.gyro_observer import LEARNING, ObserverGains, RbfObserver
+from controllers.gyro.observer import LEARNING, ObserverGains, RbfObserver
 from rig.sim.reproduce import CaseResult, Case, run_case
 from rig.sim.reproduce.gyro import WIDE_PHI, explained_over_time
 

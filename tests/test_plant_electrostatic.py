@@ -9,9 +9,9 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from controllers.electrostatic import Controller
-from firmware_sim.devices.electrostatic import Device
-from firmware_sim.params.electrostatic import NOMINAL, SPREAD_FIELDS
-from firmware_sim.plants.electrostatic import Coefficients, Stepper, dynamics
+from firmware_sim.electrostatic.board import Device
+from firmware_sim.electrostatic.params import NOMINAL, SPREAD_FIELDS
+from firmware_sim.electrostatic.plant import Coefficients, Stepper, dynamics
 
 
 def scripted_voltages() -> list[tuple[float, float]]:

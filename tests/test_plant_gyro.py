@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from firmware_sim.params.gyro import NOMINAL, GyroParams
-from firmware_sim.plants.gyro import dynamics, make_stepper, saturate
+from firmware_sim.gyro.params import NOMINAL, GyroParams
+from firmware_sim.gyro.plant import dynamics, make_stepper, saturate
 
 H = NOMINAL.dtau
 

@@ -11,8 +11,8 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
-from firmware_sim.params.hydraulic import BETA_SIM, NOMINAL, HydraulicParams
-from firmware_sim.plants.hydraulic import (HydraulicPlant, _expm2, dynamics, equilibrium_pressures,
+from firmware_sim.hydraulic.params import BETA_SIM, NOMINAL, HydraulicParams
+from firmware_sim.hydraulic.plant import (HydraulicPlant, _expm2, dynamics, equilibrium_pressures,
                                            initial_state)
 
 # Scripted spool commands: (duration s, constant u) or (duration, (offset, amplitude, Hz)).

@@ -17,7 +17,7 @@ from rig.recording import (Compression, McapRecorder, RAW_TOPIC, SignalDecoders,
                            iter_recorded, read_messages, recover)
 from rig.recording.reader import ns_to_seconds, seconds_to_ns
 
-DBC_DIR = Path(__file__).resolve().parents[1] / "rig" / "protocol" / "dbc"
+DBC_DIR = Path(__file__).resolve().parents[1] / "firmware_sim" / "hydraulic"
 T0 = 1_700_000_000_123_456_789
 
 

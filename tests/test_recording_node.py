@@ -21,7 +21,7 @@ from rig.recording.node import record
 from rig.recording.timing import PassiveTiming
 
 ROOT = Path(__file__).resolve().parents[1]
-DBC = ROOT / "rig" / "protocol" / "dbc" / "hydraulic.dbc"
+DBC = ROOT / "firmware_sim" / "hydraulic" / "hydraulic.dbc"
 
 
 def _virtual_pair(channel: str) -> tuple[can.BusABC, can.BusABC]:

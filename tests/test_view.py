@@ -15,7 +15,7 @@ from rig.recording import McapRecorder, SignalDecoders
 from rig.viewing.view import build_rrd
 
 rr_chunk = pytest.importorskip("rerun.chunk")
-DBC = Path(__file__).resolve().parents[1] / "rig" / "protocol" / "dbc" / "hydraulic.dbc"
+DBC = Path(__file__).resolve().parents[1] / "firmware_sim" / "hydraulic" / "hydraulic.dbc"
 T0 = 1_700_000_000_000_000_000
 WINDOW_NS = 1_000_000_000
 

@@ -38,7 +38,7 @@ from rig.errors import ConfigError, FrameError
 
 
 class Device(TypingProtocol):
-    """The board without its bus (see firmware_sim/devices)."""
+    """The board without its bus (``firmware_sim/<device>/board.py``)."""
 
     name: str
     dt: float

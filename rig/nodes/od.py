@@ -3,7 +3,7 @@
 One description makes each EDS: the device's DBC (PDO COB-IDs, mappings, cycle
 times, signal types and factors) plus the device's spec (identity, :mod:`rig.devices`) and the
 firmware's own settings and counters.  The files live beside the DBCs in
-``rig/protocol/eds/<device>.eds``; regenerate them with
+``firmware_sim/<device>/<device>.eds``; regenerate them with
 ``python -m rig.nodes.od`` (a test fails when a file differs from what this
 module generates).
 
@@ -33,7 +33,6 @@ from rig.states import FAIL_SAFE_FAULTS, SYNC_COB_ID, fault_bits
 if TYPE_CHECKING:
     from rig.nodes.device import DeviceFirmware
 
-EDS_DIR = Path(__file__).resolve().parents[1] / "rig" / "protocol" / "eds"
 
 # CiA 301 data type indices (also the dummy-mapping objects 0x0001..0x0007)
 BOOLEAN, INTEGER8, INTEGER16, INTEGER32 = 0x0001, 0x0002, 0x0003, 0x0004

@@ -5,7 +5,7 @@
     values = proto.sensors.decode(data)                  # FrameError on a wrong DLC
     rx = E2EReceiver(); result = rx.check(frame_id, data)  # .status, .lost, .counter
 
-The DBCs (``rig/protocol/dbc/<device>.dbc``) are written with the default node
+The DBCs (``firmware_sim/<device>/<device>.dbc``) are written with the default node
 IDs; another node ID moves every node-relative ID (all but NMT 0x000) at
 compile time: ``new = (id & ~0x7F) | node_id`` (CANopen function code + node).
 """

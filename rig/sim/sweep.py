@@ -81,8 +81,8 @@ def frequency_response(device: str, law: str, freqs: Sequence[float], *, gains: 
 
 def linear_plant(offset: float = 0.055, params: object | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(A, B) of the servo valve plant linearised at rest at ``offset``, state (xp, vp, P1, P2, xv, xvd)."""
-    from firmware_sim.params.hydraulic import NOMINAL
-    from firmware_sim.plants.hydraulic import dynamics, initial_state
+    from firmware_sim.hydraulic.params import NOMINAL
+    from firmware_sim.hydraulic.plant import dynamics, initial_state
 
     p = params or replace(NOMINAL, Fc=0.0)
     x0 = np.array(initial_state(p, offset), float)
@@ -158,7 +158,7 @@ CONDITIONS: dict[str, tuple[str, tuple[float, ...]]] = {
 def condition_run(law: str, gains: dict, condition: str, value: float, *, scenario: str = "test2",
                   duration: float = 4.0) -> dict[str, float]:
     """One hydraulic run of ``law`` under ``condition`` = ``value``: IAPE and IMSE after the skip."""
-    from firmware_sim.params.hydraulic import NOMINAL
+    from firmware_sim.hydraulic.params import NOMINAL
     from rig.metrics import tracking_indices
 
     opts: dict = {}

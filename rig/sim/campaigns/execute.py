@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from firmware_sim.sensor_faults import SENSOR_KINDS, FaultySensors, SensorFault, sensor_fault_from_mapping
-from rig import registry
+from rig import devices, registry
 from rig.sim.campaigns.spec import RunSpec
 from rig.errors import ConfigError
 from rig.faults.specs import FaultInjector, FaultKind, FaultSpec, spec_from_mapping
@@ -112,7 +112,7 @@ def record_frames(frames, injected, path: Path) -> tuple[int, int]:
 
 
 def _nominal(device: str):
-    return importlib.import_module(f"firmware_sim.params.{device}").NOMINAL
+    return devices.get(device).nominal_params()
 
 
 def make_controller(spec: RunSpec):

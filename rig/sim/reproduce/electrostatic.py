@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from controllers.electrostatic import B0
-from firmware_sim.plants.electrostatic import Coefficients
+from firmware_sim.electrostatic.plant import Coefficients
 from rig.sim.reproduce import (Case, CaseResult, figure, finish_axes, format_table, plot_errors, plot_estimates,
                            save)
 from rig.states import FaultCode
@@ -71,7 +71,7 @@ WINDOW_TAU = 1.0  # the error plots' RMS window
 
 
 def true_parameters(r: CaseResult) -> dict[str, float]:
-    """The plant's a1, a2, beta in the laws' scaled model (controllers.electrostatic_laws).
+    """The plant's a1, a2, beta in the laws' scaled model (controllers.electrostatic.laws).
 
     a1 = k/(m w0^2), a2 = xi/(2 m w0 g0^3), beta = (eps A/(2 m w0^2 g0^3)) / B0 on the
     nominal scale; exact while the unit's gap is the nominal one (no spread).

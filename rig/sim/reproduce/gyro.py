@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from controllers.gyro_observer import LEARNING, NOMINAL_C, NOMINAL_K
+from controllers.gyro.observer import LEARNING, NOMINAL_C, NOMINAL_K
 from rig.sim.reproduce import Case, CaseResult, after, figure, finish_axes, format_table, plot_errors, save
 
 AMPLITUDE = {"x": 1.0, "y": 1.2}  # xd = sin(4.17 tau), yd = 1.2 sin(5.11 tau) [lit]

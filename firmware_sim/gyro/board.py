@@ -1,7 +1,7 @@
 """The MEMS gyroscope driver ASIC without its bus: plant, drive, pick-off, limit checks.
 
 Model time: one 1 ms tick advances ``dt = 1e-3`` units of tau = w0 t, so the
-board runs in slow motion by a factor of 1000 (see :mod:`firmware_sim.plants.gyro`).
+board runs in slow motion by a factor of 1000 (see :mod:`firmware_sim.gyro.plant`).
 The board drives two forces (``ForceX``, ``ForceY``, normalised) and senses the
 two proof-mass positions (``PosX``, ``PosY``, in q0 = 1 um); velocities are not
 sensed.  Sensor values leave here unquantised: the frame codec quantises them.
@@ -17,8 +17,8 @@ import random
 from dataclasses import dataclass
 from typing import Mapping
 
-from firmware_sim.params.gyro import NOMINAL, GyroParams
-from firmware_sim.plants.gyro import State, make_stepper, saturate
+from firmware_sim.gyro.params import NOMINAL, GyroParams
+from firmware_sim.gyro.plant import State, make_stepper, saturate
 from rig.errors import ConfigError, FrameError
 from rig.states import FaultCode
 from firmware_sim.options import FromMapping
@@ -64,7 +64,7 @@ class DeviceOptions(FromMapping):
 
 
 class Device:
-    """The gyroscope board: see :mod:`firmware_sim.devices.gyro` and docs/ARCHITECTURE.md."""
+    """The gyroscope board: see :mod:`firmware_sim.gyro.board` and docs/ARCHITECTURE.md."""
 
     name = "gyro"
     # plausibility: the most a sample can move in one tick (dtau = 1e-3); |q'| stays below ~10

@@ -7,7 +7,7 @@ place.  Sources: [paper] stands in the paper's text, [lit] standard physics or
 the group's other work, [rec] reconstructed for the rig (docs/models.md).
 
 Physical units (SI) throughout; the scaled model (x1 = x/g0, tau = w0 t) is
-derived by :mod:`firmware_sim.plants.electrostatic`.
+derived by :mod:`firmware_sim.electrostatic.plant`.
 """
 
 from __future__ import annotations

@@ -14,8 +14,8 @@ import random
 from dataclasses import dataclass, replace
 from typing import Mapping
 
-from firmware_sim.params.hydraulic import NOMINAL, HydraulicParams
-from firmware_sim.plants.hydraulic import HydraulicPlant, initial_state
+from firmware_sim.hydraulic.params import NOMINAL, HydraulicParams
+from firmware_sim.hydraulic.plant import HydraulicPlant, initial_state
 from rig.errors import ConfigError, FrameError
 from rig.states import FaultCode
 from firmware_sim.options import FromMapping

@@ -22,7 +22,7 @@ RefSample = Sequence[float]
 class PlantModel:
     """The nominal plant the laws know (the paper's numbers; docs/models.md section 1).
 
-    The same values as ``firmware_sim.params.hydraulic.NOMINAL`` (a test checks it);
+    The same values as ``firmware_sim.hydraulic.params.NOMINAL`` (a test checks it);
     repeated here because a law must not import the emulator, and because a real
     controller only knows the data sheet, not the plant.
     """

@@ -1,6 +1,6 @@
 """The servo valve board's controller: laws, the paper's tasks, and the adapter the rig calls.
 
-Laws (``controllers/hydraulic_laws.py``): ``bc-td`` (the paper's TD-based backstepping),
+Laws (``controllers/hydraulic/laws.py``): ``bc-td`` (the paper's TD-based backstepping),
 ``bc`` (the same law with backward-difference derivatives: Fig. 4's baseline) and ``pi``.
 
 Tuning of BC-TD for the emulated rig (beta = 1.5e8, 1 ms tick, 16-bit LVDT, 12-bit
@@ -16,7 +16,7 @@ are the highest that stay smooth at the tick.  ``python tests/closed_loop_hydrau
 prints the resulting table.
 
 The rig tests (test1..3) run with a Coulomb seal friction of 20 N [rec] (Remark 8 names
-the rig's friction; FC_REC in firmware_sim/params/hydraulic.py): without it the ideal
+the rig's friction; FC_REC in firmware_sim/hydraulic/params.py): without it the ideal
 model favours BC-TD by a factor of ~50 at 0.5 Hz, far from Table 4's shape.  Backstepping
 without an integrator is a force loop: a constant load force F gives a static error
 F / ((1 + k1 k2) m), so the gravity load of Remark 8 is left off (option ``load``).
@@ -28,7 +28,7 @@ import inspect
 import math
 from typing import Any, Mapping, Sequence
 
-from controllers.hydraulic_laws import PAPER_RIG_GAINS, PI, Backstepping, NumericalBackstepping
+from controllers.hydraulic.laws import PAPER_RIG_GAINS, PI, Backstepping, NumericalBackstepping
 from controllers.references import Sine, Square
 from controllers.scenario import Scenario
 
@@ -37,7 +37,7 @@ DT = 1e-3
 VOLTS_PER_UNIT = 10.0
 """+-1 spool command = +-10 V at the valve amplifier: IMSC is stated in V^2."""
 FRICTION = 20.0
-"""Coulomb friction of the rig tests, N [rec] (= firmware_sim.params.hydraulic.FC_REC)."""
+"""Coulomb friction of the rig tests, N [rec] (= firmware_sim.hydraulic.params.FC_REC)."""
 NOISE_STD = 1e-5
 """Position noise of the Fig. 4 study, m [rec]: the paper's band-limited white noise, level lost."""
 

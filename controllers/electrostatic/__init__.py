@@ -19,8 +19,8 @@ import math
 from dataclasses import fields, replace
 from typing import Any, Mapping
 
-from controllers.electrostatic_laws import BlfFullState, Gains, QuadFullState
-from controllers.electrostatic_observer import BlfOutputFeedback, QuadOutputFeedback
+from controllers.electrostatic.laws import BlfFullState, Gains, QuadFullState
+from controllers.electrostatic.observer import BlfOutputFeedback, QuadOutputFeedback
 from controllers.references import Constant, SetPoints, Sine
 from controllers.scenario import Scenario
 

@@ -29,7 +29,7 @@ from typing import Sequence
 
 import numpy as np
 
-from controllers.electrostatic_laws import Gains, Limits, _Law, damping_shape
+from controllers.electrostatic.laws import Gains, Limits, _Law, damping_shape
 
 
 def psi(y: float) -> float:

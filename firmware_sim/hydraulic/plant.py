@@ -33,7 +33,7 @@ import math
 from functools import lru_cache
 from typing import Callable, Sequence
 
-from firmware_sim.params.hydraulic import HydraulicParams
+from firmware_sim.hydraulic.params import HydraulicParams
 
 State = tuple[float, float, float, float, float, float]
 Rates = Callable[[float, float, float, float, float, float], tuple[float, float, float, float]]

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from typing import Callable, Sequence
 
-from firmware_sim.params.gyro import GyroParams
+from firmware_sim.gyro.params import GyroParams
 
 State = tuple[float, float, float, float]
 TickStepper = Callable[[State, float, float], State]

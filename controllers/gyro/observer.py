@@ -57,7 +57,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# The controller's copy of the nominal model (firmware_sim.params.gyro [lit]); the
+# The controller's copy of the nominal model (firmware_sim.gyro.params [lit]); the
 # plant's true parameters may differ (f_m).  tests/test_law_gyro.py checks they agree.
 NOMINAL_K = ((355.3, 70.99), (70.99, 532.9))
 NOMINAL_C = ((0.01, 0.002 - 2 * 0.1), (0.002 + 2 * 0.1, 0.01))  # D + 2 Omega, Oz = 0.1

@@ -2,7 +2,7 @@
 
 Model time: one 1 ms tick advances ``dt = 1e-2`` of tau = w0 t (w0 = 7.25e4 rad/s),
 so the board runs in SLOW MOTION by a factor of about 7,250 (see
-:mod:`firmware_sim.plants.electrostatic`).  The board drives the two electrode
+:mod:`firmware_sim.electrostatic.plant`).  The board drives the two electrode
 voltages ``Va`` (top electrode, pulls the plate up: x smaller) and ``Vb`` (bottom
 electrode, pulls it down), 0..20 V each, and senses ``Gap`` (x, m, capacitive)
 and, in the full-state configuration only, ``Velocity`` (m/s; else 0).  Sensor
@@ -19,8 +19,8 @@ import random
 from dataclasses import dataclass
 from typing import Mapping
 
-from firmware_sim.params.electrostatic import NOMINAL, ElectrostaticParams
-from firmware_sim.plants.electrostatic import Coefficients, Stepper
+from firmware_sim.electrostatic.params import NOMINAL, ElectrostaticParams
+from firmware_sim.electrostatic.plant import Coefficients, Stepper
 from rig.errors import ConfigError
 from rig.states import FaultCode
 from firmware_sim.options import FromMapping

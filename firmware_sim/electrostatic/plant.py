@@ -26,7 +26,7 @@ import math
 from dataclasses import dataclass
 from typing import Sequence
 
-from firmware_sim.params.electrostatic import NOMINAL, ElectrostaticParams
+from firmware_sim.electrostatic.params import NOMINAL, ElectrostaticParams
 
 MAX_SUBSTEPS = 64
 RATE_STEP = 0.25  # h * (local rate) per RK4 sub-step: well inside RK4's stability, error ~1e-6 per step

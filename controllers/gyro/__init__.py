@@ -5,7 +5,7 @@ The board sends positions only (``PosX``, ``PosY``); velocities are estimated.
 
 Laws (``LAWS``):
 - ``rbf-bs`` (default, the paper's): backstepping on the states of the adaptive RBF
-  neural observer (:mod:`controllers.gyro_observer`), a1 = a2 = 5.  Its options are
+  neural observer (:mod:`controllers.gyro.observer`), a1 = a2 = 5.  Its options are
   the observer's (``ObserverGains``): ``gyro_observer.LEARNING`` gives a network
   that learns f_m (nodes over the reference's torus, sigma-modification).
 - ``bs-lin``: the same backstepping and observer without its robust term and
@@ -27,7 +27,7 @@ import math
 from dataclasses import fields, replace
 from typing import Any, Mapping, Sequence
 
-from controllers.gyro_observer import NOMINAL_C, NOMINAL_K, ObserverGains, RbfObserver
+from controllers.gyro.observer import NOMINAL_C, NOMINAL_K, ObserverGains, RbfObserver
 from controllers.references import RefSample, Sine
 from controllers.scenario import Scenario
 

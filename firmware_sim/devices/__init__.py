@@ -1,1 +1,0 @@
-"""The emulated boards without their bus: plant, sensors, actuator, limit checks."""

@@ -1,0 +1,1 @@
+"""The generic board whose plant is an FMU (``rig device fmu``; the map file: :mod:`rig.fmu`)."""

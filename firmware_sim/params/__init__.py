@@ -1,1 +1,0 @@
-"""Parameter sets of the emulated boards, one module per device."""

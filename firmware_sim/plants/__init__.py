@@ -1,1 +1,0 @@
-"""Plant models of the emulated boards: pure dynamics and per-tick steppers."""

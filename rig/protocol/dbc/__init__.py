@@ -1,1 +1,0 @@
-"""The DBC files (a package only so that setuptools ships them as package data)."""

@@ -1,1 +1,0 @@
-"""The EDS files (a package only so that setuptools ships them as package data)."""
