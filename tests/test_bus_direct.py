@@ -24,13 +24,13 @@ pytestmark = [pytest.mark.skipif(not direct.available(), reason="no named pipes 
               pytest.mark.usefixtures("per_frame_path")]
 
 
-def _serve(*extra: str) -> subprocess.Popen:
-    """A server of channel ``t`` in the foreground, once it listens."""
-    proc = subprocess.Popen([sys.executable, "-m", "rig.bus.embedded.server", "--channel", "t",
+def _serve(*extra: str, channel: str = "t") -> subprocess.Popen:
+    """A server of ``channel`` in the foreground, once it listens."""
+    proc = subprocess.Popen([sys.executable, "-m", "rig.bus.embedded.server", "--channel", channel,
                              "--timing", "ideal", "--auto", "--linger", "0.3", *extra],
                             env=dict(os.environ, PYTHONPATH=str(ROOT)))
     deadline = time.monotonic() + 15
-    while not wire.socket_path("t").exists():
+    while not wire.socket_path(channel).exists():
         assert proc.poll() is None and time.monotonic() < deadline, "server did not start"
         time.sleep(0.02)
     return proc
@@ -38,8 +38,10 @@ def _serve(*extra: str) -> subprocess.Popen:
 
 @pytest.mark.parametrize("relay", [False, True])
 def test_three_nodes_one_order_direct_and_relayed(nodes, relay):
-    server = _serve("--relay") if relay else None
-    ns = [nodes(channel="t", timing="ideal", receive_own_messages=True) for _ in range(3)]
+    # a channel of its own: the other case's auto-started server may still linger on "t"
+    channel = "relayed" if relay else "t"
+    server = _serve("--relay", channel=channel) if relay else None
+    ns = [nodes(channel=channel, timing="ideal", receive_own_messages=True) for _ in range(3)]
     nodes.ready(*ns)
     for i, n in enumerate(ns):
         n.do("send", [std(0x200 + i, bytes([i, k % 256]) + bytes(6)) for k in range(300)],
@@ -51,7 +53,7 @@ def test_three_nodes_one_order_direct_and_relayed(nodes, relay):
     assert len(orders[0]) == 900 and orders[0] == orders[1] == orders[2]
     stamps = [r[7] for r in ns[0].rx]
     assert stamps == sorted(stamps)  # stamped under the lock: they rise along the order
-    st = stats("t")
+    st = stats(channel)
     assert st["delivery"] == ("server" if relay else "direct")
     assert st["frames"] == 900
     assert st["per_id"] == {"0x200": 300, "0x201": 300, "0x202": 300}

@@ -33,11 +33,10 @@ import time
 import traceback
 from collections import Counter, deque
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 from rig.bus.bitlen import frame_bits
 from rig.bus.embedded import direct, messages, wire
-from rig.bus.embedded.pipeline import Frame, Stage
 from rig.errors import FrameError, RigError
 
 TX_QUEUE_LIMIT = 256  # frames a node may have waiting; beyond, its sends block
@@ -63,13 +62,36 @@ class _Client:
         self.token = 0  # a direct node's FIFO token (0: it receives through this socket)
 
 
+class Frame:
+    """One frame inside the server."""
+
+    __slots__ = ("arbitration_id", "flags", "dlc", "data", "ready", "sender", "seq",
+                 "key", "sof", "eof")
+
+    def __init__(self, arbitration_id: int, flags: int, dlc: int, data: bytes, ready: float,
+                 sender: Any, seq: int, key: int) -> None:
+        self.arbitration_id = arbitration_id
+        self.flags = flags
+        self.dlc = dlc
+        self.data = data
+        self.ready = ready  # when it joins arbitration (its send time)
+        self.sender = sender
+        self.seq = seq  # arrival order: ties at equal priority go first come, first served
+        self.key = key  # arbitration priority, lower wins
+        self.sof = 0.0
+        self.eof = 0.0
+
+    def __lt__(self, other: "Frame") -> bool:  # for the arbitration heap
+        return (self.key, self.seq) < (other.key, other.seq)
+
+
 class BusServer:
     """The bus of one channel; :meth:`serve` runs it until stopped."""
 
     def __init__(self, channel: str, *, bitrate: int = 1_000_000,
                  data_bitrate: int | None = None, fd: bool = False, timing: str = "bitrate",
                  auto_exit: bool = False, linger: float = 2.0, window: float = 1.0,
-                 stages: Sequence[Stage] | None = None, direct_delivery: bool = True) -> None:
+                 direct_delivery: bool = True) -> None:
         if timing not in wire.TIMINGS:
             raise RigError(f"timing {timing!r} is not one of {', '.join(wire.TIMINGS)}")
         self.channel = wire.check_channel(channel)
@@ -78,9 +100,7 @@ class BusServer:
             if data_bitrate else self.bitrate
         self.fd, self.ideal = bool(fd), timing == "ideal"
         self.auto_exit, self.linger, self.window = auto_exit, linger, window
-        self.stages: Sequence[Stage] = tuple(stages) if stages else (Stage(),)
-        # direct delivery bypasses the stages, so only with the pass-through one
-        self.direct = self.ideal and direct_delivery and not stages and direct.available()
+        self.direct = self.ideal and direct_delivery and direct.available()
         self._port: direct.DirectPort | None = None
         self._fbuf = bytearray()
         self._fskip = False  # the last read of the FIFO ended inside garbage
@@ -387,16 +407,15 @@ class BusServer:
         self._seq += 1
         frame = Frame(aid, flags, dlc, data, ready, client, self._seq,
                       wire.arbitration_key(aid, flags))
-        for stage in self.stages:
-            for f in stage.submit(frame, now):
-                if self.ideal:
-                    # a socket node's frame goes into the direct nodes' order too
-                    f.sof = f.eof = now if self._port is None else \
-                        self._port.send(f.flags, f.dlc, f.arbitration_id, f.data, None)
-                    self._finish(f)
-                else:
-                    client.pending += 1
-                    heapq.heappush(self._arrivals, (f.ready, f.seq, f))
+        f = frame
+        if self.ideal:
+            # a socket node's frame goes into the direct nodes' order too
+            f.sof = f.eof = now if self._port is None else \
+                self._port.send(f.flags, f.dlc, f.arbitration_id, f.data, None)
+            self._finish(f)
+        else:
+            client.pending += 1
+            heapq.heappush(self._arrivals, (f.ready, f.seq, f))
         if client.pending >= TX_QUEUE_LIMIT:
             client.paused = True  # its socket fills and its sends block, as a full TX FIFO
 
@@ -443,10 +462,6 @@ class BusServer:
             self._on_wire = f
 
     def _finish(self, f: Frame) -> None:
-        for stage in self.stages:
-            f = stage.on_wire(f)  # type: ignore[assignment]
-            if f is None:
-                return
         dur = self._duration(f)
         self.frames += 1
         self.busy += dur
