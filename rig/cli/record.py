@@ -4,29 +4,11 @@ from __future__ import annotations
 
 import argparse
 import signal
-import socket
 import sys
 import threading
 from pathlib import Path
 
 from rig.cli import common
-
-
-KERNEL_QUEUE_BYTES = 8 << 20  # a few seconds of a full 1 Mbit/s bus in SocketCAN's skbs
-
-
-def _deep_kernel_queue(bus: object) -> None:
-    """On SocketCAN, a receive queue deep enough to ride out a stall of the recorder: the kernel
-    drops what does not fit, and a recorder must not lose frames the other nodes got."""
-    sock = getattr(bus, "socket", None)
-    if sock is None or not hasattr(sock, "setsockopt"):
-        return  # the embedded bus: its FIFO counts a reader's overrun instead
-    for opt in ("SO_RCVBUFFORCE", "SO_RCVBUF"):  # FORCE passes rmem_max when privileged
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, getattr(socket, opt), KERNEL_QUEUE_BYTES)
-            return
-        except (OSError, AttributeError):
-            continue
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -74,7 +56,6 @@ def run(args: argparse.Namespace) -> int:
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     bus = common.open_bus_from_args(args)
-    _deep_kernel_queue(bus)
     bitrate = float(getattr(args, "bitrate", None) or 1_000_000)
     progress = None if args.quiet or not sys.stderr.isatty() else _progress
     try:
@@ -93,6 +74,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"frames written  {summary.frames_written}")
     print(f"decoded         {summary.decoded} ({summary.decode_errors} did not decode)")
     print(f"events          {summary.events}")
+    if summary.kernel_drops is not None:  # SocketCAN: frames its socket queue could not hold
+        print(f"kernel drops    {summary.kernel_drops}")
     print(f"seconds         {summary.seconds:.1f}")
     print(f"file            {summary.path}")
     common.write_report(args.report, {"role": "recorder", **summary.__dict__})

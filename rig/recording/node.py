@@ -7,6 +7,10 @@ bus's receive queue fills: it wakes ~100 times a second, not once per frame,
 and leaves the CPU to the loop it watches.  Rig events arrive as JSON lines (from the process
 that started it, on its stdin) through a reader thread that blocks in
 ``readline``.
+
+On SocketCAN the kernel's socket queue is the recorder's only buffer: while the loop writes or
+flushes a chunk (or the machine does not schedule it), frames wait there, and what does not fit
+is dropped.  The recorder deepens it and counts the kernel's drops (``kernel_drops``).
 """
 
 from __future__ import annotations
@@ -18,17 +22,21 @@ import queue
 import threading
 import time
 from dataclasses import dataclass
-from typing import IO, Any, Callable, Iterable, Mapping
+from typing import IO, Any, Callable, Iterable, Mapping, NoReturn
 
 import can
 
 from rig.errors import BusError, RecordingError
+from rig.recording import kernelq
 from rig.recording.signals import SignalDecoders, parse_devices
 from rig.recording.timing import PassiveTiming
 from rig.recording.writer import Compression, McapRecorder
 
 MAX_BATCH = 20_000  # frames taken in one go before the loop looks at flushes and events
 STOP_KIND = "stop"  # an event of this kind ends the recording after it is written
+# SocketCAN's receive queue: ~40,000 classic frames at 768 bytes of kernel memory each (the kernel
+# doubles the request), 4 s of a full 1 Mbit/s bus; memory is used only while frames wait
+KERNEL_QUEUE_BYTES = 16 << 20
 
 
 @dataclass(frozen=True)
@@ -43,6 +51,7 @@ class RecordSummary:
     events: int
     seconds: float
     timing: tuple[dict[str, Any], ...] = ()  # the per-run /rig/timing rows (bus-wide, per device)
+    kernel_drops: int | None = None  # frames the kernel dropped unread (None: no socket to ask)
 
 
 def e2e_checker(decoders: SignalDecoders) -> Callable[[int, bytes], tuple[bool, int]] | None:
@@ -114,7 +123,8 @@ def record(bus: can.BusABC, path: str | os.PathLike, *,
         on_window: called after each statistics window (for progress display).
         batch_s: sleep between batches of frames (0: wake for each frame); the
             bus's receive queue must hold this long's frames (the embedded bus:
-            1 MiB, ~30,000 frames; SocketCAN: its socket buffer).
+            1 MiB, ~30,000 frames; SocketCAN: its socket buffer, deepened to
+            ``KERNEL_QUEUE_BYTES`` where the kernel allows).
     """
     if decoders is None:
         decoders = SignalDecoders.for_devices(parse_devices(devices))
@@ -133,10 +143,35 @@ def record(bus: can.BusABC, path: str | os.PathLike, *,
     meta = {k: json.dumps(v, default=str) for k, v in (settings or {}).items()}
     rec = McapRecorder(path, decoders=decoders, compression=compression,
                        flush_interval_ns=flush_interval_ns, metadata=meta)
+    kernelq.deepen(bus, KERNEL_QUEUE_BYTES)
+    queue0 = kernelq.read(bus)
+
+    def kernel_drops() -> int | None:  # since the recording began, not since the bus opened
+        now = kernelq.read(bus)
+        return None if now is None or queue0 is None else now.drops - queue0.drops
 
     def summary() -> RecordSummary:
         return RecordSummary(rec.path, seen, rec.frames, rec.decoded, rec.decode_errors,
-                             rec.events, time.monotonic() - t0)
+                             rec.events, time.monotonic() - t0, kernel_drops=kernel_drops())
+
+    def take(msg: can.Message | None, until: float | None = None) -> int:
+        """Write ``msg`` and every frame waiting after it (up to ``MAX_BATCH``, or to the first
+        one stamped after ``until``, which is dropped: it came after the stop); how many."""
+        nonlocal seen
+        got = 0
+        while msg is not None and (until is None or msg.timestamp <= until):
+            got += 1
+            rec.write_frame(msg)
+            timing.observe(rec.last_timestamp_ns, msg.arbitration_id, bytes(msg.data),
+                           dlc=msg.dlc, extended=msg.is_extended_id,
+                           remote=msg.is_remote_frame, fd=msg.is_fd, brs=msg.bitrate_switch)
+            msg = bus.recv(timeout=0.0) if got < MAX_BATCH else None
+        seen += got
+        return got
+
+    def receive_failed(exc: can.CanError) -> NoReturn:
+        rec.write_event("fault", f"bus receive failed: {exc}", source="recorder")
+        raise BusError(f"recorder: receiving from the bus failed: {exc}") from exc
 
     def write_window() -> None:
         end = timing.last_ns if timing.last_ns is not None else time.time_ns()
@@ -160,20 +195,9 @@ def record(bus: can.BusABC, path: str | os.PathLike, *,
             if deadline is not None:
                 timeout = min(timeout, (deadline - now) / 1e9)
             try:
-                msg = bus.recv(timeout=max(timeout, 0.001))
-                got = 0
-                while msg is not None:
-                    seen += 1
-                    got += 1
-                    rec.write_frame(msg)
-                    timing.observe(rec.last_timestamp_ns, msg.arbitration_id, bytes(msg.data),
-                                   dlc=msg.dlc, extended=msg.is_extended_id,
-                                   remote=msg.is_remote_frame, fd=msg.is_fd,
-                                   brs=msg.bitrate_switch)
-                    msg = bus.recv(timeout=0.0) if got < MAX_BATCH else None
+                got = take(bus.recv(timeout=max(timeout, 0.001)))
             except can.CanError as exc:  # BusError is one: the embedded bus too
-                rec.write_event("fault", f"bus receive failed: {exc}", source="recorder")
-                raise BusError(f"recorder: receiving from the bus failed: {exc}") from exc
+                receive_failed(exc)
             rec.flush_if_due()
             if got and batch_s > 0 and got < MAX_BATCH:
                 stop.wait(min(batch_s, timeout))  # frames gather: a wake-up per batch, not per frame
@@ -184,14 +208,26 @@ def record(bus: can.BusABC, path: str | os.PathLike, *,
                 _write_event(rec, event)
                 if event.get("kind") == STOP_KIND:
                     stop.set()
+        # frames queued before the stop were on the bus during the recording: take them too
+        try:
+            take(bus.recv(timeout=0.0), until=time.time())
+        except can.CanError as exc:
+            receive_failed(exc)
         end = timing.last_ns if timing.last_ns is not None else time.time_ns()
         write_window()
         run_rows = tuple(timing.run(end))
         for row in run_rows:
             rec.write_timing(row, time_ns=end)
+        drops = kernel_drops()
+        if drops:
+            rcvbuf = queue0.rcvbuf_bytes if queue0 is not None else "?"
+            rec.write_event("fault", f"the kernel dropped {drops} frame(s) the recorder did not "
+                            f"read in time (socket receive buffer {rcvbuf} bytes)",
+                            source="recorder", detail={"kernel_drops": drops})
         rec.write_event("stop", f"{seen} frames seen, {rec.frames} written", source="recorder",
                         detail={"frames_seen": seen, "frames_written": rec.frames,
-                                "decoded": rec.decoded, "decode_errors": rec.decode_errors})
+                                "decoded": rec.decoded, "decode_errors": rec.decode_errors,
+                                "kernel_drops": drops})
     if rec.frames != seen:  # cannot happen unless a write was lost: say so loudly
         raise RecordingError(f"recorder saw {seen} frames but wrote {rec.frames} to {rec.path}")
-    return dataclasses.replace(summary(), timing=run_rows)
+    return dataclasses.replace(summary(), timing=run_rows, kernel_drops=drops)

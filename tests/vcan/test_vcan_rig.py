@@ -28,6 +28,7 @@ from pathlib import Path
 import pytest
 
 from conftest import timeout_scale, wait_for
+from rig.recording.node import KERNEL_QUEUE_BYTES
 
 CHANNEL = os.environ.get("HILRIG_VCAN_CHANNEL", "vcan0")
 DEVICES = ("hydraulic", "gyro", "electrostatic")
@@ -80,7 +81,9 @@ class CanDump:
     def __init__(self, path: Path) -> None:
         self.path = path
         self.file = open(path, "w")
-        self.proc = subprocess.Popen(["candump", "-L", CHANNEL], stdout=self.file,
+        # -r: the recorder's deep queue (SO_RCVBUFFORCE as root), so a stalled candump keeps all
+        self.proc = subprocess.Popen(["candump", "-L", "-r", str(KERNEL_QUEUE_BYTES), CHANNEL],
+                                     stdout=self.file,
                                      stderr=subprocess.PIPE, text=True)
 
         def seen() -> bool:  # sent again each poll: candump may not have bound its socket yet
@@ -167,6 +170,7 @@ def test_the_recording_holds_every_frame_candump_saw(runs, device):
     # microseconds on two CPUs may reach two sockets in either order)
     assert recorded == on_bus
     assert run.report["reports"]["recorder"]["frames_written"] == on_bus.total()
+    assert run.report["reports"]["recorder"]["kernel_drops"] == 0
 
 
 @pytest.mark.parametrize("device", DEVICES)
