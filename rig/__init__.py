@@ -1,6 +1,12 @@
 """hilrig: a hardware-in-the-loop test rig over CAN."""
 
-from rig.version import __version__
+import os
+
+if os.environ.get("HILRIG_NO_MF4"):  # before anything of the rig imports can: see rig.lean
+    from rig.lean import keep_mf4_out
+    keep_mf4_out()
+
+from rig.version import __version__  # noqa: E402
 
 __all__ = ["__version__"]
 

@@ -17,6 +17,7 @@ def keep_mf4_out() -> None:
     can.io imports asammdf when it is installed: sympy and pandas, 0.7 s of start-up and
     ~200 MB that mlockall would lock in a real-time process.  Only ``rig export`` writes
     MF4; the rig's other processes (its CLI's subcommands, the live view, the auto-started
-    bus server) call this first.  Code that merely imports the rig is left alone.
+    bus server) call this first.  Code that merely imports the rig is left alone, unless
+    the environment variable ``HILRIG_NO_MF4`` is set (``import rig`` then calls this).
     """
     sys.modules.setdefault("asammdf", None)

@@ -33,12 +33,12 @@ import json
 import os
 import time
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import TYPE_CHECKING, Any, Iterator, Sequence
 
 import pytest
 
-from rig.api import Rig, RunResult
-from rig.errors import ConfigError
+if TYPE_CHECKING:  # the plugin loads with every pytest run: the rig itself only when a fixture is used
+    from rig.api import RunResult
 
 BOOT_TIMEOUT_S = 15.0  # a process start on a loaded 2-core machine: python imports dominate
 
@@ -90,16 +90,19 @@ class EmulatedDevice:
     def bus_kwargs(self) -> dict[str, str]:
         """``can.Bus(**board.bus_kwargs)`` reaches the board (real time only)."""
         if not self.realtime:
+            from rig.errors import ConfigError
             raise ConfigError("a lockstep board has no bus: call board.run(controller, seconds)")
         return {"interface": self.interface, "channel": self.channel}
 
     def run(self, controller: Any = None, seconds: float | None = None) -> RunResult:
         """Lockstep: ``controller`` (object, law name or module:Class) against the board."""
         if self.realtime:
+            from rig.errors import ConfigError
             raise ConfigError("a real-time board runs until the test ends: point a controller at "
                               "board.bus_kwargs")
         out = self.recording if not self.results else \
             self.recording.with_name(f"{self.name}-{len(self.results)}.mcap")
+        from rig.api import Rig
         rig = Rig(self.name, controller, scenario=self.scenario, seed=self.seed, faults=self.faults,
                   out=out)
         result = rig.run(seconds=seconds)

@@ -15,6 +15,15 @@ from typing import Callable, Iterable, TypeVar
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+NO_MF4_ENV = "HILRIG_NO_MF4"
+# The suite's own processes start without python-can's MF4 support (asammdf: sympy, pandas), as the
+# rig's CLI does (rig.lean): ~0.9 s of CPU less per process, and the suite starts hundreds.  The
+# MF4 export test runs its processes without it.  This process: kept out while can is imported.
+os.environ.setdefault(NO_MF4_ENV, "1")
+if "can" not in sys.modules and sys.modules.get("asammdf", False) is False:
+    sys.modules["asammdf"] = None  # type: ignore[assignment]
+    import can  # noqa: E402,F401
+    del sys.modules["asammdf"]  # importable again (a test may look for it)
 PURE_ENV = "HILRIG_PURE_PYTHON"  # rig.bus.embedded.wire.PURE_ENV
 SCALE_ENV = "HILRIG_TEST_TIMEOUT_SCALE"  # multiplies every deadline of a wait (a slow machine: 3)
 T = TypeVar("T")

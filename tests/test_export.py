@@ -7,7 +7,9 @@ process of its own (decoded with the DBC), the .log with ``cantools decode``.
 
 from __future__ import annotations
 
+import importlib.util
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -15,6 +17,7 @@ from pathlib import Path
 import can
 import pytest
 
+from conftest import NO_MF4_ENV
 from rig.sim.lockstep import run_lockstep
 from rig.protocol import dbc_path, load_protocol
 from rig.recording import McapRecorder
@@ -59,9 +62,12 @@ def test_export_reads_back_with_python_cans_reader(recording, tmp_path, suffix):
 
 
 def test_mf4_opens_in_asammdf_with_the_right_date_and_decodes_with_the_dbc(recording, tmp_path):
-    pytest.importorskip("asammdf", reason="asammdf is the mf4 extra")
+    if importlib.util.find_spec("asammdf") is None:
+        pytest.skip("asammdf is the mf4 extra")
+    # as a user runs it: python-can with its MF4 support (the suite's processes start without it)
+    env = {k: v for k, v in os.environ.items() if k != NO_MF4_ENV}
     out = tmp_path / "x.mf4"
-    done = rig("export", str(recording), "--to", str(out))
+    done = rig("export", str(recording), "--to", str(out), env=env)
     assert done.returncode == 0, done.stderr
     script = f"""
 import json, sys
@@ -73,7 +79,7 @@ pos = decoded.get("Position")
 print(json.dumps({{"start": mdf.header.start_time.timestamp(), "names": names,
                   "n": len(pos.samples), "first": float(pos.samples[0])}}))
 """
-    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, env=env)
     assert res.returncode == 0, res.stderr
     info = json.loads(res.stdout.strip().splitlines()[-1])
     assert abs(info["start"] - EPOCH0) < 5.0  # the file is dated by the recording, not 1970

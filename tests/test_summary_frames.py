@@ -38,3 +38,14 @@ def test_frames_verdict(on_bus: int, recorded: int, problem: str | None, verdict
     o = _outcome(on_bus, recorded)
     assert _judged(o) == ([problem] if problem else [])
     assert _frames_row(o).endswith(verdict)
+
+
+@pytest.mark.parametrize("drops,problem", [
+    (0, None), (None, None),
+    (7, "the recorder's socket dropped 7 frame(s): NOT recorded"),
+])
+def test_the_recorders_kernel_drops_fail_the_run(drops, problem) -> None:
+    # SocketCAN: the bus's own count is not the rig's; the recorder's socket says what it lost
+    o = RunOutcome(_outcome(0, 0).settings, reports={"recorder": {"frames_written": 50, "kernel_drops": drops}},
+                   bus_stats=None)
+    assert _judged(o) == ([problem] if problem else [])

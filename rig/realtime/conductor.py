@@ -437,3 +437,7 @@ class Rig:
         # logger) still sent after the counters were read, before the recorder stopped
         if on_bus is not None and recorded is not None and on_bus > recorded:
             self._flag_problem(outcome, f"{on_bus - recorded} frame(s) on the bus NOT recorded")
+        # on SocketCAN the bus's count is not the rig's to read: the recorder's socket says what it lost
+        drops = (outcome.reports.get("recorder") or {}).get("kernel_drops")
+        if drops:
+            self._flag_problem(outcome, f"the recorder's socket dropped {drops} frame(s): NOT recorded")

@@ -13,7 +13,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 
 import can
 import pytest
@@ -60,7 +59,7 @@ def test_the_recorder_keeps_a_burst_sent_while_it_is_stopped(tmp_path):
     assert summary["kernel_drops"] == 0
     assert summary["frames_written"] == BURST
     assert "kernel drops    0" in stdout
-    from rig.replay import read_frames
+    from rig.sim.replay import read_frames
     assert [int.from_bytes(m.data, "little") for m in read_frames(out)] == list(range(BURST))
 
 
