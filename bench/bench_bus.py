@@ -282,12 +282,14 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--short", action="store_true", help="a quick run (CI)")
     parser.add_argument("--rounds", type=int, default=5, help="interleaved latency rounds")
+    parser.add_argument("--scale", type=float, default=1.0,
+                        help="pings and frames x this (a smoke run: 0.2; the table is the same)")
     args = parser.parse_args()
-    pings = 300 if args.short else 10_000
-    if args.rounds < 1:
-        parser.error("--rounds must be at least 1")
-    n_ideal = 10_000 if args.short else 60_000
-    n_bitrate = 2_000 if args.short else 8_000
+    if args.rounds < 1 or args.scale <= 0:
+        parser.error("--rounds must be at least 1 and --scale above 0")
+    pings = max(args.rounds * 10, round((300 if args.short else 10_000) * args.scale))
+    n_ideal = max(500, round((10_000 if args.short else 60_000) * args.scale))
+    n_bitrate = max(200, round((2_000 if args.short else 8_000) * args.scale))
     ctx = mp.get_context("spawn")
     tmp = tempfile.mkdtemp(prefix="hilrig-bench-")
     os.environ["HILRIG_RUNTIME_DIR"] = tmp  # private servers, inherited by the children

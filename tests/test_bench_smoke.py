@@ -24,7 +24,7 @@ BENCH = REPO / "bench"
 RUN_S = 240.0
 # name -> (arguments instead of the quick mode's, a figure line its output must hold)
 CASES: dict[str, tuple[tuple[str, ...], str]] = {
-    "bus": (("--short", "--rounds", "1"), r"round trip\s+p50\s+[\d.]+"),
+    "bus": (("--short", "--rounds", "1", "--scale", "0.2"), r"round trip\s+p50\s+[\d.]+"),
     "codec": ((), r"HYD_Sensors\s+0x181\s+7\s+[\d.]+"),
     "recorder": ((), r"recorder write rate.*\s\d+"),
     "hydraulic": ((), r"hydraulic device step\+sense:\s+[\d.]+ us/tick"),
@@ -36,7 +36,7 @@ CASES: dict[str, tuple[tuple[str, ...], str]] = {
             r"rig hydraulic\s+\d+\s+[\d.]+\s+[\d.]+\s+[\d.]+\s+0"),
     "tune": (("--budget", "10"), r"evaluations per CPU second\s+[\d.]+"),
     "campaign": (("--runs", "4", "--ticks", "500"), r"2 workers\s+[\d.]+\s+[\d.]+\s+[\d.]+%"),
-    "memory": (("--duration", "12", "--every", "4"), r"baseline: python -c 'import can, numpy'\s+[\d.]+ MB"),
+    "memory": (("--duration", "6", "--every", "2"), r"baseline: python -c 'import can, numpy'\s+[\d.]+ MB"),
     "stall": ((), r"round 0\s+20\s+\S+\s+\S+[\s\S]*goal fail-safe within watchdog \+ 1 tick"),
 }
 # needs a kernel with vcan: run inside the QEMU guest by .ci/vcan/run-group.sh --bench

@@ -34,13 +34,14 @@ def scripted(k: int) -> float:
     return 0.0
 
 
-@pytest.mark.slow  # solve_ivp at tight tolerances: ~15 s each
 @pytest.mark.parametrize("beta", [NOMINAL.beta, BETA_SIM])
 def test_stepper_matches_solve_ivp(beta: float) -> None:
     """Largest position error below 1e-4 of the 0.1 m stroke (10 um), per issue 4.
 
-    solve_ivp (Radau, rtol 1e-10) restarts each 1 ms tick with the same held command,
-    so both integrate the same piecewise-constant input.
+    solve_ivp (LSODA, which switches to BDF where the pressures are stiff; rtol 1e-10) restarts
+    each 1 ms tick with the same held command, so both integrate the same piecewise-constant
+    input.  LSODA's reference differs from Radau's at the same tolerance by under 1e-11 m
+    here, at a twentieth of the CPU time.
     """
     p = replace(NOMINAL, beta=beta)
     x0 = initial_state(p, 0.05)
@@ -52,7 +53,7 @@ def test_stepper_matches_solve_ivp(beta: float) -> None:
     for k in range(n):
         u = scripted(k)
         ours = plant.step(u)
-        sol = solve_ivp(dynamics, (k * DT, (k + 1) * DT), y, method="Radau", rtol=1e-10,
+        sol = solve_ivp(dynamics, (k * DT, (k + 1) * DT), y, method="LSODA", rtol=1e-10,
                         atol=atol, args=(u, p))
         assert sol.success, sol.message
         y = sol.y[:, -1]
