@@ -31,9 +31,11 @@ EMCY_MARGIN_MS = 10.0
 
 
 def test_stalled_controller_answers_only_fresh_samples_and_the_run_fails(tmp_path):
-    run = RigThread(settings(tmp_path, 6.0)).start()
+    # 10 s: the stall comes at ~0.3 s of the run, and a loaded machine may take seconds to see it
+    # start; the controller must still be running when the test stops it
+    run = RigThread(settings(tmp_path, 10.0)).start()
     try:
-        run.wait_commands(1000)
+        run.wait_commands(300)
         controller = run.child("controller")
         os.kill(controller.pid, signal.SIGSTOP)
         t_stop = (time.time(), time.monotonic())

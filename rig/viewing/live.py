@@ -268,6 +268,9 @@ class LiveView:
                 "rows": dict(self.rows), "tracking": self.node is not None}
 
 
+DRAIN_S = 5.0  # at a stop, at most this long on the frames still queued (the conductor allows 10 s)
+
+
 def stream(bus: can.BusABC, view: LiveView, stop: threading.Event, *, flush_s: float = 0.1,
            on_ready=None) -> None:
     """Feed ``view`` from ``bus`` until ``stop`` is set; send every ``flush_s``."""
@@ -281,4 +284,9 @@ def stream(bus: can.BusABC, view: LiveView, stop: threading.Event, *, flush_s: f
         if time.monotonic() >= next_flush:
             view.flush()
             next_flush = time.monotonic() + flush_s
+    # the run's nodes have stopped: show what is still queued (a loaded machine leaves a backlog),
+    # within a bound so that a stop stays prompt
+    deadline = time.monotonic() + DRAIN_S
+    while time.monotonic() < deadline and (msg := bus.recv(timeout=0)) is not None:
+        view.observe(msg)
     view.flush()
