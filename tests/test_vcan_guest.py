@@ -20,7 +20,8 @@ from conftest import ROOT
 GROUP = ROOT / ".ci" / "vcan" / "run-group.sh"
 GUEST_LIMIT_S = 15 * 60  # the group's budget here; the runner kills the guest a little later
 
-pytestmark = [pytest.mark.vcan, pytest.mark.slow]
+# the guest runs the rig's processes on its wall clock (15x slower than this host): realtime too
+pytestmark = [pytest.mark.vcan, pytest.mark.slow, pytest.mark.realtime]
 
 
 def _setup_problem() -> str | None:
