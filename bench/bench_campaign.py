@@ -8,7 +8,9 @@
 - Dask's per-task overhead: the wall time per task of no-op tasks through the same cluster,
   as a share of one run's CPU time (goal < 5 %);
 - lockstep speed per device with its paper's law: CPU us per 1 ms tick, x real time (goal >= 50x),
-  and per part (plant, law, codec, E2E; the rest is the nodes' and the loop's own code);
+  and per part (:data:`PARTS`: plant step, board sensing/apply/limits/truth, firmware node,
+  codec+E2E, controller node, law, lockstep's loop), each its share of a run with wrappers on
+  the parts' entry points (:class:`PartTimer`) times the uninstrumented run's us per tick;
 - a projection of a 10,000-run campaign on a 64-core cluster from those figures.
 The machine is shared: every ratio is of figures measured in the same round.
 """
@@ -16,10 +18,12 @@ The machine is shared: every ratio is of figures measured in the same round.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import tempfile
 import time
 from pathlib import Path
+from typing import Callable
 
 import common  # noqa: F401  (puts the checkout on sys.path)
 
@@ -27,7 +31,6 @@ from rig import registry  # noqa: E402
 from rig.sim.campaigns import runner  # noqa: E402
 from rig.sim.campaigns.spec import load_campaign, parse_campaign  # noqa: E402
 from rig.sim.lockstep import run_lockstep  # noqa: E402
-from rig.protocol.e2e import E2EReceiver  # noqa: E402
 
 STUDY = Path(__file__).resolve().parents[1] / "examples" / "campaigns" / "electrostatic-study.toml"
 
@@ -63,48 +66,144 @@ def dask_task_overhead(address: str, n: int) -> float:
         return (time.perf_counter() - t0) * len(client.scheduler_info()["workers"]) / n
 
 
-def parts(device: str, ticks: int) -> dict[str, float]:
-    """CPU us per tick of the whole lockstep loop and of its parts, replayed on the run's own frames."""
+PARTS = ("plant", "sensing", "firmware", "codec+E2E", "node", "law", "loop")
+
+
+class PartTimer:
+    """Exclusive time per part of a lockstep run, from wrappers on the parts' entry points.
+
+    A wrapped call's time, less the wrapped calls made inside it, is its part's; what no
+    wrapper covers (lockstep's loop, its rows, the arrays at the end) is "loop".  A wrapper
+    costs its caller ``overhead`` ns (calibrated on a no-op), taken off the caller's part.
+    """
+
+    def __init__(self) -> None:
+        self.overhead = 0.0
+        self._clear()
+
+    def _clear(self) -> None:
+        self.ns = dict.fromkeys(PARTS, 0)
+        self.children = dict.fromkeys(PARTS, 0)  # wrapped calls made inside this part's calls
+        self.calls = 0
+        self._stack: list[list[int]] = []        # per open call: [children's ns, children]
+
+    def wrap(self, part: str, f: Callable) -> Callable:
+        clock, stack = time.perf_counter_ns, self._stack
+
+        def timed(*args, **kwargs):
+            frame = [0, 0]
+            stack.append(frame)
+            t0 = clock()
+            try:
+                return f(*args, **kwargs)
+            finally:
+                dt = clock() - t0
+                stack.pop()
+                self.ns[part] += dt - frame[0]
+                self.children[part] += frame[1]
+                self.calls += 1
+                if stack:
+                    stack[-1][0] += dt
+                    stack[-1][1] += 1
+        return timed
+
+    def calibrate(self, n: int = 50_000) -> None:
+        """The wrapper's cost to its caller: a wrapped no-op's time less a bare one's."""
+        def noop() -> None:
+            return None
+        wrapped = self.wrap("plant", noop)
+        clock = time.perf_counter_ns
+        best = []
+        for _ in range(5):
+            t0 = clock()
+            for _ in range(n):
+                noop()
+            t1 = clock()
+            for _ in range(n):
+                wrapped()
+            t2 = clock()
+            best.append(((t2 - t1) - (t1 - t0)) / n)
+        self.overhead = statistics.median(best)
+        self._clear()
+
+    def us_per_tick(self, total_ns: int, ticks: int) -> dict[str, float]:
+        out = {p: (self.ns[p] - self.children[p] * self.overhead) / ticks / 1e3 for p in PARTS}
+        top = self.calls - sum(self.children.values())  # wrapped calls made by the loop itself
+        out["loop"] = (total_ns - sum(self.ns.values()) - top * self.overhead) / ticks / 1e3
+        return out
+
+
+def instrumented(device: str, ticks: int) -> dict[str, float]:
+    """us per tick per part (:data:`PARTS`) of a lockstep run with the device's paper law.
+
+    The classes' methods are wrapped for the run (the codecs' closures on the cached
+    protocol), and put back after it.
+    """
+    from rig.nodes.controller import ControllerNode
+    from rig.nodes.device import DeviceFirmware
+    from rig.protocol import E2EReceiver, load_protocol
     law, scenario = registry.resolve(device, None, None)
-    run_lockstep(device, ticks=200)  # warm imports and caches
+    pt = PartTimer()
+    pt.calibrate()
+    patches = [(registry.device_class(device), "step", "plant")]
+    patches += [(registry.device_class(device), n, "sensing")
+                for n in ("apply", "sense", "limit_faults", "truth", "fail_safe", "reset")]
+    patches += [(type(registry.make_controller(device, law, scenario)), n, "law")
+                for n in ("step", "monitor", "reset")]
+    patches += [(DeviceFirmware, n, "firmware") for n in ("tick", "on_message", "drain")]
+    patches += [(ControllerNode, n, "node") for n in ("on_message", "poll", "sync")]
+    patches += [(E2EReceiver, "check", "codec+E2E")]
+    patches += [(c, n, "codec+E2E") for c in load_protocol(device).codecs for n in ("encode", "decode")]
+    saved = [(obj, name, obj.__dict__[name]) for obj, name, _ in patches]
+    try:
+        for obj, name, part in patches:
+            setattr(obj, name, pt.wrap(part, getattr(obj, name) if not isinstance(obj, type)
+                                       else obj.__dict__[name]))
+        t0 = time.perf_counter_ns()
+        run_lockstep(device, ticks=ticks)
+        total = time.perf_counter_ns() - t0
+    finally:
+        for obj, name, f in saved:
+            setattr(obj, name, f)
+    return pt.us_per_tick(total, ticks)
+
+
+def lockstep_speed(device: str, ticks: int) -> float:
+    """CPU us per 1 ms tick of a lockstep run with the device's paper law, uninstrumented."""
     t0 = time.process_time()
-    r = run_lockstep(device, ticks=ticks, keep_frames=True)
-    total = (time.process_time() - t0) / ticks * 1e6
-    proto = r.firmware.proto
-    s_id, c_id = proto.sensors.frame_id, proto.command.frame_id
-    sensors = [bytes(m.data) for m in r.frames if m.arbitration_id == s_id]
-    commands = [bytes(m.data) for m in r.frames if m.arbitration_id == c_id]
-    s_vals = [proto.sensors.decode(d) for d in sensors]
-    c_vals = [proto.command.decode(d) for d in commands]
-    out = {"total": total}
-    # plant: the board's apply + step + sense on the run's commands
-    dev = registry.make_device(device, scenario, seed=0)
-    t0 = time.process_time()
-    for cmd in c_vals[:ticks]:
-        dev.apply(cmd)
-        dev.step()
-        dev.sense()
-    out["plant"] = (time.process_time() - t0) / ticks * 1e6
-    ctl = registry.make_controller(device, law, scenario)
-    t0 = time.process_time()
-    for k, s in enumerate(s_vals[:ticks]):
-        ctl.step(s, k)
-    out["law"] = (time.process_time() - t0) / ticks * 1e6
-    t0 = time.process_time()
-    for i, (sv, cv) in enumerate(zip(s_vals, c_vals)):
-        proto.sensors.encode(sv, counter=i % 15)
-        proto.sensors.decode(sensors[i])
-        proto.command.encode(cv, counter=i % 15)
-        proto.command.decode(commands[i])
-    out["codec"] = (time.process_time() - t0) / ticks * 1e6
-    rx = E2EReceiver()
-    t0 = time.process_time()
-    for ds, dc in zip(sensors, commands):
-        rx.check(s_id, ds)
-        rx.check(c_id, dc)
-    out["e2e"] = (time.process_time() - t0) / ticks * 1e6
-    out["rest"] = total - out["plant"] - out["law"] - out["codec"] - out["e2e"]
-    return out
+    run_lockstep(device, ticks=ticks)
+    return (time.process_time() - t0) / ticks * 1e6
+
+
+def lockstep_table(ticks: int, rounds: int) -> None:
+    """Per device with its paper's law: x real time (uninstrumented) and us per tick per part."""
+    devices = tuple(registry.DEVICES)
+    for dev in devices:
+        run_lockstep(dev, ticks=200)  # imports, compiled protocols, caches
+    speed: dict[str, list[float]] = {d: [] for d in devices}
+    split: dict[str, list[dict[str, float]]] = {d: [] for d in devices}
+    print(f"lockstep, {ticks} ticks per run, {rounds} round(s), device order rotated; CPU us per 1 ms tick")
+    for rnd in range(max(3, rounds)):
+        for dev in common.rotated(devices, rnd):
+            speed[dev].append(lockstep_speed(dev, ticks))
+            raw = instrumented(dev, ticks)
+            # wrappers slow what they wrap: each part's share of the instrumented run, of this time
+            split[dev].append({k: v / sum(raw.values()) * speed[dev][-1] for k, v in raw.items()})
+            print(f"  round {rnd}: {dev:14s} {speed[dev][-1]:6.1f} us/tick = {1e3 / speed[dev][-1]:5.1f}x; "
+                  + " ".join(f"{k} {v:.1f}" for k, v in split[dev][-1].items()))
+    print(f"{'device':14s} {'law':7s} {'us/tick':>8s} {'x real':>7s} "
+          + " ".join(f"{p:>9s}" for p in PARTS) + "  (medians; parts: shares of an instrumented run)")
+    for dev in devices:
+        law, _ = registry.resolve(dev, None, None)
+        us = statistics.median(speed[dev])
+        med = common.medians(split[dev])
+        print(f"{dev:14s} {law:7s} {us:8.1f} {1e3 / us:6.1f}x "
+              + " ".join(f"{med[p]:9.1f}" for p in PARTS)
+              + f"  (goal >= 50x: {'ok' if 1e3 / us >= 50 else 'MISS'})")
+
+
+def load() -> str:
+    return "load average " + " ".join(f"{x:.2f}" for x in os.getloadavg()) + f" on {os.cpu_count()} cores"
 
 
 def main() -> None:
@@ -112,7 +211,13 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=400, help="runs per contestant (default 400)")
     ap.add_argument("--rounds", type=int, default=1, help="rounds, order rotated (default 1)")
     ap.add_argument("--ticks", type=int, default=5000, help="ticks per lockstep speed run")
+    ap.add_argument("--lockstep-only", action="store_true", help="only the lockstep speed table")
     args = ap.parse_args()
+    print(load())
+    if args.lockstep_only:
+        lockstep_table(args.ticks, args.rounds)
+        print(load())
+        return
     from distributed import LocalCluster
     c = campaign(args.runs)
     print(f"electrostatic study, {args.runs} runs ({c.cases[0].name}, {c.cases[0].scenario}), "
@@ -145,14 +250,7 @@ def main() -> None:
     o = statistics.median(over)
     print(f"Dask per-task overhead: {o * 1e3:.2f} ms per task per worker = {o / per_run:.2%} of a run's "
           f"{per_run * 1e3:.0f} ms CPU (goal < 5 %: {'ok' if o / per_run < 0.05 else 'MISS'})")
-    print(f"{'device':14s} {'law':7s} {'us/tick':>8s} {'x real':>7s} {'plant':>6s} {'law':>6s} "
-          f"{'codec':>6s} {'E2E':>6s} {'rest':>6s}")
-    for dev in registry.DEVICES:
-        law, _ = registry.resolve(dev, None, None)
-        p = parts(dev, args.ticks)
-        print(f"{dev:14s} {law:7s} {p['total']:8.1f} {1e3 / p['total']:6.1f}x {p['plant']:6.1f} "
-              f"{p['law']:6.1f} {p['codec']:6.1f} {p['e2e']:6.1f} {p['rest']:6.1f}"
-              f"  (goal >= 50x: {'ok' if 1e3 / p['total'] >= 50 else 'MISS'})")
+    lockstep_table(args.ticks, args.rounds)
     # the projection takes CPU per run: on a core of its own a run's wall time is its CPU time
     proj = 10_000 * (per_run + o) / 64
     busy = {h: statistics.median(cpus[h]) / (statistics.median(walls[h]) * (1 if h == "1 worker" else 2))
@@ -162,6 +260,7 @@ def main() -> None:
     print(f"projection: 10,000 study runs on a 64-core cluster (one worker per core, each as fast as "
           f"this one's, no other load): 10,000 x ({per_run * 1e3:.0f} ms CPU per run + {o * 1e3:.2f} ms "
           f"Dask overhead) / 64 = {proj:.0f} s ({proj / 60:.1f} min), plus the cluster's start-up")
+    print(load())
 
 if __name__ == "__main__":
     main()

@@ -35,19 +35,21 @@ class SensorPlausibility:
     def check(self, values: Mapping[str, float]) -> str:
         """The reason the samples are implausible, or ``""``."""
         why = ""
+        seen, jump, stuck = self._last, self._jump, self._stuck_ticks
         for name, v in values.items():
-            last = self._last.get(name)
-            self._last[name] = v
+            last = seen.get(name)
+            seen[name] = v
             if last is None:
                 continue
-            if v != last:
-                self._moved.add(name)
-            if self._stuck_ticks and name in self._moved:
-                same = self._same.get(name, 0) + 1 if v == last else 0
-                self._same[name] = same
-                if same == self._stuck_ticks:
-                    why = f"{name} frozen at {v:g} for {same} samples"
-            limit = self._jump.get(name)
+            if stuck:  # whether a signal moved matters to the frozen-value check only
+                if v != last:
+                    self._moved.add(name)
+                if name in self._moved:
+                    same = self._same.get(name, 0) + 1 if v == last else 0
+                    self._same[name] = same
+                    if same == stuck:
+                        why = f"{name} frozen at {v:g} for {same} samples"
+            limit = jump.get(name)
             if limit and abs(v - last) > limit:
                 why = f"{name} jumped by {v - last:g} in one sample"
         return why

@@ -13,6 +13,7 @@ per axis, so the rig, the viewer and the summary speak of ``reference``,
 from __future__ import annotations
 
 import math
+import operator
 from typing import Mapping
 
 import numpy as np
@@ -39,7 +40,14 @@ def input_scale(device: str) -> Mapping[str, float]:
 
 def stack_rows(rows: list[Mapping[str, float]]) -> dict[str, np.ndarray]:
     """A list of per-tick dicts as one array per key (NaN where a row lacks the key)."""
-    keys = rows[0].keys() if rows else ()
+    keys = tuple(rows[0].keys()) if rows else ()
+    if len(keys) > 1:
+        try:  # the usual case, every row with the first row's keys: one C-level call per row
+            table = np.array(list(map(operator.itemgetter(*keys), rows)), dtype=float)
+        except KeyError:
+            pass
+        else:
+            return {key: table[:, i].copy() for i, key in enumerate(keys)}
     return {key: np.array([r.get(key, np.nan) for r in rows], dtype=float) for key in keys}
 
 

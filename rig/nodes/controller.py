@@ -47,6 +47,9 @@ SDO_TIMEOUT_S = 0.5      # per request; a board answers within a tick or two
 SDO_TRIES = 4
 CYCLES = ("device", "sync")
 TPDO_TYPE = {"device": 0xFE, "sync": 1}  # TPDO1 transmission type of each cycle
+# looked up once: an enum member's class attribute costs more than the test it is in
+_REPEATED, _INITIAL, _WRONG_SEQUENCE = E2EStatus.REPEATED, E2EStatus.INITIAL, E2EStatus.WRONG_SEQUENCE
+_ACCEPTED = (E2EStatus.OK, _INITIAL, _WRONG_SEQUENCE)
 
 
 @dataclass(frozen=True)
@@ -317,10 +320,11 @@ class ControllerNode:
         except FrameError:
             self.counters.bad_frames += 1
             return self._hold() if answer else []
-        if result.status == E2EStatus.REPEATED:
+        status = result.status
+        if status is _REPEATED:
             self.counters.sensor_repeated += 1
             return []  # the device's frame came twice: its command is already on its way
-        if result.status not in (E2EStatus.OK, E2EStatus.INITIAL, E2EStatus.WRONG_SEQUENCE):
+        if status not in _ACCEPTED:
             self.counters.sensor_crc_errors += 1
             return self._hold() if answer else []
         try:
@@ -328,18 +332,18 @@ class ControllerNode:
         except FrameError:
             self.counters.bad_frames += 1
             return self._hold() if answer else []
-        if result.status == E2EStatus.WRONG_SEQUENCE and self._last_good is not None \
+        if status is _WRONG_SEQUENCE and self._last_good is not None \
                 and is_stale(result.lost, (now - self._last_good[0]) / TICK_S):
             self.counters.sensor_stale += 1
             self._rx.reset(self._sensors_id)  # back to the newest frame's counter
             self._rx.check(self._sensors_id, self._last_good[1])
             return []  # old data: its tick was answered (or missed) already
         self._last_good = (now, data)
-        if self.k < 0 or result.status == E2EStatus.INITIAL:
+        if self.k < 0 or status is _INITIAL:
             self.k = 0
             self.controller.reset()
         else:
-            lost = result.lost if result.status == E2EStatus.WRONG_SEQUENCE else 0
+            lost = result.lost if status is _WRONG_SEQUENCE else 0
             self.counters.sensor_lost += lost
             self.k += 1 + lost
         self.counters.sensor_ok += 1

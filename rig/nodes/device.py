@@ -52,6 +52,10 @@ class Device(TypingProtocol):
 
 
 CYCLES = ("device", "sync")
+# looked up once: an enum member's class attribute costs more than the test it is in
+_OPERATIONAL = NmtState.OPERATIONAL
+_ACCEPTED = (E2EStatus.OK, E2EStatus.INITIAL, E2EStatus.WRONG_SEQUENCE)
+_WRONG_SEQUENCE = E2EStatus.WRONG_SEQUENCE
 
 
 @dataclass(frozen=True)
@@ -101,6 +105,8 @@ class DeviceFirmware:
         self.proto = load_protocol(device.name, node_id=self.config.node_id)
         self.node_id = self.proto.node_id
         self._cmd = self.proto.command
+        self._nmt_id, self._cmd_id = self.proto.nmt.frame_id, self._cmd.frame_id
+        self._cmd_ranges = tuple((name, lo, hi) for name, (lo, hi) in self._cmd.ranges.items())
         self._rx = E2EReceiver()
         stuck = self.config.sensor_stuck_ticks
         if stuck is None:
@@ -200,10 +206,10 @@ class DeviceFirmware:
         if msg.is_error_frame or msg.is_remote_frame:
             return
         fid = msg.arbitration_id
-        if fid == self.proto.nmt.frame_id and not msg.is_extended_id:
-            self._on_nmt(bytes(msg.data))
-        elif fid == self._cmd.frame_id and not msg.is_extended_id:
+        if fid == self._cmd_id and not msg.is_extended_id:
             self._on_command(bytes(msg.data))
+        elif fid == self._nmt_id and not msg.is_extended_id:
+            self._on_nmt(bytes(msg.data))
         elif fid == self._sdo_rx and not msg.is_extended_id:
             self._on_sdo(bytes(msg.data))
         elif fid == SYNC_COB_ID and not msg.is_extended_id:
@@ -282,23 +288,24 @@ class DeviceFirmware:
 
     def _on_command(self, data: bytes) -> None:
         try:
-            result = self._rx.check(self._cmd.frame_id, data)
+            result = self._rx.check(self._cmd_id, data)
         except FrameError:
             self.counters.bad_frames += 1
             self._invalid_command()
             return
-        if result.status not in (E2EStatus.OK, E2EStatus.INITIAL, E2EStatus.WRONG_SEQUENCE):
+        status = result.status
+        if status not in _ACCEPTED:
             self.counters.e2e_errors += 1
             self._invalid_command()
             return
-        if result.status == E2EStatus.WRONG_SEQUENCE and self._last_cmd is not None \
+        if status is _WRONG_SEQUENCE and self._last_cmd is not None \
                 and is_stale(result.lost, self.counters.ticks - self._last_cmd[0]):
             self.counters.e2e_stale += 1
             self._rx.reset(self._cmd.frame_id)  # back to the newest command's counter
             self._rx.check(self._cmd.frame_id, self._last_cmd[1])
             return
         self._last_cmd = (self.counters.ticks, data)
-        if result.status == E2EStatus.WRONG_SEQUENCE:
+        if status is _WRONG_SEQUENCE:
             self.counters.e2e_lost += result.lost
         try:
             values = self._cmd.decode(data)
@@ -307,7 +314,7 @@ class DeviceFirmware:
             self._invalid_command()
             return
         self._consecutive_invalid = 0
-        if self.nmt != NmtState.OPERATIONAL:
+        if self.nmt != _OPERATIONAL:
             return
         if values.get("ResetFault"):
             self._clear_faults()
@@ -340,7 +347,7 @@ class DeviceFirmware:
             out.append(self._heartbeat(NmtState.BOOT_UP))
             self._set_nmt(NmtState.OPERATIONAL if self.config.auto_start
                           else NmtState.PRE_OPERATIONAL)
-        if FaultCode.E2E in self.faults and self._consecutive_invalid == 0:
+        if self.faults and FaultCode.E2E in self.faults and self._consecutive_invalid == 0:
             self.faults.discard(FaultCode.E2E)  # valid commands again: the E2E fault clears
         if not self.sync_mode:
             self._cycle(k, out, tpdo=True, watch=True)
@@ -349,10 +356,11 @@ class DeviceFirmware:
         if self.heartbeat_ms and k >= self._heartbeat_due:
             self._heartbeat_due = k + self.heartbeat_ms
             out.append(self._heartbeat(self.nmt))
-        if k % self.config.status_ticks == 0 and self.nmt == NmtState.OPERATIONAL:
+        if k % self.config.status_ticks == 0 and self.nmt == _OPERATIONAL:
             out.append(self._frame(self.proto.status, self.status_values(), "status"))
-        out.extend(self._pending)
-        self._pending = []
+        if self._pending:
+            out.extend(self._pending)
+            self._pending = []
         self.counters.ticks += 1
         return out
 
@@ -362,7 +370,7 @@ class DeviceFirmware:
             self._apply_command(k, watch)
         self.device.step()
         self._check_limits()
-        if self.nmt == NmtState.OPERATIONAL:
+        if self.nmt == _OPERATIONAL:
             samples = self.device.sense()
             why = self._plausibility.check(samples)
             if why:
@@ -398,19 +406,21 @@ class DeviceFirmware:
         self._check_watchdog(k)
 
     def _check_range(self, cmd: Mapping[str, float]) -> None:
-        for name, (lo, hi) in self._cmd.ranges.items():
-            v = cmd.get(name)
+        get = cmd.get
+        for name, lo, hi in self._cmd_ranges:
+            v = get(name)
             if v is not None and not lo <= v <= hi:
                 self.counters.range_errors += 1
                 self._trip(FaultCode.COMMAND_RANGE, float(v))
                 return
-        self.faults.discard(FaultCode.COMMAND_RANGE)
+        if self.faults:
+            self.faults.discard(FaultCode.COMMAND_RANGE)
 
     def _check_limits(self) -> None:
         active = self.device.limit_faults()
         for f in active:
             self._trip(FaultCode(f))
-        for f in list(self.faults):
+        for f in list(self.faults) if self.faults else ():
             if f in (FaultCode.END_STOP, FaultCode.OVER_PRESSURE) and f not in active:
                 self.faults.discard(f)  # transient limit faults clear when the limit does
 
