@@ -154,11 +154,11 @@ def instrumented(device: str, ticks: int) -> dict[str, float]:
     patches += [(ControllerNode, n, "node") for n in ("on_message", "poll", "sync")]
     patches += [(E2EReceiver, "check", "codec+E2E")]
     patches += [(c, n, "codec+E2E") for c in load_protocol(device).codecs for n in ("encode", "decode")]
-    saved = [(obj, name, obj.__dict__[name]) for obj, name, _ in patches]
+    patches = [(obj, name, part) for obj, name, part in patches if name in vars(obj)]  # own methods only
+    saved = [(obj, name, vars(obj)[name]) for obj, name, _ in patches]
     try:
         for obj, name, part in patches:
-            setattr(obj, name, pt.wrap(part, getattr(obj, name) if not isinstance(obj, type)
-                                       else obj.__dict__[name]))
+            setattr(obj, name, pt.wrap(part, vars(obj)[name]))
         t0 = time.perf_counter_ns()
         run_lockstep(device, ticks=ticks)
         total = time.perf_counter_ns() - t0
