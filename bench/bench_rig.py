@@ -16,8 +16,8 @@ runs, in an order rotated per round, each contestant for ``--seconds/--rounds``:
 - ``rig DEVICE (python)`` (with ``--python-path``): the same with the embedded
   bus's per-frame path in Python (``HILRIG_PURE_PYTHON=1``), interleaved;
 - ``rig DEVICE sync`` (with ``--cycle sync`` or ``both``): ``rig run --cycle sync``, the
-  controller sending SYNC at 1 kHz and the board sampling on each (``--cycle sync``
-  alone drops the device-clocked rows);
+  SYNC producer node (``rig sync``) sending SYNC at 1 kHz and the board sampling on each
+  (``--cycle sync`` alone drops the device-clocked rows);
 - ``rig DEVICE +SDO`` (with ``--sdo other`` or ``both``): the device-clocked run with a
   python-canopen master (a process of its own on the run's channel, SCHED_OTHER as a tool a
   user starts) uploading 0x1001 and 0x1018 from the board's SDO server, a pair every 10 ms;
@@ -294,7 +294,8 @@ def _sdo_master(channel: str, device: str, fifo: bool, stop, out) -> None:
 
 
 # -- the rig itself: rig run, its CPU sampled from /proc ----------------------------------------
-_ROLES = {"bus": "bus server", "record": "recorder", "device": "device", "control": "controller"}
+_ROLES = {"bus": "bus server", "record": "recorder", "device": "device", "control": "controller",
+          "sync": "sync producer"}
 
 
 def _role(cmdline: list[str]) -> str:
@@ -409,6 +410,12 @@ def run_rig(device: str, seconds: float, realtime: bool, timing: str, tmp: Path,
     else:
         row["work_p99"] = dev["timing"]["work_p99_us"]
         row["work_p50"] = dev["timing"]["work_p50_us"]
+    producer = r["reports"].get("sync") or {}
+    if producer:  # rig sync's own figures: its lateness and the periods it had to skip
+        row.update(producer_late_p99=producer["timing"]["late_p99_us"],
+                   producer_missed=float(producer["missed_periods"]))
+    row["watchdog_trips"] = float(dev["counters"]["watchdog_trips"])
+    row["fail_safe"] = float(bool((dev.get("final_state") or {}).get("FailSafe")))
     row.update({f"index {k}": v for k, v in ctl.get("indices", {}).items()})
     row.update(traffic)
     on_bus, recorded = (r.get("bus_stats") or {}).get("frames"), rec.get("frames_written")
@@ -457,6 +464,14 @@ def paired(results: dict[str, list[dict[str, float]]], check: bool) -> bool:
                 rounds = "; ".join(f"{a.get(key, float('nan')):.4g} / {b.get(key, float('nan')):.4g} = {r:.3f}"
                                    for a, b, r in zip(sync, base, ratios))
                 print(f"    {key[6:]:<16} {rounds};  median {med:.3f}")
+            print("    watchdog trips / fail-safe at the end, per round: device-clocked "
+                  + ", ".join(f"{a.get('watchdog_trips', 0):.0f}/{a.get('fail_safe', 0):.0f}" for a in base)
+                  + "; SYNC " + ", ".join(f"{b.get('watchdog_trips', 0):.0f}/{b.get('fail_safe', 0):.0f}"
+                                          for b in sync))
+            if any("producer_late_p99" in b for b in sync):
+                print("    SYNC producer per round: lateness p99 / periods missed "
+                      + ", ".join(f"{b.get('producer_late_p99', float('nan')):.0f} us / "
+                                  f"{b.get('producer_missed', float('nan')):.0f}" for b in sync))
             met = bool(keys) and worst <= INDEX_GOAL
             print(f"  goal {name[4:]}: SYNC tracking indices within {INDEX_GOAL:.0%} of the device-clocked "
                   f"run's (median ratio, every index) {'met' if met else 'NOT met'}"

@@ -1,7 +1,8 @@
 """``rig run DEVICE --cycle sync`` end to end in real time: bus, recorder, device and controller processes.
 
 The controller configures the board by SDO (it boots device-clocked and is
-switched to transmission type 1; each value read back), sends SYNC at 1 kHz,
+switched to transmission type 1; each value read back), the SYNC producer node
+(``rig sync``) sends SYNC at 1 kHz,
 and the loop's tracking indices come out near the device-clocked cycle's in
 lockstep over as many cycles; the recording replays bit-identically through
 the controller, and the summary gives the SYNC jitter the board saw.  The
@@ -101,9 +102,10 @@ def test_sync_run_with_lost_syncs(tmp_path: Path) -> None:
                            bus_flags=(), cycle="sync", faults=("drop:ids=0x080,rate=0.02",))
     outcome = Rig(settings).run()
     assert outcome.ok, outcome.problems
-    dev, ctl = outcome.reports["device"], outcome.reports["controller"]
-    dropped = sum(n for r in (dev, ctl) for n in (r.get("faults_injected") or {}).values())
+    # the SYNC producer is a node of its own (rig sync); the faults act on what it sends too
+    dev, producer = outcome.reports["device"], outcome.reports["sync"]
+    dropped = sum(n for r in outcome.reports.values() for n in (r.get("faults_injected") or {}).values())
     assert dropped > 0
     # the board saw fewer SYNCs than were sent, a 2 ms gap for each lost one
-    assert dev["counters"]["syncs"] <= ctl["counters"]["syncs_sent"] - dropped // 2
+    assert dev["counters"]["syncs"] <= producer["syncs_sent"] - dropped // 2
     assert dev["sync"]["gaps"] > 0 and dev["counters"]["watchdog_trips"] == 0

@@ -193,3 +193,15 @@ def wrap_faults(bus, specs: list, seed: int, log):
     injector = FaultInjector(specs, seed=seed)
     log(f"injecting {len(specs)} fault(s): " + ", ".join(s.kind.value for s in specs))
     return FaultBus(bus, tx=injector), injector
+
+
+def fault_t0_ns(bus) -> int:
+    """Epoch ns of a fault bus's time 0, from which its injector's log counts (now for a plain bus)."""
+    return time.time_ns() - int((time.monotonic() - getattr(bus, "_t0", time.monotonic())) * 1e9)
+
+
+def fault_report(injector, t0_ns: int) -> dict:
+    """What a node's report says of the faults it injected (``rig run`` puts the log in the recording)."""
+    return {"faults_injected": injector.counts(),
+            "faults_log": [[i.t, i.kind.value, i.frame_id, i.detail] for i in injector.log[:2000]],
+            "faults_t0_ns": t0_ns}

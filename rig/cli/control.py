@@ -29,8 +29,12 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                         "healthy periods (answered sensor frames) in a row, and again after every "
                         "further N while it stays fail-safe (default: never; a fail-safe board stays so)")
     p.add_argument("--cycle", choices=("device", "sync"), default="device",
-                   help="device = answer the board's own 1 ms cycle (default); sync = send SYNC "
-                        "(0x080) at 1 kHz, the board samples on each")
+                   help="device = answer the board's own 1 ms cycle (default); sync = the board "
+                        "samples on each SYNC (0x080), sent by this node at 1 kHz unless "
+                        "--no-produce-sync")
+    p.add_argument("--produce-sync", action=argparse.BooleanOptionalAction, default=None,
+                   help="with --cycle sync: this node sends the SYNC (default); --no-produce-sync: "
+                        "another node does (rig sync, a PLC) and this one answers each sensor frame")
     p.add_argument("--configure", action=argparse.BooleanOptionalAction, default=None,
                    help="act as the CANopen master: set the board's heartbeat time (0x1017), "
                         "watchdog (0x2000) and TPDO1 transmission type (0x1800 sub 2) by SDO, read "
@@ -59,6 +63,9 @@ def run(args: argparse.Namespace) -> int:
     dt = registry.model_dt(args.device)
     duration = args.duration if args.duration is not None else sc.duration / dt / 1000.0
     configure = args.cycle == "sync" if args.configure is None else args.configure
+    if args.produce_sync and args.cycle != "sync":
+        raise common.ConfigError("--produce-sync needs --cycle sync (the device cycle takes no SYNC)")
+    produce_sync = args.cycle == "sync" and args.produce_sync is not False
     if args.watchdog_ms is not None:
         args.watchdog_ms = common.check_watchdog_ms(args.watchdog_ms)
     if args.heartbeat_ms is not None and not 0 <= args.heartbeat_ms <= 65535:
@@ -78,8 +85,7 @@ def run(args: argparse.Namespace) -> int:
     stop = StopFlag().install()
     raw_bus = common.open_bus_from_args(args)
     bus, injector = common.wrap_faults(raw_bus, specs, 1, log)
-    import time
-    t0_ns = time.time_ns() - int((time.monotonic() - getattr(bus, "_t0", time.monotonic())) * 1e9)
+    t0_ns = common.fault_t0_ns(bus)
     with bus:
         log(f"{law} on {scenario} for {duration:g} s, device node {node.proto.node_id} "
             f"on {raw_bus.channel_info}")
@@ -87,11 +93,9 @@ def run(args: argparse.Namespace) -> int:
             log(f"tuned gains from {args.gains}: {gains_text(gains.gains)}")
         rt = common.apply_realtime_from_args(args, log)
         report = controller_loop(bus, node, duration_s=duration, stop=stop, indices=indices,
-                                 on_event=log)
+                                 on_event=log, produce_sync=produce_sync)
     if injector is not None:
-        report["faults_injected"] = injector.counts()
-        report["faults_log"] = [[i.t, i.kind.value, i.frame_id, i.detail] for i in injector.log[:2000]]
-        report["faults_t0_ns"] = t0_ns  # epoch ns of the injector's time 0
+        report.update(common.fault_report(injector, t0_ns))
     report.update(law=law, scenario=scenario, realtime=rt.summary() if rt else "off")
     if gains is not None:
         report.update(gains=gains.gains, gains_file=str(args.gains))

@@ -71,16 +71,13 @@ def run(args: argparse.Namespace) -> int:
     stop = StopFlag().install()
     raw_bus = common.open_bus_from_args(args)
     bus, injector = common.wrap_faults(raw_bus, specs, args.seed, log)
-    import time
-    t0_ns = time.time_ns() - int((time.monotonic() - getattr(bus, "_t0", time.monotonic())) * 1e9)
+    t0_ns = common.fault_t0_ns(bus)
     with bus:
         log(f"node {fw.node_id} on {raw_bus.channel_info}; model time {dev.dt:g} per 1 ms tick")
         rt = common.apply_realtime_from_args(args, log)
         report = device_loop(bus, fw, duration_s=args.duration, stop=stop, on_event=log)
     if injector is not None:
-        report["faults_injected"] = injector.counts()
-        report["faults_log"] = [[i.t, i.kind.value, i.frame_id, i.detail] for i in injector.log[:2000]]
-        report["faults_t0_ns"] = t0_ns  # epoch ns of the injector's time 0
+        report.update(common.fault_report(injector, t0_ns))
     if sensor_faults:
         counts = report.setdefault("faults_injected", {})
         counts.update({f"sensor-{k}": n for k, n in dev.injected.items() if n})

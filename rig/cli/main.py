@@ -36,7 +36,7 @@ from typing import Sequence
 from rig.errors import ConfigError, RigError
 
 SUBCOMMANDS = ("run", "device", "control", "record", "replay", "export", "view", "reproduce",
-               "bus", "campaign", "bench", "tune", "sweep")
+               "bus", "sync", "campaign", "bench", "tune", "sweep")
 
 
 def build_parser() -> argparse.ArgumentParser:

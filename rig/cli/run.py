@@ -47,9 +47,13 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="the controller's recovery policy: ResetFault after N healthy periods while "
                         "the device is fail-safe (default: off)")
     p.add_argument("--cycle", choices=("device", "sync"), default="device",
-                   help="device = the board samples on its own 1 ms clock (default); sync = the "
-                        "controller sends SYNC (0x080) at 1 kHz and the board samples on each "
+                   help="device = the board samples on its own 1 ms clock (default); sync = a "
+                        "SYNC producer sends SYNC (0x080) at 1 kHz and the board samples on each "
                         "(synchronous PDOs, CiA 301)")
+    p.add_argument("--sync-producer", choices=("node", "controller"), default=None,
+                   help="with --cycle sync, who sends the SYNC: node = a producer process of its "
+                        "own (rig sync, SCHED_FIFO 61: a controller stall holds back commands, not "
+                        "the cycle; the default), controller = the controller, between its frames")
     p.add_argument("--configure", action=argparse.BooleanOptionalAction, default=None,
                    help="the controller configures the board by SDO first (heartbeat, watchdog, "
                         "TPDO1 transmission type; read back and checked); default: on with --cycle sync")
@@ -146,6 +150,8 @@ def run(args: argparse.Namespace) -> int:
                              registry.make_device(args.device, scenario, seed=args.seed).sense())
     if args.recover_after is not None and args.recover_after < 1:
         raise common.ConfigError(f"--recover-after must be >= 1 periods, got {args.recover_after}")
+    if args.sync_producer is not None and args.cycle != "sync":
+        raise common.ConfigError("--sync-producer needs --cycle sync (the device cycle takes no SYNC)")
     path = _recording_path(args.out, args.device, law, scenario)
     settings = RigSettings(device=args.device, law=law, scenario=scenario, duration_s=args.duration,
                            seed=args.seed, watchdog_ms=args.watchdog_ms, path=path,
@@ -154,6 +160,7 @@ def run(args: argparse.Namespace) -> int:
                            faults=tuple(args.fault), fault_file=args.faults, verbose=args.verbose,
                            view=args.view, view_url=args.view_url, view_save=args.view_save,
                            recover_after=args.recover_after, cycle=args.cycle,
+                           sync_producer=args.sync_producer or "node",
                            configure=args.configure, gains_file=args.gains,
                            gains=None if gains is None else gains.gains)
     result = Rig(settings).run()
@@ -163,6 +170,7 @@ def run(args: argparse.Namespace) -> int:
     common.write_report(args.report, {
         "settings": {"device": settings.device, "law": law, "scenario": scenario,
                      "duration_s": settings.duration_s, "path": str(path), "cycle": settings.cycle,
+                     "sync_producer": settings.sync_producer if settings.cycle == "sync" else None,
                      "bus_flags": list(settings.bus_flags), "gains": settings.gains,
                      "gains_file": None if args.gains is None else str(args.gains)},
         "reports": result.reports, "bus_stats": result.bus_stats, "problems": result.problems,

@@ -136,6 +136,17 @@ class TickClock:
         self.work.add(self._now() - self._tick_start)
         self.k += 1
 
+    def skip_missed(self) -> int:
+        """Move past the deadlines already gone (a late wake-up); return how many were skipped.
+
+        For a node whose ticks must not come in a burst to catch up (the SYNC producer).
+        """
+        behind = (self._now() - self.deadline_ns) // self.period_ns
+        if behind < 0:
+            return 0
+        self.k += behind + 1
+        return behind + 1
+
     def stats(self) -> TimingStats:
         late = self.lateness.values_us()
         work = self.work.values_us()

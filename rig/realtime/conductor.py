@@ -14,9 +14,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from rig.bus import EMBEDDED
-from rig.errors import BusError, RigError
+from rig.errors import BusError, ConfigError, RigError
 from rig.realtime.processes import Child, ChildDied, rig_argv, watch
 from rig.realtime.timeouts import scaled
+
+
+SYNC_PRODUCERS = ("node", "controller")
 
 
 class Interrupted(RigError):
@@ -42,10 +45,21 @@ class RigSettings:
     view_url: str | None = None        # ... to this one (default: 127.0.0.1:9876, started if absent)
     view_save: Path | None = None      # ... to this .rrd file instead of a viewer
     recover_after: int | None = None   # the controller's ResetFault policy (None: off)
-    cycle: str = "device"              # "sync": the controller sends SYNC, the board runs on it
+    cycle: str = "device"              # "sync": the board runs on SYNC (0x080)
+    sync_producer: str = "node"        # ... sent by: "node" (rig sync, a process of its own), "controller"
     configure: bool | None = None      # the controller configures the board by SDO (None: in sync)
     gains_file: Path | None = None     # a gains file of ``rig tune``, passed to ``rig control --gains``
     gains: dict[str, float] | None = None  # its gains, for the recording's settings
+
+    def __post_init__(self) -> None:
+        if self.sync_producer not in SYNC_PRODUCERS:
+            raise ConfigError(f"sync_producer must be one of {', '.join(SYNC_PRODUCERS)}, "
+                              f"got {self.sync_producer!r}")
+
+    @property
+    def sync_node(self) -> bool:
+        """Whether the run has a SYNC producer node of its own (``rig sync``)."""
+        return self.cycle == "sync" and self.sync_producer == "node"
 
     @property
     def sdo_configure(self) -> bool:
@@ -193,9 +207,14 @@ class Rig:
                                       "duration_s": s.duration_s, "seed": s.seed,
                                       "watchdog_ms": s.watchdog_ms, "bus": self.bus_flags,
                                       "faults": list(s.faults), "cycle": s.cycle,
+                                      "sync_producer": s.sync_producer if s.cycle == "sync" else None,
                                       "gains": s.gains}})
             if s.view or s.view_url or s.view_save:
                 self._start_live()
+            if s.sync_node:  # before the device: its first SYNC cycle finds the producer running
+                self._child("sync", rig_argv(
+                    "sync", *self.bus_flags, "--report", str(self.tmp / "sync.json"), "--quiet",
+                    "--realtime", s.realtime, *self._realtime_flags(), *self._fault_flags()))
             device = self._child("device", rig_argv(
                 "device", s.device, *self.bus_flags, "--scenario", s.scenario, "--seed", str(s.seed),
                 "--watchdog-ms", str(s.watchdog_ms), "--report", str(self.tmp / "device.json"),
@@ -208,11 +227,15 @@ class Rig:
                 "--realtime", s.realtime, *self._realtime_flags(), *self._fault_flags(),
                 *([] if s.recover_after is None else ["--recover-after", str(s.recover_after)]),
                 "--cycle", s.cycle,
+                *(["--produce-sync" if s.sync_producer == "controller" else "--no-produce-sync"]
+                  if s.cycle == "sync" else []),
                 *([] if s.gains_file is None else ["--gains", str(Path(s.gains_file).resolve())]),
                 *(["--configure", "--watchdog-ms", str(s.watchdog_ms)] if s.sdo_configure
                   else ["--no-configure"])))
+            sync = next((c for c in self.children if c.name == "sync"), None)
             recorder.tell({"kind": "start", "source": "rig run",
-                           "text": f"device pid {device.pid}, controller pid {controller.pid}"})
+                           "text": f"device pid {device.pid}, controller pid {controller.pid}"
+                                   + (f", SYNC producer pid {sync.pid}" if sync is not None else "")})
             progress = self._progress(t0)
 
             def tick() -> None:
@@ -335,7 +358,7 @@ class Rig:
 
     def _finish(self, outcome: RunOutcome, recorder: Child | None) -> None:
         by_name = {c.name: c for c in self.children}
-        for name in ("controller", "device"):
+        for name in ("controller", "device", "sync"):  # the SYNC last: the board is stopped by then
             if name in by_name:
                 by_name[name].stop(self._grace(5.0))
                 report = _read_json(self.tmp / f"{name}.json")
@@ -418,6 +441,10 @@ class Rig:
         if final.get("FailSafe"):
             self._flag_problem(outcome, "the device ended the run fail-safe (latched; "
                                         "rig control --recover-after N resets it)")
+        foreign = int((outcome.reports.get("sync") or {}).get("foreign_syncs") or 0)
+        if foreign:
+            self._flag_problem(outcome, f"{foreign} SYNC(s) from another producer on the bus: the "
+                                        f"board's cycle stepped on both (one SYNC producer per network)")
         ctl = outcome.reports.get("controller") or {}
         if ctl.get("problem"):  # the controller's own word first: it says more than its exit code
             outcome.problems.insert(0, f"controller: {ctl['problem']}")

@@ -138,7 +138,8 @@ SKIPPED_KEEP = 5000  # skipped sensor frames whose timestamps the report lists (
 def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float | None,
                     stop: StopFlag, indices: RunningIndices | None = None,
                     on_event: Callable[[str], None] | None = None,
-                    first_frame_timeout_s: float = 15.0, max_age_s: float = TICK_S) -> dict:
+                    first_frame_timeout_s: float = 15.0, max_age_s: float = TICK_S,
+                    produce_sync: bool = True) -> dict:
     """Answer the newest sensor frame with a command for ``duration_s`` (wall) or until a stop.
 
     Latest-value semantics, as a CAN controller's receive mailbox: on a sensor
@@ -150,16 +151,18 @@ def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float 
     The duration counts from the first sensor frame, so a device that starts
     later does not shorten the run; none within ``first_frame_timeout_s`` ends
     it.  Records the compute latency (frame received to command sent) and feeds
-    the law's monitor values to ``indices``.  In the SYNC cycle it sends SYNC on
-    a 1 kHz clock of its own, waiting for frames in between.  A failed SDO
-    configuration (the node as master) ends the run.
+    the law's monitor values to ``indices``.  In the SYNC cycle with
+    ``produce_sync`` it sends SYNC on a 1 kHz clock of its own, waiting for
+    frames in between; without, another node (``rig sync``) produces it and this
+    loop only answers the sensor frames.  A failed SDO configuration (the node
+    as master) ends the run.
     """
     first_frame_timeout_s = scaled(first_frame_timeout_s)
     max_age_s = scaled(max_age_s)  # a slower machine takes longer from the kernel's stamp to here
     compute = StatsRing()
     skipped_at: list[float] = []  # bus timestamps of skipped sensor frames (the first SKIPPED_KEEP)
     answered_age_max = 0.0
-    sync_clock = TickClock(1_000_000) if node.config.cycle == "sync" else None
+    sync_clock = TickClock(1_000_000) if node.config.cycle == "sync" and produce_sync else None
     for frame in node.start():
         _send(bus, frame)
     if sync_clock is not None:
@@ -242,6 +245,7 @@ def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float 
             "compute_us": {"p50": c50, "p99": c99, "max": cmax, "n": len(compute)},
             "answered_age_max_us": answered_age_max * 1e6, "max_age_us": max_age_s * 1e6,
             "skipped_timestamps": skipped_at, "cycle": node.config.cycle,
+            "sync_producer": sync_clock is not None,
             "sync_timing": sync_clock.stats().as_dict() if sync_clock is not None else None,
             "sdo_readback": node.readback, "config_error": node.config_error,
             "counters": counters, "events": [text for _t, text in node.events[-200:]]}

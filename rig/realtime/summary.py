@@ -45,6 +45,16 @@ def summary_rows(o: RunOutcome) -> list[tuple[str, str]]:
                      f"max {_fmt(sy.get('deviation_max_us'), ' us', 3)}  (gaps >= 1.5 ms: {sy.get('gaps', 0)})"))
         rows.append(("device work/SYNC", f"p50 {_fmt(sy.get('work_p50_us'), ' us', 3)}  "
                      f"p99 {_fmt(sy.get('work_p99_us'), ' us', 3)}"))
+    producer = o.reports.get("sync") or {}
+    if producer:
+        pt = producer.get("timing") or {}
+        rows.append(("SYNC producer", f"rig sync: sent {producer.get('syncs_sent', 0)}, lateness p50 "
+                     f"{_fmt(pt.get('late_p50_us'), ' us', 3)}  p99 {_fmt(pt.get('late_p99_us'), ' us', 3)}  "
+                     f"max {_fmt(pt.get('late_max_us'), ' us', 3)}, periods missed "
+                     f"{producer.get('missed_periods', 0)}, SYNCs of another producer "
+                     f"{producer.get('foreign_syncs', 0)}"))
+    elif ctl.get("sync_producer"):
+        rows.append(("SYNC producer", f"the controller: sent {_get(ctl, 'counters', 'syncs_sent', default=0)}"))
     rt = next((r for r in rec.get("timing", ()) if r.get("device") == s.device), {})
     if rt:
         rows.append(("round trip", f"sensor->command on the bus p50 {_fmt(rt.get('round_trip_p50_us'), ' us', 3)}  "

@@ -1,0 +1,237 @@
+"""The SYNC producer node (``rig sync``): a cycle that survives a controller stall.
+
+The loop without a wall clock (a fake bus and a fake time: one SYNC per
+period, none in a burst after a late wake-up, another producer's SYNCs
+counted); ``rig sync`` as a process beside a second producer; and ``rig run
+--cycle sync`` with the controller stopped (SIGSTOP) for a stretch shorter
+than the watchdog: with the producer node the SYNC and the board's TPDOs go
+on and the board counts the cycles it held its command; with the controller
+as the producer (``sync_producer="controller"``) the SYNC stops with it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import can
+import pytest
+
+from conftest import ROOT, bus_stats, wait_for
+from rig.errors import ConfigError
+from rig.realtime.clock import TickClock
+from rig.realtime.conductor import Rig, RigSettings, RunOutcome
+from rig.realtime.loops import StopFlag
+from rig.realtime.summary import format_summary
+from rig.realtime.sync_producer import sync_loop
+from rig.states import SYNC_COB_ID
+
+PERIOD_NS = 1_000_000
+
+
+class FakeTime:
+    def __init__(self) -> None:
+        self.ns = 0
+
+    def __call__(self) -> int:
+        return self.ns
+
+
+class FakeBus:
+    """A bus on fake time: ``recv`` waits out its timeout (plus a scripted stall) and hands out
+    the frames queued for it; ``send`` notes the time."""
+
+    def __init__(self, now: FakeTime, incoming: list[can.Message], stall_at: int = -1,
+                 stall_ns: int = 0) -> None:
+        self.now, self.incoming = now, list(incoming)
+        self.sent: list[tuple[int, can.Message]] = []
+        self.stall_at, self.stall_ns = stall_at, stall_ns
+
+    def recv(self, timeout: float) -> can.Message | None:
+        if self.incoming:
+            return self.incoming.pop(0)
+        self.now.ns += int(timeout * 1e9) + 1
+        if len(self.sent) == self.stall_at:
+            self.now.ns += self.stall_ns
+            self.stall_at = -1
+        return None
+
+    def send(self, msg: can.Message) -> None:
+        self.sent.append((self.now.ns, msg))
+
+
+def _loop(bus: FakeBus, now: FakeTime, syncs: int) -> dict:
+    clock = TickClock(PERIOD_NS, now=now, wake_advance=False)
+    return sync_loop(bus, duration_s=syncs * PERIOD_NS / 1e9, stop=StopFlag(), clock=clock)
+
+
+def test_sync_loop_sends_one_sync_per_period_and_counts_another_producers() -> None:
+    now = FakeTime()
+    incoming = [can.Message(arbitration_id=SYNC_COB_ID, data=b"", is_extended_id=False),
+                can.Message(arbitration_id=SYNC_COB_ID, data=b"", is_extended_id=True),  # not a SYNC
+                can.Message(arbitration_id=SYNC_COB_ID + 1, data=bytes(8), is_extended_id=False),  # EMCY
+                can.Message(arbitration_id=SYNC_COB_ID, data=b"\x05", is_extended_id=False)]
+    bus = FakeBus(now, incoming)
+    report = _loop(bus, now, 50)
+    assert report["syncs_sent"] == 50 and len(bus.sent) == 50
+    assert all(m.arbitration_id == SYNC_COB_ID and not m.is_extended_id and m.dlc == 0
+               for _, m in bus.sent)
+    times = [t for t, _ in bus.sent]
+    assert all(b - a >= PERIOD_NS - 1 for a, b in zip(times, times[1:]))
+    assert report["foreign_syncs"] == 2 and report["missed_periods"] == 0
+
+
+def test_sync_loop_after_a_late_wake_up_sends_no_burst() -> None:
+    now = FakeTime()
+    bus = FakeBus(now, [], stall_at=10, stall_ns=5 * PERIOD_NS + PERIOD_NS // 2)
+    report = _loop(bus, now, 30)
+    times = [t for t, _ in bus.sent]
+    gaps = [b - a for a, b in zip(times, times[1:])]
+    # one SYNC at the late wake-up, then the next deadline ahead: never two within a period
+    assert min(gaps) >= PERIOD_NS // 2 and max(gaps) > 5 * PERIOD_NS
+    assert report["missed_periods"] == 5 and report["syncs_sent"] == 30
+
+
+def test_tick_clock_skip_missed() -> None:
+    now = FakeTime()
+    clock = TickClock(PERIOD_NS, now=now, wake_advance=False)
+    clock.start(t0_ns=0)
+    assert clock.skip_missed() == 1 and clock.deadline_ns == PERIOD_NS  # deadline 0 is now
+    now.ns = PERIOD_NS // 2
+    assert clock.skip_missed() == 0
+    now.ns = 4 * PERIOD_NS + 10
+    assert clock.skip_missed() == 4 and clock.deadline_ns == 5 * PERIOD_NS
+
+
+@pytest.mark.parametrize("argv, text", [
+    (["run", "hydraulic", "--sync-producer", "node"], "--sync-producer needs --cycle sync"),
+    (["control", "hydraulic", "--produce-sync"], "--produce-sync needs --cycle sync"),
+    (["sync", "--priority", "0"], "--priority must be 1..99"),
+    (["sync", "--fault", "nosuchkind"], "nosuchkind"),
+])
+def test_sync_flags_refused(argv: list[str], text: str, tmp_path: Path) -> None:
+    proc = subprocess.run([sys.executable, "-m", "rig.cli.main", *argv, "--out", str(tmp_path)]
+                          if argv[0] == "run" else [sys.executable, "-m", "rig.cli.main", *argv],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and text in proc.stderr, proc.stderr
+
+
+def test_sync_run_setting_refused() -> None:
+    with pytest.raises(ConfigError, match="sync_producer must be one of"):
+        RigSettings(device="hydraulic", law="bc-td", scenario="test2", duration_s=1.0, seed=0,
+                    watchdog_ms=20, path=Path("x.mcap"), bus_flags=(), cycle="sync",
+                    sync_producer="plc")
+
+
+@pytest.mark.realtime
+def test_rig_sync_counts_the_syncs_of_another_producer(tmp_path: Path) -> None:
+    from rig.bus import open_bus
+    channel = f"syncprod-{os.getpid()}"
+    report = tmp_path / "sync.json"
+    with open_bus(interface="hilrig", channel=channel) as bus:
+        proc = subprocess.Popen([sys.executable, "-m", "rig.cli.main", "sync", "--channel", channel,
+                                 "--realtime", "off", "--report", str(report), "--quiet"], cwd=ROOT,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            seen = [0]
+
+            def syncs(count: int) -> bool:
+                while (msg := bus.recv(timeout=0.05)) is not None:
+                    seen[0] += msg.arbitration_id == SYNC_COB_ID
+                return seen[0] >= count
+            wait_for(lambda: syncs(1), "the producer's first SYNC", 60.0, watch=[proc])
+            for _ in range(10):
+                bus.send(can.Message(arbitration_id=SYNC_COB_ID, data=b"", is_extended_id=False))
+            # 50 periods later it has read its queue through (it reads every period)
+            mark = seen[0]
+            wait_for(lambda: syncs(mark + 50), "50 more SYNCs", 60.0, watch=[proc])
+        finally:
+            proc.send_signal(signal.SIGINT)
+            _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    r = json.loads(report.read_text())
+    assert r["role"] == "sync" and r["stopped_by"] == "SIGINT"
+    assert r["foreign_syncs"] == 10 and "another producer" in r["problem"]
+    assert r["syncs_sent"] >= seen[0]
+
+
+# -- rig run --cycle sync with the controller stopped ----------------------------------------------
+STALL_PERIODS = 100   # "longer than a few ticks": 100 SYNC periods, 0.1 s at 1 kHz
+WATCHDOG_MS = 2000    # ... and well below the watchdog: the stall is the subject, not a trip
+
+
+def _stalled_run(tmp_path: Path, producer: str) -> tuple[RunOutcome, dict, dict]:
+    """``rig run hydraulic --cycle sync`` with the controller SIGSTOPped once its loop runs.
+
+    Returns the outcome and the frames counted on the bus (by the server) while it was stopped.
+    """
+    settings = RigSettings(device="hydraulic", law="bc-td", scenario="test2", duration_s=4.0, seed=0,
+                           watchdog_ms=WATCHDOG_MS, path=tmp_path / f"stall-{producer}.mcap",
+                           bus_flags=(), cycle="sync", sync_producer=producer)
+    rig = Rig(settings)
+    channel = rig.bus_flags[rig.bus_flags.index("--channel") + 1]
+    box: dict[str, RunOutcome] = {}
+    runner = threading.Thread(target=lambda: box.setdefault("outcome", rig.run()), daemon=True)
+    runner.start()
+
+    def per_id(frame_id: int) -> int:
+        return (bus_stats(channel) or {}).get("per_id", {}).get(f"0x{frame_id:03X}", 0)
+
+    def controller():
+        return next((c for c in rig.children if c.name == "controller" and c.proc is not None), None)
+    ctl = wait_for(controller, "the controller process", 60.0)
+    # the loop runs in the SYNC cycle: the board's TPDO1 (0x181) only comes once it is
+    # configured by SDO and started
+    wait_for(lambda: per_id(0x181) >= 500, "500 sensor frames", 60.0, watch=[ctl])
+    os.kill(ctl.pid, signal.SIGSTOP)
+    try:
+        before = {i: per_id(i) for i in (0x080, 0x181, 0x201)}
+        if producer == "node":  # the cycle goes on without the controller: wait for it to show
+            wait_for(lambda: per_id(0x181) >= before[0x181] + STALL_PERIODS
+                     and per_id(0x080) >= before[0x080] + STALL_PERIODS,
+                     f"{STALL_PERIODS} SYNCs and sensor frames while the controller is stopped", 60.0)
+        else:  # nothing to wait for: the stall is this long by construction
+            threading.Event().wait(STALL_PERIODS / 1000)
+        during = {i: per_id(i) - before[i] for i in before}
+    finally:
+        os.kill(ctl.pid, signal.SIGCONT)
+    runner.join(120)
+    assert not runner.is_alive(), "rig run did not end"
+    return box["outcome"], during, before
+
+
+@pytest.mark.realtime
+def test_sync_goes_on_while_the_controller_is_stopped(tmp_path: Path) -> None:
+    outcome, during, _ = _stalled_run(tmp_path, "node")
+    assert outcome.ok, outcome.problems
+    dev, producer = outcome.reports["device"], outcome.reports["sync"]
+    # a stopped process sends nothing: the commands counted are those sent before the stop that
+    # the server (reading its copy in batches) counted after it, a few at most
+    assert during[0x201] < during[0x181] // 2, during
+    # the board kept its cycle: a SYNC cycle with no command holds the last one, counted as a
+    # deadline miss; the stall was STALL_PERIODS of them at least (the server's count lags, so half)
+    assert dev["cycle"] == "sync" and dev["counters"]["deadline_misses"] >= STALL_PERIODS // 2
+    assert dev["counters"]["watchdog_trips"] == 0 and not dev["final_state"]["FailSafe"]
+    assert producer["syncs_sent"] >= dev["sync"]["syncs"] > 0 and producer["foreign_syncs"] == 0
+    assert outcome.reports["controller"]["sync_producer"] is False
+    assert outcome.reports["controller"]["counters"]["syncs_sent"] == 0
+    text = format_summary(outcome)
+    assert "SYNC producer" in text and "rig sync: sent" in text
+
+
+@pytest.mark.realtime
+def test_sync_stops_with_a_stopped_controller_that_produces_it(tmp_path: Path) -> None:
+    outcome, during, _ = _stalled_run(tmp_path, "controller")
+    assert outcome.ok, outcome.problems  # the stall is below the watchdog
+    dev = outcome.reports["device"]
+    assert "sync" not in outcome.reports and outcome.reports["controller"]["sync_producer"] is True
+    # no SYNC from a stopped producer (those counted were sent before the stop): the board
+    # saw one interval as long as the stall, less what the server's batched count lagged
+    assert during[0x080] < STALL_PERIODS // 2, during
+    assert dev["sync"]["deviation_max_us"] >= STALL_PERIODS * 1000 / 2
+    assert "the controller: sent" in format_summary(outcome)
