@@ -413,6 +413,8 @@ def run_rig(device: str, seconds: float, realtime: bool, timing: str, tmp: Path,
     producer = r["reports"].get("sync") or {}
     if producer:  # rig sync's own figures: its lateness and the periods it had to skip
         row.update(producer_late_p99=producer["timing"]["late_p99_us"],
+                   producer_late_max=producer["timing"]["late_max_us"],
+                   producer_late_syncs=float(producer.get("late_syncs", 0)),
                    producer_missed=float(producer["missed_periods"]))
     row["watchdog_trips"] = float(dev["counters"]["watchdog_trips"])
     row["fail_safe"] = float(bool((dev.get("final_state") or {}).get("FailSafe")))
@@ -469,9 +471,12 @@ def paired(results: dict[str, list[dict[str, float]]], check: bool) -> bool:
                   + "; SYNC " + ", ".join(f"{b.get('watchdog_trips', 0):.0f}/{b.get('fail_safe', 0):.0f}"
                                           for b in sync))
             if any("producer_late_p99" in b for b in sync):
-                print("    SYNC producer per round: lateness p99 / periods missed "
-                      + ", ".join(f"{b.get('producer_late_p99', float('nan')):.0f} us / "
-                                  f"{b.get('producer_missed', float('nan')):.0f}" for b in sync))
+                print("    SYNC producer per round: lateness p99 / max, SYNCs sent a period late, "
+                      "periods skipped: " + ", ".join(
+                          f"{b.get('producer_late_p99', float('nan')):.0f} / "
+                          f"{b.get('producer_late_max', float('nan')):.0f} us, "
+                          f"{b.get('producer_late_syncs', float('nan')):.0f}, "
+                          f"{b.get('producer_missed', float('nan')):.0f}" for b in sync))
             met = bool(keys) and worst <= INDEX_GOAL
             print(f"  goal {name[4:]}: SYNC tracking indices within {INDEX_GOAL:.0%} of the device-clocked "
                   f"run's (median ratio, every index) {'met' if met else 'NOT met'}"

@@ -43,8 +43,8 @@ class FakeTime:
 
 
 class FakeBus:
-    """A bus on fake time: ``recv`` waits out its timeout (plus a scripted stall) and hands out
-    the frames queued for it; ``send`` notes the time."""
+    """A bus on fake time: ``sleep`` sleeps its time (plus a scripted stall), ``recv`` hands out
+    the frames queued for it, ``send`` notes the time."""
 
     def __init__(self, now: FakeTime, incoming: list[can.Message], stall_at: int = -1,
                  stall_ns: int = 0) -> None:
@@ -52,22 +52,23 @@ class FakeBus:
         self.sent: list[tuple[int, can.Message]] = []
         self.stall_at, self.stall_ns = stall_at, stall_ns
 
-    def recv(self, timeout: float) -> can.Message | None:
-        if self.incoming:
-            return self.incoming.pop(0)
-        self.now.ns += int(timeout * 1e9) + 1
+    def sleep(self, seconds: float) -> None:
+        self.now.ns += int(seconds * 1e9) + 1
         if len(self.sent) == self.stall_at:
             self.now.ns += self.stall_ns
             self.stall_at = -1
-        return None
+
+    def recv(self, timeout: float) -> can.Message | None:
+        return self.incoming.pop(0) if self.incoming else None
 
     def send(self, msg: can.Message) -> None:
         self.sent.append((self.now.ns, msg))
 
 
-def _loop(bus: FakeBus, now: FakeTime, syncs: int) -> dict:
+def _loop(bus: FakeBus, now: FakeTime, syncs: int, catch_up: bool = True) -> dict:
     clock = TickClock(PERIOD_NS, now=now, wake_advance=False)
-    return sync_loop(bus, duration_s=syncs * PERIOD_NS / 1e9, stop=StopFlag(), clock=clock)
+    return sync_loop(bus, duration_s=syncs * PERIOD_NS / 1e9, stop=StopFlag(), clock=clock,
+                     catch_up=catch_up, sleep=bus.sleep)
 
 
 def test_sync_loop_sends_one_sync_per_period_and_counts_another_producers() -> None:
@@ -86,10 +87,25 @@ def test_sync_loop_sends_one_sync_per_period_and_counts_another_producers() -> N
     assert report["foreign_syncs"] == 2 and report["missed_periods"] == 0
 
 
-def test_sync_loop_after_a_late_wake_up_sends_no_burst() -> None:
+STALL_NS = 5 * PERIOD_NS + PERIOD_NS // 2
+
+
+def test_sync_loop_after_a_late_wake_up_catches_up() -> None:
     now = FakeTime()
-    bus = FakeBus(now, [], stall_at=10, stall_ns=5 * PERIOD_NS + PERIOD_NS // 2)
+    bus = FakeBus(now, [], stall_at=10, stall_ns=STALL_NS)
     report = _loop(bus, now, 30)
+    times = [t for t, _ in bus.sent]
+    # the SYNCs due are sent at once (as the board's own clock catches up its ticks), so the
+    # number sent follows the time gone by: the 30 of 30 periods end within the 30th period
+    assert sum(b == a for a, b in zip(times, times[1:])) == 5
+    assert report["late_syncs"] >= 1 and report["missed_periods"] == 0 and report["catch_up"]
+    assert times[-1] < 30 * PERIOD_NS + PERIOD_NS
+
+
+def test_sync_loop_without_catch_up_sends_no_burst() -> None:
+    now = FakeTime()
+    bus = FakeBus(now, [], stall_at=10, stall_ns=STALL_NS)
+    report = _loop(bus, now, 30, catch_up=False)
     times = [t for t, _ in bus.sent]
     gaps = [b - a for a, b in zip(times, times[1:])]
     # one SYNC at the late wake-up, then the next deadline ahead: never two within a period
@@ -180,7 +196,9 @@ def _stalled_run(tmp_path: Path, producer: str) -> tuple[RunOutcome, dict, dict]
     runner.start()
 
     def per_id(frame_id: int) -> int:
-        return (bus_stats(channel) or {}).get("per_id", {}).get(f"0x{frame_id:03X}", 0)
+        # the server answers in its idle time: a loaded machine's may miss one call's 1 s timeout
+        stats = wait_for(lambda: bus_stats(channel), f"the bus statistics of {channel!r}", 60.0)
+        return stats["per_id"].get(f"0x{frame_id:03X}", 0)
 
     def controller():
         return next((c for c in rig.children if c.name == "controller" and c.proc is not None), None)

@@ -16,6 +16,10 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     common.add_bus_flags(p)
     p.add_argument("--duration", type=common.positive_float, default=None,
                    help="stop after this many seconds (default: until Ctrl-C)")
+    p.add_argument("--catch-up", action=argparse.BooleanOptionalAction, default=True,
+                   help="after a late wake-up send the SYNCs due at once, as the board's own clock "
+                        "catches up its ticks (default); --no-catch-up: one SYNC, then the next "
+                        "deadline ahead, as a hardware timer")
     p.add_argument("--quiet", action="store_true", help="do not log")
     common.add_report_flag(p)
     common.add_fault_flags(p)
@@ -41,14 +45,14 @@ def run(args: argparse.Namespace) -> int:
     with bus:
         log(f"SYNC producer on {raw_bus.channel_info}, 1 ms period")
         rt = common.apply_realtime_from_args(args, log)
-        report = sync_loop(bus, duration_s=args.duration, stop=stop)
+        report = sync_loop(bus, duration_s=args.duration, stop=stop, catch_up=args.catch_up)
     if injector is not None:
         report.update(common.fault_report(injector, t0_ns))
     report["realtime"] = rt.summary() if rt else "off"
     t = report["timing"]
     log(f"stopped ({report['stopped_by']}): {report['syncs_sent']} SYNCs, lateness p50 "
         f"{t['late_p50_us']:.0f} us p99 {t['late_p99_us']:.0f} us max {t['late_max_us']:.0f} us, "
-        f"missed periods {report['missed_periods']}")
+        f"sent a period or more late {report['late_syncs']}, periods skipped {report['missed_periods']}")
     if report["foreign_syncs"]:
         report["problem"] = (f"{report['foreign_syncs']} SYNC(s) from another producer on the bus "
                              f"(one SYNC producer per network, CiA 301)")

@@ -50,8 +50,10 @@ def summary_rows(o: RunOutcome) -> list[tuple[str, str]]:
         pt = producer.get("timing") or {}
         rows.append(("SYNC producer", f"rig sync: sent {producer.get('syncs_sent', 0)}, lateness p50 "
                      f"{_fmt(pt.get('late_p50_us'), ' us', 3)}  p99 {_fmt(pt.get('late_p99_us'), ' us', 3)}  "
-                     f"max {_fmt(pt.get('late_max_us'), ' us', 3)}, periods missed "
-                     f"{producer.get('missed_periods', 0)}, SYNCs of another producer "
+                     f"max {_fmt(pt.get('late_max_us'), ' us', 3)}, sent a period late "
+                     f"{producer.get('late_syncs', 0)}" + (f", periods skipped {producer['missed_periods']}"
+                                                           if producer.get("missed_periods") else "")
+                     + f", SYNCs of another producer "
                      f"{producer.get('foreign_syncs', 0)}"))
     elif ctl.get("sync_producer"):
         rows.append(("SYNC producer", f"the controller: sent {_get(ctl, 'counters', 'syncs_sent', default=0)}"))

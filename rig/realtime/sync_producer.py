@@ -6,18 +6,31 @@ So a stall of the controller process (a page fault, a preempted interpreter)
 holds back its commands, which the board's watchdog covers, but not the
 cycle: the board goes on sampling and sending its TPDO on every SYNC.
 
-The loop blocks in ``bus.recv`` until each deadline (every frame reaches every
-member of the bus, so it reads and drops them rather than let its queue fill)
-and counts the SYNCs another node sent: a second producer on the bus makes
-every synchronous board step twice per period, which the run reports.
+The loop sleeps to each deadline and, after its SYNC, reads and drops what
+reached its queue (every frame reaches every member of the bus; unread, the
+queue would fill): one wake-up per period, not one per frame (waking at
+SCHED_FIFO 61 for each of the ~3 frames per period cost 15-17 % of a core and
+preempted the loops).  It counts the SYNCs another node sent: a second
+producer on the bus makes every synchronous board step twice per period,
+which the run reports.
 
-A late wake-up sends one SYNC and moves on to the next deadline ahead: a
-burst of SYNCs to catch up would step the board's model several times with
-no command in between, which a real producer's timer never does.  The
-periods missed so are counted.
+After a late wake-up it catches up, as the device's own 1 ms clock does: the
+SYNCs due are sent at once, and the board takes each as a cycle, answered by
+the controller in between.  On this rig a late wake-up is mostly the host
+stalling every process at once (a VM's vCPU not running: the producer at
+SCHED_FIFO 61 was 24 and 96 ms late in a benchmark), and the board's
+watchdog counts the ticks of its own clock, which catches up; a producer
+that skipped the periods instead (``catch_up=False``, as a hardware timer
+would: one SYNC, then the next deadline ahead) left the board too few SYNC
+cycles, and commands, for the ticks its clock counted, and it tripped
+(docs/benchmarks.md).  The SYNCs sent a whole period late or more are
+counted (``late_syncs``), and the periods skipped without catch-up.
 """
 
 from __future__ import annotations
+
+import time
+from typing import Callable
 
 import can
 
@@ -33,8 +46,13 @@ def sync_frame() -> can.Message:
 
 
 def sync_loop(bus: can.BusABC, *, duration_s: float | None, stop: StopFlag,
-              clock: TickClock | None = None) -> dict:
-    """Send SYNC every period until ``duration_s`` or a stop; return the report (JSON-able)."""
+              clock: TickClock | None = None, catch_up: bool = True,
+              sleep: Callable[[float], None] = time.sleep) -> dict:
+    """Send SYNC every period until ``duration_s`` or a stop; return the report (JSON-able).
+
+    ``catch_up=False``: after a late wake-up one SYNC, then the next deadline ahead.
+    ``sleep`` (and the clock's time) can be a test's.
+    """
     clock = clock or TickClock(TICK_NS)
     max_syncs = None if duration_s is None else int(round(duration_s * 1e9 / clock.period_ns))
     sent = missed = foreign = 0
@@ -43,21 +61,23 @@ def sync_loop(bus: can.BusABC, *, duration_s: float | None, stop: StopFlag,
     while not stop.set:
         wait = clock.remaining_s()
         if wait > 0:
-            msg = bus.recv(timeout=wait)
-            if msg is not None and msg.arbitration_id == SYNC_COB_ID and not msg.is_extended_id \
-                    and not msg.is_error_frame:
-                foreign += 1  # not ours: a node does not receive its own frames
-            continue
+            sleep(wait)
+            continue  # a signal may have cut the sleep short
         clock.begin_tick()
         try:
             bus.send(frame)
         except can.CanError as exc:
             raise BusError(f"sending SYNC failed: {exc}") from exc
         sent += 1
+        while (msg := bus.recv(timeout=0)) is not None:
+            if msg.arbitration_id == SYNC_COB_ID and not msg.is_extended_id and not msg.is_error_frame:
+                foreign += 1  # not ours: a node does not receive its own frames
         clock.end_tick()
-        missed += clock.skip_missed()
+        if not catch_up:
+            missed += clock.skip_missed()
         if max_syncs is not None and sent >= max_syncs:
             break
     return {"role": "sync", "stopped_by": stop.reason or "duration", "syncs_sent": sent,
-            "missed_periods": missed, "foreign_syncs": foreign, "period_us": clock.period_ns / 1000,
+            "catch_up": catch_up, "late_syncs": clock.overruns, "missed_periods": missed,
+            "foreign_syncs": foreign, "period_us": clock.period_ns / 1000,
             "timing": clock.stats().as_dict()}
