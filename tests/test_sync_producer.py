@@ -1,8 +1,8 @@
 """The SYNC producer node (``rig sync``): a cycle that survives a controller stall.
 
 The loop without a wall clock (a fake bus and a fake time: one SYNC per
-period, none in a burst after a late wake-up, another producer's SYNCs
-counted); ``rig sync`` as a process beside a second producer; and ``rig run
+period, the SYNCs due caught up after a late wake-up, or skipped with
+``catch_up=False``, another producer's SYNCs counted); ``rig sync`` as a process beside a second producer; and ``rig run
 --cycle sync`` with the controller stopped (SIGSTOP) for a stretch shorter
 than the watchdog: with the producer node the SYNC and the board's TPDOs go
 on and the board counts the cycles it held its command; with the controller
