@@ -366,6 +366,8 @@ def run_rig(device: str, seconds: float, realtime: bool, timing: str, tmp: Path,
             "--cycle", cycle, "--channel", channel,
             "--out", str(tmp / "logs"), "--report", str(report), "--bus-timing", timing,
             "--bitrate", str(BITRATE), "--realtime", "auto" if realtime else "off"]
+    if cycle == "sync":  # the SYNC from a producer node of its own, as the SYNC rows measure
+        argv += ["--sync-producer", "node"]
     if cpu_latency_us is not None:
         argv += ["--cpu-latency", str(cpu_latency_us)]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))

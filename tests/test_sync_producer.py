@@ -157,7 +157,8 @@ def test_rig_sync_counts_the_syncs_of_another_producer(tmp_path: Path) -> None:
             seen = [0]
 
             def syncs(count: int) -> bool:
-                while (msg := bus.recv(timeout=0.05)) is not None:
+                # stops at the count: a producer sends for ever, so "until the queue is empty" never ends
+                while seen[0] < count and (msg := bus.recv(timeout=0.05)) is not None:
                     seen[0] += msg.arbitration_id == SYNC_COB_ID
                 return seen[0] >= count
             wait_for(lambda: syncs(1), "the producer's first SYNC", 60.0, watch=[proc])

@@ -53,7 +53,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--sync-producer", choices=("node", "controller"), default=None,
                    help="with --cycle sync, who sends the SYNC: node = a producer process of its "
                         "own (rig sync, SCHED_FIFO 61: a controller stall holds back commands, not "
-                        "the cycle; the default), controller = the controller, between its frames")
+                        "the cycle), controller = the controller, between its frames (the default)")
     p.add_argument("--configure", action=argparse.BooleanOptionalAction, default=None,
                    help="the controller configures the board by SDO first (heartbeat, watchdog, "
                         "TPDO1 transmission type; read back and checked); default: on with --cycle sync")
@@ -160,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
                            faults=tuple(args.fault), fault_file=args.faults, verbose=args.verbose,
                            view=args.view, view_url=args.view_url, view_save=args.view_save,
                            recover_after=args.recover_after, cycle=args.cycle,
-                           sync_producer=args.sync_producer or "node",
+                           sync_producer=args.sync_producer or "controller",
                            configure=args.configure, gains_file=args.gains,
                            gains=None if gains is None else gains.gains)
     result = Rig(settings).run()

@@ -46,7 +46,7 @@ class RigSettings:
     view_save: Path | None = None      # ... to this .rrd file instead of a viewer
     recover_after: int | None = None   # the controller's ResetFault policy (None: off)
     cycle: str = "device"              # "sync": the board runs on SYNC (0x080)
-    sync_producer: str = "node"        # ... sent by: "node" (rig sync, a process of its own), "controller"
+    sync_producer: str = "controller"        # ... sent by: "node" (rig sync, a process of its own), "controller"
     configure: bool | None = None      # the controller configures the board by SDO (None: in sync)
     gains_file: Path | None = None     # a gains file of ``rig tune``, passed to ``rig control --gains``
     gains: dict[str, float] | None = None  # its gains, for the recording's settings
