@@ -20,10 +20,11 @@ NO_MF4_ENV = "HILRIG_NO_MF4"
 # rig's CLI does (rig.lean): ~0.9 s of CPU less per process, and the suite starts hundreds.  The
 # MF4 export test runs its processes without it.  This process: kept out while can is imported.
 os.environ.setdefault(NO_MF4_ENV, "1")
-if "can" not in sys.modules and sys.modules.get("asammdf", False) is False:
-    sys.modules["asammdf"] = None  # type: ignore[assignment]
+if "can" not in sys.modules:
+    sys.modules.setdefault("asammdf", None)  # type: ignore[arg-type]
     import can  # noqa: E402,F401
-    del sys.modules["asammdf"]  # importable again (a test may look for it)
+if sys.modules.get("asammdf", False) is None:  # here, or by `import rig` in an xdist worker
+    del sys.modules["asammdf"]  # importable again: the MF4 export test looks for it
 PURE_ENV = "HILRIG_PURE_PYTHON"  # rig.bus.embedded.wire.PURE_ENV
 SCALE_ENV = "HILRIG_TEST_TIMEOUT_SCALE"  # multiplies every deadline of a wait (a slow machine: 3)
 T = TypeVar("T")
