@@ -67,10 +67,10 @@ def test_sync_run_configures_the_board_and_reports_the_sync_jitter(runs) -> None
 
 
 # Known and open: in real time on this VM some SYNC runs track far worse than lockstep, with no
-# fail-safe and no watchdog trip (12 runs of the three boards, controller or rig sync as the
-# producer, before and after the same commits: 6 off, electrostatic RMS 0.0028-0.98 against
-# 0.00025, gyroscope RMS_x 0.048-3.3 against 0.003).  Not a bound on timing: a loop that goes
-# wrong.  Until its cause is found the test says so instead of failing the suite at random.
+# fail-safe and no watchdog trip (54 cases in 20 minutes, four versions of the code, controller or
+# rig sync as the producer: 17 off by more than x5, electrostatic RMS up to 1.02 against 0.00025,
+# gyroscope RMS_x up to 3.3 against 0.003; docs/canopen.md).  Not a bound on timing: a loop that
+# goes wrong.  Until its cause is found the test says so instead of failing the suite at random.
 @pytest.mark.xfail(strict=False, reason="open: some real-time SYNC runs track 10-4000x worse than "
                    "lockstep on this VM (docs/canopen.md)")
 def test_sync_run_tracks_as_the_device_clocked_cycle(runs) -> None:
