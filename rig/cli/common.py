@@ -200,6 +200,31 @@ def fault_t0_ns(bus) -> int:
     return time.time_ns() - int((time.monotonic() - getattr(bus, "_t0", time.monotonic())) * 1e9)
 
 
+class NodeBus:
+    """A node's bus as ``rig device``, ``rig control`` and ``rig sync`` open it (see :func:`open_node_bus`)."""
+
+    def __init__(self, raw: Any, bus: Any, injector: Any, t0_ns: int, stop: Any) -> None:
+        self.raw, self.bus, self.injector, self.t0_ns, self.stop = raw, bus, injector, t0_ns, stop
+
+    def fault_report(self) -> dict:
+        return {} if self.injector is None else fault_report(self.injector, self.t0_ns)
+
+
+def open_node_bus(args: argparse.Namespace, seed: int, log) -> NodeBus:
+    """The node's bus faults parsed (the sensor faults are the device's: the caller takes those first),
+    the real-time flags checked before the bus is opened, the stop signals installed, the bus opened
+    and wrapped in its faults."""
+    from firmware_sim.sensor_faults import is_sensor_fault
+    from rig.realtime.loops import StopFlag
+    args.fault = [f for f in args.fault if not is_sensor_fault(f)]
+    specs = fault_specs_from_args(args)
+    check_realtime_args(args)
+    stop = StopFlag().install()
+    raw = open_bus_from_args(args)
+    bus, injector = wrap_faults(raw, specs, seed, log)
+    return NodeBus(raw, bus, injector, fault_t0_ns(bus), stop)
+
+
 def fault_report(injector, t0_ns: int) -> dict:
     """What a node's report says of the faults it injected (``rig run`` puts the log in the recording)."""
     return {"faults_injected": injector.counts(),

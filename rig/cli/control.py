@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     from rig import registry
     from rig.nodes.controller import ControllerConfig, ControllerNode
     from rig.metrics import RunningIndices
-    from rig.realtime.loops import StopFlag, controller_loop
+    from rig.realtime.loops import controller_loop
     from rig.sim.tune import gains_text, resolve_with_gains, tuned_controller
 
     log = common.Log(f"control {args.device}", args.quiet)
@@ -77,25 +77,17 @@ def run(args: argparse.Namespace) -> int:
                                            cycle=args.cycle, configure=configure,
                                            heartbeat_ms=args.heartbeat_ms, watchdog_ms=args.watchdog_ms))
     indices = RunningIndices(args.device, dt, sc.skip)
-    from firmware_sim.sensor_faults import is_sensor_fault
-    args.fault = [f for f in args.fault if not is_sensor_fault(f)]  # sensor faults are the device's
+    nb = common.open_node_bus(args, 1, log)
     injected = list(args.fault) + ([str(args.faults)] if args.faults is not None else [])
-    specs = common.fault_specs_from_args(args)
-    common.check_realtime_args(args)  # before the bus is opened
-    stop = StopFlag().install()
-    raw_bus = common.open_bus_from_args(args)
-    bus, injector = common.wrap_faults(raw_bus, specs, 1, log)
-    t0_ns = common.fault_t0_ns(bus)
-    with bus:
+    with nb.bus:
         log(f"{law} on {scenario} for {duration:g} s, device node {node.proto.node_id} "
-            f"on {raw_bus.channel_info}")
+            f"on {nb.raw.channel_info}")
         if gains is not None:
             log(f"tuned gains from {args.gains}: {gains_text(gains.gains)}")
         rt = common.apply_realtime_from_args(args, log)
-        report = controller_loop(bus, node, duration_s=duration, stop=stop, indices=indices,
+        report = controller_loop(nb.bus, node, duration_s=duration, stop=nb.stop, indices=indices,
                                  on_event=log, produce_sync=produce_sync)
-    if injector is not None:
-        report.update(common.fault_report(injector, t0_ns))
+    report.update(nb.fault_report())
     report.update(law=law, scenario=scenario, realtime=rt.summary() if rt else "off")
     if gains is not None:
         report.update(gains=gains.gains, gains_file=str(args.gains))

@@ -40,7 +40,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from rig.nodes.device import DeviceFirmware, FirmwareConfig
     from rig import registry
-    from rig.realtime.loops import StopFlag, device_loop
+    from rig.realtime.loops import device_loop
 
     if args.device == common.FMU_DEVICE:
         if args.map is None:
@@ -59,25 +59,18 @@ def run(args: argparse.Namespace) -> int:
     if sensor_faults:  # a board of its own: sensing here must not change the run's noise
         check_sensor_signals(sensor_faults, args.device,
                              registry.make_device(args.device, args.scenario, seed=args.seed).sense())
-    args.fault = [f for f in args.fault if not is_sensor_fault(f)]
     dev = registry.make_device(args.device, args.scenario, seed=args.seed)
     if sensor_faults:
         dev = FaultySensors(dev, sensor_faults, seed=args.seed)
         log("sensor faults: " + ", ".join(f"{f.kind.value} {f.signal}" for f in sensor_faults))
     fw = DeviceFirmware(dev, FirmwareConfig(node_id=args.node_id, watchdog_ticks=args.watchdog_ms,
                                             auto_start=args.auto_start, cycle=args.cycle))
-    specs = common.fault_specs_from_args(args)
-    common.check_realtime_args(args)  # before the bus is opened
-    stop = StopFlag().install()
-    raw_bus = common.open_bus_from_args(args)
-    bus, injector = common.wrap_faults(raw_bus, specs, args.seed, log)
-    t0_ns = common.fault_t0_ns(bus)
-    with bus:
-        log(f"node {fw.node_id} on {raw_bus.channel_info}; model time {dev.dt:g} per 1 ms tick")
+    node = common.open_node_bus(args, args.seed, log)
+    with node.bus:
+        log(f"node {fw.node_id} on {node.raw.channel_info}; model time {dev.dt:g} per 1 ms tick")
         rt = common.apply_realtime_from_args(args, log)
-        report = device_loop(bus, fw, duration_s=args.duration, stop=stop, on_event=log)
-    if injector is not None:
-        report.update(common.fault_report(injector, t0_ns))
+        report = device_loop(node.bus, fw, duration_s=args.duration, stop=node.stop, on_event=log)
+    report.update(node.fault_report())
     if sensor_faults:
         counts = report.setdefault("faults_injected", {})
         counts.update({f"sensor-{k}": n for k, n in dev.injected.items() if n})

@@ -30,24 +30,15 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rig.realtime.loops import StopFlag
     from rig.realtime.sync_producer import sync_loop
 
     log = common.Log("sync", args.quiet)
-    from firmware_sim.sensor_faults import is_sensor_fault
-    args.fault = [f for f in args.fault if not is_sensor_fault(f)]  # sensor faults are the device's
-    specs = common.fault_specs_from_args(args)
-    common.check_realtime_args(args)  # before the bus is opened
-    stop = StopFlag().install()
-    raw_bus = common.open_bus_from_args(args)
-    bus, injector = common.wrap_faults(raw_bus, specs, 2, log)
-    t0_ns = common.fault_t0_ns(bus)
-    with bus:
-        log(f"SYNC producer on {raw_bus.channel_info}, 1 ms period")
+    node = common.open_node_bus(args, 2, log)
+    with node.bus:
+        log(f"SYNC producer on {node.raw.channel_info}, 1 ms period")
         rt = common.apply_realtime_from_args(args, log)
-        report = sync_loop(bus, duration_s=args.duration, stop=stop, catch_up=args.catch_up)
-    if injector is not None:
-        report.update(common.fault_report(injector, t0_ns))
+        report = sync_loop(node.bus, duration_s=args.duration, stop=node.stop, catch_up=args.catch_up)
+    report.update(node.fault_report())
     report["realtime"] = rt.summary() if rt else "off"
     t = report["timing"]
     log(f"stopped ({report['stopped_by']}): {report['syncs_sent']} SYNCs, lateness p50 "
