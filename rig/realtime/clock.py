@@ -93,6 +93,10 @@ class TickClock:
         self.t0_ns = (self._now() + self.period_ns) if t0_ns is None else t0_ns
         self.k = 0
 
+    def now_ns(self) -> int:
+        """The clock's time (ns)."""
+        return self._now()
+
     @property
     def deadline_ns(self) -> int:
         return self.t0_ns + self.k * self.period_ns

@@ -153,7 +153,9 @@ def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float 
     it.  Records the compute latency (frame received to command sent) and feeds
     the law's monitor values to ``indices``.  In the SYNC cycle with
     ``produce_sync`` it sends SYNC on a 1 kHz clock of its own, waiting for
-    frames in between; without, another node (``rig sync``) produces it and this
+    frames in between (behind its clock, each SYNC once the sample of the one
+    before came, or a period after it: never a burst of cycles on one command);
+    without, another node (``rig sync``) produces it and this
     loop only answers the sensor frames.  A failed SDO configuration (the node
     as master) ends the run.
     """
@@ -167,6 +169,7 @@ def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float 
         _send(bus, frame)
     if sync_clock is not None:
         sync_clock.start()
+    sync_sent_ns, cycle_done = 0, True  # the last SYNC sent; whether its cycle's sample came
     t_open = time.perf_counter()
     t_start: float | None = None
     seen_events = 0
@@ -195,16 +198,21 @@ def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float 
         timeout = 0.05
         if sync_clock is not None:
             timeout = sync_clock.remaining_s()
-            if timeout <= 0:
+            waited_ns = sync_clock.now_ns() - sync_sent_ns
+            if timeout <= 0 and (cycle_done or waited_ns >= sync_clock.period_ns):
                 sync_clock.begin_tick()
                 _send(bus, node.sync())
                 sync_clock.end_tick()
+                sync_sent_ns, cycle_done = sync_clock.now_ns(), False
                 continue
+            if timeout <= 0:  # catching up: this cycle's sample first (at most a period), as lockstep
+                timeout = (sync_clock.period_ns - waited_ns) / 1e9
             timeout = min(timeout, 0.05)
         msg = bus.recv(timeout=timeout)
         if msg is not None and msg.arbitration_id != sensors_id:
             take(msg)
         elif msg is not None:
+            cycle_done = True
             while (nxt := bus.recv(timeout=0)) is not None:  # the mailbox: keep the newest sample
                 if nxt.arbitration_id == sensors_id:
                     skip(msg)

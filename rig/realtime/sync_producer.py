@@ -15,8 +15,11 @@ producer on the bus makes every synchronous board step twice per period,
 which the run reports.
 
 After a late wake-up it catches up, as the device's own 1 ms clock does: the
-SYNCs due are sent at once, and the board takes each as a cycle, answered by
-the controller in between.  On this rig a late wake-up is mostly the host
+SYNCs due are sent one after the other, each once the cycle of the one before
+is answered (the master's command, an RPDO1, seen on the bus) or a period
+after it, so the board takes each as a cycle with its command: sent at once,
+they made the board step its model once per SYNC on one held command (55 ms
+of a host stall: the gyroscope's RMS 50x its lockstep run's, for a second).  On this rig a late wake-up is mostly the host
 stalling every process at once (a VM's vCPU not running: the producer at
 SCHED_FIFO 61 was 24 and 96 ms late in a benchmark), and the board's
 watchdog counts the ticks of its own clock, which catches up; a producer
@@ -43,6 +46,24 @@ from rig.states import SYNC_COB_ID, TICK_NS
 def sync_frame() -> can.Message:
     """One SYNC: COB-ID 0x080, 0 bytes (no 0x1019 counter)."""
     return can.Message(arbitration_id=SYNC_COB_ID, data=b"", is_extended_id=False)
+
+
+def _is_rpdo(msg: can.Message) -> bool:
+    """RPDO1 of a node (0x201..0x27F, CiA 301's predefined set): the master's command."""
+    return 0x201 <= msg.arbitration_id <= 0x27F and not msg.is_extended_id and not msg.is_error_frame
+
+
+def _await_answer(bus: can.BusABC, clock: TickClock) -> int:
+    """Wait up to a period for the command of the cycle a SYNC just started; return the foreign SYNCs seen."""
+    foreign = 0
+    deadline = clock.now_ns() + clock.period_ns
+    while (left := deadline - clock.now_ns()) > 0:
+        msg = bus.recv(timeout=left / 1e9)
+        if msg is None or _is_rpdo(msg):
+            break
+        if msg.arbitration_id == SYNC_COB_ID and not msg.is_extended_id and not msg.is_error_frame:
+            foreign += 1
+    return foreign
 
 
 def sync_loop(bus: can.BusABC, *, duration_s: float | None, stop: StopFlag,
@@ -75,6 +96,8 @@ def sync_loop(bus: can.BusABC, *, duration_s: float | None, stop: StopFlag,
         clock.end_tick()
         if not catch_up:
             missed += clock.skip_missed()
+        elif clock.remaining_s() <= 0:  # catching up: the next SYNC only once this cycle is answered
+            foreign += _await_answer(bus, clock)
         if max_syncs is not None and sent >= max_syncs:
             break
     return {"role": "sync", "stopped_by": stop.reason or "duration", "syncs_sent": sent,
