@@ -66,13 +66,10 @@ def test_sync_run_configures_the_board_and_reports_the_sync_jitter(runs) -> None
     assert sum(m.arbitration_id == 0x080 for m in frames) >= dev["counters"]["syncs"]
 
 
-# Known and open: in real time on this VM some SYNC runs track far worse than lockstep, with no
-# fail-safe and no watchdog trip (54 cases in 20 minutes, four versions of the code, controller or
-# rig sync as the producer: 17 off by more than x5, electrostatic RMS up to 1.02 against 0.00025,
-# gyroscope RMS_x up to 3.3 against 0.003; docs/canopen.md).  Not a bound on timing: a loop that
-# goes wrong.  Until its cause is found the test says so instead of failing the suite at random.
-@pytest.mark.xfail(strict=False, reason="open: some real-time SYNC runs track 10-4000x worse than "
-                   "lockstep on this VM (docs/canopen.md)")
+# After a host stall (tens of ms, every process) the producer catches up the SYNCs due, paced by
+# the loop: sent in a burst they stepped the board on one held command, and 17 of 54 cases came
+# out more than x5 off (gyroscope RMS_x up to 3.3 against 0.003; docs/canopen.md, "Host stalls
+# and the SYNC catch-up"; tests/test_sync_divergence.py is the deterministic case).
 def test_sync_run_tracks_as_the_device_clocked_cycle(runs) -> None:
     device, synced = runs
     ctl = synced.reports["controller"]
