@@ -14,11 +14,14 @@ the board.
 
 Parts (exclusive time per tick, from wrappers this script puts on the parts'
 entry points for the instrumented run only, the wrappers' own cost calibrated
-on a no-op and taken off): :data:`PARTS`.  ``encode`` includes the E2E CRC it
+on a no-op and taken off), each scaled by the uninstrumented tick over the
+instrumented one: :data:`PARTS`.  ``encode`` includes the E2E CRC it
 writes; ``e2e`` is the receivers' checks; ``message`` is ``can.Message``'s
 constructor; ``rest`` is what no wrapper covers (this loop, the frame
 iteration).  ``total`` is the whole tick of an uninstrumented run, timed
-with ``perf_counter_ns`` (mean and p50 over the round's ticks).
+with ``perf_counter_ns``.  Every figure is the median over the round's ticks
+(each part's from its time in each tick; they need not add up to the total's);
+``total mean`` shows how much preempted ticks weigh.
 
 The machine is shared and noisy: every round times a fixed reference,
 ``baseline`` (1000 calls of an empty Python function), right before each
@@ -45,7 +48,7 @@ DEVICES = ("hydraulic", "gyro", "electrostatic")
 RECV_S = 2.0  # a frame written in this process is in the FIFO already: only a broken bus waits
 
 
-def _empty() -> None:
+def _empty(*_args: object, **_kwargs: object) -> None:
     return None
 
 
@@ -92,20 +95,26 @@ class Timer:
                     self.top += 1
         return timed
 
-    def calibrate(self, n: int = 20_000) -> None:
-        """The wrapper's cost to its caller: a wrapped no-op's time less a bare one's."""
-        wrapped, clock, best = self.wrap("rest", _empty), time.perf_counter_ns, []
-        for _ in range(7):
+    def calibrate(self, n: int = 5_000) -> None:
+        """The wrapper's cost to its caller: a wrapped no-op's time less a bare one's, less
+        the no-op's own timed span (a wrapped call's span is taken off its caller already).
+
+        Called with one argument, as most wrapped calls are (``on_message(msg)``, ``decode(data)``);
+        the least of a few tries, since noise only adds.
+        """
+        wrapped, clock, ns, tries = self.wrap("rest", _empty), time.perf_counter_ns, self.ns, []
+        for _ in range(9):
+            ns["rest"] = 0
             t0 = clock()
             for _ in range(n):
-                _empty()
+                _empty(n)
             t1 = clock()
             for _ in range(n):
-                wrapped()
-            best.append(((clock() - t1) - (t1 - t0)) / n)
-        self.overhead = statistics.median(best)
-        for part in self.ns:  # in place: the wrappers hold this dict
-            self.ns[part] = 0
+                wrapped(n)
+            tries.append(((clock() - t1) - (t1 - t0) - ns["rest"]) / n)
+        self.overhead = max(0.0, min(tries))
+        for part in ns:  # in place: the wrappers hold this dict
+            ns[part] = 0
         self.inner = self.top = 0
 
 
@@ -211,29 +220,47 @@ class Instrumented:
             setattr(obj, name, f)
 
 
-def _run(pair: Pair, ticks: int) -> list[int]:
-    """Per-tick ns of ``ticks`` ticks."""
+def _run(pair: Pair, ticks: int, timer: Timer | None = None) -> tuple[list[int], dict[str, list[float]]]:
+    """Per-tick ns of ``ticks`` ticks, and with ``timer`` each part's ns in each tick."""
     clock, tick = time.perf_counter_ns, pair.tick
-    out = []
+    out: list[int] = []
+    parts: dict[str, list[float]] = {p: [] for p in PARTS}
+    ns = timer.ns if timer is not None else {}
     for _ in range(ticks):
+        before = dict(ns)
+        top = timer.top if timer is not None else 0
         t0 = clock()
         tick()
-        out.append(clock() - t0)
-    return out
+        dt = clock() - t0
+        out.append(dt)
+        if timer is not None:
+            inside = 0.0
+            for p in PARTS:
+                d = ns[p] - before[p]
+                parts[p].append(d)
+                inside += d
+            parts["rest"][-1] = dt - inside - (timer.top - top) * timer.overhead
+    return out, parts
 
 
 def measure(plain: Pair, inst: Instrumented, ticks: int) -> dict[str, float]:
-    """us per tick: ``total`` (uninstrumented mean), ``total p50``, and each part (instrumented)."""
-    untimed = _run(plain, ticks)
+    """us per tick: ``total`` (uninstrumented), each part (instrumented), medians over the ticks.
+
+    Medians, not means: a tick this shared machine preempted is hundreds of us; the mean
+    (``total mean``) says how often that happened.
+    """
+    untimed, _ = _run(plain, ticks)
     timer = inst.timer
     with inst:
         timer.calibrate()
-        timed = _run(inst.pair, ticks)
-    row = {p: timer.ns[p] / ticks / 1e3 for p in PARTS}
-    row["rest"] = (sum(timed) - sum(timer.ns.values()) - timer.top * timer.overhead) / ticks / 1e3
-    row["total"] = sum(untimed) / ticks / 1e3
-    row["total p50"] = statistics.median(untimed) / 1e3
-    row["instrumented"] = sum(row[p] for p in PARTS)
+        timed, parts = _run(inst.pair, ticks, timer)
+    total = statistics.median(untimed) / 1e3
+    # wrappers slow what they wrap: each part's median, as its share of the instrumented tick, of the plain one
+    scale = total / (statistics.median(timed) / 1e3)
+    row = {p: statistics.median(parts[p]) / 1e3 * scale for p in PARTS}
+    row["total"] = total
+    row["total mean"] = sum(untimed) / ticks / 1e3
+    row["instrumented"] = statistics.median(timed) / 1e3
     return row
 
 
@@ -258,7 +285,7 @@ def run_rounds(devices: Sequence[str], ticks: int, rounds: int, label: str = "")
                 row["baseline"] = base
                 rows[dev].append(row)
                 print(f"{label}round {rnd} {dev:14s} baseline {base:6.1f} us  total {row['total']:6.1f} us "
-                      f"(p50 {row['total p50']:6.1f}, instrumented {row['instrumented']:6.1f}); "
+                      f"(mean {row['total mean']:6.1f}, instrumented {row['instrumented']:6.1f}); "
                       + " ".join(f"{p} {row[p]:.2f}" for p in PARTS), flush=True)
         for p in [*pairs.values(), *(i.pair for i in inst.values())]:
             if not p.fw.enabled or p.fw.fail_safe:
@@ -284,7 +311,7 @@ def print_table(summ: dict[str, dict[str, float]]) -> None:
     devs = list(summ)
     print("part (us per tick, medians; x = ratio to the round's baseline)".ljust(40)
           + "".join(f"{d:>24s}" for d in devs))
-    for k in ("baseline", *PARTS, "total", "total p50"):
+    for k in ("baseline", *PARTS, "total", "total mean"):
         cells = []
         for d in devs:
             s = summ[d]
@@ -324,16 +351,17 @@ def compare(args: argparse.Namespace) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--ticks", type=int, default=3000, help="ticks per measurement (default 3000)")
-    ap.add_argument("--rounds", type=int, default=5, help="rounds, device order rotated (default 5)")
+    ap.add_argument("--ticks", type=int, default=None, help="ticks per measurement (default 3000)")
+    ap.add_argument("--rounds", type=int, default=None, help="rounds, device order rotated (default 5)")
     ap.add_argument("--devices", type=lambda s: s.split(","), default=list(DEVICES))
-    ap.add_argument("--quick", action="store_true", help="300 ticks, 2 rounds")
+    ap.add_argument("--short", action="store_true", help="the quick mode: 300 ticks, 2 rounds")
     ap.add_argument("--compare", metavar="TREE", help="another checkout, run alternating with this one")
     ap.add_argument("--tree", type=Path, default=ROOT, help=argparse.SUPPRESS)
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    if args.quick:
-        args.ticks, args.rounds = 300, 2
+    quick = (300, 2) if args.short else (3000, 5)
+    args.ticks = quick[0] if args.ticks is None else args.ticks
+    args.rounds = quick[1] if args.rounds is None else args.rounds
     if args.compare:
         compare(args)
         return 0

@@ -38,6 +38,7 @@ CASES: dict[str, tuple[tuple[str, ...], str]] = {
     "campaign": (("--runs", "4", "--ticks", "500"), r"2 workers\s+[\d.]+\s+[\d.]+\s+[\d.]+%"),
     "memory": (("--duration", "6", "--every", "2"), r"baseline: python -c 'import can, numpy'\s+[\d.]+ MB"),
     "stall": ((), r"round 0\s+20\s+\S+\s+\S+[\s\S]*goal fail-safe within watchdog \+ 1 tick"),
+    "tick": (("--ticks", "100", "--rounds", "1"), r"\n  total\s+[\d.]+ us x\s*[\d.]+"),
 }
 # needs a kernel with vcan: run inside the QEMU guest by .ci/vcan/run-group.sh --bench
 GUEST_ONLY = {"vcan"}

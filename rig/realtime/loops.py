@@ -1,8 +1,8 @@
 """Real-time loops: the device on its 1 kHz clock, the controller on its frames.
 
-Both block in ``bus.recv(timeout)`` when idle (the device until its next
-deadline; in the SYNC cycle the controller too, until its next SYNC), so
-neither spins.  Each returns a report (a JSON-able dict) that
+Neither spins: the controller blocks in ``bus.recv(timeout)`` when idle (in
+the SYNC cycle until its next SYNC); the device sleeps to its next deadline on
+its own clock, and blocks in ``bus.recv`` until it in the SYNC cycle.  Each returns a report (a JSON-able dict) that
 ``rig run`` gathers into its summary and the recording's events.
 """
 
@@ -79,8 +79,11 @@ def device_loop(bus: can.BusABC, fw: DeviceFirmware, *, duration_s: float | None
                 clock: TickClock | None = None) -> dict:
     """Run the board's firmware at 1 kHz until ``duration_s`` or a stop.
 
-    The 1 ms clock ticks the firmware; a received frame is taken at once and
-    what it made (a SYNC's TPDO, an SDO reply) is sent at once.
+    The 1 ms clock ticks the firmware.  In the SYNC cycle a received frame is
+    taken at once and what it made (the SYNC's TPDO, an SDO reply) is sent at
+    once; on the board's own clock the loop sleeps to the tick and takes what
+    arrived meanwhile first (a command is applied at the next tick either way),
+    so it wakes once per tick rather than once per frame as well.
     """
     clock = clock or TickClock(1_000_000)
     max_ticks = None if duration_s is None else int(round(duration_s * 1000))
@@ -100,13 +103,16 @@ def device_loop(bus: can.BusABC, fw: DeviceFirmware, *, duration_s: float | None
     waited = True
     while not stop.set:
         wait = clock.remaining_s()
-        if wait > 0:
+        if wait > 0 and fw.sync_mode:  # the SYNC drives the cycle: each frame is taken as it comes
             waited = True
             msg = bus.recv(timeout=wait)
             if msg is not None:
                 take(msg)
             continue
-        if not waited:  # behind schedule (a slow machine): frames that arrived still count
+        if wait > 0:  # the own clock: what arrives waits for the tick, one wake-up per tick
+            time.sleep(wait)
+            waited = False
+        if not waited:  # frames that arrived meanwhile (asleep, or behind schedule)
             while (msg := bus.recv(timeout=0)) is not None:
                 take(msg)
         waited = False
