@@ -18,6 +18,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout
 
 from rig.metrics import percentiles_us  # noqa: E402
+from rig.realtime.cpu import cpu_seconds  # noqa: E402,F401  (bench_rig samples with it)
 
 T = TypeVar("T")
 LATE_QS = (50.0, 99.0, 99.9, 100.0)
@@ -80,16 +81,6 @@ def load_text() -> str:
 
 
 _CLK_TCK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
-
-
-def cpu_seconds(pid: int) -> float | None:
-    """User + system CPU seconds of a process from /proc/<pid>/stat (None once it is gone)."""
-    try:
-        text = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return None
-    fields = text[text.rindex(")") + 2:].split()  # after "pid (comm) "
-    return (int(fields[11]) + int(fields[12])) / _CLK_TCK
 
 
 def steal_seconds() -> float:

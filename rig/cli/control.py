@@ -55,6 +55,7 @@ def run(args: argparse.Namespace) -> int:
     from rig.nodes.controller import ControllerConfig, ControllerNode
     from rig.metrics import RunningIndices
     from rig.realtime.loops import controller_loop
+    from rig.realtime.sched import leave_fifo
     from rig.sim.tune import gains_text, resolve_with_gains, tuned_controller
 
     log = common.Log(f"control {args.device}", args.quiet)
@@ -87,6 +88,7 @@ def run(args: argparse.Namespace) -> int:
         rt = common.apply_realtime_from_args(args, log)
         report = controller_loop(nb.bus, node, duration_s=duration, stop=nb.stop, indices=indices,
                                  on_event=log, produce_sync=produce_sync)
+        leave_fifo(rt)
     report.update(nb.fault_report())
     report.update(law=law, scenario=scenario, realtime=rt.summary() if rt else "off")
     if gains is not None:

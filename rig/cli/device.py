@@ -41,6 +41,7 @@ def run(args: argparse.Namespace) -> int:
     from rig.nodes.device import DeviceFirmware, FirmwareConfig
     from rig import registry
     from rig.realtime.loops import device_loop
+    from rig.realtime.sched import leave_fifo
 
     if args.device == common.FMU_DEVICE:
         if args.map is None:
@@ -70,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
         log(f"node {fw.node_id} on {node.raw.channel_info}; model time {dev.dt:g} per 1 ms tick")
         rt = common.apply_realtime_from_args(args, log)
         report = device_loop(node.bus, fw, duration_s=args.duration, stop=node.stop, on_event=log)
+        leave_fifo(rt)
     report.update(node.fault_report())
     if sensor_faults:
         counts = report.setdefault("faults_injected", {})

@@ -32,8 +32,23 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help='read rig events as JSON lines on stdin ({"kind": ..., "text": ...}); '
                         'a "stop" event ends the recording')
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument("--priority", type=int, default=None, metavar="N",
+                   help="run at SCHED_FIFO priority N (1..99) where permitted, so that busy "
+                        "SCHED_OTHER neighbours cannot starve it (it sleeps between batches of "
+                        "frames); rig run uses 10, below its loops (default: SCHED_OTHER)")
     common.add_report_flag(p)
     return p
+
+
+def _realtime(priority: int | None) -> dict | None:
+    """SCHED_FIFO at ``priority`` (None: none); the GC stays on: the recorder allocates per frame."""
+    if priority is None:
+        return None
+    from rig.realtime.sched import apply_realtime
+    report = apply_realtime(priority=priority, lock_memory=False, freeze_gc=False)
+    if report.notes:
+        print(f"recorder: {report.summary()}", file=sys.stderr)
+    return {"fifo_priority": report.fifo_priority, "notes": report.notes}
 
 
 def _default_out() -> Path:
@@ -46,6 +61,8 @@ def run(args: argparse.Namespace) -> int:
     from rig.recording.signals import parse_devices
 
     devices = parse_devices(args.devices)  # fail on a bad name before opening the bus
+    if args.priority is not None and not 1 <= args.priority <= 99:
+        raise common.ConfigError(f"--priority must be 1..99, got {args.priority}")
     out = args.out or _default_out()
     if out.suffix.lower() != ".mcap":
         raise common.ConfigError(f"--out must name a .mcap file, got {out}")
@@ -56,6 +73,7 @@ def run(args: argparse.Namespace) -> int:
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     bus = common.open_bus_from_args(args)
+    realtime = _realtime(args.priority)
     bitrate = float(getattr(args, "bitrate", None) or 1_000_000)
     progress = None if args.quiet or not sys.stderr.isatty() else _progress
     try:
@@ -78,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"kernel drops    {summary.kernel_drops}")
     print(f"seconds         {summary.seconds:.1f}")
     print(f"file            {summary.path}")
-    common.write_report(args.report, {"role": "recorder", **summary.__dict__})
+    common.write_report(args.report, {"role": "recorder", **summary.__dict__, "realtime": realtime})
     return 0
 
 

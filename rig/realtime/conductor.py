@@ -15,15 +15,32 @@ from pathlib import Path
 
 from rig.bus import EMBEDDED
 from rig.errors import BusError, ConfigError, RigError
+from rig.realtime.cpu import CpuMeter
 from rig.realtime.processes import Child, ChildDied, rig_argv, watch
 from rig.realtime.timeouts import scaled
 
 
 SYNC_PRODUCERS = ("node", "controller")
+# the recorder's SCHED_FIFO priority: below every loop (59..61), above everything SCHED_OTHER on
+# the machine, so a busy host cannot starve it; it sleeps between batches, so it starves nobody
+RECORDER_PRIORITY = 10
+SETTLE_S = 2.0  # CPU is counted from this long after every process started (imports, start-up)
 
 
 class Interrupted(RigError):
     """Ctrl-C or SIGTERM reached ``rig run``: stop every part."""
+
+
+@dataclass(frozen=True)
+class BoardSettings:
+    """One more board on the run's bus: its device and controller processes."""
+
+    device: str
+    law: str
+    scenario: str
+    gains_file: Path | None = None
+    gains: dict[str, float] | None = None
+    sensor_faults: tuple[str, ...] = ()  # the --fault flags on this board's signals
 
 
 @dataclass(frozen=True)
@@ -50,11 +67,26 @@ class RigSettings:
     configure: bool | None = None      # the controller configures the board by SDO (None: in sync)
     gains_file: Path | None = None     # a gains file of ``rig tune``, passed to ``rig control --gains``
     gains: dict[str, float] | None = None  # its gains, for the recording's settings
+    more: tuple[BoardSettings, ...] = ()  # further boards on the same bus (rig run A B C)
 
     def __post_init__(self) -> None:
         if self.sync_producer not in SYNC_PRODUCERS:
             raise ConfigError(f"sync_producer must be one of {', '.join(SYNC_PRODUCERS)}, "
                               f"got {self.sync_producer!r}")
+
+    @property
+    def boards(self) -> tuple[BoardSettings, ...]:
+        """Every board of the run, the first one's from the single-board fields."""
+        first = BoardSettings(self.device, self.law, self.scenario, self.gains_file, self.gains)
+        return (first, *self.more)
+
+    @property
+    def multi(self) -> bool:
+        return bool(self.more)
+
+    def name(self, role: str, board: BoardSettings) -> str:
+        """A board's process (and report) name: ``device``, or ``device gyro`` among several."""
+        return f"{role} {board.device}" if self.multi else role
 
     @property
     def sync_node(self) -> bool:
@@ -84,9 +116,9 @@ def _without(flags: list[str], name: str) -> list[str]:
     return flags[:i] + flags[i + 2:]
 
 
-def _stats(flags: list[str]) -> dict:
+def _stats(flags: list[str], timeout: float = 1.0) -> dict:
     from rig.bus.embedded.client import stats
-    return stats(_flag(flags, "--channel") or os.environ.get("CAN_CHANNEL") or "rig0", timeout=1.0)
+    return stats(_flag(flags, "--channel") or os.environ.get("CAN_CHANNEL") or "rig0", timeout=timeout)
 
 
 @dataclass
@@ -97,6 +129,8 @@ class RunOutcome:
     problems: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)  # what went wrong on purpose (injected faults)
     wall_s: float = 0.0
+    pids: dict[str, int] = field(default_factory=dict)  # process name -> pid
+    cpu: dict[str, float] = field(default_factory=dict)  # process name -> % of one core, steady state
 
     @property
     def ok(self) -> bool:
@@ -153,9 +187,13 @@ class Rig:
         latency = self.s.cpu_latency_us
         return [] if latency is None else ["--cpu-latency", str(latency)]
 
-    def _fault_flags(self) -> list[str]:
+    def _fault_flags(self, board: BoardSettings | None = None) -> list[str]:
+        """The fault flags of a process; among several boards, a sensor fault goes to its board only."""
+        from firmware_sim.sensor_faults import is_sensor_fault
         out: list[str] = []
         for f in self.s.faults:
+            if self.s.multi and is_sensor_fault(f) and (board is None or f not in board.sensor_faults):
+                continue
             out += ["--fault", f]
         if self.s.fault_file is not None:
             out += ["--faults", str(self.s.fault_file)]
@@ -198,53 +236,49 @@ class Rig:
                 server = self._child("bus", rig_argv("bus", "serve", *_without(self.bus_flags, "--interface")))
                 self._wait_bus(server)
             recorder = self._child("recorder", rig_argv(
-                "record", *self.bus_flags, "--out", str(s.path), "--devices", s.device,
-                "--report", str(self.tmp / "recorder.json"), "--events-stdin", "--quiet"),
+                "record", *self.bus_flags, "--out", str(s.path),
+                "--devices", ",".join(b.device for b in s.boards),
+                "--report", str(self.tmp / "recorder.json"), "--events-stdin", "--quiet",
+                *(["--priority", str(RECORDER_PRIORITY)] if s.realtime != "off" else [])),
                 stdin_pipe=True)
             self._wait_file(recorder, s.path, nonempty=True)
             recorder.tell({"kind": "settings", "source": "rig run", "text": "run settings",
-                           "detail": {"device": s.device, "controller": s.law, "scenario": s.scenario,
+                           "detail": {**self._board_detail(),
                                       "duration_s": s.duration_s, "seed": s.seed,
                                       "watchdog_ms": s.watchdog_ms, "bus": self.bus_flags,
                                       "faults": list(s.faults), "cycle": s.cycle,
-                                      "sync_producer": s.sync_producer if s.cycle == "sync" else None,
-                                      "gains": s.gains}})
+                                      "sync_producer": s.sync_producer if s.cycle == "sync" else None}})
             if s.view or s.view_url or s.view_save:
                 self._start_live()
             if s.sync_node:  # before the device: its first SYNC cycle finds the producer running
                 self._child("sync", rig_argv(
                     "sync", *self.bus_flags, "--report", str(self.tmp / "sync.json"), "--quiet",
                     "--realtime", s.realtime, *self._realtime_flags(), *self._fault_flags()))
-            device = self._child("device", rig_argv(
-                "device", s.device, *self.bus_flags, "--scenario", s.scenario, "--seed", str(s.seed),
-                "--watchdog-ms", str(s.watchdog_ms), "--report", str(self.tmp / "device.json"),
-                # a configuring master sets the cycle by SDO: the board boots device-clocked
-                "--cycle", "device" if s.sdo_configure else s.cycle,
-                "--realtime", s.realtime, *self._realtime_flags(), *self._fault_flags()))
-            controller = self._child("controller", rig_argv(
-                "control", s.device, *self.bus_flags, "--controller", s.law, "--scenario", s.scenario,
-                "--duration", str(s.duration_s), "--report", str(self.tmp / "controller.json"),
-                "--realtime", s.realtime, *self._realtime_flags(), *self._fault_flags(),
-                *([] if s.recover_after is None else ["--recover-after", str(s.recover_after)]),
-                "--cycle", s.cycle,
-                *(["--produce-sync" if s.sync_producer == "controller" else "--no-produce-sync"]
-                  if s.cycle == "sync" else []),
-                *([] if s.gains_file is None else ["--gains", str(Path(s.gains_file).resolve())]),
-                *(["--configure", "--watchdog-ms", str(s.watchdog_ms)] if s.sdo_configure
-                  else ["--no-configure"])))
+            devices, controllers = [], []
+            for board in s.boards:
+                devices.append(self._start_device(board))
+                controllers.append(self._start_controller(board))
             sync = next((c for c in self.children if c.name == "sync"), None)
             recorder.tell({"kind": "start", "source": "rig run",
-                           "text": f"device pid {device.pid}, controller pid {controller.pid}"
+                           "text": ", ".join(f"{c.name} pid {c.pid}" for c in self.children
+                                             if c in devices or c in controllers)
                                    + (f", SYNC producer pid {sync.pid}" if sync is not None else "")})
+            outcome.pids = {c.name: c.pid for c in self.children}
             progress = self._progress(t0)
+            meter = CpuMeter(settle_s=min(SETTLE_S, s.duration_s / 4))
 
             def tick() -> None:
                 self._check_signals()
+                meter.sample([(c.name, c.pid) for c in self.children if c.alive()]
+                             + [("conductor", os.getpid())])
                 if progress is not None:
                     progress()
             self._check_signals()
-            watch(self.children, until=controller, timeout=s.duration_s + scaled(30.0), tick=tick)
-            device.stop()
+            # each controller ends at the duration's end
+            watch(self.children, until=controllers, timeout=s.duration_s + scaled(30.0), tick=tick)
+            outcome.cpu = meter.percent()
+            for device in devices:  # after every controller: a board's stop is no other's stall
+                device.stop()
         except ChildDied as exc:
             text = self._blame(exc)
             outcome.problems.append(text)
@@ -259,6 +293,37 @@ class Rig:
             self._finish(outcome, recorder)
         outcome.wall_s = time.monotonic() - t0
         return outcome
+
+    def _board_detail(self) -> dict:
+        """The recording's settings of the boards: one board's at the top, several in a list."""
+        rows = [{"device": b.device, "controller": b.law, "scenario": b.scenario, "gains": b.gains}
+                for b in self.s.boards]
+        return {"boards": rows} if self.s.multi else rows[0]
+
+    def _start_device(self, board: BoardSettings) -> Child:
+        s = self.s
+        name = s.name("device", board)
+        return self._child(name, rig_argv(
+            "device", board.device, *self.bus_flags, "--scenario", board.scenario, "--seed", str(s.seed),
+            "--watchdog-ms", str(s.watchdog_ms), "--report", str(self.tmp / f"{name}.json"),
+            # a configuring master sets the cycle by SDO: the board boots device-clocked
+            "--cycle", "device" if s.sdo_configure else s.cycle,
+            "--realtime", s.realtime, *self._realtime_flags(), *self._fault_flags(board)))
+
+    def _start_controller(self, board: BoardSettings) -> Child:
+        s = self.s
+        name = s.name("controller", board)
+        return self._child(name, rig_argv(
+            "control", board.device, *self.bus_flags, "--controller", board.law, "--scenario", board.scenario,
+            "--duration", str(s.duration_s), "--report", str(self.tmp / f"{name}.json"),
+            "--realtime", s.realtime, *self._realtime_flags(), *self._fault_flags(),
+            *([] if s.recover_after is None else ["--recover-after", str(s.recover_after)]),
+            "--cycle", s.cycle,
+            *(["--produce-sync" if s.sync_producer == "controller" else "--no-produce-sync"]
+              if s.cycle == "sync" else []),
+            *([] if board.gains_file is None else ["--gains", str(Path(board.gains_file).resolve())]),
+            *(["--configure", "--watchdog-ms", str(s.watchdog_ms)] if s.sdo_configure
+              else ["--no-configure"])))
 
     def _start_live(self) -> None:
         """The live viewer node on the run's bus, streaming to a viewer or a file."""
@@ -358,7 +423,8 @@ class Rig:
 
     def _finish(self, outcome: RunOutcome, recorder: Child | None) -> None:
         by_name = {c.name: c for c in self.children}
-        for name in ("controller", "device", "sync"):  # the SYNC last: the board is stopped by then
+        names = [self.s.name(role, b) for role in ("controller", "device") for b in self.s.boards]
+        for name in names + ["sync"]:  # the SYNC last: the board is stopped by then
             if name in by_name:
                 by_name[name].stop(self._grace(5.0))
                 report = _read_json(self.tmp / f"{name}.json")
@@ -373,7 +439,8 @@ class Rig:
             self._stop_live(by_name["live"], outcome)
         if self.s.embedded and "bus" in by_name and by_name["bus"].alive() and not self.hurry:
             try:
-                outcome.bus_stats = _stats(self.bus_flags)
+                # the server of ideal timing counts in idle time: on a busy machine it answers late
+                outcome.bus_stats = _stats(self.bus_flags, timeout=scaled(5.0))
             except RigError as exc:
                 outcome.problems.append(f"bus statistics unavailable: {exc}")
         told = len(outcome.problems)  # a death is on record already
@@ -431,23 +498,12 @@ class Rig:
 
     def _judge(self, outcome: RunOutcome) -> None:
         """What the reports say went wrong, so that the exit code tells the truth."""
-        dev = outcome.reports.get("device") or {}
-        counters = dev.get("counters") or {}
-        final = dev.get("final_state") or {}
-        trips = int(counters.get("watchdog_trips") or 0)
-        if trips:
-            self._flag_problem(outcome, f"the device's command watchdog tripped {trips} time(s) "
-                                        f"(no valid command for {self.s.watchdog_ms} ms)")
-        if final.get("FailSafe"):
-            self._flag_problem(outcome, "the device ended the run fail-safe (latched; "
-                                        "rig control --recover-after N resets it)")
+        for board in self.s.boards:
+            self._judge_board(outcome, board)
         foreign = int((outcome.reports.get("sync") or {}).get("foreign_syncs") or 0)
         if foreign:
             self._flag_problem(outcome, f"{foreign} SYNC(s) from another producer on the bus: the "
                                         f"board's cycle stepped on both (one SYNC producer per network)")
-        ctl = outcome.reports.get("controller") or {}
-        if ctl.get("problem"):  # the controller's own word first: it says more than its exit code
-            outcome.problems.insert(0, f"controller: {ctl['problem']}")
         errors = (outcome.bus_stats or {}).get("errors") or {}
         overruns = int(errors.get("rx_overruns") or 0)
         if overruns:
@@ -456,6 +512,23 @@ class Rig:
             who = ", ".join(f"{names.get(pid, 'pid ' + pid)} {n}" for pid, n in by_pid.items())
             self._flag_problem(outcome, f"{overruns} frame(s) lost to receive overruns "
                                         f"({who or 'a node'} did not read its queue in time)")
+
+    def _judge_board(self, outcome: RunOutcome, board: BoardSettings) -> None:
+        who = f"{board.device}: " if self.s.multi else ""
+        dev = outcome.reports.get(self.s.name("device", board)) or {}
+        counters = dev.get("counters") or {}
+        final = dev.get("final_state") or {}
+        trips = int(counters.get("watchdog_trips") or 0)
+        if trips:
+            self._flag_problem(outcome, f"{who}the device's command watchdog tripped {trips} time(s) "
+                                        f"(no valid command for {self.s.watchdog_ms} ms)")
+        if final.get("FailSafe"):
+            self._flag_problem(outcome, f"{who}the device ended the run fail-safe (latched; "
+                                        "rig control --recover-after N resets it)")
+        name = self.s.name("controller", board)
+        ctl = outcome.reports.get(name) or {}
+        if ctl.get("problem"):  # the controller's own word first: it says more than its exit code
+            outcome.problems.insert(0, f"{name}: {ctl['problem']}")
 
     def _judge_recording(self, outcome: RunOutcome) -> None:
         on_bus = (outcome.bus_stats or {}).get("frames")

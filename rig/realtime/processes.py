@@ -135,22 +135,29 @@ def rig_argv(*args: str) -> list[str]:
     return [sys.executable, "-m", "rig.cli.main", *args]
 
 
-def watch(children: Sequence[Child], until: Child, timeout: float,
+def watch(children: Sequence[Child], until: "Child | Sequence[Child]", timeout: float,
           tick: "callable | None" = None) -> None:
-    """Wait for ``until`` to exit; raise :class:`ChildDied` if another one dies first.
+    """Wait for ``until`` (one child, or every one of several) to exit; raise :class:`ChildDied`
+    if another one dies first, or one of them fails.
 
-    Sleeps in ``wait`` on the awaited child, waking every 0.2 s to check the others.
+    Sleeps in ``wait`` on an awaited child, waking every 0.2 s to check the others.
     """
+    awaited = [until] if isinstance(until, Child) else list(until)
     deadline = time.monotonic() + timeout
     while True:
-        if until.wait(0.2) is not None:
-            if until.proc.returncode != 0 and not until.expected_exit:
-                raise ChildDied(f"{until.name} (pid {until.pid}) failed: {until.why()}\n{until.tail()}")
-            return
+        first = awaited[0]
+        if first.wait(0.2) is not None:
+            if first.proc.returncode != 0 and not first.expected_exit:
+                raise ChildDied(f"{first.name} (pid {first.pid}) failed: {first.why()}\n{first.tail()}")
+            awaited.pop(0)
+            if not awaited:
+                return
+            first.expected_exit = True  # done as asked: no death while the others are awaited
+            continue
         for child in children:
-            if child is not until and not child.alive() and not child.expected_exit:
+            if child not in awaited and not child.alive() and not child.expected_exit:
                 raise ChildDied(f"{child.name} (pid {child.pid}) died: {child.why()}\n{child.tail()}")
         if tick is not None:
             tick()
         if time.monotonic() > deadline:
-            raise ChildDied(f"{until.name} (pid {until.pid}) did not finish within {timeout:.0f} s")
+            raise ChildDied(f"{first.name} (pid {first.pid}) did not finish within {timeout:.0f} s")

@@ -96,12 +96,6 @@ def apply_realtime(priority: int | None = 50, cpus: tuple[int, ...] | None = Non
         # Linux rounds sleeps up by the timer slack (50 us by default): ask for 1 us.
         if libc.prctl(_PR_SET_TIMERSLACK, 1000, 0, 0, 0) == 0:
             report.timer_slack_ns = 1000
-    if priority is not None:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-            report.fifo_priority = priority
-        except (OSError, AttributeError) as exc:
-            report.notes.append(f"SCHED_FIFO not permitted: {exc}")
     if cpus:
         try:
             os.sched_setaffinity(0, cpus)
@@ -120,7 +114,26 @@ def apply_realtime(priority: int | None = 50, cpus: tuple[int, ...] | None = Non
         gc.freeze()  # objects alive now are never scanned again
         gc.disable()  # no collection pauses during the run; cycles are avoided on the hot path
         report.gc_frozen = True
+    # last: locking every page in and the collection take tens of ms in a big process; done at
+    # SCHED_FIFO they would hold a CPU from the loops already running (another board's, say)
+    if priority is not None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            report.fifo_priority = priority
+        except (OSError, AttributeError) as exc:
+            report.notes.append(f"SCHED_FIFO not permitted: {exc}")
     return report
+
+
+def leave_fifo(report: RealtimeReport | None) -> None:
+    """Back to SCHED_OTHER once the loop is over: the report's work (percentiles, indices, files)
+    must not hold a CPU from the loops still running, another board's on a shared bus."""
+    if report is None or not report.fifo_priority:
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except OSError:
+        pass
 
 
 def release_realtime(report: RealtimeReport) -> None:

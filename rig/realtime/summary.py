@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from rig.realtime.conductor import RunOutcome
+from rig.realtime.conductor import BoardSettings, RunOutcome
 
 
 def _get(d: Any, *keys: str, default: Any = None) -> Any:
@@ -23,9 +23,12 @@ def _fmt(value: Any, unit: str = "", digits: int = 4) -> str:
     return f"{value}{unit}"
 
 
-def summary_rows(o: RunOutcome) -> list[tuple[str, str]]:
+def board_rows(o: RunOutcome, board: BoardSettings, producer: dict) -> list[tuple[str, str]]:
+    """One board's rows: its tracking, loop timing, round trip, counters (``producer``: the
+    SYNC producer's report, shown among them; empty: not shown)."""
     s = o.settings
-    dev, ctl, rec = (o.reports.get(n, {}) for n in ("device", "controller", "recorder"))
+    dev, ctl = (o.reports.get(s.name(role, board), {}) for role in ("device", "controller"))
+    rec = o.reports.get("recorder", {})
     rows: list[tuple[str, str]] = []
     indices = ctl.get("indices") or {}
     if indices:
@@ -45,7 +48,6 @@ def summary_rows(o: RunOutcome) -> list[tuple[str, str]]:
                      f"max {_fmt(sy.get('deviation_max_us'), ' us', 3)}  (gaps >= 1.5 ms: {sy.get('gaps', 0)})"))
         rows.append(("device work/SYNC", f"p50 {_fmt(sy.get('work_p50_us'), ' us', 3)}  "
                      f"p99 {_fmt(sy.get('work_p99_us'), ' us', 3)}"))
-    producer = o.reports.get("sync") or {}
     if producer:
         pt = producer.get("timing") or {}
         rows.append(("SYNC producer", f"rig sync: sent {producer.get('syncs_sent', 0)}, lateness p50 "
@@ -57,7 +59,7 @@ def summary_rows(o: RunOutcome) -> list[tuple[str, str]]:
                      f"{producer.get('foreign_syncs', 0)}"))
     elif ctl.get("sync_producer"):
         rows.append(("SYNC producer", f"the controller: sent {_get(ctl, 'counters', 'syncs_sent', default=0)}"))
-    rt = next((r for r in rec.get("timing", ()) if r.get("device") == s.device), {})
+    rt = next((r for r in rec.get("timing", ()) if r.get("device") == board.device), {})
     if rt:
         rows.append(("round trip", f"sensor->command on the bus p50 {_fmt(rt.get('round_trip_p50_us'), ' us', 3)}  "
                      f"p99 {_fmt(rt.get('round_trip_p99_us'), ' us', 3)}  "
@@ -85,6 +87,22 @@ def summary_rows(o: RunOutcome) -> list[tuple[str, str]]:
         if cc.get("sensor_skipped"):
             rows.append(("stale sensor frames", f"skipped {cc['sensor_skipped']} (no command for a sample "
                          f"older than {_fmt(ctl.get('max_age_us'), ' us', 3)} or superseded)"))
+    return rows
+
+
+def summary_rows(o: RunOutcome) -> list[tuple[str, str]]:
+    s = o.settings
+    rec = o.reports.get("recorder", {})
+    producer = o.reports.get("sync") or {}
+    if not s.multi:
+        rows = board_rows(o, s.boards[0], producer)
+    else:
+        rows = []
+        for board in s.boards:
+            rows.append((f"[{board.device}]", f"controller {board.law}, scenario {board.scenario}"))
+            rows += [(f"  {k}", v) for k, v in board_rows(o, board, {})]
+        if producer:
+            rows += [(k, v) for k, v in board_rows(o, s.boards[0], producer) if k == "SYNC producer"]
     b = o.bus_stats or {}
     if b:
         rows.append(("bus load", f"mean {_fmt(b.get('load_total'), '', 3)}  last {b.get('window_s', 1):g} s {_fmt(b.get('load_window'), '', 3)}  "
@@ -96,14 +114,56 @@ def summary_rows(o: RunOutcome) -> list[tuple[str, str]]:
             "  (all recorded)" if on_bus == recorded else f"  ({on_bus - recorded} NOT recorded)"
             if on_bus > recorded else f"  (all recorded, and {recorded - on_bus} sent after the bus's count)")
         rows.append(("frames", f"on the bus {_fmt(on_bus)}, recorded {_fmt(recorded)}{verdict}"))
+    rows += _process_rows(o)
     rows.append(("recording", str(s.path)))
     return rows
 
 
+def _process_rows(o: RunOutcome) -> list[tuple[str, str]]:
+    """The recorder's scheduling, every reader's receive overruns, each process's CPU."""
+    rows: list[tuple[str, str]] = []
+    rec = o.reports.get("recorder", {})
+    if rec:
+        rt = rec.get("realtime") or {}
+        errors = (o.bus_stats or {}).get("errors") or {}
+        by_pid = (o.bus_stats or {}).get("rx_overruns_by_pid") or {}
+        names = {str(pid): name for name, pid in o.pids.items()}
+        overruns = (f", rx overruns {errors.get('rx_overruns', 0)}"
+                    + (" (" + ", ".join(f"{names.get(pid, 'pid ' + pid)} {n}" for pid, n in by_pid.items())
+                       + ")" if by_pid else "")) if o.bus_stats else ""
+        rows.append(("recorder", (f"SCHED_FIFO {rt['fifo_priority']}" if rt.get("fifo_priority")
+                                  else "SCHED_OTHER") + overruns))
+    if o.cpu:
+        rows.append(("CPU, % of one core", f"total {sum(o.cpu.values()):.1f}: " + ", ".join(
+            f"{name} {pct:.1f}" for name, pct in o.cpu.items())))
+    return rows
+
+
+def report_boards(o: RunOutcome) -> dict[str, dict]:
+    """Per board, what ``rig run --report`` says of it: law, tracking, misses, round trip."""
+    s = o.settings
+    rec = o.reports.get("recorder", {})
+    out: dict[str, dict] = {}
+    for board in s.boards:
+        dev, ctl = (o.reports.get(s.name(role, board), {}) for role in ("device", "controller"))
+        ticks = int(_get(dev, "timing", "ticks", default=0) or 0)
+        misses = _get(dev, "counters", "deadline_misses")
+        rt = next((r for r in rec.get("timing", ()) if r.get("device") == board.device
+                   and r.get("scope", "run") == "run"), {})
+        out[board.device] = {
+            "controller": board.law, "scenario": board.scenario, "indices": ctl.get("indices") or {},
+            "ticks": ticks, "deadline_misses": misses,
+            "misses_per_1e5": None if misses is None else misses / max(ticks, 1) * 1e5,
+            "round_trip_us": {q: rt.get(f"round_trip_{q}_us") for q in ("p50", "p99", "max")},
+            "device": s.name("device", board), "controller_process": s.name("controller", board)}
+    return out
+
+
 def format_summary(o: RunOutcome) -> str:
     s = o.settings
-    head = (f"hilrig run: {s.device}, controller {s.law}, scenario {s.scenario}, "
-            f"{s.duration_s:g} s ({o.wall_s:.1f} s wall)")
+    what = (f"{s.device}, controller {s.law}, scenario {s.scenario}" if not s.multi else
+            f"{len(s.boards)} boards on one bus ({', '.join(b.device for b in s.boards)})")
+    head = f"hilrig run: {what}, {s.duration_s:g} s ({o.wall_s:.1f} s wall)"
     rows = summary_rows(o)
     width = max(len(k) for k, _ in rows)
     lines = [head, "-" * len(head)] + [f"{k:<{width}}  {v}" for k, v in rows]
