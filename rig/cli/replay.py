@@ -24,7 +24,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="with --onto-bus: whose frames to send (default device)")
     p.add_argument("--speed", type=common.positive_float, default=1.0, help="time scale of --onto-bus")
     p.add_argument("--device", choices=common.DEVICES, default=None,
-                   help="the device (default: from the recording)")
+                   help="the device (default: from the recording; of a recording of several boards "
+                        "on one bus, the one to take: required)")
     p.add_argument("--scenario", default=None, help="with --through-controller: reference task")
     common.add_bus_flags(p)
     return p
@@ -32,13 +33,14 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from rig.registry import side_ids
-    from rig.sim.replay import detect_device, onto_bus, read_frames, read_settings, read_skipped, through_controller
+    from rig.sim.replay import (board_settings, detect_device, onto_bus, read_frames, read_settings,
+                                read_skipped, through_controller)
     from rig.realtime.loops import StopFlag
 
     if not args.path.is_file():
         raise common.ConfigError(f"no such recording: {args.path}")
+    settings = board_settings(read_settings(args.path), args.device)  # of several boards, --device's
     frames = read_frames(args.path)
-    settings = read_settings(args.path)
     device = args.device or settings.get("device") or detect_device(frames)
     if args.onto_bus:
         ids = side_ids(device)[args.side]
@@ -51,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
         return 0 if timing.frames else 1
     law = args.through_controller or settings.get("controller")
     scenario = args.scenario or settings.get("scenario")
-    result = through_controller(frames, device, law, scenario, skipped=read_skipped(args.path))
+    result = through_controller(frames, device, law, scenario, skipped=read_skipped(args.path, device))
     print(f"{device}: {result.law} on {result.scenario} over {len(frames)} recorded frames")
     print(f"  sensor frames answered: {result.pairs}, identical commands: {result.identical}, "
           f"differing: {result.differing}, unmatched: {result.missing}")

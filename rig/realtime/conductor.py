@@ -456,7 +456,7 @@ class Rig:
                 if skipped:
                     recorder.tell({"kind": "skip", "source": name,
                                    "text": f"skipped {skipped} stale sensor frames",
-                                   "detail": {"skipped": skipped,
+                                   "detail": {"skipped": skipped, "device": report.get("device"),
                                               "max_age_us": report.get("max_age_us"),
                                               "timestamps": report.get("skipped_timestamps") or []}})
                 recorder.tell({"kind": "report", "source": name, "text": f"{name} report",

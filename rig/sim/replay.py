@@ -18,7 +18,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
+from typing import Any, Iterator, Mapping
 
 import can
 import numpy as np
@@ -52,6 +52,23 @@ def read_settings(path: Path) -> dict:
     return {}
 
 
+def board_settings(settings: Mapping[str, Any], device: str | None) -> dict:
+    """The recorded settings of one board: a several-board run (``rig run A B C``) lists its boards
+    under ``boards``; ``device`` picks one (None: RecordingError naming them). A one-board
+    recording's settings as they are."""
+    boards = settings.get("boards")
+    if not boards:
+        return dict(settings)
+    names = [b.get("device") for b in boards]
+    if device is None:
+        raise RecordingError(f"the recording holds {len(names)} boards ({', '.join(map(str, names))}): "
+                             f"pick one with --device")
+    for b in boards:
+        if b.get("device") == device:
+            return {**settings, **b}
+    raise RecordingError(f"no board {device} in the recording (its boards: {', '.join(map(str, names))})")
+
+
 SKIP_KIND = "skip"  # the event rig run writes for the sensor frames its controller did not answer
 
 
@@ -73,20 +90,24 @@ def _match_skipped(sensor_ns: list[int], skipped: frozenset[int]) -> frozenset[i
     return frozenset(out)
 
 
-def read_skipped(path: Path) -> frozenset[int]:
+def read_skipped(path: Path, device: str | None = None) -> frozenset[int]:
     """Bus timestamps (ns) of the sensor frames the recorded controller took without answering.
 
     They are the controller's own timestamps of those frames; each process turns
     the bus clock into epoch seconds itself, so they may differ from the
     recorder's by microseconds: :func:`through_controller` takes for each the
-    nearest recorded sensor frame within :data:`SKIP_MATCH_NS`.
+    nearest recorded sensor frame within :data:`SKIP_MATCH_NS`.  ``device``: only its
+    controller's skips (several boards on one bus tick within microseconds of each other).
     """
     out: set[int] = set()
     for rec in iter_recorded(path, topics=(EVENTS_TOPIC,), truncation=Truncation.STOP):
         ev = rec.decode()
         if ev.kind == SKIP_KIND and ev.detail_json:
             try:
-                out.update(seconds_to_ns(float(t)) for t in json.loads(ev.detail_json).get("timestamps", ()))
+                detail = json.loads(ev.detail_json)
+                if device is not None and detail.get("device", device) != device:
+                    continue
+                out.update(seconds_to_ns(float(t)) for t in detail.get("timestamps", ()))
             except (ValueError, TypeError, AttributeError):
                 continue
     return frozenset(out)
@@ -228,9 +249,9 @@ def monitor_series(path: Path, *, honour_skips: bool = True
     """
     frames = read_frames(path, Truncation.STOP)
     settings = read_settings(path)
-    device = settings.get("device") or detect_device(frames)
-    law, scenario = settings.get("controller"), settings.get("scenario")
-    replay = through_controller(frames, device, law, scenario,
-                                skipped=read_skipped(path) if honour_skips else frozenset())
-    for t_ns, values in replay.monitor:
-        yield t_ns, device, {**values, **standard_tracking(device, values)}
+    for board in settings.get("boards") or [settings]:  # every board of a several-board run
+        device = board.get("device") or detect_device(frames)
+        replay = through_controller(frames, device, board.get("controller"), board.get("scenario"),
+                                    skipped=read_skipped(path, device) if honour_skips else frozenset())
+        for t_ns, values in replay.monitor:
+            yield t_ns, device, {**values, **standard_tracking(device, values)}
