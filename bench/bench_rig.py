@@ -1,6 +1,6 @@
 """Benchmark of the whole rig at 1 kHz beside a ping-pong floor and a naive loop, interleaved.
 
-    python bench/bench_rig.py [--seconds 60] [--rounds 3] [--devices ...] [--timing both] [--short]
+    python bench/bench_rig.py [--seconds 60] [--rounds 3] [--devices ...] [--timing both] [--short] [--three]
 
 Per timing (embedded bus ``ideal``, then ``bitrate`` at 1 Mbit/s), each round
 runs, in an order rotated per round, each contestant for ``--seconds/--rounds``:
@@ -24,6 +24,10 @@ runs, in an order rotated per round, each contestant for ``--seconds/--rounds``:
   beside the ``rig DEVICE`` row, its tick work; ``rig DEVICE +SDO fifo`` (``--sdo fifo`` or
   ``both``): the same master at SCHED_FIFO 50, below the loops (the bus's send lock is one
   lock for every sender: a preempted SCHED_OTHER sender holding it delays the board's send);
+- ``three boards`` (with ``--three``): ``rig run hydraulic gyro electrostatic``, the three
+  boards on one bus (one bus server and recorder, a device and a controller per board); per
+  board its misses per 1e5 ticks and their ratio to the round's floor, the recorder's loss,
+  the CPU of every process and in all (the conductor's own measure, ``rig run --report``);
 - ``rig DEVICE +QoS`` (with ``--cpu-latency US``): the same with ``rig run
   --cpu-latency US``, device and controller holding that CPU wake-up latency
   target (PM QoS; 0 us is what cyclictest holds), interleaved with the rest.
@@ -76,6 +80,7 @@ SDO_PERIOD_S = 0.01  # one upload of 0x1001 and one of 0x1018 per period
 INDEX_GOAL = 0.10  # the SYNC run's tracking indices within 10 % of the device-clocked run's
 WORK_GOAL = 1.10  # the tick work p99 with SDO traffic at most 10 % over without
 SETTLE_S = 2.0  # CPU is counted from this long after a process appears (imports, start-up)
+THREE = "three boards"  # the contestant of rig run hydraulic gyro electrostatic (--three)
 
 
 def _rt(priority: int, realtime: bool) -> None:
@@ -431,6 +436,67 @@ def run_rig(device: str, seconds: float, realtime: bool, timing: str, tmp: Path,
     return row
 
 
+def run_three(seconds: float, realtime: bool, timing: str, tmp: Path) -> dict[str, float]:
+    """``rig run hydraulic gyro electrostatic``: per board misses and round trip, the worst of
+    them in the table's columns, the recorder's loss, each process's CPU (the conductor's)."""
+    report = tmp / f"rig-three-{time.monotonic_ns()}.json"
+    channel = f"bench{os.getpid()}-{time.monotonic_ns() % 10**9}"
+    argv = [sys.executable, "-m", "rig.cli.main", "run", *DEVICES, "--duration", f"{seconds:g}",
+            "--channel", channel, "--out", str(tmp / "logs"), "--report", str(report),
+            "--bus-timing", timing, "--bitrate", str(BITRATE), "--realtime", "auto" if realtime else "off"]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
+    proc = subprocess.run(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, cwd=REPO,
+                          timeout=seconds + 120)
+    if not report.exists():
+        raise RuntimeError(f"rig run (three boards) wrote no report (exit {proc.returncode}):\n"
+                           f"{proc.stdout.decode()[-2000:]}")
+    r = json.loads(report.read_text())
+    row: dict[str, float] = {}
+    for device in DEVICES:
+        dev = r["reports"][f"device {device}"]
+        ctl = r["reports"][f"controller {device}"]
+        ticks = int(ctl.get("counters", {}).get("sensor_ok", 0))  # as the single-board rows count
+        rtt = r["boards"][device]["round_trip_us"]
+        row.update({f"misses_1e5 {device}": dev["counters"]["deadline_misses"] / max(ticks, 1) * 1e5,
+                    f"rtt_p50 {device}": rtt["p50"] or float("nan"),
+                    f"rtt_p99 {device}": rtt["p99"] or float("nan"),
+                    f"late_p99 {device}": dev["timing"]["late_p99_us"],
+                    f"watchdog_trips {device}": float(dev["counters"]["watchdog_trips"])})
+    for key in ("misses_1e5", "rtt_p50", "rtt_p99", "late_p99"):
+        row[key] = max(row[f"{key} {d}"] for d in DEVICES)
+    on_bus, recorded = (r.get("bus_stats") or {}).get("frames"), r["reports"].get("recorder", {}).get("frames_written")
+    row["frames_on_bus"] = float("nan") if on_bus is None else float(on_bus)
+    row["frames_recorded"] = float("nan") if recorded is None else float(recorded)
+    row["recorder_loss"] = row["frames_on_bus"] - row["frames_recorded"]
+    row["rx_overruns"] = float(((r.get("bus_stats") or {}).get("errors") or {}).get("rx_overruns", float("nan")))
+    row.update({f"cpu {k}": v for k, v in (r.get("cpu_percent") or {}).items()})
+    if r.get("problems"):
+        print(f"  rig run (three boards): problems: {'; '.join(p.splitlines()[0] for p in r['problems'])}")
+    return row
+
+
+def three_boards(results: dict[str, list[dict[str, float]]]) -> bool:
+    """Per round: each board's misses/1e5 and their ratio to the round's floor, recorder loss and
+    overruns, CPU in all and per process; whether no round lost a frame."""
+    rows, floor = results.get(THREE), results.get("floor")
+    if not rows or not floor:
+        return True
+    print(f"  {THREE} on one bus, per round (ratio: misses/1e5 over the round's floor's):")
+    for i, (row, f) in enumerate(zip(rows, floor), 1):
+        boards = ", ".join(
+            f"{d} {row[f'misses_1e5 {d}']:.0f}"
+            + (f" ({row[f'misses_1e5 {d}'] / f['misses_1e5']:.1f}x)" if f["misses_1e5"] else " (floor 0)")
+            + f" rtt p99 {row[f'rtt_p99 {d}']:.0f} us" for d in DEVICES)
+        cpu = {k[4:]: v for k, v in row.items() if k.startswith("cpu ")}
+        print(f"    round {i}: floor {f['misses_1e5']:.0f}; {boards}")
+        print(f"      frames on the bus {row['frames_on_bus']:.0f}, recorded {row['frames_recorded']:.0f} "
+              f"(loss {row['recorder_loss']:.0f}), rx overruns {row['rx_overruns']:.0f}; CPU total "
+              f"{sum(cpu.values()):.1f} % of one core: " + ", ".join(f"{k} {v:.1f}" for k, v in cpu.items()))
+    met = all(r["recorder_loss"] == 0 for r in rows)
+    print(f"  goal {THREE}: no recorder loss in any round {'met' if met else 'NOT met'}")
+    return met
+
+
 def wire_us(device: str) -> tuple[float, float]:
     """Modelled wire time (us at 1 Mbit/s, stuffing of zero payload) of the sensor and command frames."""
     import can
@@ -538,6 +604,7 @@ def report(timing: str, results: dict[str, list[dict[str, float]]], check: bool)
                 print(f"  wire time {name[4:]}: sensor frame {s:.0f} us, command frame {c:.0f} us "
                       f"(the bus round trip includes the command's)")
     ok = paired(results, check)
+    ok &= three_boards(results) or not check
     if not check:
         return True
     floor = med["floor"]
@@ -569,6 +636,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--python-path", action="store_true",
                     help="also run each rig DEVICE with the bus's per-frame path in Python "
                          "(HILRIG_PURE_PYTHON=1; '(python)' rows)")
+    ap.add_argument("--three", action="store_true",
+                    help=f"also run the three boards on one bus, rig run {' '.join(DEVICES)} "
+                         f"('{THREE}' row), interleaved with the rest")
     ap.add_argument("--sdo", choices=("other", "fifo", "both"), default=None,
                     help="also run each rig DEVICE device-clocked with a canopen master uploading "
                          "0x1001 and 0x1018 every 10 ms, the master SCHED_OTHER ('+SDO' rows), "
@@ -594,6 +664,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         names += [f"rig {d}" for d in args.devices if f"rig {d}" not in names]
         names += [f"rig {d}{SDO}" for d in args.devices if args.sdo != "fifo"]
         names += [f"rig {d}{SDO}{FIFO}" for d in args.devices if args.sdo != "other"]
+    if args.three:
+        names.append(THREE)
     ok = True
     print(f"rig benchmark: 1 kHz, {rounds} rounds of {per:g} s per contestant; realtime {args.realtime}")
     for timing in (("ideal", "bitrate") if args.timing == "both" else (args.timing,)):
@@ -602,7 +674,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         for r in range(rounds):
             for name in bc.rotated(names, r):
                 steal0 = bc.steal_seconds()
-                if name.startswith("rig "):
+                if name == THREE:
+                    row = run_three(per, realtime, timing, tmp)
+                elif name.startswith("rig "):
                     device, qos, pure, cycle, sdo = _rig_contestant(name)
                     row = run_rig(device, per, realtime, timing, tmp,
                                   args.cpu_latency if qos else None, pure, cycle, sdo)
