@@ -506,9 +506,16 @@ class Rig:
                                         f"board's cycle stepped on both (one SYNC producer per network)")
         errors = (outcome.bus_stats or {}).get("errors") or {}
         overruns = int(errors.get("rx_overruns") or 0)
+        names = {str(c.pid): c.name for c in self.children if c.proc is not None}
+        by_pid = dict((outcome.bus_stats or {}).get("rx_overruns_by_pid") or {})
+        server = next((str(c.pid) for c in self.children if c.name == "bus"), None)
+        if (outcome.bus_stats or {}).get("timing") == "ideal" and by_pid.get(server):
+            # in ideal timing the server only counts, in idle time: its overrun loses no node a frame
+            missed = int(by_pid.pop(server))
+            overruns -= missed
+            outcome.notes.append(f"the bus server's count missed {missed} frame(s) (it counts in idle "
+                                 f"time: its bus load and per-ID figures are low by that)")
         if overruns:
-            names = {str(c.pid): c.name for c in self.children if c.proc is not None}
-            by_pid = (outcome.bus_stats or {}).get("rx_overruns_by_pid") or {}
             who = ", ".join(f"{names.get(pid, 'pid ' + pid)} {n}" for pid, n in by_pid.items())
             self._flag_problem(outcome, f"{overruns} frame(s) lost to receive overruns "
                                         f"({who or 'a node'} did not read its queue in time)")
