@@ -357,7 +357,7 @@ class Rig:
         if not os.isatty(2):
             return None
         from tqdm import tqdm
-        bar = tqdm(total=round(self.s.duration_s), unit="s", desc=f"{self.s.device} {self.s.law}",
+        bar = tqdm(total=round(self.s.duration_s), unit="s", desc=f"{len(self.s.boards)} boards" if self.s.multi else f"{self.s.device} {self.s.law}",
                    leave=False)
 
         def tick() -> None:
