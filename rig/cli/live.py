@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -33,6 +34,9 @@ def _parser() -> argparse.ArgumentParser:
     sink.add_argument("--save", type=Path, metavar="RRD", help="stream to this .rrd file")
     p.add_argument("--controller", default=None, help="run this law offline for /tracking")
     p.add_argument("--scenario", default=None)
+    p.add_argument("--gains", type=Path, default=None, metavar="FILE",
+                   help="run the law with this gains file of `rig tune` (the law is the file's unless "
+                        "--controller names it; another device's or law's is refused)")
     p.add_argument("--rate", type=common.positive_float, default=200.0,
                    help="rows per second per frame ID at most (default 200)")
     p.add_argument("--flush", type=common.positive_float, default=0.1,
@@ -49,14 +53,18 @@ def main(argv: list[str] | None = None) -> int:
     from rig.cli import common
 
     args = _parser().parse_args(argv)
+    try:
+        law, scenario, controller = _law(args)
+    except common.ConfigError as exc:  # one line, as rig's own commands print it
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     stop = threading.Event()
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, lambda *_: stop.set())  # the loop ends within one flush period
     rec = rr.RecordingStream("hilrig", recording_id=args.recording_id)
     bus = common.open_bus_from_args(args)
-    view = LiveView(rec, args.device, node_id=args.node_id, law=args.controller,
-                    scenario=args.scenario, rate_hz=args.rate,
-                    bitrate=float(getattr(args, "bitrate", None) or 1_000_000))
+    view = LiveView(rec, args.device, node_id=args.node_id, law=law, scenario=scenario, rate_hz=args.rate,
+                    bitrate=float(getattr(args, "bitrate", None) or 1_000_000), controller=controller)
     if args.save is not None:
         rec.save(str(args.save), default_blueprint=view.blueprint())
     else:
@@ -77,6 +85,16 @@ def main(argv: list[str] | None = None) -> int:
         rec.disconnect()
     print(json.dumps(view.report()["rows"]))
     return 0
+
+
+def _law(args: argparse.Namespace) -> tuple[str | None, str | None, object | None]:
+    """The law run offline for /tracking: --controller's, or the gains file's with its gains."""
+    if args.gains is None:
+        return args.controller, args.scenario, None
+    from rig.sim.tune import resolve_with_gains, tuned_controller
+
+    law, scenario, gains = resolve_with_gains(args.device, args.controller, args.scenario, args.gains)
+    return law, scenario, tuned_controller(args.device, law, scenario, gains.gains)
 
 
 if __name__ == "__main__":

@@ -27,16 +27,21 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="the device (default: from the recording; of a recording of several boards "
                         "on one bus, the one to take: required)")
     p.add_argument("--scenario", default=None, help="with --through-controller: reference task")
+    p.add_argument("--gains", type=Path, default=None, metavar="FILE",
+                   help="with --through-controller: run the law with this gains file of `rig tune` "
+                        "(default: the gains the recording says its controller ran)")
     common.add_bus_flags(p)
     return p
 
 
 def run(args: argparse.Namespace) -> int:
     from rig.registry import side_ids
-    from rig.sim.replay import (board_settings, detect_device, onto_bus, read_frames, read_settings,
-                                read_skipped, through_controller)
+    from rig.sim.replay import (board_settings, detect_device, offline_law, onto_bus, read_frames,
+                                read_settings, read_skipped, through_controller)
     from rig.realtime.loops import StopFlag
 
+    if args.gains is not None and args.through_controller is None:
+        raise common.ConfigError("--gains needs --through-controller (--onto-bus sends recorded frames)")
     if not args.path.is_file():
         raise common.ConfigError(f"no such recording: {args.path}")
     settings = board_settings(read_settings(args.path), args.device)  # of several boards, --device's
@@ -51,10 +56,12 @@ def run(args: argparse.Namespace) -> int:
               f"timing error p50 {timing.late_p50_us:.0f} us, p99 {timing.late_p99_us:.0f} us, "
               f"max {timing.late_max_us:.0f} us")
         return 0 if timing.frames else 1
-    law = args.through_controller or settings.get("controller")
-    scenario = args.scenario or settings.get("scenario")
-    result = through_controller(frames, device, law, scenario, skipped=read_skipped(args.path, device))
-    print(f"{device}: {result.law} on {result.scenario} over {len(frames)} recorded frames")
+    law = offline_law(settings, device, args.through_controller or None, args.scenario, args.gains,
+                      where=f"recording {args.path}")
+    result = through_controller(frames, device, law.law, law.scenario, controller=law.controller,
+                                skipped=read_skipped(args.path, device))
+    print(f"{device}: {result.law} on {result.scenario} over {len(frames)} recorded frames, "
+          f"with {law.gains_text()}")
     print(f"  sensor frames answered: {result.pairs}, identical commands: {result.identical}, "
           f"differing: {result.differing}, unmatched: {result.missing}")
     if result.bit_identical:
@@ -64,4 +71,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"  first difference {result.first_difference}")
     for name, d in result.max_abs_diff.items():
         print(f"  max |difference| {name}: {d:.6g}")
-    return 1 if law == settings.get("controller") else 0
+    # the recorded law with the recorded gains must answer as recorded; another is expected to differ
+    return 1 if law.law == settings.get("controller") and args.gains is None else 0
+

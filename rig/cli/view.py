@@ -25,6 +25,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="render the view with the real viewer under Xvfb (software Vulkan) to this PNG "
                         "instead of opening it (needs xvfb-run and mesa-vulkan-drivers)")
     p.add_argument("--tab", default=None, help="the tab shown first, e.g. 'hydraulic internals'")
+    p.add_argument("--gains", type=Path, default=None, metavar="FILE",
+                   help="rebuild the law's internals with this gains file of `rig tune` (default: the "
+                        "gains each recording says its controller ran); another device's or law's is refused")
     return p
 
 
@@ -36,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         # a screenshot alone leaves no .rrd behind
         rrd = args.save or (Path(tmp) / "view.rrd" if args.screenshot else base.with_suffix(".rrd"))
-        monitors = [_monitor(m) for m in mcaps]
+        monitors = [_monitor(m, args.gains) for m in mcaps]
         rows = build_rrd(mcaps[0] if len(mcaps) == 1 else mcaps, rrd,
                          monitor=monitors[0] if len(mcaps) == 1 else monitors, active=args.tab,
                          tooltips=args.screenshot is None)
@@ -49,8 +52,14 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _monitor(mcap: Path):
-    """The controller's monitor series, recomputed offline from the recording."""
-    from rig.sim.replay import monitor_series
+def _monitor(mcap: Path, gains: Path | None):
+    """The controller's monitor series, recomputed offline from the recording with its gains."""
+    from rig.sim.replay import monitor_rows, rebuild
 
-    return monitor_series(mcap)
+    rebuilt = rebuild(mcap, gains_file=gains)
+    for law, replay in rebuilt:
+        # bit-identical commands: the internals shown are the recorded controller's
+        print(f"{mcap.name} {replay.device}: {law.law} rebuilt with {law.gains_text()}; commands "
+              f"{'bit-identical to' if replay.bit_identical else 'differ from'} the recording "
+              f"({replay.differing} of {replay.pairs} differ, {replay.missing} unmatched)")
+    return [row for _law, replay in rebuilt for row in monitor_rows(replay)]

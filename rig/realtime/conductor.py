@@ -341,6 +341,7 @@ class Rig:
         live = self._child("live", [
             sys.executable, "-m", "rig.cli.live", s.device, *self.bus_flags, *sink,
             "--controller", s.law, "--scenario", s.scenario, "--recording-id", recording_id(s.path.stem),
+            *([] if s.gains_file is None else ["--gains", str(Path(s.gains_file).resolve())]),
             "--ready", str(ready), "--report", str(self.tmp / "live.json")])
         live.expected_exit = True  # a dead viewer must not stop the run; _finish says so
         self._wait_file(live, ready)

@@ -8,7 +8,8 @@ recorded device; it reports how far each send was from its schedule.
 controller node and compares the commands it answers with the recorded ones:
 bit-identical for the same deterministic controller, a diff summary otherwise.
 The same offline pass gives the law's monitor values (reference, error,
-estimates) that are not on the bus: :func:`monitor_series`, for viewing.
+estimates) that are not on the bus: :func:`monitor_series`, for viewing; both run the law with
+the gains the recorded controller ran (the recording's settings), see :func:`offline_law`.
 """
 
 from __future__ import annotations
@@ -25,11 +26,12 @@ import numpy as np
 
 from rig import registry
 from rig.nodes.controller import ControllerConfig, ControllerNode
-from rig.errors import RecordingError
+from rig.errors import ConfigError, RecordingError
 from rig.metrics import standard_tracking
 from rig.protocol import DEVICES, load_protocol
 from rig.recording.reader import Truncation, frame_to_message, iter_recorded, seconds_to_ns
 from rig.recording.topics import EVENTS_TOPIC, RAW_TOPIC
+from rig.sim.tune import check_gains, gains_text, load_gains, resolve_with_gains, tuned_controller
 
 SIDES = ("device", "controller")
 
@@ -239,9 +241,48 @@ def through_controller(frames: list[can.Message], device: str, law: str | None =
     return result
 
 
-def monitor_series(path: Path, *, honour_skips: bool = True
-                   ) -> Iterator[tuple[int, str, dict[str, float]]]:
-    """``(log_time_ns, device, values)`` of the recorded run's controller, recomputed offline.
+@dataclass(frozen=True)
+class OfflineLaw:
+    """The law that rebuilds a recorded board's controller offline, and whose gains it runs."""
+
+    law: str
+    scenario: str
+    controller: object
+    gains: dict[str, float] | None = None  # None: the law's defaults
+    gains_from: str = ""                   # "the recording" or the gains file
+
+    def gains_text(self) -> str:
+        return "the law's default gains" if self.gains is None else \
+            f"the gains of {self.gains_from}: {gains_text(self.gains)}"
+
+
+def offline_law(board: Mapping[str, Any], device: str, law: str | None = None, scenario: str | None = None,
+                gains_file: Path | None = None, *, where: str) -> OfflineLaw:
+    """The registry's ``law`` on ``scenario`` (None: the recorded ones) for rebuilding ``board``
+    (:func:`board_settings`) offline, with the gains the recorded controller ran: ``gains_file``'s
+    (another device's or law's refused), else the recording's own when ``law`` is the recorded
+    one (a recording is a file from anywhere: checked as :func:`rig.sim.tune.check_gains` checks a
+    gains file; RecordingError naming ``where`` and the key), else the law's defaults."""
+    law, scenario = law or board.get("controller"), scenario or board.get("scenario")
+    if gains_file is not None:
+        law, scenario, g = resolve_with_gains(device, law, scenario, gains_file)
+        return OfflineLaw(law, scenario, tuned_controller(device, law, scenario, g.gains), g.gains,
+                          str(gains_file))
+    law, scenario = registry.resolve(device, law, scenario)
+    recorded = board.get("gains")
+    if recorded is None or law != board.get("controller"):
+        return OfflineLaw(law, scenario, registry.make_controller(device, law, scenario))
+    try:
+        gains = check_gains(device, law, recorded, f"{where}: recorded gains of {device}")
+    except ConfigError as exc:
+        raise RecordingError(str(exc)) from None
+    return OfflineLaw(law, scenario, tuned_controller(device, law, scenario, gains), gains, "the recording")
+
+
+def rebuild(path: Path, *, honour_skips: bool = True, gains_file: Path | None = None
+            ) -> list[tuple[OfflineLaw, ControllerReplay]]:
+    """Every board's controller of a recorded run, rerun offline over the recorded frames with the
+    gains it ran (:func:`offline_law`; ``gains_file``: for its device's board instead).
 
     ``honour_skips``: leave unanswered the stale sensor frames the live controller
     skipped (the recording's ``skip`` events), as it did; else answer every one, as the
@@ -249,9 +290,31 @@ def monitor_series(path: Path, *, honour_skips: bool = True
     """
     frames = read_frames(path, Truncation.STOP)
     settings = read_settings(path)
-    for board in settings.get("boards") or [settings]:  # every board of a several-board run
-        device = board.get("device") or detect_device(frames)
-        replay = through_controller(frames, device, board.get("controller"), board.get("scenario"),
+    boards = settings.get("boards") or [settings]  # every board of a several-board run
+    devices = [b.get("device") or detect_device(frames) for b in boards]
+    theirs = None  # the board the gains file is for: its device's (none's: refused as for the first)
+    if gains_file is not None:
+        theirs = load_gains(gains_file).device
+        theirs = theirs if theirs in devices else devices[0]
+    out = []
+    for board, device in zip(boards, devices):
+        law = offline_law(board, device, gains_file=gains_file if device == theirs else None,
+                          where=f"recording {path}")
+        replay = through_controller(frames, device, law.law, law.scenario, controller=law.controller,
                                     skipped=read_skipped(path, device) if honour_skips else frozenset())
-        for t_ns, values in replay.monitor:
-            yield t_ns, device, {**values, **standard_tracking(device, values)}
+        out.append((law, replay))
+    return out
+
+
+def monitor_rows(replay: ControllerReplay) -> Iterator[tuple[int, str, dict[str, float]]]:
+    """``(log_time_ns, device, values)`` of an offline pass: the law's monitor and the tracking."""
+    for t_ns, values in replay.monitor:
+        yield t_ns, replay.device, {**values, **standard_tracking(replay.device, values)}
+
+
+def monitor_series(path: Path, *, honour_skips: bool = True, gains_file: Path | None = None
+                   ) -> Iterator[tuple[int, str, dict[str, float]]]:
+    """``(log_time_ns, device, values)`` of the recorded run's controller, recomputed offline
+    (:func:`rebuild`), for viewing."""
+    for _law, replay in rebuild(path, honour_skips=honour_skips, gains_file=gains_file):
+        yield from monitor_rows(replay)

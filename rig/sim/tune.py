@@ -190,13 +190,32 @@ def load_gains(path: Path | str) -> Gains:
     except KeyError as exc:
         raise ConfigError(f"gains file {path}: missing {exc.args[0]!r}") from None
     registry.resolve(device, law, None)
-    if not isinstance(gains, dict) or not all(isinstance(v, (int, float)) for v in gains.values()):
-        raise ConfigError(f"gains file {path}: [gains] must map names to numbers")
+    return Gains(device, law, check_gains(device, law, gains, f"gains file {path}"), dict(data.get("tuning", {})))
+
+
+def check_gains(device: str, law: str, gains: object, where: str) -> dict[str, float]:
+    """``gains`` as ``law``'s keyword options, checked as input from anywhere (a gains file, a
+    recording's settings): names the law takes, finite numbers; else a ConfigError naming the key,
+    prefixed with ``where``."""
+    if not isinstance(gains, dict):
+        raise ConfigError(f"{where}: gains must map names to numbers, got {type(gains).__name__}")
+    out: dict[str, float] = {}
+    for key, value in gains.items():
+        if not isinstance(key, str) or key in ("law", "scenario"):  # Controller's own arguments
+            raise ConfigError(f"{where}: {key!r} is not a gain of {device} law {law}")
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: gain {key!r} must be a number, got {value!r}")
+        try:
+            out[key] = float(value)
+        except OverflowError:  # an integer beyond any float
+            out[key] = math.inf
+        if not math.isfinite(out[key]):
+            raise ConfigError(f"{where}: gain {key!r} must be finite, got {value!r}")
     try:  # the law itself names an unknown option
-        registry.controller_module(device).Controller(law=law, **gains)
+        registry.controller_module(device).Controller(law=law, **out)
     except (TypeError, ValueError) as exc:
-        raise ConfigError(f"gains file {path}: {exc}") from None
-    return Gains(device, law, {k: float(v) for k, v in gains.items()}, dict(data.get("tuning", {})))
+        raise ConfigError(f"{where}: {exc}") from None
+    return out
 
 
 def gains_for(path: Path | str, device: str, law: str | None) -> Gains:

@@ -157,6 +157,8 @@ class LiveView:
         rec: a ``rerun.RecordingStream`` already saving or connected.
         device, node_id: whose frames are shown.
         law, scenario: the controller to run offline for ``/tracking`` (``None``: no tracking).
+        controller: the law object to run (default: the registry's ``law`` on ``scenario``; e.g.
+            one with the run's tuned gains).
         rate_hz: the most rows per second per frame ID.
         window_s: bus-time period of the bus load and loop timing rows.
         bitrate: for the bus load.
@@ -164,7 +166,7 @@ class LiveView:
 
     def __init__(self, rec: Any, device: str, *, node_id: int | None = None, law: str | None = None,
                  scenario: str | None = None, rate_hz: float = 200.0, window_s: float = 1.0,
-                 bitrate: float = 1_000_000) -> None:
+                 bitrate: float = 1_000_000, controller: object | None = None) -> None:
         if not rate_hz > 0 or not window_s > 0:
             raise ConfigError(f"live view: rate_hz and window_s must be > 0, got {rate_hz}, {window_s}")
         self.rec, self.device = rec, device
@@ -177,7 +179,7 @@ class LiveView:
         if law is not None:
             self._device_ids = side_ids(device, node_id)["device"]
             law, scenario = registry.resolve(device, law, scenario)
-            self.node = ControllerNode(device, registry.make_controller(device, law, scenario))
+            self.node = ControllerNode(device, controller or registry.make_controller(device, law, scenario))
             self.node.enable = False  # it answers nothing anyway: no NMT restarts either
         self._bounds = error_bounds(device, law, scenario) if law is not None else {}
         self._scene: Scene | None = None  # rig.viewing.view's sender, from the first frame on
