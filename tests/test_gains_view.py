@@ -124,11 +124,26 @@ def test_view_refuses_a_gains_file_of_another_device(recording, tmp_path, capsys
     other, rrd = tmp_path / "gyro.mcap", tmp_path / "v.rrd"
     with McapRecorder(other, decoders=SignalDecoders.for_devices({"gyro": 1})) as rec:
         rec.write_event("settings", "run settings", source="test",
-                        detail={"device": "gyro", "controller": "bc-td", "scenario": "test1"})
+                        detail={"device": "gyro", "controller": "pd"})
     assert main(["view", str(other), "--save", str(rrd), "--gains", str(path)]) == 2
     err = capsys.readouterr().err
     assert f"gains file {path} is for hydraulic law pi, not gyro" in err, err
     assert not rrd.exists()  # refused before anything was written
+
+
+def test_of_several_boards_each_is_rebuilt_with_its_own_gains(tuned_run, tmp_path, default_gains):
+    """A several-board recording lists each board's gains; a gains file is for its device's board."""
+    path = tmp_path / "boards.mcap"
+    boards = [{"device": DEVICE, "controller": LAW, "scenario": SCENARIO, "gains": GAINS},
+              {"device": "gyro", "controller": "pd", "scenario": None, "gains": None}]
+    with McapRecorder(path, decoders=SignalDecoders.for_devices({DEVICE: 1, "gyro": 2})) as rec:
+        rec.write_event("settings", "run settings", source="test", detail={"boards": boards})
+        for m in tuned_run.frames:
+            rec.write_frame(m, timestamp_ns=int(round((100.0 + m.timestamp) * 1e9)))
+    (hyd, hyd_replay), (gyro, _) = rebuild(path)
+    assert (hyd.gains, gyro.gains) == (GAINS, None) and hyd_replay.bit_identical
+    (hyd, hyd_replay), (gyro, _) = rebuild(path, gains_file=default_gains)
+    assert (hyd.gains, gyro.gains) == (DEFAULTS, None) and not hyd_replay.bit_identical
 
 
 HOSTILE = [
