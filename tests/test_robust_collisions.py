@@ -21,17 +21,17 @@ from robust_helpers import settings
 
 
 def test_runs_in_the_same_second_get_their_own_files(tmp_path):
-    a = _recording_path(tmp_path, "hydraulic", "bc-td", "test2")
-    b = _recording_path(tmp_path, "hydraulic", "bc-td", "test2")
+    a = _recording_path(tmp_path, "hydraulic-bc-td-test2")
+    b = _recording_path(tmp_path, "hydraulic-bc-td-test2")
     assert a != b and a.exists() and b.exists()  # both reserved, created with O_EXCL
     assert str(os.getpid()) in a.name
 
 
 def test_an_explicit_recording_that_exists_is_refused(tmp_path):
     path = tmp_path / "mine.mcap"
-    assert _recording_path(path, "hydraulic", "bc-td", "test2") == path
+    assert _recording_path(path, "hydraulic-bc-td-test2") == path
     with pytest.raises(ConfigError, match="exists"):
-        _recording_path(path, "hydraulic", "bc-td", "test2")
+        _recording_path(path, "hydraulic-bc-td-test2")
 
 
 def test_a_run_on_a_busy_channel_is_refused_before_its_nodes_join(tmp_path, monkeypatch):
