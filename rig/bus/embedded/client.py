@@ -45,7 +45,7 @@ from typing import Any
 
 import can
 
-from rig.bus.embedded import connect, messages, wire
+from rig.bus.embedded import connect, messages, timeline, wire
 from rig.bus.embedded.messages import EmbeddedMessage
 from rig.errors import BusDeadError, BusError, BusOpenError, ConfigError, FrameError
 
@@ -116,6 +116,8 @@ class EmbeddedBus(can.BusABC):
         self._fbuf = bytearray()  # the direct FIFO's partial record
         self._own = bool(receive_own_messages)
         self._direct = None
+        self._view: timeline.View | None = None  # bitrate timing, direct: this node's timeline
+        self._tx_ends: deque[float] = deque()  # the slots' ends of its frames, as if alone
         self._sender = self._receiver = None  # the C path's, in ideal timing
         self._offset = messages.epoch_offset()  # until the server says the bus's (WELCOME)
         self._min_time = max(0.0, time.monotonic() - messages.JOIN_SLACK_S)
@@ -136,7 +138,7 @@ class EmbeddedBus(can.BusABC):
         if self._direct is not None:
             self._direct_fds = (self._direct.fileno(), self._sock.fileno())
             fast = self._direct.fast
-            if fast is not None and self._frames is not None:
+            if fast is not None and self._frames is not None and self._view is None:
                 self._receiver = fast.Receiver(*self._direct_fds, self._frames, self.channel)
             self._sender = self._direct.sender(self._own, self._frames)
         self._sock.settimeout(0.0)  # sends and receives try first, then select()
@@ -188,7 +190,10 @@ class EmbeddedBus(can.BusABC):
     def _join_direct(self) -> None:
         from rig.bus.embedded.direct import DirectPort  # POSIX only
         try:
-            self._direct = DirectPort(self.channel)
+            self._direct = DirectPort(self.channel, timed=self.timing != "ideal")
+            if self._direct.timed:
+                self._view = timeline.View(timeline.Timeline(self.bitrate, self.data_bitrate),
+                                           self._direct.sync, self._min_time)
             self._sock.sendall(wire.HEADER.pack(wire.JOIN, 0, 0, 8, 0, 0.0, 0.0)
                                + self._direct.token.to_bytes(8, "little"))
         except BaseException:
@@ -205,6 +210,8 @@ class EmbeddedBus(can.BusABC):
                     got = False if self._sender is None else self._sender(msg)
                     if got is False:  # not a plain classic frame, or no C path: Python
                         flags, dlc, aid, data = self._frame_of(msg)
+                        if self._view is not None:
+                            self._tx_wait(msg, (flags, dlc, aid, data), timeout)
                         self._direct.send(flags, dlc, aid, data, timeout, self._own)
                     elif got is not True:  # some members' writes failed; C holds the lock
                         self._direct.finish(got, 0, msg.dlc, msg.arbitration_id,
@@ -236,6 +243,30 @@ class EmbeddedBus(can.BusABC):
                     raise can.CanOperationError(
                         f"send of frame 0x{msg.arbitration_id:X} timed out after {timeout} s "
                         f"(the bus is saturated)")
+
+    def _tx_wait(self, msg: can.Message, rec: timeline.Record, timeout: float | None) -> None:
+        """Bitrate timing, direct: wait while this node has a full TX FIFO.
+
+        Its queue is counted as if it were alone on the bus (each frame
+        starts when its previous one ends, or when sent): a lower bound,
+        since others' frames only delay its own.  :data:`timeline.TX_QUEUE_LIMIT`
+        frames waiting by that count: the send waits (sleeps) until one
+        would be done, or raises ``can.CanOperationError`` if ``timeout``
+        ends first.
+        """
+        ends, now = self._tx_ends, time.monotonic()
+        while ends and ends[0] <= now:
+            ends.popleft()
+        if len(ends) >= timeline.TX_QUEUE_LIMIT:
+            free = ends[len(ends) - timeline.TX_QUEUE_LIMIT]
+            if timeout is not None and free - now > timeout:
+                raise can.CanOperationError(
+                    f"send of frame 0x{msg.arbitration_id:X} timed out after {timeout} s "
+                    f"(the bus is saturated)")
+            time.sleep(free - now)
+            now = time.monotonic()
+        start = max(now, ends[-1]) if ends else now
+        ends.append(start + self._view.timeline.duration(rec))  # type: ignore[union-attr]
 
     def _frame_of(self, msg: can.Message) -> tuple[int, int, int, bytes]:
         """(flags, dlc, arbitration_id, data) of ``msg``; :class:`FrameError` if invalid."""
@@ -270,6 +301,8 @@ class EmbeddedBus(can.BusABC):
         if rx:
             return rx.popleft(), False
         deadline = None if timeout is None else time.monotonic() + timeout
+        if self._view is not None:
+            return self._recv_timed(deadline)
         if self._direct is not None:
             return self._recv_direct(deadline)
         while True:
@@ -328,15 +361,56 @@ class EmbeddedBus(can.BusABC):
                     if rx:
                         return rx.popleft(), False
                 readable = sock in ready
-            if readable:  # the server speaks only to say it went away
+            if readable:
+                self._check_server()
+
+    def _recv_timed(self, deadline: float | None) -> tuple[can.Message | None, bool]:
+        """Bitrate timing, direct: run this node's timeline; hand each frame out at its eof."""
+        rx, view, fds = self._rx, self._view, self._direct_fds
+        assert view is not None
+        fifo = fds[0]
+        channel, offset, own, first = self.channel, self._offset, self._own, True
+        while True:
+            now = time.monotonic()
+            if view.need_sync(now):  # the bus fell idle with frames waiting: who else sent?
+                self._count_bad(view.sync())
+            for tag, (flags, dlc, aid, data), sof, eof in view.due(now):
+                if own or not tag:
+                    rx.append(messages.from_record(channel, flags | tag, dlc, aid,
+                                                   sof + offset, eof + offset, data))
+            if rx:
+                return rx.popleft(), False
+            left = None if deadline is None else deadline - now
+            if left is not None and left <= 0 and not first:
+                return None, False
+            first = False
+            wake = view.wake()
+            waits = [x for x in (left, None if wake is None else wake - now) if x is not None]
+            wait = max(0.0, min(waits)) if waits else None
+            ready = select.select(fds, (), (), wait)[0]
+            if fifo in ready:
                 try:
-                    gone = not self._sock.recv(1 << 16)
-                except BlockingIOError:
-                    gone = False
-                except OSError:
-                    gone = True
-                if gone:
-                    raise wire.server_gone(self.channel, self._sock)
+                    self._count_bad(view.feed(self._direct.drain()))  # type: ignore[union-attr]
+                except OSError as exc:
+                    raise BusDeadError(f"embedded bus channel {channel!r}: {exc}") from exc
+            if len(ready) > (fifo in ready):
+                self._check_server()
+
+    def _count_bad(self, bad: int) -> None:
+        if bad:
+            _LOG.warning("embedded bus channel %r: %d bad record(s) skipped (%d in all)",
+                         self.channel, bad, self.bad_records)
+
+    def _check_server(self) -> None:
+        """The socket of a direct node spoke: the server speaks only to say it went away."""
+        try:
+            gone = not self._sock.recv(1 << 16)
+        except BlockingIOError:
+            gone = False
+        except OSError:
+            gone = True
+        if gone:
+            raise wire.server_gone(self.channel, self._sock)
 
     def _parse(self, buf: bytearray, data: bytes) -> None:
         frames = self._frames
@@ -382,6 +456,8 @@ class EmbeddedBus(can.BusABC):
     @property
     def bad_records(self) -> int:
         """Runs of bytes received that were no valid frame record, skipped."""
+        if self._view is not None:
+            return self._view.bad
         return self._frames.bad_records if self._frames is not None else self._bad
 
     @property

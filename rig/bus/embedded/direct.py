@@ -49,6 +49,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import fcntl
+import math
 import mmap
 import os
 import stat
@@ -60,7 +61,7 @@ from typing import Any, Iterator
 from rig.bus.embedded import wire
 from rig.errors import BusError
 
-MAGIC = b"hilrigD2"
+MAGIC = b"hilrigD3"
 HEAD = struct.Struct("<8sQQQ")  # magic, generation, frames, rx_overruns
 _GEN = struct.Struct("<Q")  # at 8
 _COUNTS = struct.Struct("<QQ")  # at 16: frames, rx_overruns
@@ -68,7 +69,9 @@ SLOT = struct.Struct("<BxxxIQ")  # state, pid, token
 MAX_NODES = 64
 OVERRUN = struct.Struct("<Q")  # a slot's reader's lost frames, in the array after the slots
 OVERRUNS_AT = HEAD.size + MAX_NODES * SLOT.size
-SIZE = OVERRUNS_AT + MAX_NODES * OVERRUN.size
+STAMP = struct.Struct("<d")  # the last send time (or sync) taken under the lock
+STAMP_AT = OVERRUNS_AT + MAX_NODES * OVERRUN.size
+SIZE = STAMP_AT + STAMP.size
 PIPE_SIZE = 1 << 20
 _OPEN = os.O_NOFOLLOW | os.O_CLOEXEC if hasattr(os, "O_NOFOLLOW") else 0
 _FREE, _USED, _COUNTER = 0, 1, 2  # slot states; _COUNTER: the server, written last
@@ -159,9 +162,14 @@ def _alive(pid: int) -> bool:
 class DirectPort:
     """One node's membership: its FIFO to read, the others' FIFOs to write."""
 
-    def __init__(self, channel: str, counter: bool = False) -> None:
-        """``counter``: the server's membership, only counting: others write to it last."""
+    def __init__(self, channel: str, counter: bool = False, timed: bool = False) -> None:
+        """``counter``: the server's membership, only counting: others write to it last.
+
+        ``timed``: ``bitrate`` timing: every send also goes into this node's
+        own FIFO (for its timeline), under a send time that rises strictly.
+        """
         self.channel = channel
+        self.timed = timed
         self._state = _COUNTER if counter else _USED
         self.token = int.from_bytes(os.urandom(8), "little") or 1
         self._fifo = fifo_dir(channel) / f"{self.token:016x}"
@@ -174,7 +182,10 @@ class DirectPort:
         self._generation = -1
         self._seen: dict[int, tuple[int, int]] = {}  # slot -> (pid, overruns) at the last look
         self._busfd = wire.open_private(bus_file(channel), os.O_RDWR)
+        self._syncfd = -1
         try:
+            if timed:  # a second description: flock excludes this process's sends from it
+                self._syncfd = wire.open_private(bus_file(channel), os.O_RDWR)
             if os.fstat(self._busfd).st_size < SIZE:
                 raise BusError(f"embedded bus channel {channel!r}: "
                                f"{bus_file(channel)} is not a bus file (too short)")
@@ -329,11 +340,35 @@ class DirectPort:
         try:
             if _GEN.unpack_from(self._map, 8)[0] != self._generation:
                 self._refresh()
-            now = time.monotonic()
+            now = self._stamp() if self.timed else time.monotonic()
             self._deliver(now, flags, dlc, aid, data, own, None)
         finally:
             fcntl.flock(busfd, fcntl.LOCK_UN)
         return now
+
+    def _stamp(self) -> float:
+        """Under the lock: now, strictly after every send time and sync taken before."""
+        now = time.monotonic()
+        last = STAMP.unpack_from(self._map, STAMP_AT)[0]
+        if not now > last:
+            now = math.nextafter(last, math.inf)
+        STAMP.pack_into(self._map, STAMP_AT, now)
+        return now
+
+    def sync(self) -> tuple[float, bytes]:
+        """Take the lock, read the clock, drain this FIFO: every frame sent by then is read.
+
+        A sender reads its send time under the lock and writes every copy
+        before it lets go; the time taken here is stamped too, so any later
+        send is strictly later.  (The lock is this port's own file
+        description: a sending thread of this process excludes it too.)
+        """
+        fcntl.flock(self._syncfd, fcntl.LOCK_EX)
+        try:
+            now = self._stamp()
+            return now, self.drain()
+        finally:
+            fcntl.flock(self._syncfd, fcntl.LOCK_UN)
 
     def sender(self, own: bool, parser: Any) -> Any:
         """The C path for this node's plain classic frames (``_fast.Sender``), or None.
@@ -345,7 +380,7 @@ class DirectPort:
         counted), and keeps to this port's member table (the port tells it of
         every change); it leaves every other frame to :meth:`send`.
         """
-        if self.fast is None:
+        if self.fast is None or self.timed:  # a timed send stamps as only _stamp does
             return None
         if self._sender is None:
             self._sender = self.fast.Sender(self._busfd, self._map, self._fd if own else -1,
@@ -393,13 +428,14 @@ class DirectPort:
             dead.append(tok)  # freed after the loop: it changes the peer table
         for tok in dead:
             self._free(tok)
-        if own:
+        if own or self.timed:  # timed: its timeline needs every frame, its own too
             try:
                 os.write(self._fd, wire.HEADER.pack(wire.FRAME, flags | wire.OWN, dlc,
                                                     len(data), aid, now, now) + data)
             except BlockingIOError:
-                self._overrun(self.slot)  # this node does not read its own FIFO
-                lost += 1
+                if own:  # a node that only sends never reads: not a loss to count
+                    self._overrun(self.slot)  # this node does not read its own FIFO
+                    lost += 1
         frames, overruns = _COUNTS.unpack_from(self._map, 16)
         _COUNTS.pack_into(self._map, 16, frames + 1, overruns + lost)
 
@@ -453,3 +489,6 @@ class DirectPort:
         if self._busfd >= 0:
             os.close(self._busfd)
             self._busfd = -1
+        if self._syncfd >= 0:
+            os.close(self._syncfd)
+            self._syncfd = -1

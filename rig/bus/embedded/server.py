@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import ctypes
-import heapq
 import json
 import os
 import select
@@ -35,11 +34,10 @@ from collections import Counter, deque
 from pathlib import Path
 from typing import Any, Sequence
 
-from rig.bus.bitlen import frame_bits
-from rig.bus.embedded import direct, messages, wire
+from rig.bus.embedded import direct, messages, timeline, wire
+from rig.bus.embedded.timeline import TX_QUEUE_LIMIT
 from rig.errors import FrameError, RigError
 
-TX_QUEUE_LIMIT = 256  # frames a node may have waiting; beyond, its sends block
 OUT_LIMIT = 4 << 20  # bytes buffered for a node that does not read; beyond, it overruns
 _HSIZE = wire.HEADER.size
 DIRECT_BATCH_S = 0.02  # direct delivery: how often the server reads its copy to count it
@@ -62,29 +60,6 @@ class _Client:
         self.token = 0  # a direct node's FIFO token (0: it receives through this socket)
 
 
-class Frame:
-    """One frame inside the server."""
-
-    __slots__ = ("arbitration_id", "flags", "dlc", "data", "ready", "sender", "seq",
-                 "key", "sof", "eof")
-
-    def __init__(self, arbitration_id: int, flags: int, dlc: int, data: bytes, ready: float,
-                 sender: Any, seq: int, key: int) -> None:
-        self.arbitration_id = arbitration_id
-        self.flags = flags
-        self.dlc = dlc
-        self.data = data
-        self.ready = ready  # when it joins arbitration (its send time)
-        self.sender = sender
-        self.seq = seq  # arrival order: ties at equal priority go first come, first served
-        self.key = key  # arbitration priority, lower wins
-        self.sof = 0.0
-        self.eof = 0.0
-
-    def __lt__(self, other: "Frame") -> bool:  # for the arbitration heap
-        return (self.key, self.seq) < (other.key, other.seq)
-
-
 class BusServer:
     """The bus of one channel; :meth:`serve` runs it until stopped."""
 
@@ -100,19 +75,18 @@ class BusServer:
             if data_bitrate else self.bitrate
         self.fd, self.ideal = bool(fd), timing == "ideal"
         self.auto_exit, self.linger, self.window = auto_exit, linger, window
-        self.direct = self.ideal and direct_delivery and direct.available()
+        self.direct = direct_delivery and direct.available()
         self._port: direct.DirectPort | None = None
+        # bitrate timing: the bus timeline; direct, fed from this server's FIFO (a view)
+        self._timeline = timeline.Timeline(self.bitrate, self.data_bitrate)
+        self._view: timeline.View | None = None
+        self._relayed: deque[_Client] = deque()  # socket nodes' frames sent direct, in order
+        self._decided: deque[tuple[Any, timeline.Record, float, float]] = deque()  # relaying
         self._fbuf = bytearray()
         self._fskip = False  # the last read of the FIFO ended inside garbage
         self._clients: dict[socket.socket, _Client] = {}
         self._nodes: list[_Client] = []
         self._listener: socket.socket | None = None
-        self._arrivals: list[tuple[float, int, Frame]] = []  # by ready time
-        self._contending: list[Frame] = []  # by arbitration key
-        self._on_wire: Frame | None = None
-        self._bus_free = 0.0
-        self._seq = 0
-        self._durations: dict[tuple, float] = {}
         self._exit_at: float | None = None
         self.started = time.monotonic()
         # one bus time -> epoch offset for every node, so that all stamp a frame alike
@@ -155,7 +129,11 @@ class BusServer:
         self._listener = sock
         if self.direct:
             direct.create(self.channel)
-            self._port = direct.DirectPort(self.channel, counter=True)  # it counts every frame
+            # it counts every frame; in bitrate timing it runs the timeline as every node does
+            self._port = direct.DirectPort(self.channel, counter=True, timed=not self.ideal)
+            if not self.ideal:
+                self._view = timeline.View(self._timeline, self._port.sync,
+                                           own_tag=self._relayed_sender, on_decide=self._count)
 
     def close(self) -> None:
         """Stop listening; remove the channel's files, unless a newer server has them now."""
@@ -210,6 +188,10 @@ class BusServer:
             if self._port is not None:
                 if any(not c.token for c in self._nodes):
                     readers.append(self._port)  # a socket node waits for the frames
+                    if self._view is not None:
+                        wake = self._view.wake()  # its next frame's eof, or a decision
+                        deadline = min((t for t in (wake, deadline) if t is not None),
+                                       default=None)
                 elif self._nodes:  # only counting: read in batches, not a wake-up per frame
                     wake = now + DIRECT_BATCH_S if wake is None else wake
                     deadline = wake if deadline is None else min(deadline, wake)
@@ -230,7 +212,7 @@ class BusServer:
                             self._drop(client, "protocol_errors")
             if self._port is not None:
                 if wake is not None and now >= wake or self._port in r:
-                    self._read_direct()
+                    self._read_direct(now)
                     wake = None
             elif not self.ideal:
                 wake = self._advance(now)
@@ -326,15 +308,28 @@ class BusServer:
                 client.token = int.from_bytes(payload, "little")  # frames reach it directly
             elif kind == wire.STATS and client.greeted:
                 if self._port is not None:
-                    self._read_direct()  # the counts up to now
+                    self._read_direct(now, sync=True)  # the counts up to now
                 self._send(client, wire.STATS, payload=json.dumps(self.stats(now)).encode())
             else:
                 self._drop(client, "protocol_errors")
                 return
         del buf[:off]
 
-    def _read_direct(self) -> None:
-        """Frames the direct nodes wrote: count them, pass them to socket nodes."""
+    def _read_direct(self, now: float, sync: bool = False) -> None:
+        """Frames the direct nodes wrote: count them, pass them to socket nodes.
+
+        Bitrate timing: into this server's view of the timeline; ``sync``, or
+        a decision due that the frames read cannot settle: under the lock.
+        """
+        view = self._view
+        if view is not None:
+            self.errors["protocol_errors"] += view.feed(self._port.drain())  # type: ignore
+            if sync or view.need_sync(now):
+                self.errors["protocol_errors"] += view.sync()
+            self._look_at_overruns()
+            for tag, rec, sof, eof in view.due(time.monotonic()):
+                self._finish(tag or None, rec, sof, eof)
+            return
         buf = self._fbuf
         buf += self._port.drain()  # type: ignore[union-attr]
         self._look_at_overruns()
@@ -343,10 +338,14 @@ class BusServer:
         records, used, bad, self._fskip = messages.split_frames(buf, self._fskip)
         del buf[:used]
         self.errors["protocol_errors"] += bad
-        for flags, dlc, aid, sof, eof, data in records:
-            f = Frame(aid, flags, dlc, data, sof, None, 0, 0)  # already ordered: no arbitration
-            f.sof, f.eof = sof, eof
-            self._finish(f)
+        for flags, dlc, aid, sof, eof, data in records:  # ordered already: no arbitration
+            rec = (flags & ~wire.OWN, dlc, aid, data)
+            self._count(rec, sof, eof)
+            self._finish(None, rec, sof, eof)
+
+    def _relayed_sender(self) -> Any:
+        """The socket node whose frame this server sent direct, as it comes back (OWN)."""
+        return self._relayed.popleft() if self._relayed else None
 
     def _look_at_overruns(self) -> None:
         """Fold the direct table's per-reader losses into the per-pid counts (when they rose)."""
@@ -403,87 +402,71 @@ class BusServer:
         except FrameError:
             self.errors["invalid_frames"] += 1
             return
-        ready = sent if now - 1.0 < sent <= now else now  # a sane send time, else arrival
-        self._seq += 1
-        frame = Frame(aid, flags, dlc, data, ready, client, self._seq,
-                      wire.arbitration_key(aid, flags))
-        f = frame
+        rec = (flags, dlc, aid, data)
         if self.ideal:
             # a socket node's frame goes into the direct nodes' order too
-            f.sof = f.eof = now if self._port is None else \
-                self._port.send(f.flags, f.dlc, f.arbitration_id, f.data, None)
-            self._finish(f)
+            t = now if self._port is None else self._port.send(flags, dlc, aid, data, None)
+            self._count(rec, t, t)
+            self._finish(client, rec, t, t)
+            return
+        client.pending += 1
+        if self._port is not None:  # into the direct order; it comes back from the FIFO
+            self._relayed.append(client)
+            self._port.send(flags, dlc, aid, data, None)
         else:
-            client.pending += 1
-            heapq.heappush(self._arrivals, (f.ready, f.seq, f))
+            self._timeline.submit(rec, timeline.clamp(sent, now), client)
         if client.pending >= TX_QUEUE_LIMIT:
             client.paused = True  # its socket fills and its sends block, as a full TX FIFO
 
-    def _duration(self, f: Frame) -> float:
-        key = (f.arbitration_id, f.flags, f.dlc, f.data)
-        d = self._durations.get(key)
-        if d is None:
-            if len(self._durations) > 8192:
-                self._durations.clear()
-            d = self._durations[key] = frame_bits(
-                f.arbitration_id, f.data, extended=bool(f.flags & wire.EXT),
-                remote=bool(f.flags & wire.RTR), fd=bool(f.flags & wire.FD),
-                brs=bool(f.flags & wire.BRS), dlc=f.dlc).duration_s(self.bitrate,
-                                                                    self.data_bitrate)
-        return d
-
     def _advance(self, now: float) -> float | None:
-        """Run the bus timeline up to ``now``; the next time it needs attention."""
-        arrivals, contending = self._arrivals, self._contending
-        while True:
-            f = self._on_wire
-            if f is not None:
-                if f.eof > now:
-                    return f.eof
-                self._on_wire = None
-                self._bus_free = f.eof
-                f.sender.pending -= 1
-                if f.sender.paused and f.sender.pending < TX_QUEUE_LIMIT // 2:
-                    f.sender.paused = False
-                self._finish(f)
-            if contending:
-                t = self._bus_free  # they have waited since the last decision
-            elif arrivals:
-                t = max(self._bus_free, arrivals[0][0])
-            else:
-                return None
-            if t > now:
-                return t
-            while arrivals and arrivals[0][0] <= t:
-                heapq.heappush(contending, heapq.heappop(arrivals)[2])
-            f = heapq.heappop(contending)
-            f.sof = t
-            f.eof = t + self._duration(f)
-            self._on_wire = f
+        """Relaying in bitrate timing: run the timeline up to ``now``; when next to look.
 
-    def _finish(self, f: Frame) -> None:
-        dur = self._duration(f)
+        Every frame sent by ``now`` has reached this server (a send writes it
+        to the socket before it returns, and this loop reads every socket first).
+        """
+        for got in self._timeline.advance(now):
+            self._count(*got[1:])
+            self._decided.append(got)
+        decided = self._decided
+        while decided and decided[0][3] <= now:
+            self._finish(*decided.popleft())
+        t = self._timeline.next_decision()
+        eof = decided[0][3] if decided else None
+        return min((x for x in (t, eof) if x is not None), default=None)
+
+    def _count(self, rec: timeline.Record, sof: float, eof: float) -> None:
+        """One frame decided: the counters and the load window."""
+        flags, _dlc, aid, _data = rec
+        dur = self._timeline.duration(rec)  # modelled bit time, in ideal timing too
         self.frames += 1
         self.busy += dur
-        ext = f.flags & wire.EXT
-        self.per_id[f"0x{f.arbitration_id:08X}" if ext else f"0x{f.arbitration_id:03X}"] += 1
+        self.per_id[f"0x{aid:08X}" if flags & wire.EXT else f"0x{aid:03X}"] += 1
         recent = self._recent
-        recent.append((f.eof - dur, f.eof))
-        while recent[0][1] < f.eof - self.window:
+        recent.append((eof - dur, eof))
+        while recent[0][1] < eof - self.window:
             recent.popleft()
-        head = (f.flags, f.dlc, len(f.data), f.arbitration_id, f.sof, f.eof)
-        rec = None  # packed only for a node that reads through its socket
+
+    def _finish(self, sender: Any, rec: timeline.Record, sof: float, eof: float) -> None:
+        """One frame at its end of slot: to every node reading through its socket."""
+        flags, dlc, aid, data = rec
+        if sender is not None and not self.ideal:
+            sender.pending -= 1
+            if sender.paused and sender.pending < TX_QUEUE_LIMIT // 2:
+                sender.paused = False
+        rec_b = None  # packed only for a node that reads through its socket
         for c in self._nodes:
             if c.token:
                 continue  # a direct node: the sender wrote to it
-            if c is f.sender:
+            if c is sender:
                 if not c.own:
                     continue
-                c.out += wire.HEADER.pack(wire.FRAME, f.flags | wire.OWN, *head[1:]) + f.data
+                c.out += wire.HEADER.pack(wire.FRAME, flags | wire.OWN, dlc, len(data), aid,
+                                          sof, eof) + data
             elif len(c.out) < OUT_LIMIT:
-                if rec is None:
-                    rec = wire.HEADER.pack(wire.FRAME, *head) + f.data
-                c.out += rec
+                if rec_b is None:
+                    rec_b = wire.HEADER.pack(wire.FRAME, flags, dlc, len(data), aid, sof,
+                                             eof) + data
+                c.out += rec_b
             else:
                 self.errors["rx_overruns"] += 1  # that node is not reading: it loses frames
                 self._overruns[c.pid] += 1
@@ -502,7 +485,7 @@ class BusServer:
                 "uptime_s": uptime, "frames": frames, "busy_s": self.busy,
                 "load_total": self.busy / uptime, "window_s": self.window,
                 "load_window": recent / self.window,
-                "pending": len(self._arrivals) + len(self._contending),
+                "pending": self._timeline.pending,
                 "errors": {"invalid_frames": self.errors["invalid_frames"],
                            "protocol_errors": self.errors["protocol_errors"],
                            "rx_overruns": self.errors["rx_overruns"] + overruns},

@@ -1,0 +1,195 @@
+"""The bus timeline of ``bitrate`` timing: arbitration and bit time, as a pure function.
+
+:class:`Timeline` takes frames in submission order, each with the time it
+joined arbitration (its send time), and decides when each holds the bus.
+Whenever the bus falls idle at ``t`` with frames waiting, every frame
+submitted by ``t`` contends and the lowest :func:`wire.arbitration_key` wins
+(equal keys: first submitted); a frame submitted while the bus is idle and
+nothing waits starts at its send time.  A frame's slot is its
+``bitlen.frame_bits(...).duration_s`` (EOF plus the 3-bit intermission), and
+a frame that waited starts the moment the previous slot ends.
+
+A decision at ``t`` may be taken only once every frame submitted by ``t`` is
+known: :meth:`Timeline.advance` takes that ``horizon``.  The same input
+(frames, send times, horizons at or past each decision) gives the same
+start and end times, bit for bit, in every process: so the server and every
+direct node run their own copy and agree.
+
+:class:`View` is one member's copy fed from its direct FIFO
+(:mod:`rig.bus.embedded.direct`): records are checked as any received
+record (:func:`messages.split_frames`); a send time outside
+``(last send time, now]`` is taken as the last one, so a forged record
+wrecks only this member's view.
+"""
+
+from __future__ import annotations
+
+import heapq
+import time
+from collections import deque
+from typing import Any, Callable
+
+from rig.bus.bitlen import frame_bits
+from rig.bus.embedded import messages, wire
+
+TX_QUEUE_LIMIT = 256  # frames a node may have waiting (its TX FIFO); beyond, its sends wait
+# (flags, dlc, arbitration_id, data): a frame as the timeline holds it
+Record = tuple[int, int, int, bytes]
+
+
+class Timeline:
+    """One bus's arbitration and bit timing; see the module's docstring."""
+
+    def __init__(self, bitrate: int, data_bitrate: int | None = None,
+                 key: Callable[[int, int], int] = wire.arbitration_key) -> None:
+        """``key``: arbitration priority of (arbitration_id, flags), lower wins."""
+        self.bitrate = bitrate
+        self.data_bitrate = data_bitrate or bitrate
+        self._key = key
+        self._arrivals: deque[tuple[float, int, Any, Record]] = deque()  # by send time
+        self._contending: list[tuple[int, int, float, Any, Record]] = []  # by key, seq
+        self._seq = 0
+        self.bus_free = 0.0  # when the last decided frame's slot ends
+        self._durations: dict[Record, float] = {}
+
+    def duration(self, rec: Record) -> float:
+        """The slot of a frame (flags, dlc, arbitration_id, data), seconds."""
+        d = self._durations.get(rec)
+        if d is None:
+            if len(self._durations) > 8192:
+                self._durations.clear()
+            flags, dlc, aid, data = rec
+            d = self._durations[rec] = frame_bits(
+                aid, data, extended=bool(flags & wire.EXT), remote=bool(flags & wire.RTR),
+                fd=bool(flags & wire.FD), brs=bool(flags & wire.BRS),
+                dlc=dlc).duration_s(self.bitrate, self.data_bitrate)
+        return d
+
+    def submit(self, rec: Record, ready: float, tag: Any = None) -> None:
+        """A frame that joins arbitration at ``ready`` (not before the last one's)."""
+        self._seq += 1
+        self._arrivals.append((ready, self._seq, tag, rec))
+
+    @property
+    def pending(self) -> int:
+        """Frames submitted and not yet on the wire."""
+        return len(self._arrivals) + len(self._contending)
+
+    def next_decision(self) -> float | None:
+        """When the next frame starts, if no other contends first (None: nothing waits)."""
+        if self._contending:
+            return self.bus_free  # they have waited since the last decision
+        if self._arrivals:
+            return max(self.bus_free, self._arrivals[0][0])
+        return None
+
+    def advance(self, horizon: float) -> list[tuple[Any, Record, float, float]]:
+        """Decide every start at or before ``horizon``: ``(tag, record, sof, eof)`` each.
+
+        ``horizon``: every frame submitted at or before it has been submitted.
+        A decided frame is final.
+        """
+        out = []
+        arrivals, contending = self._arrivals, self._contending
+        while True:
+            t = self.next_decision()
+            if t is None or t > horizon:
+                return out
+            while arrivals and arrivals[0][0] <= t:
+                ready, seq, tag, rec = arrivals.popleft()
+                heapq.heappush(contending, (self._key(rec[2], rec[0]), seq, ready, tag, rec))
+            _key, _seq, _ready, tag, rec = heapq.heappop(contending)
+            eof = t + self.duration(rec)
+            self.bus_free = eof
+            out.append((tag, rec, t, eof))
+
+
+class View:
+    """One direct member's timeline, fed from its FIFO (every submission, in order).
+
+    ``sync``: a callable that holds the bus lock, reads the clock and returns
+    ``(now, FIFO bytes)``: after it, every frame sent by ``now`` is known.
+    """
+
+    def __init__(self, timeline: Timeline, sync: Callable[[], tuple[float, bytes]],
+                 min_time: float = 0.0, own_tag: Callable[[], Any] | None = None,
+                 on_decide: Callable[[Record, float, float], None] | None = None) -> None:
+        """``own_tag``: the tag of a record marked OWN (default: the flag); ``on_decide``:
+        called with each frame's (record, sof, eof) as it is decided."""
+        self.timeline = timeline
+        self._sync = sync
+        self._own_tag = own_tag
+        self._on_decide = on_decide
+        self._min_time = min_time
+        self._buf = bytearray()
+        self._skipping = False
+        self.bad = 0  # runs of bytes that were no valid record
+        self.horizon = 0.0  # every frame sent by then is known
+        self._last = 0.0  # the last send time taken
+        self.decided: deque[tuple[Any, Record, float, float]] = deque()  # by eof
+
+    def feed(self, data: bytes, now: float | None = None) -> int:
+        """Records read from the FIFO; returns the bad runs among them."""
+        if not data:
+            return 0
+        buf = self._buf
+        buf += data
+        records, used, bad, self._skipping = messages.split_frames(buf, self._skipping,
+                                                                   self._min_time)
+        del buf[:used]
+        self.bad += bad
+        if records:
+            now = time.monotonic() if now is None else now
+            submit, last, own_tag = self.timeline.submit, self._last, self._own_tag
+            for flags, dlc, aid, sent, _t2, payload in records:
+                # writers stamp under the bus lock, so honest times rise along the FIFO;
+                # any other joins at the last one's: it moves no decision, nor the horizon
+                if last < sent <= now:
+                    last = sent
+                tag = flags & wire.OWN
+                if tag and own_tag is not None:
+                    tag = own_tag()
+                submit((flags & ~wire.OWN, dlc, aid, payload), last, tag)
+            self._last = last
+            self.horizon = max(self.horizon, last)
+        self._decide(self.horizon)
+        return bad
+
+    def _decide(self, horizon: float) -> None:
+        got = self.timeline.advance(horizon)
+        if got:
+            self.decided.extend(got)
+            if self._on_decide is not None:
+                for _tag, rec, sof, eof in got:
+                    self._on_decide(rec, sof, eof)
+
+    def need_sync(self, now: float) -> bool:
+        """Whether a decision is due by ``now`` that the frames known cannot settle."""
+        t = self.timeline.next_decision()
+        return t is not None and self.horizon < t <= now
+
+    def sync(self) -> int:
+        """Take the lock, read the rest of the FIFO, decide up to now; the bad runs read."""
+        now, data = self._sync()
+        bad = self.feed(data, now)
+        self.horizon = max(self.horizon, now)
+        self._decide(self.horizon)
+        return bad
+
+    def wake(self) -> float | None:
+        """The next time this view needs attention without a new record (None: never)."""
+        t = self.timeline.next_decision()  # past the horizon: a sync is due then
+        eof = self.decided[0][3] if self.decided else None
+        return min((x for x in (t, eof) if x is not None), default=None)
+
+    def due(self, now: float) -> list[tuple[Any, Record, float, float]]:
+        """The decided frames whose slot ended by ``now``, in bus order."""
+        out, decided = [], self.decided
+        while decided and decided[0][3] <= now:
+            out.append(decided.popleft())
+        return out
+
+
+def clamp(sent: float, now: float) -> float:
+    """A send time from a socket: itself if within (now - 1 s, now], else ``now``."""
+    return sent if now - 1.0 < sent <= now else now  # NaN fails both
