@@ -3,7 +3,10 @@
     python bench/bench_bus.py [--short]
 
 1. latency between two processes (one-way and round trip, p50/p99/max), the
-   bus in ``ideal`` and ``bitrate`` timing beside a raw Unix-socket echo;
+   bus in ``ideal`` and ``bitrate`` timing beside a raw Unix-socket echo, and
+   the CPU time per frame of all processes (both nodes and the server);
+   ``bitrate`` goes node to node as ``ideal`` does, ``bitrate-relayed`` through
+   the server (``--relay``);
    the runs alternate (raw, ideal, bitrate, raw, ...) so drifting noise hits all;
    ``ideal-python`` is the bus with its per-frame path in Python
    (``HILRIG_PURE_PYTHON=1``), beside the C path that pip builds; both build a
@@ -11,8 +14,8 @@
    none in the timed path (the echo sends back the message it received, as the
    raw echo sends back its bytes): the transport alone;
 2. sustained throughput, 1 sender and 3 receivers, no frame lost: ``ideal``
-   beside a raw Unix-socket stream of the same records; ``bitrate`` at
-   1 Mbit/s beside the analytic frame rate of the frames sent;
+   beside a raw Unix-socket stream of the same records; ``bitrate`` (direct
+   and relayed) at 1 Mbit/s beside the analytic frame rate of the frames sent;
 3. in ``bitrate`` timing, delivery lateness against each frame's modelled
    end of frame (``msg.timestamp``), p50/p99/max.
 """
@@ -25,6 +28,7 @@ import os
 import select
 import socket
 import struct
+import subprocess
 import sys
 import tempfile
 import time
@@ -38,7 +42,7 @@ import can  # noqa: E402
 
 from rig.bus.bitlen import message_bits  # noqa: E402
 from rig.bus.embedded import wire  # noqa: E402
-from rig.bus.embedded.client import EmbeddedBus  # noqa: E402
+from rig.bus.embedded.client import EmbeddedBus, stats  # noqa: E402
 
 STAMP = struct.Struct("<d")  # send time
 SEQ = struct.Struct("<I")  # sequence number
@@ -55,6 +59,7 @@ def _bus_echo(channel: str, timing: str, reuse: bool, ready, out) -> None:
     bus = EmbeddedBus(channel, timing=timing, linger=0.3)
     oneway = []
     ready.set()
+    cpu0 = time.process_time()
     while True:
         m = bus.recv()
         now = time.monotonic()
@@ -66,8 +71,30 @@ def _bus_echo(channel: str, timing: str, reuse: bool, ready, out) -> None:
             bus.send(m)
         else:  # a new can.Message per frame, as the rig's nodes build theirs
             bus.send(_msg(0x101, bytes(m.data)))
+    out.put((oneway, time.process_time() - cpu0))
     bus.shutdown()
-    out.put(oneway)
+
+
+def _cpu_of(pid: int) -> float:
+    """CPU seconds (user + system) a process has used, from /proc."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def serve_relayed(channel: str) -> subprocess.Popen:
+    """A bitrate server that relays every frame (``--relay``), once it answers."""
+    proc = subprocess.Popen([sys.executable, "-m", "rig.bus.embedded.server", "--channel",
+                             channel, "--auto", "--linger", "0.3", "--relay"],
+                            env=dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1])))
+    deadline = time.monotonic() + 30
+    while True:
+        try:
+            stats(channel, timeout=1.0)
+            return proc
+        except Exception:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError("the relaying server did not start") from None
+            time.sleep(0.05)
 
 
 def _raw_echo(path: str, ready, out) -> None:
@@ -88,13 +115,15 @@ def _raw_echo(path: str, ready, out) -> None:
 
 
 def latency_bus(ctx, timing: str, n: int, channel: str, pure: bool = False,
-                reuse: bool = False) -> tuple[list, list]:
-    """Round trips between this process and an echo.
+                reuse: bool = False, relay: bool = False) -> tuple[list, list, float]:
+    """Round trips between this process and an echo; and CPU s per frame of all processes.
 
     ``pure``: the Python per-frame path.  ``reuse``: no can.Message built in
     the timed path (the ping's is built before the clock starts, the echo sends
     back the one it received): the transport alone, as the raw echo measures it.
+    ``relay``: a server that relays every frame.
     """
+    server = serve_relayed(channel) if relay else None
     ready, out = ctx.Event(), ctx.Queue()
     if pure:
         os.environ[wire.PURE_ENV] = "1"  # this node, its echo and their server
@@ -108,6 +137,8 @@ def latency_bus(ctx, timing: str, n: int, channel: str, pure: bool = False,
     ready.wait()
     rtt = []
     ping = _msg(0x100, b"")
+    server_pid = stats(channel)["server_pid"]
+    cpu0, server0 = time.process_time(), _cpu_of(server_pid)
     for i in range(n):
         time.sleep(PING_GAP_S)
         t0 = time.monotonic()
@@ -119,11 +150,14 @@ def latency_bus(ctx, timing: str, n: int, channel: str, pure: bool = False,
         m = bus.recv(5)
         assert m is not None and m.arbitration_id == 0x101, "echo lost"
         rtt.append(time.monotonic() - t0)
+    cpu = time.process_time() - cpu0 + _cpu_of(server_pid) - server0
     bus.send(_msg(0x7FF, b""))
-    oneway = out.get(timeout=30)
+    oneway, echo_cpu = out.get(timeout=30)
     echo.join(10)
     bus.shutdown()
-    return oneway, rtt
+    if server is not None:
+        server.wait(15)
+    return oneway, rtt, (cpu + echo_cpu) / (2 * n)
 
 
 def _raw_relay(path: str, ready) -> None:
@@ -218,7 +252,9 @@ def _raw_receiver(path: str, n: int, out) -> None:
     out.put((seqs, t_last))
 
 
-def throughput_bus(ctx, timing: str, n: int, channel: str, period: float = 0.0) -> dict:
+def throughput_bus(ctx, timing: str, n: int, channel: str, period: float = 0.0,
+                   relay: bool = False) -> dict:
+    server = serve_relayed(channel) if relay else None
     start, out = ctx.Barrier(4), ctx.Queue()
     bus = EmbeddedBus(channel, timing=timing, linger=0.3)
     rx = [ctx.Process(target=_bus_receiver, args=(channel, timing, n, start, out), daemon=True)
@@ -238,6 +274,8 @@ def throughput_bus(ctx, timing: str, n: int, channel: str, period: float = 0.0) 
     for p in rx:
         p.join(10)
     bus.shutdown()
+    if server is not None:
+        server.wait(15)
     lost = sum(n - len(s) for s, _, _ in results)
     in_order = all(s == list(range(n)) for s, _, _ in results)
     first = min(a[0] for _, a, _ in results)
@@ -296,14 +334,19 @@ def main() -> int:
 
     lat: dict[str, tuple[list, list]] = {k: ([], []) for k in ("raw", "relay", "ideal",
                                                                "ideal-python", "ideal-reused",
-                                                               "bitrate")}
+                                                               "bitrate", "bitrate-relayed")}
+    cpus: dict[str, list[float]] = {k: [] for k in lat if k not in ("raw", "relay")}
     p99s: dict[str, list[float]] = {k: [] for k in lat}  # round trip p99 of each round
     for rnd in range(args.rounds):  # interleaved rounds: drifting noise hits every contestant
         for name in lat:
-            ow, rtt = latency_raw(ctx, pings // args.rounds, tmp, name == "relay") \
-                if name in ("raw", "relay") else \
-                latency_bus(ctx, name.split("-")[0], pings // args.rounds, f"lat-{name}-{rnd}",
-                            pure=name.endswith("-python"), reuse=name.endswith("-reused"))
+            if name in ("raw", "relay"):
+                ow, rtt = latency_raw(ctx, pings // args.rounds, tmp, name == "relay")
+            else:
+                ow, rtt, cpu = latency_bus(ctx, name.split("-")[0], pings // args.rounds,
+                                           f"lat-{name}-{rnd}", pure=name.endswith("-python"),
+                                           reuse=name.endswith("-reused"),
+                                           relay=name.endswith("-relayed"))
+                cpus[name].append(cpu)
             lat[name][0].extend(ow)
             lat[name][1].extend(rtt)
             p99s[name].append(float(np.percentile(rtt, 99)))
@@ -316,15 +359,24 @@ def main() -> int:
         ratio = "" if name == "raw" else \
             f"   p99 = {np.median(np.divide(p99s[name], p99s['raw'])):.2f}x floor (median of rounds)"
         print(f"  {'':<26} round trip {pct(rtt)}{ratio}")
+        if name in cpus:
+            print(f"  {'':<26} CPU per frame, all processes: median of rounds "
+                  f"{np.median(cpus[name]) * 1e6:.1f} us")
     print("  round trip p99 per round, us: " + "; ".join(
         f"{name} " + " ".join(f"{v * 1e6:.0f}" for v in vals) for name, vals in p99s.items()))
     goal = np.median(np.divide(p99s["ideal"], p99s["raw"]))
+    print("  CPU per frame per round, us: " + "; ".join(
+        f"{name} " + " ".join(f"{v * 1e6:.1f}" for v in vals) for name, vals in cpus.items()))
+    print(f"  bitrate direct / relayed, medians of rounds: round trip p99 "
+          f"{np.median(p99s['bitrate']) / np.median(p99s['bitrate-relayed']):.2f}x, CPU per frame "
+          f"{np.median(cpus['bitrate']) / np.median(cpus['bitrate-relayed']):.2f}x")
     print(f"  goal: ideal round trip p99 <= 3x the raw echo's: {goal:.2f}x, "
           f"{'met' if goal <= 3 else 'NOT met'}")
 
     raw_rate = throughput_raw(ctx, n_ideal, tmp)
     ideal = throughput_bus(ctx, "ideal", n_ideal, "thr-ideal")
     bitrate = throughput_bus(ctx, "bitrate", n_bitrate, "thr-bitrate")
+    relayed = throughput_bus(ctx, "bitrate", n_bitrate, "thr-relayed", relay=True)
     paced = throughput_bus(ctx, "bitrate", n_bitrate // 4, "paced", period=0.001)
     print("throughput, 1 sender -> 3 receivers")
     print(f"  raw Unix-socket stream, 1 -> 1          {raw_rate:10.0f} frames/s")
@@ -336,8 +388,14 @@ def main() -> int:
           f"{bitrate['rate_first_last']:9.0f} frames/s  beside analytic "
           f"{bitrate['analytic']:.0f} ({100 * dev:+.2f} %; goal within 2 %)  lost "
           f"{bitrate['lost']}, in order: {bitrate['in_order']}")
+    dev = relayed["rate_first_last"] / relayed["analytic"] - 1
+    print(f"  embedded bus, bitrate relayed, {n_bitrate} frames "
+          f"{relayed['rate_first_last']:9.0f} frames/s  beside analytic "
+          f"{relayed['analytic']:.0f} ({100 * dev:+.2f} %)  lost "
+          f"{relayed['lost']}, in order: {relayed['in_order']}")
     print("bitrate timing: delivery after the modelled end of frame (3 receivers, back to back)")
     print(f"  back to back, ~8000 frames/s   lateness {pct(bitrate['late'])}")
+    print(f"  back to back, relayed          lateness {pct(relayed['late'])}")
     print(f"  paced, 1 frame per ms          lateness {pct(paced['late'])}  lost {paced['lost']}")
     return 0
 

@@ -124,7 +124,7 @@ def test_receive_on_a_dead_bus_is_can_operation_error(rt, timing):
         with pytest.raises(can.CanOperationError) as info:
             bus.recv(30)  # the socket closes at the kill: at once
         assert isinstance(info.value, BusError) and "\n" not in str(info.value)
-        if timing == "bitrate":  # frames go through the server's socket
+        if timing == "bitrate":  # a send meets the dead server's FIFO (EPIPE)
             with pytest.raises(can.CanOperationError):
                 for _ in range(1000):  # the first send may still land in the socket buffer
                     bus.send(can.Message(arbitration_id=1, is_extended_id=False))

@@ -144,7 +144,8 @@ def _rig(*argv: str, env: dict) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.realtime
-@pytest.mark.parametrize("extra,delivery", [((), "server"), (("--bus-timing", "ideal"), "direct"),
+@pytest.mark.parametrize("extra,delivery", [((), "direct"), (("--relay",), "server"),
+                                            (("--bus-timing", "ideal"), "direct"),
                                             (("--bus-timing", "ideal", "--relay"), "server")])
 def test_rig_bus_serve_and_stats(tmp_path, extra, delivery):
     env = dict(os.environ, PYTHONPATH=str(ROOT), HILRIG_RUNTIME_DIR=str(tmp_path / "rt"))

@@ -27,11 +27,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     s.add_argument("--bus-timing", dest="timing", choices=("bitrate", "ideal"), default="bitrate",
                    help="frames hold the bus for their bit time (default) or arrive at once")
     s.add_argument("--relay", action="store_true",
-                   help="ideal timing: pass every frame through the server instead of node to "
-                        "node (slower: two more process wake-ups per frame; for comparison)")
+                   help="pass every frame through the server instead of node to node "
+                        "(slower: two more process wake-ups per frame; for comparison)")
     from rig.cli.common import add_realtime_flags
-    # in bitrate timing the server relays every frame of the loop: it outranks the device (60)
-    # and the controller (59); in ideal timing it is off the loop's path and stays normal
+    # with --relay in bitrate timing the server relays every frame of the loop: it outranks the
+    # device (60) and the controller (59); node to node it is off the loop's path (SCHED_IDLE)
     add_realtime_flags(s, default_priority=61)
 
     t = sub.add_parser("stats", help="bus load, frame counts and errors of a running bus",
@@ -74,7 +74,7 @@ def _serve(args: argparse.Namespace) -> int:
           f"timing, on {wire.socket_path(server.channel)}; Ctrl-C to stop", file=sys.stderr,
           flush=True)
     if server.direct:  # the nodes deliver to each other; the server only counts, in batches
-        Log("bus")("ideal timing: nodes deliver frames directly; the server counts them "
+        Log("bus")("nodes deliver frames directly; the server counts them "
                    "in idle time (SCHED_IDLE)")
         if args.cpu_latency is not None:  # system-wide: it helps the nodes, whoever holds it
             from rig.realtime.sched import apply_realtime

@@ -23,11 +23,15 @@ Errors are python-can's: :class:`~rig.errors.BusOpenError` (a
 :class:`~rig.errors.BusDeadError` (a ``can.CanOperationError``) for a send or
 receive on a bus that went away.
 
-``send`` returns once the frame is written to the server's socket (checked,
-in arbitration; not yet on the wire); it blocks, up to ``timeout``, only
-while this node already has 256 frames waiting (a full TX FIFO).  In
-``ideal`` timing the node writes the frame straight to every other node
-(:mod:`rig.bus.embedded.direct`): ``send`` returns once all have it.
+``send`` writes the frame straight to every other node
+(:mod:`rig.bus.embedded.direct`) and returns once all have it (checked; in
+``bitrate`` timing in arbitration, not yet on the wire).  In ``bitrate``
+timing every node runs the bus timeline on the frames it reads
+(:mod:`rig.bus.embedded.timeline`) and hands each out at its end of frame;
+``send`` waits, up to ``timeout``, only while this node already has 256
+frames waiting (a full TX FIFO; its own frames counted as if alone on the
+bus).  On a server that relays (``rig bus serve --relay``) frames go
+through the server's socket instead, with the same timing.
 """
 
 from __future__ import annotations

@@ -1,7 +1,6 @@
-"""Direct delivery, the embedded bus's fast path in ``ideal`` timing.
+"""Direct delivery: frames go node to node, never through the server.
 
-In ``ideal`` timing a frame is delivered at once, so the server has nothing to
-schedule; passing every frame through it would cost two extra process
+Passing every frame through the server would cost two extra process
 wake-ups per frame.  Instead each node owns a FIFO (a named pipe) and a
 sender writes each record straight into every other node's FIFO.  One lock,
 ``flock`` on the channel's bus file, is held for the writes: so every node's
@@ -9,11 +8,18 @@ FIFO receives the frames in one global order, and the timestamp taken under
 the lock rises along it.  A node blocked on the lock sleeps in the kernel;
 nothing spins.
 
+In ``bitrate`` timing (a ``timed`` port) the record holds the send time, the
+sender writes it into its own FIFO too (marked OWN), so every FIFO holds
+every submission, and each member runs the timeline on it
+(:mod:`rig.bus.embedded.timeline`); send times rise strictly (the last one
+is kept in the bus file), and :meth:`DirectPort.sync` (lock, stamp, drain)
+tells a member that it has read every frame sent so far.
+
 The bus file (``<channel>.bus`` beside the server's socket) is a small shared
 table::
 
     magic 8s | generation u64 | frames u64 | rx_overruns u64 | 64 x (state u8, pid u32, token u64)
-    | 64 x overruns u64 (of the slot's reader)
+    | 64 x overruns u64 (of the slot's reader) | last send time f64
 
 A node takes a free slot under the lock and bumps ``generation``; senders
 reopen their FIFO list when it changed.  A freed slot keeps its pid and its
@@ -27,8 +33,8 @@ this package's client).
 
 The per-frame steps (lock, write to each FIFO, count; wait, read, parse) also
 exist in C, :mod:`rig.bus.embedded._fast`, which pip builds where there is a
-compiler: a node's plain classic frames go through its ``Sender`` and its
-receives through a ``Receiver`` (see ``client.py``).  They follow this file's
+compiler: in ``ideal`` timing a node's plain classic frames go through its
+``Sender`` and its receives through a ``Receiver`` (see ``client.py``).  They follow this file's
 rules; anything unusual (another kind of frame, a full FIFO, a dead reader, a
 new member) comes back here.  ``HILRIG_PURE_PYTHON=1`` keeps all of it in
 Python.
@@ -59,7 +65,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from rig.bus.embedded import wire
-from rig.errors import BusError
+from rig.errors import BusDeadError, BusError
 
 MAGIC = b"hilrigD3"
 HEAD = struct.Struct("<8sQQQ")  # magic, generation, frames, rx_overruns
@@ -177,6 +183,8 @@ class DirectPort:
         self._peers: dict[int, int] = {}  # token -> write fd of its FIFO
         self._peer_fds: tuple[int, ...] = ()  # its values, for the C path
         self._slots: dict[int, int] = {}  # token -> its slot (where its overruns count)
+        self._counters: set[int] = set()  # the server's token(s)
+        self._server_died = False  # timed: its FIFO met EPIPE; every send fails from then on
         self.fast = wire.fast_module()  # the C path, or None
         self._sender: Any = None  # the C path's sender, told of each new member table
         self._generation = -1
@@ -305,6 +313,7 @@ class DirectPort:
             if state != _FREE and tok != self.token:
                 (counters if state == _COUNTER else nodes)[tok] = i
         live = nodes | counters  # nodes first: a waiting receiver wakes one write sooner
+        self._counters = set(counters)
         for tok in [t for t in self._peers if t not in live]:
             self._forget(tok)
         for tok in live:
@@ -338,6 +347,8 @@ class DirectPort:
         busfd = self._busfd
         fcntl.flock(busfd, fcntl.LOCK_EX)
         try:
+            if self._server_died:
+                raise BusDeadError(f"embedded bus channel {self.channel!r}: the bus server died")
             if _GEN.unpack_from(self._map, 8)[0] != self._generation:
                 self._refresh()
             now = self._stamp() if self.timed else time.monotonic()
@@ -427,7 +438,10 @@ class DirectPort:
                 raise OSError(err, os.strerror(err))
             dead.append(tok)  # freed after the loop: it changes the peer table
         for tok in dead:
+            self._server_died |= self.timed and tok in self._counters
             self._free(tok)
+        if self._server_died:  # a timed bus without its server: as a relayed one, sends fail
+            raise BusDeadError(f"embedded bus channel {self.channel!r}: the bus server died")
         if own or self.timed:  # timed: its timeline needs every frame, its own too
             try:
                 os.write(self._fd, wire.HEADER.pack(wire.FRAME, flags | wire.OWN, dlc,

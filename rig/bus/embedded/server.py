@@ -6,15 +6,18 @@ its last node leaves).  One thread, one ``select`` call: it sleeps until a
 record arrives or the frame on the wire reaches its end (``select`` because
 its timeout has microsecond resolution, epoll's only milliseconds).
 
-Timeline in ``bitrate`` timing: a frame joins arbitration at its send time
-(stamped by the client on the shared CLOCK_MONOTONIC); whenever the bus
-falls idle, every frame ready by then contends and the lowest arbitration
-key wins; it starts (SOF) at ``max(bus free, its send time)`` and ends its
-slot ``bitlen.message_bits`` bit times later (EOF + 3-bit intermission),
-when it is delivered to every node.  In ``ideal`` timing a frame is
-delivered on arrival with ``sof == eof ==`` the send time; nodes then write
-frames straight to each other (:mod:`rig.bus.embedded.direct`) and the
-server only counts them, and relays for nodes that do not join that way.
+Nodes write frames straight to each other (:mod:`rig.bus.embedded.direct`);
+the server is a member that counts them (``rig bus stats``), reading its
+copy in batches, and relays for nodes that only speak its socket.  In
+``bitrate`` timing every member, this server too, runs the same
+:class:`~rig.bus.embedded.timeline.Timeline` on the one order of
+submissions: arbitration when the bus falls idle, each frame held for its
+``bitlen`` bit time; in ``ideal`` timing a frame is on the bus at its send
+time, ``sof == eof``.  With ``--relay`` (``direct_delivery=False``) every
+frame goes through this server's socket instead; in ``bitrate`` timing the
+server then runs the timeline alone, taking each frame at its send time
+(stamped by the client on the shared CLOCK_MONOTONIC) and delivering it at
+its end of frame.
 """
 
 from __future__ import annotations
@@ -94,6 +97,7 @@ class BusServer:
         self.frames = 0
         self.busy = 0.0
         self.per_id: Counter[str] = Counter()
+        self.socket_frames = 0  # FRAME records read from or written to node sockets
         self.errors: Counter[str] = Counter()
         self._recent: deque[tuple[float, float]] = deque()
         self._overruns: Counter[int] = Counter()  # per reader's pid: frames it lost
@@ -403,6 +407,7 @@ class BusServer:
             self.errors["invalid_frames"] += 1
             return
         rec = (flags, dlc, aid, data)
+        self.socket_frames += 1
         if self.ideal:
             # a socket node's frame goes into the direct nodes' order too
             t = now if self._port is None else self._port.send(flags, dlc, aid, data, None)
@@ -462,11 +467,13 @@ class BusServer:
                     continue
                 c.out += wire.HEADER.pack(wire.FRAME, flags | wire.OWN, dlc, len(data), aid,
                                           sof, eof) + data
+                self.socket_frames += 1
             elif len(c.out) < OUT_LIMIT:
                 if rec_b is None:
                     rec_b = wire.HEADER.pack(wire.FRAME, flags, dlc, len(data), aid, sof,
                                              eof) + data
                 c.out += rec_b
+                self.socket_frames += 1
             else:
                 self.errors["rx_overruns"] += 1  # that node is not reading: it loses frames
                 self._overruns[c.pid] += 1
@@ -485,7 +492,7 @@ class BusServer:
                 "uptime_s": uptime, "frames": frames, "busy_s": self.busy,
                 "load_total": self.busy / uptime, "window_s": self.window,
                 "load_window": recent / self.window,
-                "pending": self._timeline.pending,
+                "pending": self._timeline.pending, "socket_frames": self.socket_frames,
                 "errors": {"invalid_frames": self.errors["invalid_frames"],
                            "protocol_errors": self.errors["protocol_errors"],
                            "rx_overruns": self.errors["rx_overruns"] + overruns},
@@ -552,7 +559,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="exit --linger seconds after the last node leaves")
     p.add_argument("--linger", type=float, default=2.0)
     p.add_argument("--relay", action="store_true",
-                   help="ideal timing: relay every frame instead of node-to-node delivery")
+                   help="relay every frame instead of node-to-node delivery")
     p.add_argument("--ready-fd", type=int, default=None,
                    help="write 'ok' or the error to this fd once listening (starter holds the lock)")
     p.add_argument("--detach", action="store_true", help="fork into a new session first")
