@@ -321,6 +321,7 @@ class DirectPort:
                 continue
             fd = self._open_peer(tok)
             if fd is None:
+                self._server_died |= self.timed and tok in counters
                 self._free(tok)
             else:
                 self._peers[tok] = fd
@@ -347,10 +348,10 @@ class DirectPort:
         busfd = self._busfd
         fcntl.flock(busfd, fcntl.LOCK_EX)
         try:
-            if self._server_died:
-                raise BusDeadError(f"embedded bus channel {self.channel!r}: the bus server died")
             if _GEN.unpack_from(self._map, 8)[0] != self._generation:
                 self._refresh()
+            if self._server_died:
+                raise BusDeadError(f"embedded bus channel {self.channel!r}: the bus server died")
             now = self._stamp() if self.timed else time.monotonic()
             self._deliver(now, flags, dlc, aid, data, own, None)
         finally:
