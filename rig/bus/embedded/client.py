@@ -197,7 +197,8 @@ class EmbeddedBus(can.BusABC):
             self._direct = DirectPort(self.channel, timed=self.timing != "ideal")
             if self._direct.timed:
                 self._view = timeline.View(timeline.Timeline(self.bitrate, self.data_bitrate),
-                                           self._direct.sync, self._min_time)
+                                           self._direct.sync, self._min_time,
+                                           keep_own=self._own)
             self._sock.sendall(wire.HEADER.pack(wire.JOIN, 0, 0, 8, 0, 0.0, 0.0)
                                + self._direct.token.to_bytes(8, "little"))
         except BaseException:
@@ -214,9 +215,9 @@ class EmbeddedBus(can.BusABC):
                     got = False if self._sender is None else self._sender(msg)
                     if got is False:  # not a plain classic frame, or no C path: Python
                         flags, dlc, aid, data = self._frame_of(msg)
-                        if self._view is not None:
+                        slot = 0.0 if self._view is None else \
                             self._tx_wait(msg, (flags, dlc, aid, data), timeout)
-                        self._direct.send(flags, dlc, aid, data, timeout, self._own)
+                        self._direct.send(flags, dlc, aid, data, timeout, self._own, slot)
                     elif got is not True:  # some members' writes failed; C holds the lock
                         self._direct.finish(got, 0, msg.dlc, msg.arbitration_id,
                                             bytes(msg.data), timeout, self._own)
@@ -248,8 +249,8 @@ class EmbeddedBus(can.BusABC):
                         f"send of frame 0x{msg.arbitration_id:X} timed out after {timeout} s "
                         f"(the bus is saturated)")
 
-    def _tx_wait(self, msg: can.Message, rec: timeline.Record, timeout: float | None) -> None:
-        """Bitrate timing, direct: wait while this node has a full TX FIFO.
+    def _tx_wait(self, msg: can.Message, rec: timeline.Record, timeout: float | None) -> float:
+        """Bitrate timing, direct: wait while this node has a full TX FIFO; the frame's slot.
 
         Its queue is counted as if it were alone on the bus (each frame
         starts when its previous one ends, or when sent): a lower bound,
@@ -269,8 +270,9 @@ class EmbeddedBus(can.BusABC):
                     f"(the bus is saturated)")
             time.sleep(free - now)
             now = time.monotonic()
-        start = max(now, ends[-1]) if ends else now
-        ends.append(start + self._view.timeline.duration(rec))  # type: ignore[union-attr]
+        slot = self._view.timeline.duration(rec)  # type: ignore[union-attr]
+        ends.append((max(now, ends[-1]) if ends else now) + slot)
+        return slot
 
     def _frame_of(self, msg: can.Message) -> tuple[int, int, int, bytes]:
         """(flags, dlc, arbitration_id, data) of ``msg``; :class:`FrameError` if invalid."""
@@ -373,15 +375,14 @@ class EmbeddedBus(can.BusABC):
         rx, view, fds = self._rx, self._view, self._direct_fds
         assert view is not None
         fifo = fds[0]
-        channel, offset, own, first = self.channel, self._offset, self._own, True
+        channel, offset, first = self.channel, self._offset, True
         while True:
             now = time.monotonic()
             if view.need_sync(now):  # the bus fell idle with frames waiting: who else sent?
                 self._count_bad(view.sync())
             for tag, (flags, dlc, aid, data), sof, eof in view.due(now):
-                if own or not tag:
-                    rx.append(messages.from_record(channel, flags | tag, dlc, aid,
-                                                   sof + offset, eof + offset, data))
+                rx.append(messages.from_record(channel, flags | tag, dlc, aid, sof + offset,
+                                               eof + offset, data))
             if rx:
                 return rx.popleft(), False
             left = None if deadline is None else deadline - now
@@ -391,7 +392,9 @@ class EmbeddedBus(can.BusABC):
             wake = view.wake()
             waits = [x for x in (left, None if wake is None else wake - now) if x is not None]
             wait = max(0.0, min(waits)) if waits else None
-            ready = select.select(fds, (), (), wait)[0]
+            # a frame decided ends first whatever comes meanwhile: sleep to its eof unwoken
+            ready = select.select(() if view.decided and wait is not None and wait > 0 else fds,
+                                  (), (), wait)[0]
             if fifo in ready:
                 try:
                     self._count_bad(view.feed(self._direct.drain()))  # type: ignore[union-attr]

@@ -1,4 +1,4 @@
-"""The embedded bus server: one process per channel, owner of the bus timeline.
+"""The embedded bus server: one process per channel: settings, counters, relaying.
 
 Run ``python -m rig.bus.embedded.server --channel rig0`` (or ``rig bus serve``);
 clients start one themselves (``--auto``: it exits ``--linger`` seconds after
@@ -417,7 +417,7 @@ class BusServer:
         client.pending += 1
         if self._port is not None:  # into the direct order; it comes back from the FIFO
             self._relayed.append(client)
-            self._port.send(flags, dlc, aid, data, None)
+            self._port.send(flags, dlc, aid, data, None, slot=self._timeline.duration(rec))
         else:
             self._timeline.submit(rec, timeline.clamp(sent, now), client)
         if client.pending >= TX_QUEUE_LIMIT:
@@ -442,7 +442,8 @@ class BusServer:
     def _count(self, rec: timeline.Record, sof: float, eof: float) -> None:
         """One frame decided: the counters and the load window."""
         flags, _dlc, aid, _data = rec
-        dur = self._timeline.duration(rec)  # modelled bit time, in ideal timing too
+        # modelled bit time, in ideal timing too (there sof == eof)
+        dur = self._timeline.duration(rec) if self.ideal else eof - sof
         self.frames += 1
         self.busy += dur
         self.per_id[f"0x{aid:08X}" if flags & wire.EXT else f"0x{aid:03X}"] += 1

@@ -16,7 +16,9 @@ start and end times, bit for bit, in every process: so the server and every
 direct node run their own copy and agree.
 
 :class:`View` is one member's copy fed from its direct FIFO
-(:mod:`rig.bus.embedded.direct`): records are checked as any received
+(:mod:`rig.bus.embedded.direct`): a record holds the send time and, as
+``t2 - t1``, the frame's slot as its sender computed it (one computation
+per frame, not one per member).  Records are checked as any received
 record (:func:`messages.split_frames`); a send time outside
 ``(last send time, now]`` is taken as the last one, so a forged record
 wrecks only this member's view.
@@ -46,8 +48,8 @@ class Timeline:
         self.bitrate = bitrate
         self.data_bitrate = data_bitrate or bitrate
         self._key = key
-        self._arrivals: deque[tuple[float, int, Any, Record]] = deque()  # by send time
-        self._contending: list[tuple[int, int, float, Any, Record]] = []  # by key, seq
+        self._arrivals: deque[tuple[float, int, Any, Record, float]] = deque()  # by send time
+        self._contending: list[tuple[int, int, float, Any, Record]] = []  # by key, seq, slot
         self._seq = 0
         self.bus_free = 0.0  # when the last decided frame's slot ends
         self._durations: dict[Record, float] = {}
@@ -65,10 +67,15 @@ class Timeline:
                 dlc=dlc).duration_s(self.bitrate, self.data_bitrate)
         return d
 
-    def submit(self, rec: Record, ready: float, tag: Any = None) -> None:
-        """A frame that joins arbitration at ``ready`` (not before the last one's)."""
+    def submit(self, rec: Record, ready: float, tag: Any = None,
+               slot: float | None = None) -> None:
+        """A frame that joins arbitration at ``ready`` (not before the last one's).
+
+        ``slot``: its :meth:`duration` as its sender computed it (None: computed here).
+        """
         self._seq += 1
-        self._arrivals.append((ready, self._seq, tag, rec))
+        self._arrivals.append((ready, self._seq, tag, rec,
+                               self.duration(rec) if slot is None else slot))
 
     @property
     def pending(self) -> int:
@@ -96,10 +103,10 @@ class Timeline:
             if t is None or t > horizon:
                 return out
             while arrivals and arrivals[0][0] <= t:
-                ready, seq, tag, rec = arrivals.popleft()
-                heapq.heappush(contending, (self._key(rec[2], rec[0]), seq, ready, tag, rec))
-            _key, _seq, _ready, tag, rec = heapq.heappop(contending)
-            eof = t + self.duration(rec)
+                _ready, seq, tag, rec, slot = arrivals.popleft()
+                heapq.heappush(contending, (self._key(rec[2], rec[0]), seq, slot, tag, rec))
+            _key, _seq, slot, tag, rec = heapq.heappop(contending)
+            eof = t + slot
             self.bus_free = eof
             out.append((tag, rec, t, eof))
 
@@ -113,9 +120,12 @@ class View:
 
     def __init__(self, timeline: Timeline, sync: Callable[[], tuple[float, bytes]],
                  min_time: float = 0.0, own_tag: Callable[[], Any] | None = None,
-                 on_decide: Callable[[Record, float, float], None] | None = None) -> None:
+                 on_decide: Callable[[Record, float, float], None] | None = None,
+                 keep_own: bool = True) -> None:
         """``own_tag``: the tag of a record marked OWN (default: the flag); ``on_decide``:
-        called with each frame's (record, sof, eof) as it is decided."""
+        called with each frame's (record, sof, eof) as it is decided; ``keep_own``: False:
+        frames marked OWN are timed, never handed out (no wake-up at their eof)."""
+        self._keep_own = keep_own
         self.timeline = timeline
         self._sync = sync
         self._own_tag = own_tag
@@ -141,7 +151,7 @@ class View:
         if records:
             now = time.monotonic() if now is None else now
             submit, last, own_tag = self.timeline.submit, self._last, self._own_tag
-            for flags, dlc, aid, sent, _t2, payload in records:
+            for flags, dlc, aid, sent, t2, payload in records:
                 # writers stamp under the bus lock, so honest times rise along the FIFO;
                 # any other joins at the last one's: it moves no decision, nor the horizon
                 if last < sent <= now:
@@ -149,7 +159,8 @@ class View:
                 tag = flags & wire.OWN
                 if tag and own_tag is not None:
                     tag = own_tag()
-                submit((flags & ~wire.OWN, dlc, aid, payload), last, tag)
+                # the sender's bitlen slot: computed once per frame, not once per member
+                submit((flags & ~wire.OWN, dlc, aid, payload), last, tag, t2 - sent)
             self._last = last
             self.horizon = max(self.horizon, last)
         self._decide(self.horizon)
@@ -158,7 +169,7 @@ class View:
     def _decide(self, horizon: float) -> None:
         got = self.timeline.advance(horizon)
         if got:
-            self.decided.extend(got)
+            self.decided.extend(got if self._keep_own else [g for g in got if not g[0]])
             if self._on_decide is not None:
                 for _tag, rec, sof, eof in got:
                     self._on_decide(rec, sof, eof)
