@@ -7,12 +7,13 @@ import subprocess
 import sys
 import time
 
+import can
 import pytest
 
 from rig.bus.bitlen import frame_bits
 from rig.bus.embedded import direct, wire
-from rig.bus.embedded.client import stats
-from rig.bus.embedded.timeline import Timeline, View
+from rig.bus.embedded.client import EmbeddedBus, stats
+from rig.bus.embedded.timeline import TX_QUEUE_LIMIT, Timeline, View
 
 from conftest import ROOT, std, wait_bus
 
@@ -153,3 +154,16 @@ def test_bitrate_frames_go_node_to_node(per_frame_path, nodes, relay):
         if server is not None:
             server.terminate()
             assert server.wait(15) == 0
+
+
+def test_a_full_tx_fifo_makes_send_time_out(nodes):
+    bus = EmbeddedBus("t", bitrate=BITRATE, linger=0.3)  # 8 bytes: >= 0.11 s on the wire each
+    try:
+        msg = can.Message(arbitration_id=0x100, is_extended_id=False, data=bytes(8))
+        with pytest.raises(can.CanOperationError, match="saturated"):
+            # 2 x the queue: the sends would have to take 28 s for the queue to drain meanwhile
+            for k in range(2 * TX_QUEUE_LIMIT):
+                bus.send(msg, timeout=0.01)
+        assert k >= TX_QUEUE_LIMIT  # never before the queue is full
+    finally:
+        bus.shutdown()
