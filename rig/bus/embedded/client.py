@@ -215,9 +215,9 @@ class EmbeddedBus(can.BusABC):
                     got = False if self._sender is None else self._sender(msg)
                     if got is False:  # not a plain classic frame, or no C path: Python
                         flags, dlc, aid, data = self._frame_of(msg)
-                        slot = 0.0 if self._view is None else \
+                        if self._view is not None:
                             self._tx_wait(msg, (flags, dlc, aid, data), timeout)
-                        self._direct.send(flags, dlc, aid, data, timeout, self._own, slot)
+                        self._direct.send(flags, dlc, aid, data, timeout, self._own)
                     elif got is not True:  # some members' writes failed; C holds the lock
                         self._direct.finish(got, 0, msg.dlc, msg.arbitration_id,
                                             bytes(msg.data), timeout, self._own)
@@ -249,8 +249,8 @@ class EmbeddedBus(can.BusABC):
                         f"send of frame 0x{msg.arbitration_id:X} timed out after {timeout} s "
                         f"(the bus is saturated)")
 
-    def _tx_wait(self, msg: can.Message, rec: timeline.Record, timeout: float | None) -> float:
-        """Bitrate timing, direct: wait while this node has a full TX FIFO; the frame's slot.
+    def _tx_wait(self, msg: can.Message, rec: timeline.Record, timeout: float | None) -> None:
+        """Bitrate timing, direct: wait while this node has a full TX FIFO.
 
         Its queue is counted as if it were alone on the bus (each frame
         starts when its previous one ends, or when sent): a lower bound,
@@ -272,7 +272,6 @@ class EmbeddedBus(can.BusABC):
             now = time.monotonic()
         slot = self._view.timeline.duration(rec)  # type: ignore[union-attr]
         ends.append((max(now, ends[-1]) if ends else now) + slot)
-        return slot
 
     def _frame_of(self, msg: can.Message) -> tuple[int, int, int, bytes]:
         """(flags, dlc, arbitration_id, data) of ``msg``; :class:`FrameError` if invalid."""

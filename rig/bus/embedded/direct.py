@@ -338,13 +338,12 @@ class DirectPort:
 
     # -- the per-frame path -------------------------------------------------------
     def send(self, flags: int, dlc: int, aid: int, data: bytes, timeout: float | None,
-             own: bool = False, slot: float = 0.0) -> float:
+             own: bool = False) -> float:
         """Write one frame to every other member, in the global order; its bus time.
 
         ``own``: also into this node's FIFO, marked as its own (python-can's
         ``receive_own_messages``), in its place in the order.  ``timeout`` is
-        python-can's; unused: a send never waits for a reader.  ``slot``
-        (timed): the frame's bit time, written as ``t2 - t1`` of the record.
+        python-can's; unused: a send never waits for a reader.
         """
         busfd = self._busfd
         fcntl.flock(busfd, fcntl.LOCK_EX)
@@ -354,7 +353,7 @@ class DirectPort:
             if self._server_died:
                 raise BusDeadError(f"embedded bus channel {self.channel!r}: the bus server died")
             now = self._stamp() if self.timed else time.monotonic()
-            self._deliver(now, flags, dlc, aid, data, own, None, slot)
+            self._deliver(now, flags, dlc, aid, data, own, None)
         finally:
             fcntl.flock(busfd, fcntl.LOCK_UN)
         return now
@@ -415,16 +414,14 @@ class DirectPort:
         return now
 
     def _deliver(self, now: float, flags: int, dlc: int, aid: int, data: bytes,
-                 own: bool, failed: list[tuple[int, int, int]] | None,
-                 slot: float = 0.0) -> None:
+                 own: bool, failed: list[tuple[int, int, int]] | None) -> None:
         """Under the lock: the record to every member, own copy, counters.
 
         ``failed``: None to write to every member here; else the C path wrote
         the rest (and counted the full FIFOs) and these (token, fd, errno) are
         what it could not.  A full FIFO is its reader's overrun, never a wait.
         """
-        end = now + slot
-        rec = wire.HEADER.pack(wire.FRAME, flags, dlc, len(data), aid, now, end) + data
+        rec = wire.HEADER.pack(wire.FRAME, flags, dlc, len(data), aid, now, now) + data
         lost = 0
         if failed is None:
             failed, write = [], os.write
@@ -449,7 +446,7 @@ class DirectPort:
         if own or self.timed:  # timed: its timeline needs every frame, its own too
             try:
                 os.write(self._fd, wire.HEADER.pack(wire.FRAME, flags | wire.OWN, dlc,
-                                                    len(data), aid, now, end) + data)
+                                                    len(data), aid, now, now) + data)
             except BlockingIOError:
                 if own:  # a node that only sends never reads: not a loss to count
                     self._overrun(self.slot)  # this node does not read its own FIFO

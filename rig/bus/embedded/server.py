@@ -417,7 +417,7 @@ class BusServer:
         client.pending += 1
         if self._port is not None:  # into the direct order; it comes back from the FIFO
             self._relayed.append(client)
-            self._port.send(flags, dlc, aid, data, None, slot=self._timeline.duration(rec))
+            self._port.send(flags, dlc, aid, data, None)
         else:
             self._timeline.submit(rec, timeline.clamp(sent, now), client)
         if client.pending >= TX_QUEUE_LIMIT:
@@ -442,8 +442,7 @@ class BusServer:
     def _count(self, rec: timeline.Record, sof: float, eof: float) -> None:
         """One frame decided: the counters and the load window."""
         flags, _dlc, aid, _data = rec
-        # modelled bit time, in ideal timing too (there sof == eof)
-        dur = self._timeline.duration(rec) if self.ideal else eof - sof
+        dur = self._timeline.duration(rec)  # modelled bit time, in ideal timing too
         self.frames += 1
         self.busy += dur
         self.per_id[f"0x{aid:08X}" if flags & wire.EXT else f"0x{aid:03X}"] += 1

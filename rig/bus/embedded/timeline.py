@@ -16,9 +16,9 @@ start and end times, bit for bit, in every process: so the server and every
 direct node run their own copy and agree.
 
 :class:`View` is one member's copy fed from its direct FIFO
-(:mod:`rig.bus.embedded.direct`): a record holds the send time and, as
-``t2 - t1``, the frame's slot as its sender computed it (one computation
-per frame, not one per member).  Records are checked as any received
+(:mod:`rig.bus.embedded.direct`); each member computes every frame's slot
+itself (a difference of two bus times would lose its last bits).  Records
+are checked as any received
 record (:func:`messages.split_frames`); a send time outside
 ``(last send time, now]`` is taken as the last one, so a forged record
 wrecks only this member's view.
@@ -67,15 +67,10 @@ class Timeline:
                 dlc=dlc).duration_s(self.bitrate, self.data_bitrate)
         return d
 
-    def submit(self, rec: Record, ready: float, tag: Any = None,
-               slot: float | None = None) -> None:
-        """A frame that joins arbitration at ``ready`` (not before the last one's).
-
-        ``slot``: its :meth:`duration` as its sender computed it (None: computed here).
-        """
+    def submit(self, rec: Record, ready: float, tag: Any = None) -> None:
+        """A frame that joins arbitration at ``ready`` (not before the last one's)."""
         self._seq += 1
-        self._arrivals.append((ready, self._seq, tag, rec,
-                               self.duration(rec) if slot is None else slot))
+        self._arrivals.append((ready, self._seq, tag, rec, self.duration(rec)))
 
     @property
     def pending(self) -> int:
@@ -151,7 +146,7 @@ class View:
         if records:
             now = time.monotonic() if now is None else now
             submit, last, own_tag = self.timeline.submit, self._last, self._own_tag
-            for flags, dlc, aid, sent, t2, payload in records:
+            for flags, dlc, aid, sent, _t2, payload in records:
                 # writers stamp under the bus lock, so honest times rise along the FIFO;
                 # any other joins at the last one's: it moves no decision, nor the horizon
                 if last < sent <= now:
@@ -159,8 +154,7 @@ class View:
                 tag = flags & wire.OWN
                 if tag and own_tag is not None:
                     tag = own_tag()
-                # the sender's bitlen slot: computed once per frame, not once per member
-                submit((flags & ~wire.OWN, dlc, aid, payload), last, tag, t2 - sent)
+                submit((flags & ~wire.OWN, dlc, aid, payload), last, tag)
             self._last = last
             self.horizon = max(self.horizon, last)
         self._decide(self.horizon)
