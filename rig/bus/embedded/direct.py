@@ -1,7 +1,6 @@
-"""Direct delivery, the embedded bus's fast path in ``ideal`` timing.
+"""Direct delivery: frames go node to node, never through the server.
 
-In ``ideal`` timing a frame is delivered at once, so the server has nothing to
-schedule; passing every frame through it would cost two extra process
+Passing every frame through the server would cost two extra process
 wake-ups per frame.  Instead each node owns a FIFO (a named pipe) and a
 sender writes each record straight into every other node's FIFO.  One lock,
 ``flock`` on the channel's bus file, is held for the writes: so every node's
@@ -9,11 +8,18 @@ FIFO receives the frames in one global order, and the timestamp taken under
 the lock rises along it.  A node blocked on the lock sleeps in the kernel;
 nothing spins.
 
+In ``bitrate`` timing (a ``timed`` port) the record holds the send time, the
+sender writes it into its own FIFO too (marked OWN), so every FIFO holds
+every submission, and each member runs the timeline on it
+(:mod:`rig.bus.embedded.timeline`); send times rise strictly (the last one
+is kept in the bus file), and :meth:`DirectPort.sync` (lock, stamp, drain)
+tells a member that it has read every frame sent so far.
+
 The bus file (``<channel>.bus`` beside the server's socket) is a small shared
 table::
 
     magic 8s | generation u64 | frames u64 | rx_overruns u64 | 64 x (state u8, pid u32, token u64)
-    | 64 x overruns u64 (of the slot's reader)
+    | 64 x overruns u64 (of the slot's reader) | last send time f64
 
 A node takes a free slot under the lock and bumps ``generation``; senders
 reopen their FIFO list when it changed.  A freed slot keeps its pid and its
@@ -27,8 +33,8 @@ this package's client).
 
 The per-frame steps (lock, write to each FIFO, count; wait, read, parse) also
 exist in C, :mod:`rig.bus.embedded._fast`, which pip builds where there is a
-compiler: a node's plain classic frames go through its ``Sender`` and its
-receives through a ``Receiver`` (see ``client.py``).  They follow this file's
+compiler: in ``ideal`` timing a node's plain classic frames go through its
+``Sender`` and its receives through a ``Receiver`` (see ``client.py``).  They follow this file's
 rules; anything unusual (another kind of frame, a full FIFO, a dead reader, a
 new member) comes back here.  ``HILRIG_PURE_PYTHON=1`` keeps all of it in
 Python.
@@ -49,6 +55,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import fcntl
+import math
 import mmap
 import os
 import stat
@@ -58,9 +65,9 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from rig.bus.embedded import wire
-from rig.errors import BusError
+from rig.errors import BusDeadError, BusError
 
-MAGIC = b"hilrigD2"
+MAGIC = b"hilrigD3"
 HEAD = struct.Struct("<8sQQQ")  # magic, generation, frames, rx_overruns
 _GEN = struct.Struct("<Q")  # at 8
 _COUNTS = struct.Struct("<QQ")  # at 16: frames, rx_overruns
@@ -68,7 +75,9 @@ SLOT = struct.Struct("<BxxxIQ")  # state, pid, token
 MAX_NODES = 64
 OVERRUN = struct.Struct("<Q")  # a slot's reader's lost frames, in the array after the slots
 OVERRUNS_AT = HEAD.size + MAX_NODES * SLOT.size
-SIZE = OVERRUNS_AT + MAX_NODES * OVERRUN.size
+STAMP = struct.Struct("<d")  # the last send time (or sync) taken under the lock
+STAMP_AT = OVERRUNS_AT + MAX_NODES * OVERRUN.size
+SIZE = STAMP_AT + STAMP.size
 PIPE_SIZE = 1 << 20
 _OPEN = os.O_NOFOLLOW | os.O_CLOEXEC if hasattr(os, "O_NOFOLLOW") else 0
 _FREE, _USED, _COUNTER = 0, 1, 2  # slot states; _COUNTER: the server, written last
@@ -159,9 +168,14 @@ def _alive(pid: int) -> bool:
 class DirectPort:
     """One node's membership: its FIFO to read, the others' FIFOs to write."""
 
-    def __init__(self, channel: str, counter: bool = False) -> None:
-        """``counter``: the server's membership, only counting: others write to it last."""
+    def __init__(self, channel: str, counter: bool = False, timed: bool = False) -> None:
+        """``counter``: the server's membership, only counting: others write to it last.
+
+        ``timed``: ``bitrate`` timing: every send also goes into this node's
+        own FIFO (for its timeline), under a send time that rises strictly.
+        """
         self.channel = channel
+        self.timed = timed
         self._state = _COUNTER if counter else _USED
         self.token = int.from_bytes(os.urandom(8), "little") or 1
         self._fifo = fifo_dir(channel) / f"{self.token:016x}"
@@ -169,12 +183,17 @@ class DirectPort:
         self._peers: dict[int, int] = {}  # token -> write fd of its FIFO
         self._peer_fds: tuple[int, ...] = ()  # its values, for the C path
         self._slots: dict[int, int] = {}  # token -> its slot (where its overruns count)
+        self._counters: set[int] = set()  # the server's token(s)
+        self._server_died = False  # timed: its FIFO met EPIPE; every send fails from then on
         self.fast = wire.fast_module()  # the C path, or None
         self._sender: Any = None  # the C path's sender, told of each new member table
         self._generation = -1
         self._seen: dict[int, tuple[int, int]] = {}  # slot -> (pid, overruns) at the last look
         self._busfd = wire.open_private(bus_file(channel), os.O_RDWR)
+        self._syncfd = -1
         try:
+            if timed:  # a second description: flock excludes this process's sends from it
+                self._syncfd = wire.open_private(bus_file(channel), os.O_RDWR)
             if os.fstat(self._busfd).st_size < SIZE:
                 raise BusError(f"embedded bus channel {channel!r}: "
                                f"{bus_file(channel)} is not a bus file (too short)")
@@ -294,6 +313,7 @@ class DirectPort:
             if state != _FREE and tok != self.token:
                 (counters if state == _COUNTER else nodes)[tok] = i
         live = nodes | counters  # nodes first: a waiting receiver wakes one write sooner
+        self._counters = set(counters)
         for tok in [t for t in self._peers if t not in live]:
             self._forget(tok)
         for tok in live:
@@ -301,6 +321,7 @@ class DirectPort:
                 continue
             fd = self._open_peer(tok)
             if fd is None:
+                self._server_died |= self.timed and tok in counters
                 self._free(tok)
             else:
                 self._peers[tok] = fd
@@ -329,11 +350,37 @@ class DirectPort:
         try:
             if _GEN.unpack_from(self._map, 8)[0] != self._generation:
                 self._refresh()
-            now = time.monotonic()
+            if self._server_died:
+                raise BusDeadError(f"embedded bus channel {self.channel!r}: the bus server died")
+            now = self._stamp() if self.timed else time.monotonic()
             self._deliver(now, flags, dlc, aid, data, own, None)
         finally:
             fcntl.flock(busfd, fcntl.LOCK_UN)
         return now
+
+    def _stamp(self) -> float:
+        """Under the lock: now, strictly after every send time and sync taken before."""
+        now = time.monotonic()
+        last = STAMP.unpack_from(self._map, STAMP_AT)[0]
+        if not now > last:
+            now = math.nextafter(last, math.inf)
+        STAMP.pack_into(self._map, STAMP_AT, now)
+        return now
+
+    def sync(self) -> tuple[float, bytes]:
+        """Take the lock, read the clock, drain this FIFO: every frame sent by then is read.
+
+        A sender reads its send time under the lock and writes every copy
+        before it lets go; the time taken here is stamped too, so any later
+        send is strictly later.  (The lock is this port's own file
+        description: a sending thread of this process excludes it too.)
+        """
+        fcntl.flock(self._syncfd, fcntl.LOCK_EX)
+        try:
+            now = self._stamp()
+            return now, self.drain()
+        finally:
+            fcntl.flock(self._syncfd, fcntl.LOCK_UN)
 
     def sender(self, own: bool, parser: Any) -> Any:
         """The C path for this node's plain classic frames (``_fast.Sender``), or None.
@@ -345,7 +392,7 @@ class DirectPort:
         counted), and keeps to this port's member table (the port tells it of
         every change); it leaves every other frame to :meth:`send`.
         """
-        if self.fast is None:
+        if self.fast is None or self.timed:  # a timed send stamps as only _stamp does
             return None
         if self._sender is None:
             self._sender = self.fast.Sender(self._busfd, self._map, self._fd if own else -1,
@@ -392,14 +439,18 @@ class DirectPort:
                 raise OSError(err, os.strerror(err))
             dead.append(tok)  # freed after the loop: it changes the peer table
         for tok in dead:
+            self._server_died |= self.timed and tok in self._counters
             self._free(tok)
-        if own:
+        if self._server_died:  # a timed bus without its server: as a relayed one, sends fail
+            raise BusDeadError(f"embedded bus channel {self.channel!r}: the bus server died")
+        if own or self.timed:  # timed: its timeline needs every frame, its own too
             try:
                 os.write(self._fd, wire.HEADER.pack(wire.FRAME, flags | wire.OWN, dlc,
                                                     len(data), aid, now, now) + data)
             except BlockingIOError:
-                self._overrun(self.slot)  # this node does not read its own FIFO
-                lost += 1
+                if own:  # a node that only sends never reads: not a loss to count
+                    self._overrun(self.slot)  # this node does not read its own FIFO
+                    lost += 1
         frames, overruns = _COUNTS.unpack_from(self._map, 16)
         _COUNTS.pack_into(self._map, 16, frames + 1, overruns + lost)
 
@@ -453,3 +504,6 @@ class DirectPort:
         if self._busfd >= 0:
             os.close(self._busfd)
             self._busfd = -1
+        if self._syncfd >= 0:
+            os.close(self._syncfd)
+            self._syncfd = -1
