@@ -414,3 +414,23 @@ def test_the_c_parser_reads_any_stream_as_the_python_one(records, cuts, junk):
         [[getattr(m, f) for f in FIELDS] for m in py_msgs]
     whole, _, whole_bad, _ = messages.split_frames(stream)  # the cuts change nothing
     assert len(whole) == len(py_msgs) and whole_bad == py_bad
+
+
+@settings(max_examples=3000, deadline=None)
+@given(extended=st.booleans(), remote=st.booleans(), aid=st.integers(0, 0x1FFFFFFF),
+       data=st.lists(st.sampled_from([0x00, 0xFF, 0x0F, 0xAA]) | st.integers(0, 255),
+                     max_size=8).map(bytes), dlc=st.integers(0, 8))
+def test_the_c_bit_count_is_the_python_one(extended, remote, aid, data, dlc):
+    """classic_bits (the bitrate timeline's per-frame count) against bitlen.frame_bits."""
+    from rig.bus.bitlen import frame_bits
+    aid &= 0x1FFFFFFF if extended else 0x7FF
+    dlc = dlc if remote else len(data)  # constant bytes make long runs: stuffing and its carry
+    assert _fast().classic_bits(aid, extended, remote, dlc, data) == \
+        frame_bits(aid, data, extended=extended, remote=remote, dlc=dlc).nominal
+
+
+def test_the_c_bit_count_refuses_what_is_no_classic_frame():
+    with pytest.raises(ValueError):
+        _fast().classic_bits(0x800, False, False, 0, b"")  # an 11-bit ID past 0x7FF
+    with pytest.raises(ValueError):
+        _fast().classic_bits(0x100, False, False, 9, bytes(9))

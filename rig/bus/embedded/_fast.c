@@ -36,6 +36,13 @@
  *     caller deals with those, writes the own copy, counts the frame and
  *     unlocks.
  *
+ * classic_bits(arbitration_id, extended, remote, dlc, data) -> int
+ *     The bits a classic (not FD) frame holds the bus for, as
+ *     bitlen.frame_bits(...).nominal: SOF to EOF and the 3-bit intermission,
+ *     the stuff bits counted on its actual bits (CRC-15 included).  The
+ *     bitrate timeline asks it for every frame in every member;
+ *     tests/test_bus_fast.py compares it with the Python one.
+ *
  * The record layout is wire.HEADER, "<BBBHIdd" (25 bytes, little endian);
  * tests/test_bus_fast.py compares both paths' records byte for byte.
  */
@@ -827,10 +834,82 @@ static PyTypeObject SenderType = {
     .tp_methods = sender_methods,
 };
 
+/* -- classic_bits -------------------------------------------------------------- */
+typedef struct { uint8_t bits[160]; int n; } BitString;
+
+static void put_bits(BitString *b, uint32_t value, int width)
+{
+    for (int i = width - 1; i >= 0; i--)
+        b->bits[b->n++] = (value >> i) & 1;
+}
+
+static PyObject *classic_bits(PyObject *unused, PyObject *args)
+{
+    unsigned long aid;
+    int extended, remote, dlc;
+    Py_buffer data;
+    if (!PyArg_ParseTuple(args, "kppiy*", &aid, &extended, &remote, &dlc, &data))
+        return NULL;
+    Py_ssize_t n = remote ? 0 : data.len;
+    if (n > 8 || dlc < 0 || dlc > 15 || aid > (extended ? 0x1FFFFFFFUL : 0x7FFUL)) {
+        PyBuffer_Release(&data);
+        PyErr_SetString(PyExc_ValueError, "not a classic frame");
+        return NULL;
+    }
+    BitString b = {.n = 0};
+    b.bits[b.n++] = 0;                                   /* SOF */
+    if (extended) {
+        put_bits(&b, (uint32_t)(aid >> 18), 11);
+        put_bits(&b, 3, 2);                              /* SRR, IDE */
+        put_bits(&b, (uint32_t)(aid & 0x3FFFF), 18);
+        b.bits[b.n++] = remote ? 1 : 0;                  /* RTR */
+        put_bits(&b, 0, 2);                              /* r1 r0 */
+    } else {
+        put_bits(&b, (uint32_t)aid, 11);
+        b.bits[b.n++] = remote ? 1 : 0;                  /* RTR */
+        put_bits(&b, 0, 2);                              /* IDE r0 */
+    }
+    put_bits(&b, (uint32_t)dlc, 4);
+    const unsigned char *p = data.buf;
+    for (Py_ssize_t i = 0; i < n; i++)
+        put_bits(&b, p[i], 8);
+    PyBuffer_Release(&data);
+    uint32_t crc = 0;                                    /* CRC-15, polynomial 0x4599 */
+    for (int i = 0; i < b.n; i++) {
+        uint32_t top = ((crc >> 14) & 1) ^ b.bits[i];
+        crc = (crc << 1) & 0x7FFF;
+        if (top)
+            crc ^= 0x4599;
+    }
+    put_bits(&b, crc, 15);
+    long stuff = 0;                                      /* a stuff bit starts the next run */
+    int run_bit = -1, run = 0;
+    for (int i = 0; i < b.n; i++) {
+        if (b.bits[i] == run_bit) {
+            run++;
+        } else {
+            run_bit = b.bits[i];
+            run = 1;
+        }
+        if (run == 5) {
+            stuff++;
+            run_bit = !run_bit;
+            run = 1;
+        }
+    }
+    return PyLong_FromLong(b.n + stuff + 13);          /* CRC delim, ACK, ACK delim, EOF, IFS */
+}
+
+static PyMethodDef module_methods[] = {
+    {"classic_bits", classic_bits, METH_VARARGS,
+     "classic_bits(arbitration_id, extended, remote, dlc, data) -> bits on the wire"},
+    {NULL, NULL, 0, NULL},
+};
+
 /* -- the module -------------------------------------------------------------- */
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT, "rig.bus.embedded._fast",
-    "The embedded bus's per-frame path in C (see _fast.c).", -1, NULL, NULL, NULL, NULL, NULL,
+    "The embedded bus's per-frame path in C (see _fast.c).", -1, module_methods, NULL, NULL, NULL, NULL,
 };
 
 PyMODINIT_FUNC PyInit__fast(void)

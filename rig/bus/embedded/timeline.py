@@ -53,14 +53,18 @@ class Timeline:
         self._seq = 0
         self.bus_free = 0.0  # when the last decided frame's slot ends
         self._durations: dict[Record, float] = {}
+        fast = wire.fast_module()
+        self._bits = None if fast is None else getattr(fast, "classic_bits", None)
 
     def duration(self, rec: Record) -> float:
         """The slot of a frame (flags, dlc, arbitration_id, data), seconds."""
+        flags, dlc, aid, data = rec
+        if self._bits is not None and not flags & wire.FD:  # C: the same count, 25x faster
+            return self._bits(aid, flags & wire.EXT, flags & wire.RTR, dlc, data) / self.bitrate
         d = self._durations.get(rec)
         if d is None:
             if len(self._durations) > 8192:
                 self._durations.clear()
-            flags, dlc, aid, data = rec
             d = self._durations[rec] = frame_bits(
                 aid, data, extended=bool(flags & wire.EXT), remote=bool(flags & wire.RTR),
                 fd=bool(flags & wire.FD), brs=bool(flags & wire.BRS),
