@@ -7,7 +7,7 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable
 
 from rig.errors import ConfigError
 from rig.devices import BUILTIN_NAMES as DEVICES
@@ -210,10 +210,13 @@ class NodeBus:
         return {} if self.injector is None else fault_report(self.injector, self.t0_ns)
 
 
-def open_node_bus(args: argparse.Namespace, seed: int, log) -> NodeBus:
+def open_node_bus(args: argparse.Namespace, seed: int, log, accept: Iterable[int] | None = None) -> NodeBus:
     """The node's bus faults parsed (the sensor faults are the device's: the caller takes those first),
     the real-time flags checked before the bus is opened, the stop signals installed, the bus opened
-    and wrapped in its faults."""
+    with ``accept`` as its acceptance filter (standard IDs; None: every frame) and wrapped in its
+    faults.  A filter is what a board's CAN controller has: on a bus of several boards a node then
+    never wakes for another board's frames (SocketCAN filters in the kernel, the embedded bus in
+    its bitrate timeline)."""
     from firmware_sim.sensor_faults import is_sensor_fault
     from rig.realtime.loops import StopFlag
     args.fault = [f for f in args.fault if not is_sensor_fault(f)]
@@ -221,6 +224,8 @@ def open_node_bus(args: argparse.Namespace, seed: int, log) -> NodeBus:
     check_realtime_args(args)
     stop = StopFlag().install()
     raw = open_bus_from_args(args)
+    if accept is not None:
+        raw.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(accept)])
     bus, injector = wrap_faults(raw, specs, seed, log)
     return NodeBus(raw, bus, injector, fault_t0_ns(bus), stop)
 

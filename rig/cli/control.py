@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
                                            cycle=args.cycle, configure=configure,
                                            heartbeat_ms=args.heartbeat_ms, watchdog_ms=args.watchdog_ms))
     indices = RunningIndices(args.device, dt, sc.skip)
-    nb = common.open_node_bus(args, 1, log)
+    nb = common.open_node_bus(args, 1, log, accept=registry.side_ids(args.device, node.proto.node_id)["device"])
     injected = list(args.fault) + ([str(args.faults)] if args.faults is not None else [])
     with nb.bus:
         log(f"{law} on {scenario} for {duration:g} s, device node {node.proto.node_id} "

@@ -66,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
         log("sensor faults: " + ", ".join(f"{f.kind.value} {f.signal}" for f in sensor_faults))
     fw = DeviceFirmware(dev, FirmwareConfig(node_id=args.node_id, watchdog_ticks=args.watchdog_ms,
                                             auto_start=args.auto_start, cycle=args.cycle))
-    node = common.open_node_bus(args, args.seed, log)
+    node = common.open_node_bus(args, args.seed, log,
+                                accept=registry.side_ids(args.device, fw.node_id)["controller"])
     with node.bus:
         log(f"node {fw.node_id} on {node.raw.channel_info}; model time {dev.dt:g} per 1 ms tick")
         rt = common.apply_realtime_from_args(args, log)

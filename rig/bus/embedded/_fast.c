@@ -36,6 +36,16 @@
  *     caller deals with those, writes the own copy, counts the frame and
  *     unlocks.
  *
+ * wait_wanted(fifo, sock, accept, own, timeout) -> bytes | None | False
+ *     A bitrate-timed node's wait: read the FIFO (non-blocking) and sleep in
+ *     ppoll() until a whole record arrives whose ID the node takes, then hand
+ *     back every byte read (the node times every frame, taken or not).
+ *     `accept`: 257 bytes, a bitmap of the 2048 standard IDs and a last byte,
+ *     nonzero: every extended ID; a record marked OWN counts only with `own`.
+ *     Anything that is no frame record ends the wait too (Python checks it).
+ *     None: `timeout` s passed (None: no limit) with nothing read; False: only
+ *     the server's socket is readable; on either with bytes read, the bytes.
+ *
  * classic_bits(arbitration_id, extended, remote, dlc, data) -> int
  *     The bits a classic (not FD) frame holds the bus for, as
  *     bitlen.frame_bits(...).nominal: SOF to EOF and the 3-bit intermission,
@@ -900,9 +910,124 @@ static PyObject *classic_bits(PyObject *unused, PyObject *args)
     return PyLong_FromLong(b.n + stuff + 13);          /* CRC delim, ACK, ACK delim, EOF, IFS */
 }
 
+/* -- wait_wanted ---------------------------------------------------------------- */
+static PyObject *wait_wanted(PyObject *unused, PyObject *args)
+{
+    int fifo, sock, own;
+    Py_buffer accept;
+    PyObject *timeout;
+    if (!PyArg_ParseTuple(args, "iiy*pO", &fifo, &sock, &accept, &own, &timeout))
+        return NULL;
+    if (accept.len != 257) {
+        PyBuffer_Release(&accept);
+        PyErr_SetString(PyExc_ValueError, "accept: 257 bytes (standard ID bitmap, extended flag)");
+        return NULL;
+    }
+    const unsigned char *bits = accept.buf;
+    int64_t deadline = -1;
+    if (timeout != Py_None) {
+        double t = PyFloat_AsDouble(timeout);
+        if (t == -1.0 && PyErr_Occurred()) {
+            PyBuffer_Release(&accept);
+            return NULL;
+        }
+        deadline = monotonic_ns() + (t > 0 ? (int64_t)(t * 1e9) : 0);
+    }
+    Py_ssize_t cap = 1 << 16, n = 0, pos = 0;
+    unsigned char *buf = PyMem_Malloc((size_t)cap);
+    PyObject *out = NULL;
+    int found = 0;
+    if (buf == NULL) {
+        PyBuffer_Release(&accept);
+        return PyErr_NoMemory();
+    }
+    struct pollfd p[2] = {{fifo, POLLIN, 0}, {sock, POLLIN, 0}};
+    for (;;) {
+        ssize_t got = read(fifo, buf + n, (size_t)(cap - n));
+        if (got > 0) {
+            n += got;
+            while (!found && pos + HSIZE <= n) {   /* the records whole so far */
+                const unsigned char *r = buf + pos;
+                uint16_t len = (uint16_t)(r[3] | r[4] << 8);
+                uint32_t aid = (uint32_t)r[5] | (uint32_t)r[6] << 8 | (uint32_t)r[7] << 16
+                               | (uint32_t)r[8] << 24;
+                if (r[0] != KIND_FRAME || len > MAX_PAYLOAD
+                        || (!(r[1] & FLAG_EXT) && aid > 0x7FF)) {
+                    found = 1;                      /* no frame record: Python looks */
+                    break;
+                }
+                if (pos + HSIZE + len > n)
+                    break;                          /* its rest comes with the next read */
+                if (!(r[1] & FLAG_OWN) || own)
+                    found = (r[1] & FLAG_EXT) ? bits[256] != 0 : (bits[aid >> 3] >> (aid & 7)) & 1;
+                pos += HSIZE + len;
+            }
+            if (cap - n < 4096) {
+                unsigned char *more = PyMem_Realloc(buf, (size_t)(cap * 2));
+                if (more == NULL) {
+                    PyErr_NoMemory();
+                    break;
+                }
+                buf = more;
+                cap *= 2;
+            }
+            continue;                               /* read all there is first */
+        }
+        if (got == 0) {                             /* never for our own read-write FIFO */
+            PyErr_SetString(PyExc_OSError, "the node's FIFO reads end-of-file");
+            break;
+        }
+        if (errno == EINTR) {
+            if (PyErr_CheckSignals() < 0)
+                break;
+            continue;
+        }
+        if (errno != EAGAIN) {
+            PyErr_SetFromErrno(PyExc_OSError);
+            break;
+        }
+        if (found) {
+            out = PyBytes_FromStringAndSize((const char *)buf, n);
+            break;
+        }
+        struct timespec ts, *tsp = NULL;
+        if (deadline >= 0) {
+            int64_t left = deadline - monotonic_ns();
+            if (left < 0)
+                left = 0;
+            ts.tv_sec = (time_t)(left / 1000000000);
+            ts.tv_nsec = (long)(left % 1000000000);
+            tsp = &ts;
+        }
+        int w;
+        Py_BEGIN_ALLOW_THREADS
+        w = ppoll(p, 2, tsp, NULL);
+        Py_END_ALLOW_THREADS
+        if (w < 0) {
+            if (errno == EINTR) {
+                if (PyErr_CheckSignals() < 0)
+                    break;
+                continue;
+            }
+            PyErr_SetFromErrno(PyExc_OSError);
+            break;
+        }
+        if (w == 0 || (!p[0].revents && p[1].revents)) {  /* timed out, or only the socket */
+            out = n ? PyBytes_FromStringAndSize((const char *)buf, n)
+                    : Py_NewRef(w == 0 ? Py_None : Py_False);
+            break;
+        }
+    }
+    PyMem_Free(buf);
+    PyBuffer_Release(&accept);
+    return out;
+}
+
 static PyMethodDef module_methods[] = {
     {"classic_bits", classic_bits, METH_VARARGS,
      "classic_bits(arbitration_id, extended, remote, dlc, data) -> bits on the wire"},
+    {"wait_wanted", wait_wanted, METH_VARARGS,
+     "wait_wanted(fifo, sock, accept, own, timeout) -> bytes | None | False"},
     {NULL, NULL, 0, NULL},
 };
 

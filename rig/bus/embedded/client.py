@@ -121,6 +121,9 @@ class EmbeddedBus(can.BusABC):
         self._own = bool(receive_own_messages)
         self._direct = None
         self._view: timeline.View | None = None  # bitrate timing, direct: this node's timeline
+        self._accept: Any = None  # the acceptance filter of python-can's filters (see _apply_filters)
+        self._accept_map = _accept_map(None)  # the same for the C wait (wait_wanted)
+        self._wait_wanted: Any = None  # the C wait of a bitrate-timed node, if built
         self._tx_ends: deque[float] = deque()  # the slots' ends of its frames, as if alone
         self._sender = self._receiver = None  # the C path's, in ideal timing
         self._offset = messages.epoch_offset()  # until the server says the bus's (WELCOME)
@@ -199,6 +202,8 @@ class EmbeddedBus(can.BusABC):
                 self._view = timeline.View(timeline.Timeline(self.bitrate, self.data_bitrate),
                                            self._direct.sync, self._min_time,
                                            keep_own=self._own)
+                self._view.set_filter(self._accept)
+                self._wait_wanted = getattr(self._direct.fast, "wait_wanted", None)
             self._sock.sendall(wire.HEADER.pack(wire.JOIN, 0, 0, 8, 0, 0.0, 0.0)
                                + self._direct.token.to_bytes(8, "little"))
         except BaseException:
@@ -286,8 +291,19 @@ class EmbeddedBus(can.BusABC):
         wire.check_frame(aid, flags, dlc, len(data), self.fd)
         return flags, dlc, aid, data
 
+    def _apply_filters(self, filters: Any) -> None:
+        """python-can's filters; in bitrate timing this node's timeline applies them too, so
+        it never wakes for a frame it filters out (as a controller's acceptance filter)."""
+        self._accept = None if not filters else _acceptance(filters)
+        self._accept_map = _accept_map(self._accept)
+        if self._view is not None:
+            self._view.set_filter(self._accept)
+
     def recv(self, timeout: float | None = None) -> can.Message | None:
         """python-can's ``recv``; without filters, straight from this bus (the 1 ms path)."""
+        if self._filters is not None and self._view is not None \
+                and not _RECV_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):
+            return self._recv_internal(timeout)[0]  # the timeline filtered
         if self._filters is not None or _RECV_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):
             return super().recv(timeout)  # filtering and python-can's receive log
         rx = self._rx
@@ -392,8 +408,18 @@ class EmbeddedBus(can.BusABC):
             waits = [x for x in (left, None if wake is None else wake - now) if x is not None]
             wait = max(0.0, min(waits)) if waits else None
             # a frame decided ends first whatever comes meanwhile: sleep to its eof unwoken
-            ready = select.select(() if view.decided and wait is not None and wait > 0 else fds,
-                                  (), (), wait)[0]
+            watch = not (view.decided and wait is not None and wait > 0)
+            if watch and self._wait_wanted is not None:  # C: wake only for a frame taken
+                try:
+                    got = self._wait_wanted(fifo, fds[1], self._accept_map, self._own, wait)
+                except OSError as exc:
+                    raise BusDeadError(f"embedded bus channel {channel!r}: {exc}") from exc
+                if got is False:
+                    self._check_server()
+                elif got is not None:
+                    self._count_bad(view.feed(got))
+                continue
+            ready = select.select(fds if watch else (), (), (), wait)[0]
             if fifo in ready:
                 try:
                     self._count_bad(view.feed(self._direct.drain()))  # type: ignore[union-attr]
@@ -489,6 +515,30 @@ class EmbeddedBus(can.BusABC):
         except BusError:
             return []
         return [{"interface": "hilrig", "channel": name} for name in names]
+
+
+def _acceptance(filters: Any) -> Any:
+    """python-can's filter list as (arbitration_id, flags) -> bool (BusABC._matches_filters')."""
+    rules = [(int(f["can_id"]), int(f["can_mask"]), f.get("extended")) for f in filters]
+
+    def accept(aid: int, flags: int) -> bool:
+        ext = bool(flags & wire.EXT)
+        return any((ext_rule is None or ext_rule == ext) and not (aid ^ can_id) & mask
+                   for can_id, mask, ext_rule in rules)
+    return accept
+
+
+def _accept_map(accept: Any) -> bytes:
+    """``accept`` as _fast.wait_wanted takes it: the standard IDs' bitmap, then 1: wake for
+    any extended ID (the filter then decides in Python)."""
+    if accept is None:
+        return b"\xff" * 257
+    bits = bytearray(257)
+    for aid in range(0x800):
+        if accept(aid, 0):
+            bits[aid >> 3] |= 1 << (aid & 7)
+    bits[256] = 1
+    return bytes(bits)
 
 
 def _check_others(others: dict[str, Any]) -> None:

@@ -81,6 +81,10 @@ class Timeline:
         """Frames submitted and not yet on the wire."""
         return len(self._arrivals) + len(self._contending)
 
+    def waiting(self) -> list[tuple[Any, Record]]:
+        """(tag, record) of every frame submitted and not yet on the wire."""
+        return [(a[2], a[3]) for a in self._arrivals] + [(c[3], c[4]) for c in self._contending]
+
     def next_decision(self) -> float | None:
         """When the next frame starts, if no other contends first (None: nothing waits)."""
         if self._contending:
@@ -125,6 +129,10 @@ class View:
         called with each frame's (record, sof, eof) as it is decided; ``keep_own``: False:
         frames marked OWN are timed, never handed out (no wake-up at their eof)."""
         self._keep_own = keep_own
+        # the acceptance filter, (arbitration_id, flags) -> bool: frames it refuses are timed
+        # (they hold the bus) but never handed out, so this node never wakes at their eof
+        self.wanted: Callable[[int, int], bool] | None = None
+        self._wanted_pending = 0  # frames submitted, not yet decided, that pass it
         self.timeline = timeline
         self._sync = sync
         self._own_tag = own_tag
@@ -158,16 +166,34 @@ class View:
                 tag = flags & wire.OWN
                 if tag and own_tag is not None:
                     tag = own_tag()
-                submit((flags & ~wire.OWN, dlc, aid, payload), last, tag)
+                rec = (flags & ~wire.OWN, dlc, aid, payload)
+                self._wanted_pending += self._hands_out(tag, rec)
+                submit(rec, last, tag)
             self._last = last
             self.horizon = max(self.horizon, last)
         self._decide(self.horizon)
         return bad
 
+    def set_filter(self, wanted: Callable[[int, int], bool] | None) -> None:
+        """A new acceptance filter (None: every frame); the frames waiting are counted anew."""
+        self.wanted = wanted
+        self._wanted_pending = sum(self._hands_out(t, r) for t, r in self.timeline.waiting())
+
+    def _hands_out(self, tag: Any, rec: Record) -> bool:
+        """Whether this member hands the frame out (own frames if kept; the filter's)."""
+        if tag and not self._keep_own:
+            return False
+        return self.wanted is None or self.wanted(rec[2], rec[0])
+
     def _decide(self, horizon: float) -> None:
         got = self.timeline.advance(horizon)
         if got:
-            self.decided.extend(got if self._keep_own else [g for g in got if not g[0]])
+            if self.wanted is None and self._keep_own:
+                mine = got
+            else:
+                mine = [g for g in got if self._hands_out(g[0], g[1])]
+            self._wanted_pending -= len(mine)
+            self.decided.extend(mine)
             if self._on_decide is not None:
                 for _tag, rec, sof, eof in got:
                     self._on_decide(rec, sof, eof)
@@ -187,7 +213,8 @@ class View:
 
     def wake(self) -> float | None:
         """The next time this view needs attention without a new record (None: never)."""
-        t = self.timeline.next_decision()  # past the horizon: a sync is due then
+        # past the horizon a sync is due then, unless no frame waiting is one to hand out
+        t = self.timeline.next_decision() if self._wanted_pending > 0 else None
         eof = self.decided[0][3] if self.decided else None
         return min((x for x in (t, eof) if x is not None), default=None)
 
