@@ -75,6 +75,7 @@ PY = " (python)"  # ... and of one run with the bus's per-frame path in Python
 SYNC = " sync"  # ... and of one run in the SYNC cycle (rig run --cycle sync)
 SDO = " +SDO"  # ... and of one with a canopen master uploading from the board's SDO server
 FIFO = " fifo"  # ... that master at SCHED_FIFO (after SDO: " +SDO fifo")
+RELAY = " relay"  # ... and of one whose bus server relays every frame (rig bus serve --relay)
 SDO_MASTER_PRIORITY = 50  # below the device (60) and the controller (59)
 SDO_PERIOD_S = 0.01  # one upload of 0x1001 and one of 0x1018 per period
 INDEX_GOAL = 0.10  # the SYNC run's tracking indices within 10 % of the device-clocked run's
@@ -358,13 +359,13 @@ def _rig_contestant(name: str) -> tuple[str, bool, bool, str, str | None]:
     device = name[4:]
     sdo = "fifo" if device.endswith(SDO + FIFO) else "other" if device.endswith(SDO) else None
     return (device.removesuffix(QOS).removesuffix(PY).removesuffix(SYNC).removesuffix(FIFO)
-            .removesuffix(SDO), device.endswith(QOS), device.endswith(PY),
+            .removesuffix(SDO).removesuffix(RELAY), device.endswith(QOS), device.endswith(PY),
             "sync" if device.endswith(SYNC) else "device", sdo)
 
 
 def run_rig(device: str, seconds: float, realtime: bool, timing: str, tmp: Path,
             cpu_latency_us: int | None = None, pure: bool = False, cycle: str = "device",
-            sdo: str | None = None) -> dict[str, float]:
+            sdo: str | None = None, relay: bool = False) -> dict[str, float]:
     report = tmp / f"rig-{device}-{time.monotonic_ns()}.json"
     channel = f"bench{os.getpid()}-{time.monotonic_ns() % 10**9}"
     argv = [sys.executable, "-m", "rig.cli.main", "run", device, "--duration", f"{seconds:g}",
@@ -378,6 +379,8 @@ def run_rig(device: str, seconds: float, realtime: bool, timing: str, tmp: Path,
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
     if pure:
         env[wire.PURE_ENV] = "1"
+    if relay:
+        env["HILRIG_BUS_RELAY"] = "1"
     master = None
     if sdo is not None:
         ctx = mp.get_context("spawn")
@@ -639,6 +642,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--three", action="store_true",
                     help=f"also run the three boards on one bus, rig run {' '.join(DEVICES)} "
                          f"('{THREE}' row), interleaved with the rest")
+    ap.add_argument("--relay", action="store_true",
+                    help="also run each rig DEVICE with its bus server relaying every frame "
+                         "(rig bus serve --relay: the path before node-to-node delivery; 'relay' rows)")
     ap.add_argument("--sdo", choices=("other", "fifo", "both"), default=None,
                     help="also run each rig DEVICE device-clocked with a canopen master uploading "
                          "0x1001 and 0x1018 every 10 ms, the master SCHED_OTHER ('+SDO' rows), "
@@ -664,6 +670,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         names += [f"rig {d}" for d in args.devices if f"rig {d}" not in names]
         names += [f"rig {d}{SDO}" for d in args.devices if args.sdo != "fifo"]
         names += [f"rig {d}{SDO}{FIFO}" for d in args.devices if args.sdo != "other"]
+    if args.relay:
+        names += [f"rig {d}{RELAY}" for d in args.devices]
     if args.three:
         names.append(THREE)
     ok = True
@@ -679,7 +687,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 elif name.startswith("rig "):
                     device, qos, pure, cycle, sdo = _rig_contestant(name)
                     row = run_rig(device, per, realtime, timing, tmp,
-                                  args.cpu_latency if qos else None, pure, cycle, sdo)
+                                  args.cpu_latency if qos else None, pure, cycle, sdo,
+                                  relay=name.endswith(RELAY))
                 else:
                     row = (run_floor if name == "floor" else run_naive)(ctx, n, realtime, timing)
                 row["steal_ms"] = (bc.steal_seconds() - steal0) * 1e3

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 from rig.bus.open import bitrate_arg
@@ -26,7 +27,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     _add_rate_flags(s)
     s.add_argument("--bus-timing", dest="timing", choices=("bitrate", "ideal"), default="bitrate",
                    help="frames hold the bus for their bit time (default) or arrive at once")
-    s.add_argument("--relay", action="store_true",
+    # HILRIG_BUS_RELAY=1: the auto-started server of `rig run` relays too (bench_rig's relay rows)
+    s.add_argument("--relay", action="store_true", default=bool(os.environ.get("HILRIG_BUS_RELAY")),
                    help="pass every frame through the server instead of node to node "
                         "(slower: two more process wake-ups per frame; for comparison)")
     from rig.cli.common import add_realtime_flags
