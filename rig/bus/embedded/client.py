@@ -300,12 +300,25 @@ class EmbeddedBus(can.BusABC):
             self._view.set_filter(self._accept)
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
-        """python-can's ``recv``; without filters, straight from this bus (the 1 ms path)."""
-        if self._filters is not None and self._view is not None \
-                and not _RECV_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):
-            return self._recv_internal(timeout)[0]  # the timeline filtered
-        if self._filters is not None or _RECV_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):
-            return super().recv(timeout)  # filtering and python-can's receive log
+        """python-can's ``recv``, straight from this bus (the 1 ms path).
+
+        With filters, the frames they refuse are passed over within the one call, so
+        ``recv(timeout=0)`` returns the first frame taken that waits (python-can's
+        ``BusABC.recv`` would return None when the first one waiting is refused); in
+        bitrate timing this node's timeline never hands them out at all.
+        """
+        if _RECV_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):
+            return super().recv(timeout)  # python-can's receive log (and its filtering)
+        accept = self._accept
+        if accept is None or self._view is not None:
+            return self._recv_one(timeout)
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            msg = self._recv_one(None if deadline is None else max(0.0, deadline - time.monotonic()))
+            if msg is None or accept(msg.arbitration_id, wire.EXT if msg.is_extended_id else 0):
+                return msg
+
+    def _recv_one(self, timeout: float | None) -> can.Message | None:
         rx = self._rx
         if self._receiver is not None and not rx:  # ideal timing, the C path: most calls end here
             got = self._receive_c(timeout)
