@@ -210,6 +210,9 @@ class NodeBus:
         return {} if self.injector is None else fault_report(self.injector, self.t0_ns)
 
 
+NATIVE_FILTERS = ("EmbeddedBus", "SocketcanBus")  # python-can buses that filter before recv
+
+
 def open_node_bus(args: argparse.Namespace, seed: int, log, accept: Iterable[int] | None = None) -> NodeBus:
     """The node's bus faults parsed (the sensor faults are the device's: the caller takes those first),
     the real-time flags checked before the bus is opened, the stop signals installed, the bus opened
@@ -224,7 +227,10 @@ def open_node_bus(args: argparse.Namespace, seed: int, log, accept: Iterable[int
     check_realtime_args(args)
     stop = StopFlag().install()
     raw = open_bus_from_args(args)
-    if accept is not None:
+    # only where the bus filters before recv (the kernel, the embedded bus): python-can's
+    # software filter returns None from recv(timeout=0) on a refused frame, and a board's
+    # tick drains its queue with exactly that call
+    if accept is not None and type(raw).__name__ in NATIVE_FILTERS:
         raw.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(accept)])
     bus, injector = wrap_faults(raw, specs, seed, log)
     return NodeBus(raw, bus, injector, fault_t0_ns(bus), stop)
