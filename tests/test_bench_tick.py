@@ -11,12 +11,17 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from conftest import timeout_scale
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "bench" / "bench_tick.py"
 sys.path.insert(0, str(REPO / "bench"))
 import bench_tick  # noqa: E402
+
+# each runs the benchmark in a process of its own for seconds of CPU
+pytestmark = pytest.mark.slow
 
 # a run of a few seconds here, ten times that with other jobs on the cores: only a hang misses it
 RUN_S = 240.0
