@@ -213,10 +213,11 @@ class NodeBus:
 NATIVE_FILTERS = ("EmbeddedBus", "SocketcanBus")  # python-can buses that filter before recv
 
 
-def open_node_bus(args: argparse.Namespace, seed: int, log, accept: Iterable[int] | None = None) -> NodeBus:
+def open_node_bus(args: argparse.Namespace, seed: int, log,
+                  accept: Iterable[int | tuple[int, int]] | None = None) -> NodeBus:
     """The node's bus faults parsed (the sensor faults are the device's: the caller takes those first),
     the real-time flags checked before the bus is opened, the stop signals installed, the bus opened
-    with ``accept`` as its acceptance filter (standard IDs; None: every frame) and wrapped in its
+    with ``accept`` as its acceptance filter (standard IDs, or (ID, mask); None: every frame) and wrapped in its
     faults.  A filter is what a board's CAN controller has: on a bus of several boards a node then
     never wakes for another board's frames (SocketCAN filters in the kernel, the embedded bus in
     its bitrate timeline)."""
@@ -231,7 +232,8 @@ def open_node_bus(args: argparse.Namespace, seed: int, log, accept: Iterable[int
     # software filter returns None from recv(timeout=0) on a refused frame, and a board's
     # tick drains its queue with exactly that call
     if accept is not None and type(raw).__name__ in NATIVE_FILTERS:
-        raw.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(accept)])
+        raw.set_filters([{"can_id": i, "can_mask": m, "extended": False}
+                         for i, m in sorted(a if isinstance(a, tuple) else (a, 0x7FF) for a in accept)])
     bus, injector = wrap_faults(raw, specs, seed, log)
     return NodeBus(raw, bus, injector, fault_t0_ns(bus), stop)
 

@@ -31,9 +31,11 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from rig.realtime.sync_producer import sync_loop
+    from rig.states import SYNC_COB_ID
 
     log = common.Log("sync", args.quiet)
-    node = common.open_node_bus(args, 2, log)
+    # what it listens for: another producer's SYNC, and the commands (RPDO1) that pace a catch-up
+    node = common.open_node_bus(args, 2, log, accept=[SYNC_COB_ID, (0x200, 0x780)])
     with node.bus:
         log(f"SYNC producer on {node.raw.channel_info}, 1 ms period")
         rt = common.apply_realtime_from_args(args, log)
