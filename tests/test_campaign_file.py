@@ -78,6 +78,7 @@ def reference(tmp_path_factory) -> tuple[Path, Path]:
     return path, out
 
 
+@pytest.mark.slow  # the forty-run reference campaign: ~5 s of CPU
 def test_forty_runs_one_row_each_with_inputs_and_outputs(reference):
     t = _table(reference[1])
     assert t.num_rows == 40 and t.column("run").to_pylist() == list(range(40))
@@ -182,6 +183,7 @@ def test_resume_after_kill_9_gives_the_same_table(reference, tmp_path):
     assert lines() == 40  # the runs done before the kill were not run again
 
 
+@pytest.mark.slow  # the forty-run reference campaign: ~5 s of CPU
 def test_resume_drops_a_line_cut_short(reference, tmp_path):
     path, out1 = reference
     out = tmp_path / "cut"
@@ -194,6 +196,7 @@ def test_resume_drops_a_line_cut_short(reference, tmp_path):
     assert [r["run"] for r in res.rows] == list(range(40))
 
 
+@pytest.mark.slow  # the forty-run reference campaign: ~5 s of CPU
 def test_another_campaign_in_the_same_out_is_refused(reference, tmp_path):
     other = _file(tmp_path, CAMPAIGN.replace("seed = 7", "seed = 8"))
     with pytest.raises(ConfigError, match="another campaign"):

@@ -61,6 +61,7 @@ def test_export_reads_back_with_python_cans_reader(recording, tmp_path, suffix):
         assert abs(got[0][2] - want[0][2]) < 1e-3 and got[0][2] > 1.7e9
 
 
+@pytest.mark.slow  # asammdf in a process of its own: ~2.3 s
 def test_mf4_opens_in_asammdf_with_the_right_date_and_decodes_with_the_dbc(recording, tmp_path):
     if importlib.util.find_spec("asammdf") is None:
         pytest.skip("asammdf is the mf4 extra")

@@ -76,6 +76,7 @@ def test_rig_run_with_a_tuned_gains_file_runs_the_law_with_those_gains(tmp_path)
     assert default.differing > 0.9 * default.pairs  # the default gains answer otherwise
 
 
+@pytest.mark.slow  # a real rig tune: ~4 s of CPU
 def test_rig_tune_output_is_what_rig_control_takes(tmp_path):
     """``rig tune``'s own file (a budget of 10) passes rig control's check and builds the law."""
     path = tmp_path / "tuned.toml"

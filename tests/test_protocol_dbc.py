@@ -18,6 +18,7 @@ ROLES = list(FUNCTION_CODES)
 
 
 @pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.slow  # cantools' CLI in a process of its own: ~1.7 s each
 def test_cantools_dump_works(device: str) -> None:
     out = subprocess.run([sys.executable, "-m", "cantools", "dump", str(dbc_path(device))],
                          capture_output=True, text=True, timeout=60)

@@ -16,6 +16,7 @@ def tuned_pi():
     return tune("hydraulic", "pi", seed=3, **SMALL)
 
 
+@pytest.mark.slow  # a tuning run: ~4 s of CPU
 def test_tuning_is_deterministic_per_seed_and_spends_exactly_its_budget(tuned_pi):
     a = tuned_pi
     b = tune("hydraulic", "pi", seed=3, **SMALL)
@@ -26,6 +27,7 @@ def test_tuning_is_deterministic_per_seed_and_spends_exactly_its_budget(tuned_pi
     assert a.history == sorted(a.history, reverse=True) and a.cost == a.history[-1]
 
 
+@pytest.mark.slow  # a tuning run: ~4 s of CPU
 def test_every_law_gets_the_same_population_and_generations_for_a_budget(tuned_pi):
     pi = tuned_pi
     bctd = tune("hydraulic", "bc-td", seed=0, **SMALL)
@@ -35,6 +37,7 @@ def test_every_law_gets_the_same_population_and_generations_for_a_budget(tuned_p
     assert population_size(80) == 10 and population_size(1000) == 16
 
 
+@pytest.mark.slow  # a tuning run: ~4 s of CPU
 def test_gains_file_round_trip_and_refusals(tmp_path, tuned_pi):
     res = tuned_pi
     path = write_gains(tmp_path / "g.toml", res)

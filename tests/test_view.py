@@ -54,7 +54,7 @@ def _rows(rrd: Path) -> Counter:
     return rows
 
 
-@pytest.mark.parametrize("n_sensor,n_status", [(50, 5), (20_000, 200)])
+@pytest.mark.parametrize("n_sensor,n_status", [(50, 5), pytest.param(20_000, 200, marks=pytest.mark.slow)])
 def test_rrd_holds_entities_and_row_counts(tmp_path, n_sensor, n_status):
     mcap = tmp_path / "run.mcap"
     _recording(mcap, n_sensor, n_status)
