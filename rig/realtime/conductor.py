@@ -383,6 +383,10 @@ class Rig:
     def _blame(self, exc: ChildDied) -> str:
         """The death to report: the bus server's when it died, as every node then fails."""
         bus = next((c for c in self.children if c.name == "bus"), None)
+        if bus is not None and bus.proc is not None and not bus.expected_exit and bus.alive():
+            # a node sees a dying server's FIFO close (EPIPE) before the kernel lets its parent
+            # reap the server: give that a moment, so the cause is blamed, not the first node
+            bus.wait(scaled(1.0))
         if bus is not None and bus.proc is not None and not bus.alive() and not bus.expected_exit:
             return (f"bus server (pid {bus.pid}) died: {bus.why()}; every node lost the bus "
                     f"({str(exc).splitlines()[0]})\n{bus.tail()}")
