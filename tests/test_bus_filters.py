@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import time
+from types import SimpleNamespace
 
 import can
 import pytest
+from hypothesis import given, settings, strategies as st
 
-from rig.bus.embedded.client import EmbeddedBus
+from rig.bus.embedded import wire
+from rig.bus.embedded.client import Acceptance, EmbeddedBus
 
 WANTED = [{"can_id": 0x181, "can_mask": 0x7FF, "extended": False}]
 
@@ -51,3 +54,18 @@ def test_python_cans_own_recv_would_have_returned_none(pair):
     tx.send(_msg(0x181, 1))
     assert can.BusABC.recv(rx, timeout=0) is None
     assert rx.recv(timeout=0).arbitration_id == 0x181
+
+
+@settings(max_examples=300, deadline=None)
+@given(filters=st.lists(st.fixed_dictionaries(
+           {"can_id": st.integers(0, 0x1FFFFFFF), "can_mask": st.integers(0, 0x1FFFFFFF)},
+           optional={"extended": st.booleans()}), min_size=1, max_size=4),
+       frames=st.lists(st.tuples(st.integers(0, 0x1FFFFFFF), st.booleans()), max_size=30))
+def test_the_acceptance_filter_is_python_cans(filters, frames):
+    """Acceptance (its bitmap for standard IDs, its rules for extended) against BusABC's own."""
+    accept = Acceptance(filters)
+    ref = SimpleNamespace(_filters=filters)  # what BusABC._matches_filters reads
+    for aid, ext in frames:
+        aid &= 0x1FFFFFFF if ext else 0x7FF
+        msg = can.Message(arbitration_id=aid, is_extended_id=ext)
+        assert accept(aid, wire.EXT if ext else 0) == can.BusABC._matches_filters(ref, msg), (aid, ext)

@@ -463,9 +463,9 @@ static void receiver_dealloc(Receiver *self)
 
 /* sleep until the FIFO (1) or only the server's socket (2) is readable, or the
  * deadline (ns, -1: none) passes (0); -1 on an error */
-static int wait_readable(Receiver *self, int64_t deadline)
+static int wait_readable(int fifo, int sock, int64_t deadline)
 {
-    struct pollfd p[2] = {{self->fifo, POLLIN, 0}, {self->sock, POLLIN, 0}};
+    struct pollfd p[2] = {{fifo, POLLIN, 0}, {sock, POLLIN, 0}};
     for (;;) {
         struct timespec ts, *tsp = NULL;
         if (deadline >= 0) {
@@ -533,7 +533,7 @@ static PyObject *receiver_call(Receiver *self, PyObject *args, PyObject *kwds)
         deadline = monotonic_ns() + (t > 0 ? (int64_t)(t * 1e9) : 0);
     }
     for (;;) {
-        int w = wait_readable(self, deadline);
+        int w = wait_readable(self->fifo, self->sock, deadline);
         if (w <= 0)
             return w < 0 ? NULL : Py_NewRef(Py_None);
         if (w == 2)
@@ -941,7 +941,6 @@ static PyObject *wait_wanted(PyObject *unused, PyObject *args)
         PyBuffer_Release(&accept);
         return PyErr_NoMemory();
     }
-    struct pollfd p[2] = {{fifo, POLLIN, 0}, {sock, POLLIN, 0}};
     for (;;) {
         ssize_t got = read(fifo, buf + n, (size_t)(cap - n));
         if (got > 0) {
@@ -990,29 +989,10 @@ static PyObject *wait_wanted(PyObject *unused, PyObject *args)
             out = PyBytes_FromStringAndSize((const char *)buf, n);
             break;
         }
-        struct timespec ts, *tsp = NULL;
-        if (deadline >= 0) {
-            int64_t left = deadline - monotonic_ns();
-            if (left < 0)
-                left = 0;
-            ts.tv_sec = (time_t)(left / 1000000000);
-            ts.tv_nsec = (long)(left % 1000000000);
-            tsp = &ts;
-        }
-        int w;
-        Py_BEGIN_ALLOW_THREADS
-        w = ppoll(p, 2, tsp, NULL);
-        Py_END_ALLOW_THREADS
-        if (w < 0) {
-            if (errno == EINTR) {
-                if (PyErr_CheckSignals() < 0)
-                    break;
-                continue;
-            }
-            PyErr_SetFromErrno(PyExc_OSError);
+        int w = wait_readable(fifo, sock, deadline);
+        if (w < 0)
             break;
-        }
-        if (w == 0 || (!p[0].revents && p[1].revents)) {  /* timed out, or only the socket */
+        if (w != 1) {                              /* timed out, or only the socket */
             out = n ? PyBytes_FromStringAndSize((const char *)buf, n)
                     : Py_NewRef(w == 0 ? Py_None : Py_False);
             break;

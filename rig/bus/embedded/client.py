@@ -121,8 +121,7 @@ class EmbeddedBus(can.BusABC):
         self._own = bool(receive_own_messages)
         self._direct = None
         self._view: timeline.View | None = None  # bitrate timing, direct: this node's timeline
-        self._accept: Any = None  # the acceptance filter of python-can's filters (see _apply_filters)
-        self._accept_map = _accept_map(None)  # the same for the C wait (wait_wanted)
+        self._accept: Acceptance | None = None  # python-can's filters (see _apply_filters)
         self._wait_wanted: Any = None  # the C wait of a bitrate-timed node, if built
         self._tx_ends: deque[float] = deque()  # the slots' ends of its frames, as if alone
         self._sender = self._receiver = None  # the C path's, in ideal timing
@@ -294,8 +293,7 @@ class EmbeddedBus(can.BusABC):
     def _apply_filters(self, filters: Any) -> None:
         """python-can's filters; in bitrate timing this node's timeline applies them too, so
         it never wakes for a frame it filters out (as a controller's acceptance filter)."""
-        self._accept = None if not filters else _acceptance(filters)
-        self._accept_map = _accept_map(self._accept)
+        self._accept = Acceptance(filters) if filters else None
         if self._view is not None:
             self._view.set_filter(self._accept)
 
@@ -404,6 +402,7 @@ class EmbeddedBus(can.BusABC):
         assert view is not None
         fifo = fds[0]
         channel, offset, first = self.channel, self._offset, True
+        wanted = Acceptance.ALL if self._accept is None else self._accept.map
         while True:
             now = time.monotonic()
             if view.need_sync(now):  # the bus fell idle with frames waiting: who else sent?
@@ -424,7 +423,7 @@ class EmbeddedBus(can.BusABC):
             watch = not (view.decided and wait is not None and wait > 0)
             if watch and self._wait_wanted is not None:  # C: wake only for a frame taken
                 try:
-                    got = self._wait_wanted(fifo, fds[1], self._accept_map, self._own, wait)
+                    got = self._wait_wanted(fifo, fds[1], wanted, self._own, wait)
                 except OSError as exc:
                     raise BusDeadError(f"embedded bus channel {channel!r}: {exc}") from exc
                 if got is False:
@@ -530,28 +529,29 @@ class EmbeddedBus(can.BusABC):
         return [{"interface": "hilrig", "channel": name} for name in names]
 
 
-def _acceptance(filters: Any) -> Any:
-    """python-can's filter list as (arbitration_id, flags) -> bool (BusABC._matches_filters')."""
-    rules = [(int(f["can_id"]), int(f["can_mask"]), f.get("extended")) for f in filters]
+class Acceptance:
+    """python-can's filter list as (arbitration_id, flags) -> bool (BusABC._matches_filters'), the
+    standard IDs' answers in a bitmap, which ``map`` hands to the C wait (_fast.wait_wanted)."""
 
-    def accept(aid: int, flags: int) -> bool:
-        ext = bool(flags & wire.EXT)
-        return any((ext_rule is None or ext_rule == ext) and not (aid ^ can_id) & mask
-                   for can_id, mask, ext_rule in rules)
-    return accept
+    ALL = b"\xff" * 257  # ``map`` without filters: every frame wakes
 
+    def __init__(self, filters: Any) -> None:
+        self._rules = [(int(f["can_id"]), int(f["can_mask"]), f.get("extended")) for f in filters]
+        bits = bytearray(257)
+        for aid in range(0x800):
+            if self._match(aid, False):
+                bits[aid >> 3] |= 1 << (aid & 7)
+        bits[256] = 1  # any extended ID wakes; __call__ decides
+        self.map = bytes(bits)
 
-def _accept_map(accept: Any) -> bytes:
-    """``accept`` as _fast.wait_wanted takes it: the standard IDs' bitmap, then 1: wake for
-    any extended ID (the filter then decides in Python)."""
-    if accept is None:
-        return b"\xff" * 257
-    bits = bytearray(257)
-    for aid in range(0x800):
-        if accept(aid, 0):
-            bits[aid >> 3] |= 1 << (aid & 7)
-    bits[256] = 1
-    return bytes(bits)
+    def _match(self, aid: int, ext: bool) -> bool:
+        return any((rule is None or rule == ext) and not (aid ^ can_id) & mask
+                   for can_id, mask, rule in self._rules)
+
+    def __call__(self, aid: int, flags: int) -> bool:
+        if flags & wire.EXT:
+            return self._match(aid, True)
+        return aid <= 0x7FF and bool(self.map[aid >> 3] >> (aid & 7) & 1)
 
 
 def _check_others(others: dict[str, Any]) -> None:
