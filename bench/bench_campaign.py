@@ -10,7 +10,7 @@
 - lockstep speed per device with its paper's law: CPU us per 1 ms tick, x real time (goal >= 50x),
   and per part (:data:`PARTS`: plant step, board sensing/apply/limits/truth, firmware node,
   codec+E2E, controller node, law, lockstep's loop), each its share of a run with wrappers on
-  the parts' entry points (:class:`PartTimer`) times the uninstrumented run's us per tick;
+  the parts' entry points (:class:`common.PartTimer`) times the uninstrumented run's us per tick;
 - a projection of a 10,000-run campaign on a 64-core cluster from those figures.
 The machine is shared: every ratio is of figures measured in the same round.
 """
@@ -23,9 +23,8 @@ import statistics
 import tempfile
 import time
 from pathlib import Path
-from typing import Callable
 
-import common  # noqa: F401  (puts the checkout on sys.path)
+import common  # puts the checkout on sys.path; the per-part timer
 
 from rig import registry  # noqa: E402
 from rig.sim.campaigns import runner  # noqa: E402
@@ -69,70 +68,6 @@ def dask_task_overhead(address: str, n: int) -> float:
 PARTS = ("plant", "sensing", "firmware", "codec+E2E", "node", "law", "loop")
 
 
-class PartTimer:
-    """Exclusive time per part of a lockstep run, from wrappers on the parts' entry points.
-
-    A wrapped call's time, less the wrapped calls made inside it, is its part's; what no
-    wrapper covers (lockstep's loop, its rows, the arrays at the end) is "loop".  A wrapper
-    costs its caller ``overhead`` ns (calibrated on a no-op), taken off the caller's part.
-    """
-
-    def __init__(self) -> None:
-        self.overhead = 0.0
-        self._clear()
-
-    def _clear(self) -> None:
-        self.ns = dict.fromkeys(PARTS, 0)
-        self.children = dict.fromkeys(PARTS, 0)  # wrapped calls made inside this part's calls
-        self.calls = 0
-        self._stack: list[list[int]] = []        # per open call: [children's ns, children]
-
-    def wrap(self, part: str, f: Callable) -> Callable:
-        clock, stack = time.perf_counter_ns, self._stack
-
-        def timed(*args, **kwargs):
-            frame = [0, 0]
-            stack.append(frame)
-            t0 = clock()
-            try:
-                return f(*args, **kwargs)
-            finally:
-                dt = clock() - t0
-                stack.pop()
-                self.ns[part] += dt - frame[0]
-                self.children[part] += frame[1]
-                self.calls += 1
-                if stack:
-                    stack[-1][0] += dt
-                    stack[-1][1] += 1
-        return timed
-
-    def calibrate(self, n: int = 50_000) -> None:
-        """The wrapper's cost to its caller: a wrapped no-op's time less a bare one's."""
-        def noop() -> None:
-            return None
-        wrapped = self.wrap("plant", noop)
-        clock = time.perf_counter_ns
-        best = []
-        for _ in range(5):
-            t0 = clock()
-            for _ in range(n):
-                noop()
-            t1 = clock()
-            for _ in range(n):
-                wrapped()
-            t2 = clock()
-            best.append(((t2 - t1) - (t1 - t0)) / n)
-        self.overhead = statistics.median(best)
-        self._clear()
-
-    def us_per_tick(self, total_ns: int, ticks: int) -> dict[str, float]:
-        out = {p: (self.ns[p] - self.children[p] * self.overhead) / ticks / 1e3 for p in PARTS}
-        top = self.calls - sum(self.children.values())  # wrapped calls made by the loop itself
-        out["loop"] = (total_ns - sum(self.ns.values()) - top * self.overhead) / ticks / 1e3
-        return out
-
-
 def instrumented(device: str, ticks: int) -> dict[str, float]:
     """us per tick per part (:data:`PARTS`) of a lockstep run with the device's paper law.
 
@@ -143,7 +78,7 @@ def instrumented(device: str, ticks: int) -> dict[str, float]:
     from rig.nodes.device import DeviceFirmware
     from rig.protocol import E2EReceiver, load_protocol
     law, scenario = registry.resolve(device, None, None)
-    pt = PartTimer()
+    pt = common.PartTimer(PARTS)
     pt.calibrate()
     patches = [(registry.device_class(device), "step", "plant")]
     patches += [(registry.device_class(device), n, "sensing")
@@ -165,7 +100,9 @@ def instrumented(device: str, ticks: int) -> dict[str, float]:
     finally:
         for obj, name, f in saved:
             setattr(obj, name, f)
-    return pt.us_per_tick(total, ticks)
+    out = {p: ns / ticks / 1e3 for p, ns in pt.exclusive().items()}
+    out["loop"] = pt.loop_ns(total) / ticks / 1e3
+    return out
 
 
 def lockstep_speed(device: str, ticks: int) -> float:

@@ -39,9 +39,13 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Sequence
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import common  # noqa: E402  (the per-part timer; puts this checkout on sys.path)
+
 PARTS = ("plant", "sensing", "plausibility", "encode", "decode", "e2e", "firmware", "message",
          "node", "law", "indices", "bus send", "bus recv", "rest")
 DEVICES = ("hydraulic", "gyro", "electrostatic")
@@ -62,60 +66,6 @@ def baseline_us(calls: int = 1000, repeat: int = 21) -> float:
             f()
         out.append((clock() - t0) / 1e3)
     return statistics.median(out)
-
-
-class Timer:
-    """Exclusive ns per part from wrappers: a call's time less the wrapped calls inside it."""
-
-    def __init__(self) -> None:
-        self.ns = dict.fromkeys(PARTS, 0)
-        self.overhead = 0.0
-        self._stack: list[list[int]] = []  # per open call: [children's ns, children]
-        self.inner = 0  # wrapped calls made inside wrapped calls (their wrapper cost its caller)
-        self.top = 0    # wrapped calls made by the loop itself
-
-    def wrap(self, part: str, f: Callable) -> Callable:
-        clock, stack, ns = time.perf_counter_ns, self._stack, self.ns
-
-        def timed(*args, **kwargs):
-            frame = [0, 0]
-            stack.append(frame)
-            t0 = clock()
-            try:
-                return f(*args, **kwargs)
-            finally:
-                dt = clock() - t0
-                stack.pop()
-                ns[part] += dt - frame[0] - frame[1] * self.overhead
-                if stack:
-                    stack[-1][0] += dt
-                    stack[-1][1] += 1
-                    self.inner += 1
-                else:
-                    self.top += 1
-        return timed
-
-    def calibrate(self, n: int = 5_000) -> None:
-        """The wrapper's cost to its caller: a wrapped no-op's time less a bare one's, less
-        the no-op's own timed span (a wrapped call's span is taken off its caller already).
-
-        Called with one argument, as most wrapped calls are (``on_message(msg)``, ``decode(data)``);
-        the least of a few tries, since noise only adds.
-        """
-        wrapped, clock, ns, tries = self.wrap("rest", _empty), time.perf_counter_ns, self.ns, []
-        for _ in range(9):
-            ns["rest"] = 0
-            t0 = clock()
-            for _ in range(n):
-                _empty(n)
-            t1 = clock()
-            for _ in range(n):
-                wrapped(n)
-            tries.append(((clock() - t1) - (t1 - t0) - ns["rest"]) / n)
-        self.overhead = max(0.0, min(tries))
-        for part in ns:  # in place: the wrappers hold this dict
-            ns[part] = 0
-        self.inner = self.top = 0
 
 
 class Pair:
@@ -203,7 +153,7 @@ class Instrumented:
     """A pair built and run with the wrappers on (what it binds at construction is wrapped too)."""
 
     def __init__(self, device: str, channel: str) -> None:
-        self.timer = Timer()
+        self.timer = common.PartTimer(PARTS)
         patches = _patches(device)
         self._plain = [(obj, name, vars(obj)[name]) for obj, name, _ in patches]
         self._wrapped = [(obj, name, self.timer.wrap(part, vars(obj)[name])) for obj, name, part in patches]
@@ -220,26 +170,25 @@ class Instrumented:
             setattr(obj, name, f)
 
 
-def _run(pair: Pair, ticks: int, timer: Timer | None = None) -> tuple[list[int], dict[str, list[float]]]:
+def _run(pair: Pair, ticks: int, timer: common.PartTimer | None = None
+         ) -> tuple[list[int], dict[str, list[float]]]:
     """Per-tick ns of ``ticks`` ticks, and with ``timer`` each part's ns in each tick."""
     clock, tick = time.perf_counter_ns, pair.tick
     out: list[int] = []
     parts: dict[str, list[float]] = {p: [] for p in PARTS}
-    ns = timer.ns if timer is not None else {}
     for _ in range(ticks):
-        before = dict(ns)
-        top = timer.top if timer is not None else 0
+        if timer is not None:
+            before, raw, top = timer.exclusive(), sum(timer.ns.values()), timer.top
         t0 = clock()
         tick()
         dt = clock() - t0
         out.append(dt)
         if timer is not None:
-            inside = 0.0
+            after = timer.exclusive()
             for p in PARTS:
-                d = ns[p] - before[p]
-                parts[p].append(d)
-                inside += d
-            parts["rest"][-1] = dt - inside - (timer.top - top) * timer.overhead
+                parts[p].append(after[p] - before[p])
+            # the rest: the tick less the wrapped calls, less the wrappers the rest called
+            parts["rest"][-1] = dt - (sum(timer.ns.values()) - raw) - (timer.top - top) * timer.overhead
     return out, parts
 
 

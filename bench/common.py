@@ -1,4 +1,5 @@
-"""Shared helpers of the bench scripts: interleaved rounds, medians, percentile rows, load, CPU.
+"""Shared helpers of the bench scripts: interleaved rounds, medians, percentile rows, load, CPU,
+the per-part timer.
 
 This VM's noise drifts from minute to minute, so every benchmark runs its
 contestants in several short rounds, rotating the order each round, and
@@ -10,8 +11,9 @@ from __future__ import annotations
 import os
 import statistics
 import sys
+import time
 from pathlib import Path
-from typing import Iterable, Mapping, Sequence, TypeVar
+from typing import Callable, Iterable, Mapping, Sequence, TypeVar
 
 import numpy as np
 
@@ -90,3 +92,79 @@ def steal_seconds() -> float:
     except OSError:
         return 0.0
     return int(fields[8]) / _CLK_TCK if len(fields) > 8 else 0.0
+
+
+def _noop(*_args: object) -> None:
+    return None
+
+
+class PartTimer:
+    """Exclusive time per part, from wrappers put on the parts' entry points for a measured run.
+
+    A wrapped call's time less the wrapped calls made inside it is its part's.  A wrapper
+    costs its caller ``overhead`` ns (:meth:`calibrate`); :meth:`exclusive` takes that off the
+    caller's part and :meth:`loop_ns` off the unwrapped rest.
+    """
+
+    def __init__(self, parts: Sequence[str]) -> None:
+        self.parts = tuple(parts)
+        self.overhead = 0.0
+        self.ns = dict.fromkeys(self.parts, 0)        # in place: the wrappers hold these dicts
+        self.children = dict.fromkeys(self.parts, 0)  # wrapped calls made inside this part's calls
+        self.top = 0                                  # wrapped calls made by the unwrapped rest
+        self._stack: list[list[int]] = []             # per open call: [children's ns, children]
+
+    def clear(self) -> None:
+        for part in self.parts:
+            self.ns[part] = self.children[part] = 0
+        self.top = 0
+
+    def wrap(self, part: str, f: Callable) -> Callable:
+        clock, stack, ns, children = time.perf_counter_ns, self._stack, self.ns, self.children
+
+        def timed(*args, **kwargs):
+            frame = [0, 0]
+            stack.append(frame)
+            t0 = clock()
+            try:
+                return f(*args, **kwargs)
+            finally:
+                dt = clock() - t0
+                stack.pop()
+                ns[part] += dt - frame[0]
+                children[part] += frame[1]
+                if stack:
+                    stack[-1][0] += dt
+                    stack[-1][1] += 1
+                else:
+                    self.top += 1
+        return timed
+
+    def calibrate(self, n: int = 5_000) -> None:
+        """The wrapper's cost to its caller: a wrapped no-op's time less a bare one's, less the
+        no-op's own timed span (a wrapped call's span is taken off its caller already).
+
+        Called with one argument, as most wrapped calls are; the least of a few tries, since
+        noise only adds.
+        """
+        part = self.parts[0]
+        wrapped, clock, tries = self.wrap(part, _noop), time.perf_counter_ns, []
+        for _ in range(9):
+            self.ns[part] = 0
+            t0 = clock()
+            for _ in range(n):
+                _noop(n)
+            t1 = clock()
+            for _ in range(n):
+                wrapped(n)
+            tries.append(((clock() - t1) - (t1 - t0) - self.ns[part]) / n)
+        self.overhead = max(0.0, min(tries))
+        self.clear()
+
+    def exclusive(self) -> dict[str, float]:
+        """ns per part so far, each less the wrappers its calls made."""
+        return {p: self.ns[p] - self.children[p] * self.overhead for p in self.parts}
+
+    def loop_ns(self, total_ns: float) -> float:
+        """What no wrapper covers of ``total_ns``, less the wrappers the rest itself called."""
+        return total_ns - sum(self.ns.values()) - self.top * self.overhead
