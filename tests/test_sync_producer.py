@@ -197,7 +197,7 @@ def _stalled_run(tmp_path: Path, producer: str) -> tuple[RunOutcome, dict, dict]
     runner.start()
 
     def per_id(frame_id: int) -> int:
-        # the server answers in its idle time: a loaded machine's may miss one call's 1 s timeout
+        # the server answers at low priority: a loaded machine's may miss one call's 1 s timeout
         stats = wait_for(lambda: bus_stats(channel), f"the bus statistics of {channel!r}", 60.0)
         return stats["per_id"].get(f"0x{frame_id:03X}", 0)
 

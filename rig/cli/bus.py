@@ -33,7 +33,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                         "(slower: two more process wake-ups per frame; for comparison)")
     from rig.cli.common import add_realtime_flags
     # with --relay in bitrate timing the server relays every frame of the loop: it outranks the
-    # device (60) and the controller (59); node to node it is off the loop's path (SCHED_IDLE)
+    # device (60) and the controller (59); node to node it is off the loop's path (nice 10)
     add_realtime_flags(s, default_priority=61)
 
     t = sub.add_parser("stats", help="bus load, frame counts and errors of a running bus",
@@ -77,7 +77,7 @@ def _serve(args: argparse.Namespace) -> int:
           flush=True)
     if server.direct:  # the nodes deliver to each other; the server only counts, in batches
         Log("bus")("nodes deliver frames directly; the server counts them "
-                   "in idle time (SCHED_IDLE)")
+                   "at low priority (nice 10)")
         if args.cpu_latency is not None:  # system-wide: it helps the nodes, whoever holds it
             from rig.realtime.sched import apply_realtime
             report = apply_realtime(priority=None, lock_memory=False, freeze_gc=False,

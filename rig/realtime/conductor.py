@@ -444,7 +444,7 @@ class Rig:
             self._stop_live(by_name["live"], outcome)
         if self.s.embedded and "bus" in by_name and by_name["bus"].alive() and not self.hurry:
             try:
-                # the server of ideal timing counts in idle time: on a busy machine it answers late
+                # the server counts at low priority: on a busy machine it answers late
                 outcome.bus_stats = _stats(self.bus_flags, timeout=scaled(5.0))
             except RigError as exc:
                 outcome.problems.append(f"bus statistics unavailable: {exc}")
@@ -514,12 +514,12 @@ class Rig:
         names = {str(c.pid): c.name for c in self.children if c.proc is not None}
         by_pid = dict((outcome.bus_stats or {}).get("rx_overruns_by_pid") or {})
         server = next((str(c.pid) for c in self.children if c.name == "bus"), None)
-        if (outcome.bus_stats or {}).get("timing") == "ideal" and by_pid.get(server):
-            # in ideal timing the server only counts, in idle time: its overrun loses no node a frame
+        if (outcome.bus_stats or {}).get("delivery") == "direct" and by_pid.get(server):
+            # node to node the server only counts, at low priority: its overrun loses no node a frame
             missed = int(by_pid.pop(server))
             overruns -= missed
-            outcome.notes.append(f"the bus server's count missed {missed} frame(s) (it counts in idle "
-                                 f"time: its bus load and per-ID figures are low by that)")
+            outcome.notes.append(f"the bus server's count missed {missed} frame(s) (it counts at low "
+                                 f"priority: its bus load and per-ID figures are low by that)")
         if overruns:
             who = ", ".join(f"{names.get(pid, 'pid ' + pid)} {n}" for pid, n in by_pid.items())
             self._flag_problem(outcome, f"{overruns} frame(s) lost to receive overruns "

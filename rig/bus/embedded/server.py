@@ -522,27 +522,18 @@ def _low_timer_slack() -> None:
         pass
 
 
-def _idle_priority() -> None:
-    """Direct delivery: the server only counts, so it takes only CPU no node wants.
+LOW_NICE = 10  # the counting server's niceness (see _low_priority)
 
-    SCHED_IDLE where Linux has it (else nice 19); its 1 MiB FIFO holds ~10 s
-    of a loaded bus while it waits.
+
+def _low_priority() -> None:
+    """Direct delivery: the server only counts, so it yields to every normal process.
+
+    Nice 10, not SCHED_IDLE: the loops are SCHED_FIFO, so nothing of the fair scheduler
+    delays them, and an idle-class server got no CPU at all while another job kept the
+    cores busy: its answers to ``rig bus stats`` took seconds, and its count overran.
     """
     try:
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-    except (AttributeError, OSError):
-        try:
-            os.nice(19)
-        except (AttributeError, OSError):
-            pass
-
-
-def _normal_priority() -> None:
-    """Back to the fair scheduler from :func:`_idle_priority` (a process may raise itself from
-    SCHED_IDLE to SCHED_OTHER; the nice value it may not lower stays)."""
-    try:
-        if os.sched_getscheduler(0) == os.SCHED_IDLE:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        os.nice(LOW_NICE)
     except (AttributeError, OSError):
         pass
 
@@ -569,7 +560,6 @@ def build_parser() -> argparse.ArgumentParser:
 def run_server(server: BusServer, ready_fd: int | None = None) -> None:
     """Bind (under the channel lock unless a starter holds it) and serve until stopped."""
     def _stop(signum: int, _frame: object) -> None:
-        _normal_priority()  # counting waits for idle CPU; stopping must not (a busy machine has none)
         raise SystemExit(0)
 
     signal.signal(signal.SIGTERM, _stop)
@@ -589,7 +579,7 @@ def run_server(server: BusServer, ready_fd: int | None = None) -> None:
         os.write(ready_fd, b"ok\n")
         os.close(ready_fd)
     if server.direct:
-        _idle_priority()
+        _low_priority()
     try:
         server.serve()
     finally:
