@@ -17,6 +17,8 @@ import signal
 import subprocess
 import sys
 import threading
+import time
+from collections import Counter
 from pathlib import Path
 
 import can
@@ -28,6 +30,7 @@ from rig.realtime.clock import TickClock
 from rig.realtime.conductor import Rig, RigSettings, RunOutcome
 from rig.realtime.loops import StopFlag
 from rig.realtime.summary import format_summary
+from rig.sim.replay import read_frames
 from rig.realtime.sync_producer import sync_loop
 from rig.states import SYNC_COB_ID
 
@@ -178,14 +181,20 @@ def test_rig_sync_counts_the_syncs_of_another_producer(tmp_path: Path) -> None:
 
 
 # -- rig run --cycle sync with the controller stopped ----------------------------------------------
-STALL_PERIODS = 100   # "longer than a few ticks": 100 SYNC periods, 0.1 s at 1 kHz
-WATCHDOG_MS = 2000    # ... and well below the watchdog: the stall is the subject, not a trip
+STALL_S = 0.2       # "longer than a few ticks": 200 SYNC periods at 1 kHz
+WATCHDOG_MS = 2000  # ... and well below the watchdog: the stall is the subject, not a trip
+# A frame sent just before the stop is stamped at its end of frame, a few frame times later
+# (a queue of contending frames at 1 Mbit/s is well under a millisecond).
+STAMP_MARGIN_S = 0.002
 
 
-def _stalled_run(tmp_path: Path, producer: str) -> tuple[RunOutcome, dict, dict]:
-    """``rig run hydraulic --cycle sync`` with the controller SIGSTOPped once its loop runs.
+def _stalled_run(tmp_path: Path, producer: str) -> tuple[RunOutcome, Counter, float]:
+    """``rig run hydraulic --cycle sync`` with the controller SIGSTOPped for ``STALL_S`` once its loop runs.
 
-    Returns the outcome and the frames counted on the bus (by the server) while it was stopped.
+    Returns the outcome, the frames per ID the recording holds from within the stall, and the
+    stall's length.  Nothing asks the bus server anything while the controller is stopped: on a
+    loaded machine its low-priority answers could take longer than the run has left, and the
+    conductor ends a controller that outlives the run.
     """
     settings = RigSettings(device="hydraulic", law="bc-td", scenario="test2", duration_s=4.0, seed=0,
                            watchdog_ms=WATCHDOG_MS, path=tmp_path / f"stall-{producer}.mcap",
@@ -196,32 +205,29 @@ def _stalled_run(tmp_path: Path, producer: str) -> tuple[RunOutcome, dict, dict]
     runner = threading.Thread(target=lambda: box.setdefault("outcome", rig.run()), daemon=True)
     runner.start()
 
-    def per_id(frame_id: int) -> int:
+    def sensor_frames() -> int:
         # the server answers at low priority: a loaded machine's may miss one call's 1 s timeout
         stats = wait_for(lambda: bus_stats(channel), f"the bus statistics of {channel!r}", 60.0)
-        return stats["per_id"].get(f"0x{frame_id:03X}", 0)
+        return stats["per_id"].get("0x181", 0)
 
     def controller():
         return next((c for c in rig.children if c.name == "controller" and c.proc is not None), None)
     ctl = wait_for(controller, "the controller process", 60.0)
     # the loop runs in the SYNC cycle: the board's TPDO1 (0x181) only comes once it is
     # configured by SDO and started
-    wait_for(lambda: per_id(0x181) >= 500, "500 sensor frames", 60.0, watch=[ctl])
+    wait_for(lambda: sensor_frames() >= 500, "500 sensor frames", 60.0, watch=[ctl])
     os.kill(ctl.pid, signal.SIGSTOP)
+    stopped = time.time()  # epoch, as the recording's timestamps
     try:
-        before = {i: per_id(i) for i in (0x080, 0x181, 0x201)}
-        if producer == "node":  # the cycle goes on without the controller: wait for it to show
-            wait_for(lambda: per_id(0x181) >= before[0x181] + STALL_PERIODS
-                     and per_id(0x080) >= before[0x080] + STALL_PERIODS,
-                     f"{STALL_PERIODS} SYNCs and sensor frames while the controller is stopped", 60.0)
-        else:  # nothing to wait for: the stall is this long by construction
-            threading.Event().wait(STALL_PERIODS / 1000)
-        during = {i: per_id(i) - before[i] for i in before}
+        threading.Event().wait(STALL_S)  # the stall is this long by construction
     finally:
+        resumed = time.time()
         os.kill(ctl.pid, signal.SIGCONT)
     runner.join(120)
     assert not runner.is_alive(), "rig run did not end"
-    return box["outcome"], during, before
+    during = Counter(m.arbitration_id for m in read_frames(settings.path)
+                     if stopped + STAMP_MARGIN_S < m.timestamp < resumed)
+    return box["outcome"], during, resumed - stopped
 
 
 @pytest.mark.realtime
@@ -229,12 +235,14 @@ def test_sync_goes_on_while_the_controller_is_stopped(tmp_path: Path) -> None:
     outcome, during, _ = _stalled_run(tmp_path, "node")
     assert outcome.ok, outcome.problems
     dev, producer = outcome.reports["device"], outcome.reports["sync"]
-    # a stopped process sends nothing: the commands counted are those sent before the stop that
-    # the server (reading its copy in batches) counted after it, a few at most
-    assert during[0x201] < during[0x181] // 2, during
-    # the board kept its cycle: a SYNC cycle with no command holds the last one, counted as a
-    # deadline miss; the stall was STALL_PERIODS of them at least (the server's count lags, so half)
-    assert dev["cycle"] == "sync" and dev["counters"]["deadline_misses"] >= STALL_PERIODS // 2
+    # a stopped process sends nothing, and the cycle went on without it: the producer and the
+    # board are SCHED_FIFO loops, so a tenth of the stall's periods is a bound that a host stall of
+    # tens of ms (seen on this machine) still leaves far above
+    assert during[0x201] == 0 and during[0x080] >= STALL_S * 1000 / 10, during
+    assert during[0x181] >= during[0x080] - 2, during  # a TPDO per SYNC, the stall's edges aside
+    # a SYNC cycle with no command holds the last one, counted as a deadline miss (the first SYNC
+    # of the stall may still apply the last command sent before it)
+    assert dev["cycle"] == "sync" and dev["counters"]["deadline_misses"] >= during[0x080] - 1
     assert dev["counters"]["watchdog_trips"] == 0 and not dev["final_state"]["FailSafe"]
     assert producer["syncs_sent"] >= dev["sync"]["syncs"] > 0 and producer["foreign_syncs"] == 0
     assert outcome.reports["controller"]["sync_producer"] is False
@@ -245,12 +253,12 @@ def test_sync_goes_on_while_the_controller_is_stopped(tmp_path: Path) -> None:
 
 @pytest.mark.realtime
 def test_sync_stops_with_a_stopped_controller_that_produces_it(tmp_path: Path) -> None:
-    outcome, during, _ = _stalled_run(tmp_path, "controller")
+    outcome, during, stall = _stalled_run(tmp_path, "controller")
     assert outcome.ok, outcome.problems  # the stall is below the watchdog
     dev = outcome.reports["device"]
     assert "sync" not in outcome.reports and outcome.reports["controller"]["sync_producer"] is True
-    # no SYNC from a stopped producer (those counted were sent before the stop): the board
-    # saw one interval as long as the stall, less what the server's batched count lagged
-    assert during[0x080] < STALL_PERIODS // 2, during
-    assert dev["sync"]["deviation_max_us"] >= STALL_PERIODS * 1000 / 2
+    # no SYNC from a stopped producer: the board saw one interval as long as the stall (half of
+    # it: the board's own clock reads each SYNC as late as the machine lets it run)
+    assert during[0x080] == 0, during
+    assert dev["sync"]["deviation_max_us"] >= stall * 1e6 / 2
     assert "the controller: sent" in format_summary(outcome)
