@@ -26,10 +26,13 @@ import threading
 import time
 from pathlib import Path
 
-import can
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from rig.lean import keep_mf4_out  # noqa: E402
+
+keep_mf4_out()  # started as the rig's own processes are (rig.lean)
+import can  # noqa: E402
 
 from mcap.writer import Writer  # noqa: E402
 

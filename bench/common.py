@@ -19,6 +19,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout
 
+from rig.lean import keep_mf4_out  # noqa: E402
+
+keep_mf4_out()  # the bench scripts and their children start as the rig's own processes (rig.lean)
 from rig.metrics import percentiles_us  # noqa: E402
 from rig.realtime.cpu import cpu_seconds  # noqa: E402,F401  (bench_rig samples with it)
 

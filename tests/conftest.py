@@ -145,6 +145,8 @@ def private_runtime_dir(tmp_path_factory: pytest.TempPathFactory) -> Iterable[Pa
 # "quit"), printing every received frame as a JSON line.
 NODE = r'''
 import json, sys, time
+from rig.lean import keep_mf4_out
+keep_mf4_out()  # started as the rig's own processes are: ~0.9 s of CPU less per node
 import can
 from rig.bus.embedded.client import EmbeddedBus
 

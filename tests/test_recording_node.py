@@ -136,8 +136,11 @@ def test_passive_timing_from_bus_timestamps(period_ns, rt_ns):
 
 
 KILL_SCRIPT = r"""
-import os, sys, threading, time, can
+import os, sys, threading, time
 sys.path.insert(0, sys.argv[2])
+from rig.lean import keep_mf4_out
+keep_mf4_out()  # started as the recorder process is
+import can
 from rig.recording import SignalDecoders
 from rig.recording.node import record
 rx = can.Bus(interface="virtual", channel="kill")
