@@ -5,7 +5,8 @@
 Device: ``Device.step() + sense()`` per tick, beside ``solve_ivp`` (Radau, rtol 1e-10)
 integrating the same plant over the same tick with the same held command, in the same
 run (ratio).  Laws: ``Controller.step`` per law, beside the 1 ms period.  CPU time
-(``time.process_time_ns``), median over several runs.  Goals: device <= 150 us per
+(``time.process_time_ns``), median over several runs.  The plant's stepper in C beside
+the same stepper in Python, interleaved.  Goals: device <= 150 us per
 tick, every law <= 100 us per step.
 """
 
@@ -24,7 +25,7 @@ from scipy.integrate import solve_ivp  # noqa: E402
 
 from controllers.hydraulic import LAWS, Controller  # noqa: E402
 from firmware_sim.hydraulic.board import Device  # noqa: E402
-from firmware_sim.hydraulic.plant import dynamics  # noqa: E402
+from firmware_sim.hydraulic.plant import HydraulicPlant, dynamics  # noqa: E402
 
 PERIOD_US = 1000.0
 
@@ -40,6 +41,15 @@ def device_us(ticks: int) -> float:
         dev.apply({"SpoolCmd": command(k)})
         dev.step()
         dev.sense()
+    return (time.process_time_ns() - t0) / 1e3 / ticks
+
+
+def plant_us(ticks: int, compiled: bool) -> float:
+    """The plant's stepper alone, in C or in Python (the same bits)."""
+    plant = HydraulicPlant(Device().params, compiled=compiled)
+    t0 = time.process_time_ns()
+    for k in range(ticks):
+        plant.step(command(k))
     return (time.process_time_ns() - t0) / 1e3 / ticks
 
 
@@ -79,6 +89,12 @@ def main(argv: list[str] | None = None) -> int:
     ivp = statistics.median(solve_ivp_us(ivp_ticks) for _ in range(runs))
     print(f"hydraulic device step+sense: {dev:8.1f} us/tick   solve_ivp (Radau 1e-10) same tick: "
           f"{ivp:9.1f} us/tick   ratio {ivp / dev:6.1f}x   goal <= 150 us: {'ok' if dev <= 150 else 'MISSED'}")
+    if HydraulicPlant(Device().params).compiled:  # interleaved runs, medians
+        c, py = zip(*((plant_us(ticks, True), plant_us(ticks, False)) for _ in range(runs)))
+        print(f"hydraulic plant step in C: {statistics.median(c):6.1f} us/tick   in Python: "
+              f"{statistics.median(py):6.1f} us/tick   ratio {statistics.median(py) / statistics.median(c):5.1f}x")
+    else:
+        print("hydraulic plant step in C: not built (the Python stepper runs)")
     worst = 0.0
     for law in LAWS:
         us = statistics.median(law_us(law, ticks) for _ in range(runs))

@@ -8,10 +8,12 @@ from dataclasses import fields, replace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
-from firmware_sim.hydraulic.params import BETA_SIM, NOMINAL, HydraulicParams
+from firmware_sim.hydraulic.params import BETA_SIM, F_LOAD_REC, FC_REC, NOMINAL, HydraulicParams
 from firmware_sim.hydraulic.plant import (HydraulicPlant, _expm2, dynamics, equilibrium_pressures,
                                            initial_state)
 
@@ -171,3 +173,55 @@ def test_stepper_rejects_bad_settings() -> None:
         HydraulicPlant(NOMINAL, substeps=0)
     with pytest.raises(ValueError, match="6 values"):
         HydraulicPlant(NOMINAL).reset([0.0, 0.0])
+
+
+# -- the stepper in C gives the Python stepper's bits -----------------------------------------------
+# states anywhere a run can take them: within the stroke and at its stops, pressures within and at
+# their limits; spool commands beyond full; friction and load on
+_states = st.tuples(st.sampled_from([0.0, NOMINAL.L]) | st.floats(-1e-3, NOMINAL.L + 1e-3),
+                    st.floats(-2.0, 2.0), st.floats(NOMINAL.Pr, NOMINAL.Ps), st.floats(NOMINAL.Pr, NOMINAL.Ps),
+                    st.floats(-1.2, 1.2), st.floats(-2e3, 2e3))
+_params = st.builds(lambda fc, load, beta: replace(NOMINAL, Fc=fc, F_load=load, beta=beta),
+                    st.sampled_from([0.0, FC_REC]), st.sampled_from([0.0, F_LOAD_REC]),
+                    st.sampled_from([NOMINAL.beta, BETA_SIM]))
+
+
+def _pair(p: HydraulicParams, substeps: int = 10) -> tuple[HydraulicPlant, HydraulicPlant]:
+    c, py = HydraulicPlant(p, substeps=substeps), HydraulicPlant(p, substeps=substeps, compiled=False)
+    if not c.compiled:
+        pytest.skip("the C stepper is not built (no compiler at install)")
+    assert not py.compiled
+    return c, py
+
+
+@settings(max_examples=300, deadline=None)
+@given(p=_params, x=_states, us=st.lists(st.floats(-1.5, 1.5), min_size=1, max_size=20),
+       fd=st.floats(-50.0, 50.0))
+def test_the_c_stepper_gives_the_python_steppers_bits(p, x, us, fd) -> None:
+    c, py = _pair(p)
+    c.reset(x)
+    py.reset(x)
+    for u in us:
+        assert c.step(u, fd) == py.step(u, fd)  # exact: the same operations in the same order
+
+
+def test_the_c_comparison_can_fail() -> None:
+    # a stepper that differs in one sub-step is told apart by the same comparison
+    c, _ = _pair(NOMINAL, substeps=10)
+    _, py = _pair(NOMINAL, substeps=9)
+    x = initial_state(NOMINAL, 0.05)
+    c.reset(x)
+    py.reset(x)
+    assert c.step(0.5) != py.step(0.5)
+
+
+def test_the_c_stepper_runs_a_scripted_stroke_as_python_does() -> None:
+    c, py = _pair(NOMINAL)
+    n = round(sum(d for d, _ in SCRIPT) / DT)
+    assert [c.step(scripted(k)) for k in range(n)] == [py.step(scripted(k)) for k in range(n)]
+
+
+def test_a_zero_mass_fails_alike_in_c_and_python() -> None:
+    for plant in _pair(replace(NOMINAL, m=0.0)):
+        with pytest.raises(ZeroDivisionError):
+            plant.step(0.5)

@@ -24,7 +24,8 @@ keep evolving).
 The per-tick stepper integrates the spool exactly (it is linear and its input is held
 over the tick) and the other four states by classical RK4 with ``substeps`` sub-steps
 per tick (default 10, i.e. 1e-4 s: the hydraulic mode is ~527 rad/s at beta = 1.5e8 and
-~1,054 rad/s at 6e8, so h * w <= 0.11).  It works on Python floats only.
+~1,054 rad/s at 6e8, so h * w <= 0.11).  It works on Python floats only, or in C where
+the extension is built (the same operations in the same order: the same bits).
 """
 
 from __future__ import annotations
@@ -34,6 +35,11 @@ from functools import lru_cache
 from typing import Callable, Sequence
 
 from firmware_sim.hydraulic.params import HydraulicParams
+
+try:  # the same stepper in C (firmware_sim/hydraulic/_stepper.c), bit for bit; optional
+    from firmware_sim.hydraulic._stepper import Stepper as _CStepper
+except ImportError:
+    _CStepper = None
 
 State = tuple[float, float, float, float, float, float]
 Rates = Callable[[float, float, float, float, float, float], tuple[float, float, float, float]]
@@ -58,16 +64,19 @@ def initial_state(p: HydraulicParams, xp: float, force: float | None = None) -> 
     return (min(max(xp, 0.0), p.L), 0.0, p1, p2, 0.0, 0.0)
 
 
+def _rate_constants(p: HydraulicParams) -> tuple[float, ...]:
+    """The constants of the rates, in the order both steppers (Python and C) take them."""
+    return (p.m, p.A1, p.A2, p.b, p.Vh, p.beta, p.Ps, p.Pr, p.Ci, p.L, p.kq, p.dp_reg * p.dp_reg,
+            p.Fc, p.v_coulomb, p.F_load)
+
+
 @lru_cache(maxsize=64)
 def make_rates(p: HydraulicParams) -> Rates:
     """The rates of (xp, vp, P1, P2) given the spool position: ``rates(xp, vp, P1, P2, xv, fd)``.
 
     One closure over the parameters, shared by :func:`dynamics` and the stepper.
     """
-    m, A1, A2, b, Vh, beta = p.m, p.A1, p.A2, p.b, p.Vh, p.beta
-    Ps, Pr, Ci, L, kq = p.Ps, p.Pr, p.Ci, p.L, p.kq
-    d02 = p.dp_reg * p.dp_reg
-    Fc, vc, F_load = p.Fc, p.v_coulomb, p.F_load
+    m, A1, A2, b, Vh, beta, Ps, Pr, Ci, L, kq, d02, Fc, vc, F_load = _rate_constants(p)
     sqrt, tanh = math.sqrt, math.tanh
 
     def rates(xp: float, vp: float, P1: float, P2: float, xv: float,
@@ -126,9 +135,14 @@ def _expm2(a: tuple[float, float, float, float], h: float) -> tuple[float, float
 
 
 class HydraulicPlant:
-    """Per-tick stepper: ``step(u, fd)`` advances the state by ``dt`` with ``u`` and ``fd`` held."""
+    """Per-tick stepper: ``step(u, fd)`` advances the state by ``dt`` with ``u`` and ``fd`` held.
 
-    def __init__(self, params: HydraulicParams, dt: float = 1e-3, substeps: int = 10) -> None:
+    ``compiled``: step in C where the extension is built (the same bits; see
+    ``_stepper.c``), else in Python.  :attr:`compiled` says which one runs.
+    """
+
+    def __init__(self, params: HydraulicParams, dt: float = 1e-3, substeps: int = 10, *,
+                 compiled: bool = True) -> None:
         if substeps < 1 or dt <= 0.0:
             raise ValueError(f"hydraulic stepper needs dt > 0 and substeps >= 1, got {dt!r}, {substeps!r}")
         self.params = params
@@ -140,7 +154,14 @@ class HydraulicPlant:
         self._half = _expm2(spool, h / 2)
         self._full = _expm2(spool, h)
         self._h = h
+        self._c = (_CStepper(_rate_constants(params), (h, *self._half, *self._full), substeps)
+                   if compiled and _CStepper is not None else None)
         self.x: State = initial_state(params, params.L / 2)
+
+    @property
+    def compiled(self) -> bool:
+        """True when the C stepper runs."""
+        return self._c is not None
 
     def reset(self, x: Sequence[float]) -> None:
         """Set the state (a 6-sequence, see the module docstring)."""
@@ -150,6 +171,9 @@ class HydraulicPlant:
 
     def step(self, u: float, fd: float = 0.0) -> State:
         """Advance one tick; return the new state (also kept in ``self.x``)."""
+        if self._c is not None:
+            self.x = self._c.step(self.x, u, fd)
+            return self.x
         rates, h = self._rates, self._h
         h2, h6 = 0.5 * h, h / 6.0
         a11, a12, a21, a22 = self._half
