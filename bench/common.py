@@ -21,7 +21,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 
 from rig.lean import keep_mf4_out  # noqa: E402
 
-keep_mf4_out()  # the bench scripts and their children start as the rig's own processes (rig.lean)
+# A bench script run as a program (and its spawned children, which carry its argv) starts as the
+# rig's own processes do (rig.lean); a test that imports one for its functions keeps its MF4.
+if Path(sys.argv[0]).resolve().parent == Path(__file__).resolve().parent:
+    keep_mf4_out()
 from rig.metrics import percentiles_us  # noqa: E402
 from rig.realtime.cpu import cpu_seconds  # noqa: E402,F401  (bench_rig samples with it)
 

@@ -44,18 +44,20 @@ def env(tmp_path, monkeypatch) -> dict[str, str]:
                 PYTHONUNBUFFERED="1")
 
 
-def _fifos(channel: str) -> set[str]:
-    try:
-        return set(os.listdir(direct.fifo_dir(channel)))
-    except FileNotFoundError:
-        return set()
+def _tools(bus: EmbeddedBus) -> dict[int, Path]:
+    """pid -> FIFO of the members of ``bus``'s channel but this process and the counting server.
+
+    By the bus file's slot table: a FIFO that is merely new may be the counting server's, which
+    joins when it is ready (late on a loaded machine).
+    """
+    return {pid: direct.fifo_dir(bus.channel) / f"{tok:016x}"
+            for tok, pid, counter in bus._direct.members() if not counter and pid != os.getpid()}
 
 
-def _joined(channel: str, before: set[str], proc: subprocess.Popen, what: str) -> Path:
-    """The FIFO of the tool that joins ``channel`` (one that was not there ``before``)."""
-    new = wait_for(lambda: _fifos(channel) - before, f"{what} joining channel {channel!r}",
-                   60.0, watch=[proc])
-    return direct.fifo_dir(channel) / sorted(new)[0]
+def _joined(bus: EmbeddedBus, proc: subprocess.Popen, what: str) -> Path:
+    """The FIFO of the tool ``proc`` on ``bus``'s channel, once it has joined."""
+    return wait_for(lambda: _tools(bus).get(proc.pid), f"{what} joining channel {bus.channel!r}",
+                    60.0, watch=[proc])
 
 
 def _pending(fifo: Path) -> int:
@@ -100,11 +102,10 @@ def test_can_logger_writes_the_frames_with_epoch_timestamps(env, tmp_path, suffi
     path = tmp_path / f"x{suffix}"
     tx = EmbeddedBus("X", timing="ideal", linger=1.0)  # starts the channel's server
     try:
-        before = _fifos("X")
         proc = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "hilrig", "-c", "X",
                                  "-f", str(path)], env=env, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
-        fifo = _joined("X", before, proc, "can.logger")
+        fifo = _joined(tx, proc, "can.logger")
         t0 = time.time()
         sent = _frames()
         for m in sent:
@@ -174,14 +175,13 @@ def test_can_bridge_joins_two_hilrig_channels(env):
     tx = EmbeddedBus("A", timing="ideal", linger=1.0)
     rx = EmbeddedBus("B", timing="ideal", linger=1.0)
     try:
-        before_a, before_b = _fifos("A"), _fifos("B")
         proc = subprocess.Popen([sys.executable, "-m", "can.bridge",
                                  "--bus1-interface", "hilrig", "--bus1-channel", "A",
                                  "--bus2-interface", "hilrig", "--bus2-channel", "B"],
                                 env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True)
-        _joined("A", before_a, proc, "can.bridge")
-        _joined("B", before_b, proc, "can.bridge")
+        _joined(tx, proc, "can.bridge")
+        _joined(rx, proc, "can.bridge")
         sent = _frames()
         for m in sent:
             tx.send(m)
@@ -221,10 +221,9 @@ def _under_tmux(env: dict[str, str], tmp_path: Path, cmd: list[str], channel: st
     if shutil.which("tmux") is None:
         pytest.skip("no tmux here")
     tx = EmbeddedBus(channel, timing="ideal", linger=1.0)
-    before = _fifos(channel)
     tmux = _Tmux(tmp_path / "tmux.sock", cmd, env)
     try:
-        wait_for(lambda: _fifos(channel) - before, f"{cmd[:3]} joining the bus", 60.0)
+        wait_for(lambda: _tools(tx), f"{cmd[:3]} joining the bus", 60.0)
 
         def shown() -> bool:
             tx.send(frame)  # periodic, as a device's: a screen shows what keeps coming
@@ -232,7 +231,7 @@ def _under_tmux(env: dict[str, str], tmp_path: Path, cmd: list[str], channel: st
         wait_for(shown, f"{shows!r} on the screen of {cmd[:3]}", 60.0, poll=0.2)
         screen = tmux.screen()
         tmux.keys("q")
-        wait_for(lambda: not (_fifos(channel) - before), f"{cmd[:3]} quitting on q", 60.0)
+        wait_for(lambda: not _tools(tx), f"{cmd[:3]} quitting on q", 60.0)
         return screen
     finally:
         tmux.close()

@@ -243,11 +243,16 @@ class DirectPort:
 
     def slot_pid(self, token: int) -> int | None:
         """The pid holding ``token``'s slot (None: no such member)."""
+        return next((pid for tok, pid, _ in self.members() if tok == token), None)
+
+    def members(self) -> list[tuple[int, int, bool]]:
+        """``(token, pid, counter)`` of every member: its FIFO's name is the token in hex."""
+        out = []
         for i in range(MAX_NODES):
             state, pid, tok = SLOT.unpack_from(self._map, HEAD.size + i * SLOT.size)
-            if state != _FREE and tok == token:
-                return pid
-        return None
+            if state != _FREE:
+                out.append((tok, pid, state == _COUNTER))
+        return out
 
     def new_overruns(self) -> dict[int, int]:
         """Frames each reader (by pid) lost since the last call; freed slots count too."""
