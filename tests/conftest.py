@@ -37,6 +37,15 @@ REALTIME_MODULES = {"test_killed_controller", "test_shared_bus", "test_recorder_
 SLOW_MODULES = {"test_reproduce"}
 
 
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    """``-n auto``: a worker per core and one more.
+
+    The real-time tests spend most of their wall time waiting on the clock (their processes, at
+    SCHED_FIFO, run above the workers): with a worker per core only, a core idles meanwhile.
+    """
+    return len(os.sched_getaffinity(0)) + 1
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
         module = item.path.stem

@@ -48,9 +48,16 @@ def test_plots_are_written(reproduced, tmp_path):
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 10_000
 
 
-@pytest.mark.slow
-def test_cli_prints_the_table_and_checks(tmp_path, capsys):
-    # the shortest reproduction: the command's table and verdicts are the subject, not the paper
+@pytest.mark.parametrize("reproduced", ["electrostatic"], indirect=True)
+def test_cli_prints_the_table_and_checks(reproduced, tmp_path, capsys, monkeypatch):
+    # the command's table and verdicts are the subject, not the paper: it prints the runs the
+    # fixture made (the cases it asks for checked against them) instead of making them again
+    device, mod, results = reproduced
+
+    def run_cases(asked: str, cases, progress=None):
+        assert asked == device and [c.label for c in cases] == list(results)
+        return results
+    monkeypatch.setattr("rig.sim.reproduce.run_cases", run_cases)
     assert main(["reproduce", "electrostatic", "--out", str(tmp_path), "--no-plots"]) == 0
     out = capsys.readouterr().out
     assert "Electrostatic actuator, 100 tau per task" in out
