@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import os
 import signal
+import time
 from pathlib import Path
+
+import pytest
 
 from conftest import bus_stats, wait_bus, wait_for, wait_frames
 from rig.realtime.processes import Child, rig_argv
@@ -27,14 +30,24 @@ WATCHDOG_MS = 20  # the rig's default
 LATE_MS = 50.0
 
 
-def test_kill_9_controller_device_fail_safe(tmp_path, monkeypatch):
-    monkeypatch.setenv("PYTHONPATH", str(ROOT))
-    chan = ["--channel", f"kill{os.getpid()}"]
-    path = tmp_path / "killed.mcap"
+# A host stall longer than the watchdog trips it before the kill (seen under load: the board is
+# then fail-safe already, and the kill changes nothing it could report); such a run is started
+# again, judged on its recording, and only a rig that never gets past it fails.
+ATTEMPTS = 3
+
+
+def _killed_run(tmp_path: Path, attempt: int) -> tuple[Path, float, bool]:
+    """A rig on a channel of its own, its controller killed once 1000 commands went out.
+
+    Returns the recording, the epoch time of the kill, and whether the watchdog EMCY was seen on
+    the bus after it.
+    """
+    chan = ["--channel", f"kill{os.getpid()}x{attempt}"]
+    path = tmp_path / f"killed-{attempt}.mcap"
     kids: list[Child] = []
 
     def start(name: str, *args: str) -> Child:
-        child = Child(name, rig_argv(*args), tmp_path / f"{name}.log")
+        child = Child(name, rig_argv(*args), tmp_path / f"{name}-{attempt}.log")
         kids.append(child)
         return child.start()
 
@@ -52,9 +65,15 @@ def test_kill_9_controller_device_fail_safe(tmp_path, monkeypatch):
         wait_frames(chan[1], proto.command.frame_id, 1000, "command", watch=[device, controller])
         emcy_before = _count(chan[1], proto.emcy.frame_id)
         os.kill(controller.pid, signal.SIGKILL)
+        killed = time.time()
         controller.wait(5)
         # the EMCY, then two status frames after it (10 Hz) to show the fail-safe state
-        wait_frames(chan[1], proto.emcy.frame_id, emcy_before + 1, "EMCY", watch=[device])
+        try:
+            wait_frames(chan[1], proto.emcy.frame_id, emcy_before + 1, "EMCY", watch=[device])
+        except AssertionError:
+            if not device.alive():
+                raise
+            return path, killed, False  # the recording says whether the board had tripped before
         status_now = _count(chan[1], proto.status.frame_id)
         wait_frames(chan[1], proto.status.frame_id, status_now + 2, "status", watch=[device])
         assert device.alive(), device.tail()  # the device survives its controller
@@ -63,10 +82,28 @@ def test_kill_9_controller_device_fail_safe(tmp_path, monkeypatch):
     finally:
         for child in reversed(kids):
             child.stop()
-    frames = list(read_messages(path, truncation=Truncation.STOP))
+    return path, killed, True
+
+
+def test_kill_9_controller_device_fail_safe(tmp_path, monkeypatch):
+    monkeypatch.setenv("PYTHONPATH", str(ROOT))
+    proto = load_protocol("hydraulic")
+    tripped_early = []
+    for attempt in range(ATTEMPTS):
+        path, killed, seen = _killed_run(tmp_path, attempt)
+        frames = list(read_messages(path, truncation=Truncation.STOP))
+        emcy = [m for m in frames if m.arbitration_id == proto.emcy.frame_id
+                and int(proto.emcy.decode(bytes(m.data))["FaultCode"]) == FaultCode.WATCHDOG]
+        if any(m.timestamp < killed for m in emcy):
+            tripped_early.append(f"attempt {attempt}: watchdog EMCY at {min(m.timestamp for m in emcy) - killed:+.3f} s "
+                                 "from the kill")
+            continue
+        assert seen, "no watchdog EMCY on the bus after the kill"
+        break
+    else:
+        pytest.fail(f"the watchdog tripped before the kill in all {ATTEMPTS} runs: {tripped_early}")
+    print("runs started again after a trip before the kill:", tripped_early or "none")
     commands = [m for m in frames if m.arbitration_id == proto.command.frame_id]
-    emcy = [m for m in frames if m.arbitration_id == proto.emcy.frame_id
-            and int(proto.emcy.decode(bytes(m.data))["FaultCode"]) == FaultCode.WATCHDOG]
     assert len(commands) > 500, "the controller ran before it was killed"
     emcy = [m for m in emcy if m.timestamp > commands[-1].timestamp]
     assert emcy, "the recording shows the watchdog EMCY after the last command"
