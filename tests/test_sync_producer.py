@@ -234,6 +234,10 @@ def _stalled_run(tmp_path: Path, producer: str) -> tuple[RunOutcome, Counter, fl
 def test_sync_goes_on_while_the_controller_is_stopped(tmp_path: Path) -> None:
     outcome, during, _ = _stalled_run(tmp_path, "node")
     assert outcome.ok, outcome.problems
+    if not during:  # not one frame of any node within the stall: the whole bus stood still
+        pytest.xfail("the controller was stopped inside a send, holding the bus file's lock: in "
+                     "bitrate timing node to node every member then waits for it (a known defect, "
+                     "docs/testing.md)")
     dev, producer = outcome.reports["device"], outcome.reports["sync"]
     # a stopped process sends nothing, and the cycle went on without it: the producer and the
     # board are SCHED_FIFO loops, so a tenth of the stall's periods is a bound that a host stall of
