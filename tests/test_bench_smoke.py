@@ -31,12 +31,12 @@ CASES: dict[str, tuple[tuple[str, ...], str]] = {
     "gyro": ((), r"Device\.step\(\)\+sense\(\)\s+[\d.]+"),
     "electrostatic": ((), r"device step\+sense\s+[\d.]+"),
     "clock": (("--seconds", "0.4", "--rounds", "1"), r"clock SCHED_OTHER \(wake-ups\)\s+[\d.]+\s+[\d.]+"),
-    "soak": ((), r"frames on the bus \d+, recorded \d+[\s\S]*goals: .*RSS growth"),
+    "soak": (("--seconds", "3"), r"frames on the bus \d+, recorded \d+[\s\S]*goals: .*RSS growth"),
     "rig": (("--seconds", "2", "--rounds", "1", "--devices", "hydraulic", "--timing", "ideal"),
             r"rig hydraulic\s+\d+\s+[\d.]+\s+[\d.]+\s+[\d.]+\s+0"),
     "tune": (("--budget", "10"), r"evaluations per CPU second\s+[\d.]+"),
     "campaign": (("--runs", "4", "--ticks", "500"), r"2 workers\s+[\d.]+\s+[\d.]+\s+[\d.]+%"),
-    "memory": (("--duration", "6", "--every", "2"), r"baseline: python -c 'import can, numpy'\s+[\d.]+ MB"),
+    "memory": (("--duration", "4", "--every", "1"), r"baseline: python -c 'import can, numpy'\s+[\d.]+ MB"),
     "stall": ((), r"round 0\s+20\s+\S+\s+\S+[\s\S]*goal fail-safe within watchdog \+ 1 tick"),
     "tick": (("--ticks", "100", "--rounds", "1"), r"\n  total\s+[\d.]+ us x\s*[\d.]+"),
 }
@@ -55,7 +55,7 @@ def test_every_bench_script_has_a_case() -> None:
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_quick_mode_prints_its_figures(name: str) -> None:
     extra, figure = CASES[name]
-    # bus, clock and rig: shorter still than their quick mode (one round; the table is the same)
+    # bus, clock, rig, soak, memory: shorter still than their quick mode (the table is the same)
     argv = rig_bench.command(BENCH, name, short=not extra) + list(extra)
     proc = subprocess.run(argv, capture_output=True, text=True, timeout=RUN_S * timeout_scale(),
                           env=_env(), cwd=REPO)
