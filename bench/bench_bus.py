@@ -36,11 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from rig.lean import keep_mf4_out  # noqa: E402
-
-keep_mf4_out()  # this script and its spawned children start as the rig's own processes (rig.lean)
+import common  # noqa: E402,F401  (the checkout on sys.path; started as the rig's own processes)
 import can  # noqa: E402
 
 from rig.bus.bitlen import message_bits  # noqa: E402

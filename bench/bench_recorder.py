@@ -26,13 +26,10 @@ import threading
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from rig.lean import keep_mf4_out  # noqa: E402
-
-keep_mf4_out()  # started as the rig's own processes are (rig.lean)
+import common  # noqa: F401  (the checkout on sys.path; started as the rig's own processes)
 import can  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
 
 from mcap.writer import Writer  # noqa: E402
 
