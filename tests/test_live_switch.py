@@ -74,7 +74,7 @@ def _connect(url: str):
 
 @pytest.fixture
 def viewer(tmp_path):
-    reason = missing()
+    reason = missing(window=True)
     if reason:
         pytest.skip(reason)
     read, write = os.pipe()

@@ -201,17 +201,29 @@ def test_rerun_own_mcap_import_shows_messages_not_plots(tmp_path, recordings):
     assert not any(":Scalars:" in c for c in columns), "Rerun's import now logs scalars: update README"
 
 
-@pytest.mark.screenshot
-@pytest.mark.slow
-@pytest.mark.parametrize("device", DEVICES)
-def test_the_viewer_draws_every_view(tmp_path, recordings, device):
-    """The real viewer, in software under Xvfb: every view of the device tab and of the
-    internals tab has data in the shown range and is drawn with something on it."""
-    from rig.viewing.screenshot import blank_views, ink, missing, render
+SHOT = (1200, 750)  # smaller than rig view's default window: less software rendering, every view legible
+
+
+@pytest.fixture(scope="module")
+def viewer():
+    """One headless viewer for every screenshot of the module: it starts once."""
+    from rig.viewing.screenshot import HeadlessViewer, missing
 
     reason = missing()
     if reason:
         pytest.skip(reason)
+    with HeadlessViewer(SHOT) as v:
+        yield v
+
+
+@pytest.mark.screenshot
+@pytest.mark.slow
+@pytest.mark.parametrize("device", DEVICES)
+def test_the_viewer_draws_every_view(tmp_path, recordings, viewer, device):
+    """The real viewer, drawn in software: every view of the device tab and of the internals
+    tab has data in the shown range and is drawn with something on it."""
+    from rig.viewing.screenshot import blank_views, ink
+
     pytest.importorskip("datafusion", reason="Rerun's dataframe API needs datafusion (rerun-sdk[catalog])")
     mcap = recordings[device]
     for tab in (device, f"{device} internals"):
@@ -220,6 +232,53 @@ def test_the_viewer_draws_every_view(tmp_path, recordings, device):
         bp, span = _blueprint_of(rrd, [mcap], active=tab)
         rows = _view_rows(rrd, bp, span)
         assert not [v for v, n in rows.items() if n == 0], rows
-        # a smaller window than rig view's default: 40 % less software rendering, every view still legible
-        png = render(rrd, tmp_path / f"{tab}.png", size=(1200, 750))
-        assert not blank_views(png, bp), ink(png, bp)
+        png = viewer.screenshot(rrd, tmp_path / f"{tab}.png")
+        assert not blank_views(png, bp, SHOT), ink(png, bp, SHOT)
+
+
+@pytest.mark.screenshot
+@pytest.mark.slow
+def test_a_view_drawn_empty_is_named(tmp_path, recordings, viewer):
+    """The check that can fail: the same screenshot with one view's plot area painted over in its
+    background colour is told apart, and that view alone is named."""
+    from PIL import Image
+
+    from rig.viewing.screenshot import blank_views, content_box, view_regions
+
+    pytest.importorskip("datafusion", reason="Rerun's dataframe API needs datafusion (rerun-sdk[catalog])")
+    mcap = recordings["hydraulic"]
+    rrd = tmp_path / "hydraulic.rrd"
+    build_rrd(mcap, rrd, monitor=monitor_series(mcap), active="hydraulic", tooltips=False)
+    bp, _span = _blueprint_of(rrd, [mcap], active="hydraulic")
+    png = viewer.screenshot(rrd, tmp_path / "shot.png")
+    assert not blank_views(png, bp, SHOT)
+    name, kind, rect = next(v for v in view_regions(bp, SHOT) if v[1] == "TimeSeriesView")
+    img = Image.open(png).convert("RGB")
+    scale = img.width / SHOT[0]
+    box = tuple(int(round(v * scale)) for v in content_box(kind, rect))
+    img.paste(img.getpixel((box[0] + 1, box[1] + 1)), box)  # the plot's own background
+    img.save(tmp_path / "painted.png")
+    assert blank_views(tmp_path / "painted.png", bp, SHOT) == [name]
+
+
+@pytest.mark.screenshot
+@pytest.mark.slow
+def test_rig_view_screenshot_as_a_user_runs_it(tmp_path, recordings):
+    """``rig view x.mcap --screenshot x.png`` in its own process: a picture of every view, drawn."""
+    import sys
+
+    from rig.viewing.screenshot import SIZE, blank_views, ink, missing
+
+    reason = missing()
+    if reason:
+        pytest.skip(reason)
+    pytest.importorskip("datafusion", reason="Rerun's dataframe API needs datafusion (rerun-sdk[catalog])")
+    mcap, png = recordings["gyro"], tmp_path / "x.png"
+    done = subprocess.run([sys.executable, "-m", "rig.cli.main", "view", str(mcap), "--screenshot", str(png)],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert f"screenshot -> {png}" in done.stdout
+    rrd = tmp_path / "gyro.rrd"  # the same layout, to know where each view is
+    build_rrd(mcap, rrd, monitor=monitor_series(mcap), tooltips=False)
+    bp, _span = _blueprint_of(rrd, [mcap])
+    assert not blank_views(png, bp, SIZE), ink(png, bp, SIZE)

@@ -1,8 +1,8 @@
 """Regenerate the README's screenshots of ``rig view``: ``python docs/images/regenerate.py``.
 
 Records a 4 s ``rig run`` of each device with its paper's law and one of the
-hydraulic board under ``pi``, then renders with the real Rerun viewer under
-Xvfb (software Vulkan; apt packages xvfb and mesa-vulkan-drivers):
+hydraulic board under ``pi``, then renders with the real Rerun viewer, headless
+(software Vulkan; apt package mesa-vulkan-drivers):
 ``view-<device>.png`` per device, ``view-hydraulic-internals.png`` and
 ``view-compare.png`` (``rig view a.mcap b.mcap``: the paper's law vs PI).
 """
@@ -35,7 +35,7 @@ def record(tmp: Path, device: str, *extra: str) -> Path:
 
 def shot(png: Path, *args: str) -> None:
     subprocess.run(["rig", "view", *args, "--screenshot", str(png)], check=True)
-    with Image.open(png) as img:  # the viewer draws at 2x under Xvfb: store the window's size
+    with Image.open(png) as img:  # the window's size, whatever the display's pixel ratio
         img.convert("RGB").resize((1600, 1000), Image.LANCZOS).save(png, optimize=True)
 
 

@@ -22,8 +22,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--save", type=Path, default=None, metavar="RRD",
                    help="write this .rrd instead of opening the viewer")
     p.add_argument("--screenshot", type=Path, default=None, metavar="PNG",
-                   help="render the view with the real viewer under Xvfb (software Vulkan) to this PNG "
-                        "instead of opening it (needs xvfb-run and mesa-vulkan-drivers)")
+                   help="render the view with the real viewer, headless (software Vulkan), to this PNG "
+                        "instead of opening it (needs mesa-vulkan-drivers)")
     p.add_argument("--tab", default=None, help="the tab shown first, e.g. 'hydraulic internals'")
     p.add_argument("--gains", type=Path, default=None, metavar="FILE",
                    help="rebuild the law's internals with this gains file of `rig tune` (default: the "

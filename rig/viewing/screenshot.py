@@ -1,17 +1,24 @@
-"""Screenshots of ``.rrd`` files in the real Rerun viewer, drawn in software (Xvfb + lavapipe).
+"""Screenshots of ``.rrd`` files in the real Rerun viewer, drawn in software (lavapipe).
 
-:func:`render` runs ``rerun --renderer vulkan --window-size WxH --screenshot-to PNG``
-under ``xvfb-run``; :func:`view_regions` says where each view of a blueprint's
-shown tab lands in that window, so a test can look at each one;
-:func:`blank_views` names the views whose plot area is all background.
+:class:`HeadlessViewer` runs one ``rerun --headless`` (the viewer without an OS
+window, on a loopback port) and takes screenshots through Rerun's viewer-control
+API, as many as asked, so the viewer starts once; :func:`render` is one
+screenshot.  :func:`view_regions` says where each view of a blueprint's shown tab
+lands in that window, so a test can look at each one; :func:`blank_views` names
+the views whose plot area is all background.
 """
 
 from __future__ import annotations
 
+import contextlib
 import glob
 import os
+import signal
 import shutil
+import socket
 import subprocess
+import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -23,11 +30,15 @@ SIZE = (1600, 1000)  # logical pixels of the viewer window
 # collapsed time panel, measured on the 0.46 viewer at SIZE
 VIEWPORT_TOP, VIEWPORT_BOTTOM = 67, 27
 _TITLE, _LEFT_AXIS, _BOTTOM_AXIS, _MARGIN = 30, 45, 22, 8  # a view's chrome around its content
+TIMELINE = "time"  # the view's time since the run's first frame (rig.viewing.view)
 
 
-def missing() -> str | None:
-    """Why screenshots cannot be taken here (``None``: they can)."""
-    for exe in ("xvfb-run", "Xvfb", "rerun"):
+def missing(window: bool = False) -> str | None:
+    """Why screenshots cannot be taken here (``None``: they can).
+
+    ``window``: of a viewer in a window of its own X server (Xvfb), not headless.
+    """
+    for exe in ("Xvfb", "rerun") if window else ("rerun",):
         if shutil.which(exe) is None:
             return f"`{exe}` not on PATH (apt-get install xvfb; pip install rerun-sdk)"
     if not glob.glob("/usr/share/vulkan/icd.d/lvp_icd*.json"):
@@ -35,30 +46,147 @@ def missing() -> str | None:
     return None
 
 
-def render(rrd: str | os.PathLike, png: str | os.PathLike, *, size: tuple[int, int] = SIZE,
-           timeout: float = 600.0) -> Path:
-    """Open ``rrd`` in the viewer under Xvfb and save what it shows to ``png``.
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
-    ``timeout``: software rendering of a few 100,000 points takes about a
-    minute on a loaded 2-core machine; the bound only stops a hung viewer.
+
+class HeadlessViewer:
+    """One Rerun viewer without a window, for several screenshots; a context manager.
+
+    ``size``: the window in logical pixels.  ``timeout``: how long the viewer may
+    take to answer and to settle one screenshot; software rendering on a loaded
+    2-core machine takes seconds, the bound only stops a hung viewer.  The
+    viewer's settings and saved layouts live in a directory of its own, so none
+    of the user's change what it draws.
     """
-    reason = missing()
-    if reason:
-        raise RecordingError(f"cannot take screenshots: {reason}")
-    png = Path(png)
-    png.unlink(missing_ok=True)
-    w, h = size
-    cmd = ["xvfb-run", "-a", "-s", f"-screen 0 {w}x{h}x24", shutil.which("rerun"), "--renderer", "vulkan",
-           # a viewer of its own on loopback: with the default port taken, rerun hands the file to
-           # the viewer already there and exits
-           "--bind", "127.0.0.1", "--port", "auto",
-           "--window-size", f"{w}x{h}", "--screenshot-to", os.fspath(png), os.fspath(rrd)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout,
-                          env={**os.environ, "RERUN_ANALYTICS": "0"})
-    if not png.exists():
-        raise RecordingError(f"the viewer wrote no screenshot (exit {proc.returncode}): "
-                             f"{(proc.stderr or proc.stdout)[-2000:]}")
-    return png
+
+    def __init__(self, size: tuple[int, int] = SIZE, *, timeout: float = 120.0) -> None:
+        self.size, self.timeout = size, timeout
+        self._proc: subprocess.Popen | None = None
+        self._home: tempfile.TemporaryDirectory | None = None
+        self._client = None
+        self._shown: set[str] = set()  # the recording IDs this viewer has shown
+
+    def __enter__(self) -> HeadlessViewer:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def start(self) -> None:
+        """Start the viewer and wait until it answers."""
+        reason = missing()
+        if reason:
+            raise RecordingError(f"cannot take screenshots: {reason}")
+        import rerun as rr
+
+        from rig.viewing.live import viewer_url
+
+        self._home = tempfile.TemporaryDirectory(prefix="hilrig-viewer-")
+        home = Path(self._home.name)
+        env = {**os.environ, "RERUN_ANALYTICS": "0",
+               **{k: str(home / k.lower()) for k in ("XDG_DATA_HOME", "XDG_CONFIG_HOME", "XDG_CACHE_HOME")}}
+        w, h = self.size
+        port = _free_port()
+        self._log = home / "viewer.log"
+        self._proc = subprocess.Popen(
+            [shutil.which("rerun"), "--headless", "--renderer", "vulkan", "--bind", "127.0.0.1",
+             "--port", str(port), "--window-size", f"{w}x{h}", "--hide-welcome-screen"],
+            env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+            stderr=open(self._log, "wb"), start_new_session=True)
+        url = viewer_url(port)
+        deadline = time.monotonic() + self.timeout
+        while True:
+            try:
+                client = rr.Viewer.connect(url)  # connects at once: fails until the viewer listens
+                client.get_state()
+                break
+            except Exception:  # not answering yet
+                if self._proc.poll() is not None:
+                    raise RecordingError(f"the viewer exited ({self._proc.returncode}): {self._tail()}")
+                if time.monotonic() > deadline:
+                    self.close()
+                    raise RecordingError(f"the viewer did not answer within {self.timeout:g} s")
+                time.sleep(0.1)
+        # its start-up notices (software rasterizer, headless) would cover a corner of the view;
+        # saved in the viewer's own directory above, not the user's
+        client.set_settings({"show_notification_toasts": False})
+        self._client = client
+
+    def _tail(self) -> str:
+        try:
+            return self._log.read_text(errors="replace")[-2000:]
+        except OSError:
+            return ""
+
+    def screenshot(self, rrd: str | os.PathLike, png: str | os.PathLike) -> Path:
+        """Show ``rrd`` alone, paused at its end, and save what the viewer draws to ``png``.
+
+        Drawn means settled: the viewer fits a plot's axes to its data a frame
+        after the data arrives, and a start-up notice fades over seconds, so
+        frames are taken until two in a row are the same.
+        """
+        if self._client is None:
+            raise RecordingError("the viewer is not running (start() it first)")
+        png = Path(png)
+        png.unlink(missing_ok=True)
+        if self._shown:
+            self._client.close("all")
+        opened = self._client.open(os.fspath(rrd))
+        if opened.store_ids and opened.store_ids[0] in self._shown:
+            # a recording ID shown before: the viewer merges the new file into what it keeps of
+            # that ID (its events twice, the first file's layout), so a new viewer shows it
+            self.close()
+            self.start()
+            opened = self._client.open(os.fspath(rrd))
+        if not opened.store_ids:
+            raise RecordingError(f"the viewer opened nothing of {rrd}: {self._tail()}")
+        client, store = self._client, opened.store_ids[0]
+        self._shown.add(store)
+        state = client.get_state()
+        rec = next((r for r in state.recordings if r.store_id == store), None)
+        line = None if rec is None else next((t for t in rec.timelines if t.name == TIMELINE), None)
+        if line is not None:  # the whole run: the cursor at its end, not playing
+            client.set_time(TIMELINE, duration=np.timedelta64(line.end, "ns"), play_state="paused",
+                            recording=store)
+        deadline = time.monotonic() + self.timeout
+        last = client.take_screenshot()  # each call waits for a newly painted frame
+        while True:
+            image = client.take_screenshot()
+            if image == last:
+                break
+            if time.monotonic() > deadline:
+                raise RecordingError(f"the view of {rrd} did not settle within {self.timeout:g} s")
+            last = image
+        png.write_bytes(image)
+        return png
+
+    def close(self) -> None:
+        """Stop the viewer (only the process this object started) and remove its directory."""
+        proc, self._proc, self._client = self._proc, None, None
+        self._shown = set()
+        if proc is not None:  # its session: `rerun` may be a launcher whose child is the viewer
+            for sig in (signal.SIGTERM, signal.SIGKILL):
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(proc.pid, sig)
+                try:
+                    proc.wait(15)
+                    break
+                except subprocess.TimeoutExpired:
+                    continue
+        if self._home is not None:
+            self._home.cleanup()
+            self._home = None
+
+
+def render(rrd: str | os.PathLike, png: str | os.PathLike, *, size: tuple[int, int] = SIZE,
+           timeout: float = 120.0) -> Path:
+    """Open ``rrd`` in a headless viewer and save what it shows to ``png`` (one screenshot)."""
+    with HeadlessViewer(size, timeout=timeout) as viewer:
+        return viewer.screenshot(rrd, png)
 
 
 def _split(rect: tuple[float, float, float, float], n: int, shares, horizontal: bool):
