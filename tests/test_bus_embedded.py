@@ -103,8 +103,11 @@ def test_bus_load_at_a_known_offered_load(per_frame_path, nodes, timing):
     assert st["frames"] == 600 and st["per_id"] == {"0x181": 600}
     assert st["busy_s"] == pytest.approx(600 * bits / 1e6, rel=1e-9)
     # the window ends at the stats call: one that comes late (a loaded machine, a server in idle
-    # time) holds fewer of the frames, never more; busy_s above is the exact figure
-    assert 0.5 * offered <= st["load_window"] <= 1.05 * offered
+    # time) holds fewer of the frames; a sender that catches up after a stall puts more of them
+    # into the window, but never more than all 600 (1.2x the offered load over 1 s); busy_s
+    # above is the exact figure
+    assert 0.5 * offered <= st["load_window"] <= st["busy_s"] / st["window_s"] * (1 + 1e-9)
+    assert st["busy_s"] / st["window_s"] == pytest.approx(1.2 * offered, rel=1e-9)  # the 1 s window
     assert st["errors"] == {"invalid_frames": 0, "protocol_errors": 0, "rx_overruns": 0}
 
 
