@@ -20,10 +20,22 @@ DEVICES = (pytest.param("hydraulic", marks=pytest.mark.slow), pytest.param("gyro
            "electrostatic")
 
 
+@pytest.fixture(scope="module")
+def _made() -> dict:
+    """The runs made so far in this module, by device: the indirect parametrization below meets
+    a device's fixture twice (pytest orders by parameter), and its runs are made once."""
+    made: dict = {}
+    yield made
+    made.clear()
+
+
 @pytest.fixture(scope="module", params=DEVICES)
-def reproduced(request):
-    mod = module(request.param)
-    return request.param, mod, run_cases(request.param, mod.CASES)
+def reproduced(request, _made):
+    device = request.param
+    if device not in _made:
+        mod = module(device)
+        _made[device] = (device, mod, run_cases(device, mod.CASES))
+    return _made[device]
 
 
 def test_every_claim_comes_out_as_documented(reproduced):
