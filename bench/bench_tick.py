@@ -44,7 +44,8 @@ from typing import Sequence
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import common  # noqa: E402  (the per-part timer; puts this checkout on sys.path)
+import common  # noqa: E402  (the per-part timer; puts the checkout whose code runs on sys.path)
+import rig  # noqa: E402
 
 PARTS = ("plant", "sensing", "plausibility", "encode", "decode", "e2e", "firmware", "message",
          "node", "law", "indices", "bus send", "bus recv", "rest")
@@ -269,9 +270,9 @@ def print_table(summ: dict[str, dict[str, float]]) -> None:
 
 
 def _child(tree: Path, args: argparse.Namespace) -> dict[str, list[dict]]:
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--tree", str(tree), "--rounds", "1",
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--rounds", "1",
            "--ticks", str(args.ticks), "--devices", ",".join(args.devices), "--json"]
-    env = dict(os.environ, PYTHONPATH=str(tree))
+    env = dict(os.environ, PYTHONPATH=str(tree), **{common.CODE_ENV: str(tree)})
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, check=True)
     lines = proc.stdout.splitlines()
     for line in lines[:-1]:
@@ -305,7 +306,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--devices", type=lambda s: s.split(","), default=list(DEVICES))
     ap.add_argument("--short", action="store_true", help="the quick mode: 300 ticks, 2 rounds")
     ap.add_argument("--compare", metavar="TREE", help="another checkout, run alternating with this one")
-    ap.add_argument("--tree", type=Path, default=ROOT, help=argparse.SUPPRESS)
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     quick = (300, 2) if args.short else (3000, 5)
@@ -314,9 +314,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.compare:
         compare(args)
         return 0
-    sys.path.insert(0, str(args.tree))  # run from a checkout (--tree: another one's code)
+    code = Path(rig.__file__).resolve().parents[1]  # the checkout whose code runs (common.CODE_ENV)
     print(f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())} on {os.cpu_count()} CPUs; "
-          f"{args.ticks} ticks x {args.rounds} rounds per device; code from {args.tree}", flush=True)
+          f"{args.ticks} ticks x {args.rounds} rounds per device; code from {code}", flush=True)
     rows = run_rounds(args.devices, args.ticks, args.rounds)
     if args.json:
         print(json.dumps(rows))

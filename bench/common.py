@@ -17,7 +17,10 @@ from typing import Callable, Iterable, Mapping, Sequence, TypeVar
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout
+# run from a checkout: this one, or the one $HILRIG_BENCH_CODE names (bench_tick --compare runs its
+# own script on another checkout's code); before anything of the rig is imported
+CODE_ENV = "HILRIG_BENCH_CODE"
+sys.path.insert(0, os.environ.get(CODE_ENV) or str(Path(__file__).resolve().parents[1]))
 
 from rig.lean import keep_mf4_out  # noqa: E402
 

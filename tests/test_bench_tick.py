@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -47,7 +48,14 @@ def test_quick_mode_prints_every_part_of_every_device() -> None:
     assert re.search(r"^  baseline\s+[\d.]+ us", out, re.M), out
 
 
-def test_compare_runs_the_other_tree_alternating() -> None:
-    out = _run("--compare", str(REPO), "--ticks", "100", "--rounds", "2", "--devices", "gyro")
-    assert out.count(f"[{REPO.name}] round 0 gyro") == 4, out  # 2 rounds x 2 trees, one process each
+def test_compare_runs_the_other_tree_alternating(tmp_path) -> None:
+    other = tmp_path / "other"  # another checkout: a copy of this one's packages
+    for pkg in ("rig", "firmware_sim", "controllers"):
+        shutil.copytree(REPO / pkg, other / pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    out = _run("--compare", str(other), "--ticks", "100", "--rounds", "2", "--devices", "gyro")
+    assert out.count(f"[{REPO.name}] round 0 gyro") == 2, out  # 2 rounds x 2 trees, one process each
+    assert out.count("[other] round 0 gyro") == 2, out
+    # each child runs its own tree's code, not the script's (the check that can fail: it did not)
+    assert out.count("[other] load average") == 2 and f"code from {other}\n" in out, out
+    assert f"[{REPO.name}] " in out and f"code from {REPO}\n" in out, out
     assert re.search(r"gyro\s+plant [\d.]+->[\d.]+ .* total [\d.]+->[\d.]+", out), out

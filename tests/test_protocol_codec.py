@@ -167,3 +167,92 @@ def test_encode_flagged_reports_this_call() -> None:
     assert codec.saturated == {"ForceX": 1, "ForceY": 1}
     codec.reset_saturations()
     assert codec.saturations == 0 and not codec.saturated
+
+
+# -- the common case in C (rig/protocol/_codec.c) against the Python codec, the reference --------
+
+def _twins(device: str, name: str):
+    """The same message compiled with its common case in C and all in Python."""
+    from rig.protocol.codec import Codec
+
+    proto = compile_protocol(device)
+    message = proto.database.get_message_by_name(name)
+    fid = proto.by_name(name).frame_id
+    c, py = Codec(message, fid), Codec(message, fid, compiled=False)
+    if not c.compiled:
+        pytest.skip("rig.protocol._codec is not built here (no C compiler at install)")
+    assert not py.compiled
+    return c, py, message
+
+
+def _outcome(f, *args):
+    """What a call gives: its value, or its exception's type and text."""
+    try:
+        return f(*args)
+    except Exception as exc:  # noqa: BLE001 - the exception is what is compared
+        return type(exc), str(exc)
+
+
+def _wild_values(message) -> st.SearchStrategy[dict]:
+    """Values a caller may pass: in and beyond each range, ints, bools, NaN, infinities, None,
+    strings, unknown keys, missing keys."""
+    number = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-2**70, 2**70),
+                       st.booleans(), st.none(), st.just("0.5"))
+    names = [s.name for s in message.signals]
+    in_range = {s.name: st.floats(s.minimum, s.maximum) for s in message.signals}
+    known = st.fixed_dictionaries({}, optional={n: st.one_of(in_range[n], number) for n in names})
+    return st.one_of(known, st.builds(lambda d, k, v: {**d, k: v}, known, st.sampled_from(["Nope", 7]),
+                                      number))
+
+
+@pytest.mark.parametrize("device,name", CODECS)
+def test_c_codec_gives_the_python_codecs_bytes_errors_and_counts(device: str, name: str) -> None:
+    c, py, message = _twins(device, name)
+    counters = st.one_of(st.none(), st.integers(-2**65, 2**65), st.booleans(), st.just(3.0))
+
+    @settings(max_examples=300, deadline=None)
+    @given(_wild_values(message), counters)
+    def check(values: dict, counter) -> None:
+        assert _outcome(c.encode, values, counter) == _outcome(py.encode, values, counter)
+        assert (c.saturations, dict(c.saturated)) == (py.saturations, dict(py.saturated))
+
+    check()
+
+
+@pytest.mark.parametrize("device,name", CODECS)
+def test_c_codec_decodes_any_payload_as_the_python_one(device: str, name: str) -> None:
+    c, py, _message = _twins(device, name)
+
+    @settings(max_examples=200, deadline=None)
+    @given(st.binary(min_size=0, max_size=9), st.booleans())
+    def check(data: bytes, as_bytearray: bool) -> None:
+        payload = bytearray(data) if as_bytearray else data
+        got, want = _outcome(c.decode, payload), _outcome(py.decode, payload)
+        assert got == want
+        if isinstance(want, dict):  # the same types too: a raw signal stays an int
+            assert [type(v) for v in got.values()] == [type(v) for v in want.values()]
+
+    check()
+
+
+def test_a_c_layout_one_bit_off_is_told_apart() -> None:
+    """The comparison can fail: the sensor frame's layout with one signal a bit higher."""
+    from rig.protocol import _codec, e2e
+
+    c, py, message = _twins("hydraulic", "HYD_Sensors")
+    sig = next(s for s in message.signals if s.name not in ("CRC", "Counter"))
+    lo, hi = py.ranges[sig.name]
+    rows = [(s.name, s.start + (s.name == sig.name), (1 << s.length) - 1, float(s.conversion.scale),
+             float(s.conversion.offset), *map(float, py.ranges[s.name]), 0.0)
+            for s in message.signals if s.name not in ("CRC", "Counter")]
+    table, state, xorout = e2e.crc_parameters(py.frame_id)
+    off = _codec.Layout(py.length, rows, [], frozenset(py.signal_names), "Counter", e2e.COUNTER_MODULUS,
+                        table, state, xorout)
+    values = {sig.name: lo + 0.3 * (hi - lo)}
+    assert c.encode(values, 1) == py.encode(values, 1)
+    assert off.encode(values, 1) != py.encode(values, 1)
+
+
+def test_every_board_frame_is_compiled_where_the_extension_is_built() -> None:
+    pytest.importorskip("rig.protocol._codec", reason="not built here (no C compiler at install)")
+    assert all(c.compiled for dev in DEVICES for c in compile_protocol(dev).codecs)

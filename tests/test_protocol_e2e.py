@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import struct
+
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -9,7 +11,7 @@ from hypothesis import strategies as st
 from rig.errors import FrameError
 from rig.protocol import (COUNTER_MODULUS, E2EReceiver, E2EStatus, crc8_sae_j1850, e2e_crc,
                           load_protocol, protect)
-from rig.protocol.e2e import crc_function
+from rig.protocol.e2e import crc_function, python_crc_function
 
 FID = 0x181
 
@@ -33,7 +35,8 @@ def test_crc8_check_value() -> None:
 def test_table_crc_equals_reference(frame_id: int, data: bytes) -> None:
     expected = _bitwise_crc8(bytes((frame_id & 0xFF, frame_id >> 8)) + data[1:])
     assert e2e_crc(frame_id, data) == expected
-    assert crc_function(frame_id, len(data))(data) == expected
+    assert crc_function(frame_id, len(data))(data) == expected  # in C where it is built
+    assert python_crc_function(frame_id, len(data))(data) == expected
 
 
 @pytest.mark.parametrize("device", ["hydraulic", "gyro", "electrostatic"])
@@ -164,3 +167,9 @@ def test_no_code_is_compiled_for_a_received_length() -> None:
         rx = E2EReceiver()
         for n in range(2, 65):
             assert rx.check(0x7F0 + n % 8, bytes(n)).status in set(E2EStatus)
+
+
+def test_the_crc_of_another_length_is_refused() -> None:
+    for make in (crc_function, python_crc_function):  # C: ValueError; Python: struct.error
+        with pytest.raises((ValueError, struct.error)):
+            make(FID, 6)(bytes(7))

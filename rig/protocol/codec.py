@@ -39,7 +39,8 @@ class Codec:
         saturated: values saturated so far, per signal.
     """
 
-    def __init__(self, message: Any, frame_id: int, *, strict: bool = False) -> None:
+    def __init__(self, message: Any, frame_id: int, *, strict: bool = False,
+                 compiled: bool = True) -> None:
         self.name: str = message.name
         self.frame_id = frame_id
         self.length: int = message.length
@@ -57,7 +58,8 @@ class Codec:
         self.saturated: Counter[str] = Counter()
         self.encode: Callable[..., bytes]
         self.decode: Callable[[bytes], dict[str, float]]
-        self.encode, self.decode = _build(self, message)
+        self.compiled = False  # whether the common case runs in C (``_codec.c``)
+        self.encode, self.decode = _build(self, message, compiled)
 
     def __repr__(self) -> str:
         return f"Codec({self.name}, 0x{self.frame_id:03X}, {self.length} bytes)"
@@ -135,12 +137,15 @@ def _default(sig: Any, lo: float, hi: float) -> float:
     return min(max(0, lo), hi)
 
 
-def _build(codec: Codec, message: Any) -> tuple[Callable[..., bytes], Callable[[bytes], dict]]:
+def _build(codec: Codec, message: Any,
+           compiled: bool) -> tuple[Callable[..., bytes], Callable[[bytes], dict]]:
     """``(encode, decode)`` of ``message``: plain closures over per-signal tables.
 
     Encoding saturates out-of-range values (``codec._saturate``) and fills in
     the E2E counter and CRC; decoding checks the DLC.  Rounding and scaling are
-    cantools' own, so both sides give its bits and values.
+    cantools' own, so both sides give its bits and values.  ``compiled``: the
+    same tables compiled into ``_codec.Layout`` where it is built, for the common
+    case; anything else (and every error) still goes through the closures.
     """
     fid, n, name = codec.frame_id, codec.length, codec.name
     known = frozenset(codec.signal_names)
@@ -190,4 +195,38 @@ def _build(codec: Codec, message: Any) -> tuple[Callable[..., bytes], Callable[[
             out[sname] = raw if scale is None else (raw * scale + offset if offset else raw * scale)
         return out
 
-    return encode, decode
+    layout = _layout(codec, to_raw, to_phys) if compiled else None
+    if layout is None:
+        return encode, decode
+    codec.compiled = True
+    fast_encode, fast_decode = layout.encode, layout.decode
+
+    def encode_c(values: Mapping[str, Any], counter: int | None = None) -> bytes:
+        data = fast_encode(values, counter)
+        return encode(values, counter) if data is None else data
+
+    def decode_c(data: bytes) -> dict[str, float]:
+        out = fast_decode(data)
+        return decode(data) if out is None else out
+
+    return encode_c, decode_c
+
+
+def _layout(codec: Codec, to_raw: list, to_phys: list) -> Any:
+    """The message's tables compiled in C, or None (not built, or a layout it does not take:
+    more than 8 bytes, a signal of more than 53 bits)."""
+    try:
+        from rig.protocol import _codec
+    except ImportError:
+        return None
+    table, state, xorout = e2e.crc_parameters(codec.frame_id) if codec.e2e else (None, 0, 0)
+    try:
+        return _codec.Layout(
+            codec.length,
+            [(n, start, mask, float(scale), float(offset), float(lo), float(hi), float(default))
+             for n, start, mask, scale, offset, lo, hi, default in to_raw],
+            [(n, start, mask, half, scale, offset) for n, start, mask, half, scale, offset in to_phys],
+            frozenset(codec.signal_names), E2E_SIGNALS[1] if codec.e2e else None, e2e.COUNTER_MODULUS,
+            table, state, xorout)
+    except (ValueError, OverflowError):
+        return None

@@ -18,6 +18,7 @@ is the number of frames missed before this one (only non-zero for
 from __future__ import annotations
 
 import enum
+import functools
 import struct
 from functools import lru_cache
 from typing import Callable, Mapping, NamedTuple
@@ -53,6 +54,12 @@ def crc8_sae_j1850(data: bytes, init: int = _INIT, *, final: bool = True) -> int
     return c ^ _XOROUT if final else c
 
 
+def crc_parameters(data_id: int) -> tuple[bytes, int, int]:
+    """``(table, state, xorout)`` of a byte-wise CRC of ``data_id``'s frames: ``c = state``,
+    ``c = table[c ^ b]`` for bytes 1..n-1, then ``c ^ xorout`` (the C codec's form)."""
+    return _tables()["T"], _data_id_state(data_id), _XOROUT
+
+
 def _data_id_state(data_id: int) -> int:
     if not 0 <= data_id <= 0xFFFF:
         raise ConfigError(f"E2E data ID 0x{data_id:X} does not fit in 16 bits")
@@ -68,9 +75,21 @@ def e2e_crc(data_id: int, data: bytes) -> int:
 def crc_function(data_id: int, length: int) -> Callable[[bytes], int]:
     """``f(data) -> crc`` for frames of ``length`` bytes with ``data_id`` (byte 0 skipped).
 
-    Two bytes per table step (``U``), the final xorout folded into the last
-    step's table (``UX``, or ``TX`` for an odd last byte).
+    Byte-wise in C where ``rig.protocol._codec`` is built, else :func:`python_crc_function`
+    (the reference; tests/test_protocol_e2e.py holds the two to the same CRCs).
     """
+    if length < 2:
+        raise ConfigError(f"E2E frame 0x{data_id:03X} needs at least 2 bytes, has {length}")
+    try:
+        from rig.protocol import _codec
+    except ImportError:
+        return python_crc_function(data_id, length)
+    return functools.partial(_codec.crc, *crc_parameters(data_id), length)
+
+
+def python_crc_function(data_id: int, length: int) -> Callable[[bytes], int]:
+    """:func:`crc_function` in Python: two bytes per table step (``U``), the final
+    xorout folded into the last step's table (``UX``, or ``TX`` for an odd last byte)."""
     if length < 2:
         raise ConfigError(f"E2E frame 0x{data_id:03X} needs at least 2 bytes, has {length}")
     tables = _tables()
