@@ -53,10 +53,19 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _monitor(mcap: Path, gains: Path | None):
-    """The controller's monitor series, recomputed offline from the recording with its gains."""
+    """The controller's monitor series, recomputed offline from the recording with its gains
+    (None: the law cannot be made here, e.g. a user's module not on this path; the recorded
+    frames are shown without it)."""
+    from rig.errors import ConfigError
     from rig.sim.replay import monitor_rows, rebuild
 
-    rebuilt = rebuild(mcap, gains_file=gains)
+    try:
+        rebuilt = rebuild(mcap, gains_file=gains)
+    except ConfigError as exc:
+        if gains is not None:  # a gains file asked for: its law must be made, or the user is told
+            raise
+        print(f"{mcap.name}: the controller's internals are not shown: {exc}")
+        return None
     for law, replay in rebuilt:
         # bit-identical commands: the internals shown are the recorded controller's
         print(f"{mcap.name} {replay.device}: {law.law} rebuilt with {law.gains_text()}; commands "

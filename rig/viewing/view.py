@@ -188,13 +188,18 @@ def internal_quantity(device: str, key: str) -> tuple[str, Quantity] | None:
 
 
 def error_bounds(device: str, law: str | None, scenario: str | None) -> dict[str, tuple[float, float]]:
-    """Axis suffix -> (lower, upper) bound of the tracking error in the law's units: the barrier."""
+    """Axis suffix -> (lower, upper) bound of the tracking error in the law's units: the barrier.
+
+    Only the board's own laws have one; a user's law (``module:Class``, or one given as an
+    object) draws none, and is not made here (its module need not be importable where the
+    recording is viewed).
+    """
     from rig import registry
 
-    if device != "electrostatic":
+    if device != "electrostatic" or (law is not None and law not in registry.laws(device)):
         return {}
-    barrier = registry.make_controller(device, law, scenario).law.barrier
-    return {"": (-math.sqrt(barrier.ka2), math.sqrt(barrier.kb2))}
+    barrier = getattr(registry.make_controller(device, law, scenario).law, "barrier", None)
+    return {} if barrier is None else {"": (-math.sqrt(barrier.ka2), math.sqrt(barrier.kb2))}
 
 
 @dataclass
