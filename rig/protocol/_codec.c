@@ -246,7 +246,7 @@ static PyObject *Layout_decode(Layout *s, PyObject *data) {
     if (n != s->length) Py_RETURN_NONE;
     uint64_t word = 0;
     for (Py_ssize_t i = 0; i < n; i++) word |= (uint64_t)p[i] << (8 * i);
-    PyObject *out = _PyDict_NewPresized(s->n_dec);
+    PyObject *out = PyDict_New();
     if (out == NULL) return NULL;
     for (Py_ssize_t i = 0; i < s->n_dec; i++) {
         const DecSig *d = &s->dec[i];
