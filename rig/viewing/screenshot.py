@@ -31,6 +31,7 @@ SIZE = (1600, 1000)  # logical pixels of the viewer window
 VIEWPORT_TOP, VIEWPORT_BOTTOM = 67, 27
 _TITLE, _LEFT_AXIS, _BOTTOM_AXIS, _MARGIN = 30, 45, 22, 8  # a view's chrome around its content
 TIMELINE = "time"  # the view's time since the run's first frame (rig.viewing.view)
+SETTLED = 3  # frames in a row the same: the view is drawn (a margin over the one frame axes take to fit)
 
 
 def missing(window: bool = False) -> str | None:
@@ -126,8 +127,8 @@ class HeadlessViewer:
         """Show ``rrd`` alone, paused at its end, and save what the viewer draws to ``png``.
 
         Drawn means settled: the viewer fits a plot's axes to its data a frame
-        after the data arrives, and a start-up notice fades over seconds, so
-        frames are taken until two in a row are the same.
+        after the data arrives, so frames are taken until :data:`SETTLED` in a
+        row are the same.
         """
         if self._client is None:
             raise RecordingError("the viewer is not running (start() it first)")
@@ -153,14 +154,13 @@ class HeadlessViewer:
             client.set_time(TIMELINE, duration=np.timedelta64(line.end, "ns"), play_state="paused",
                             recording=store)
         deadline = time.monotonic() + self.timeout
-        last = client.take_screenshot()  # each call waits for a newly painted frame
-        while True:
-            image = client.take_screenshot()
-            if image == last:
-                break
-            if time.monotonic() > deadline:
+        image, same = client.take_screenshot(), 1  # each call waits for a newly painted frame
+        while same < SETTLED:
+            frame = client.take_screenshot()
+            same = same + 1 if frame == image else 1
+            image = frame
+            if same < SETTLED and time.monotonic() > deadline:
                 raise RecordingError(f"the view of {rrd} did not settle within {self.timeout:g} s")
-            last = image
         png.write_bytes(image)
         return png
 
