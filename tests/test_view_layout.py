@@ -225,8 +225,10 @@ def test_the_viewer_draws_every_view(tmp_path, recordings, viewer, device):
     from rig.viewing.screenshot import blank_views, ink
 
     pytest.importorskip("datafusion", reason="Rerun's dataframe API needs datafusion (rerun-sdk[catalog])")
-    mcap = recordings[device]
     for tab in (device, f"{device} internals"):
+        # a recording of its own name per tab: a recording ID the viewer has not shown (one it has
+        # would take a new viewer, HeadlessViewer.screenshot)
+        mcap = shutil.copy(recordings[device], tmp_path / f"{tab}.mcap")
         rrd = tmp_path / f"{tab}.rrd"
         build_rrd(mcap, rrd, monitor=monitor_series(mcap), active=tab, tooltips=False)
         bp, span = _blueprint_of(rrd, [mcap], active=tab)
@@ -246,7 +248,7 @@ def test_a_view_drawn_empty_is_named(tmp_path, recordings, viewer):
     from rig.viewing.screenshot import blank_views, content_box, view_regions
 
     pytest.importorskip("datafusion", reason="Rerun's dataframe API needs datafusion (rerun-sdk[catalog])")
-    mcap = recordings["hydraulic"]
+    mcap = shutil.copy(recordings["hydraulic"], tmp_path / "painted.mcap")  # a new recording ID
     rrd = tmp_path / "hydraulic.rrd"
     build_rrd(mcap, rrd, monitor=monitor_series(mcap), active="hydraulic", tooltips=False)
     bp, _span = _blueprint_of(rrd, [mcap], active="hydraulic")
@@ -282,3 +284,24 @@ def test_rig_view_screenshot_as_a_user_runs_it(tmp_path, recordings):
     build_rrd(mcap, rrd, monitor=monitor_series(mcap), tooltips=False)
     bp, _span = _blueprint_of(rrd, [mcap])
     assert not blank_views(png, bp, SIZE), ink(png, bp, SIZE)
+
+
+@pytest.mark.screenshot
+@pytest.mark.slow
+def test_a_recording_shown_again_gets_a_new_viewer(tmp_path, recordings, viewer):
+    """The viewer merges a file into what it keeps of a recording ID it showed (its events twice,
+    the first file's layout): the same ID again is shown by a new viewer, alone."""
+    from rig.viewing.screenshot import blank_views, ink
+
+    pytest.importorskip("datafusion", reason="Rerun's dataframe API needs datafusion (rerun-sdk[catalog])")
+    mcap = shutil.copy(recordings["gyro"], tmp_path / "again.mcap")
+    shots = []
+    for tab in ("gyro", "gyro internals"):  # two files, one recording ID
+        rrd = tmp_path / f"{tab}.rrd"
+        build_rrd(mcap, rrd, monitor=monitor_series(mcap), active=tab, tooltips=False)
+        before = viewer.pid
+        png = viewer.screenshot(rrd, tmp_path / f"{tab}.png")
+        shots.append(viewer.pid != before)
+        bp, _span = _blueprint_of(rrd, [mcap], active=tab)
+        assert not blank_views(png, bp, SHOT), ink(png, bp, SHOT)
+    assert shots == [False, True]

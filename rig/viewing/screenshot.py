@@ -117,6 +117,11 @@ class HeadlessViewer:
         client.set_settings({"show_notification_toasts": False})
         self._client = client
 
+    @property
+    def pid(self) -> int | None:
+        """The viewer's process (its launcher's), None when it is not running."""
+        return self._proc.pid if self._proc is not None else None
+
     def _tail(self) -> str:
         try:
             return self._log.read_text(errors="replace")[-2000:]
