@@ -63,9 +63,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from rig.realtime import interrupts
+
     args: argparse.Namespace | None = None
     owner = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGINT, signal.default_int_handler) if owner else None
+    interrupts.taken.clear()  # a command's own: an earlier call's Ctrl-C is not this one's
+    previous = signal.signal(signal.SIGINT, interrupts.handler) if owner else None
     try:  # from here on a Ctrl-C is caught below
         args = build_parser().parse_args(argv)
         return int(args._run(args) or 0)
@@ -86,6 +89,7 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"traceback)", file=sys.stderr)
         return 1
     finally:
+        interrupts.taken.clear()  # nothing of this command's carries over to code that calls it again
         if owner and previous is not None:
             signal.signal(signal.SIGINT, previous)  # under ``python -m``: the quiet early exit
 

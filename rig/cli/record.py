@@ -9,6 +9,7 @@ import threading
 from pathlib import Path
 
 from rig.cli import common
+from rig.realtime import interrupts
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -72,6 +73,8 @@ def run(args: argparse.Namespace) -> int:
         stop.set()  # the loop ends within one receive timeout and closes the file
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    if interrupts.taken:  # a Ctrl-C before this whose KeyboardInterrupt was dropped
+        stop.set()
     bus = common.open_bus_from_args(args)
     realtime = _realtime(args.priority)
     bitrate = float(getattr(args, "bitrate", None) or 1_000_000)

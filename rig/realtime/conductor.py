@@ -15,6 +15,7 @@ from pathlib import Path
 
 from rig.bus import EMBEDDED
 from rig.errors import BusError, ConfigError, RigError
+from rig.realtime import interrupts
 from rig.realtime.cpu import CpuMeter
 from rig.realtime.processes import Child, ChildDied, rig_argv, watch
 from rig.realtime.timeouts import scaled
@@ -209,6 +210,7 @@ class Rig:
             outcome = self._run()
         else:
             previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+            self.signals += interrupts.names()  # a Ctrl-C before this whose KeyboardInterrupt was dropped
             try:
                 outcome = self._run()
             finally:

@@ -23,6 +23,7 @@ from rig.nodes.controller import ControllerNode
 from rig.states import SYNC_COB_ID
 from rig.errors import BusError
 from rig.metrics import RunningIndices
+from rig.realtime import interrupts
 from rig.realtime.timeouts import scaled
 
 
@@ -40,6 +41,8 @@ class StopFlag:
     def install(self) -> "StopFlag":
         signal.signal(signal.SIGINT, self)
         signal.signal(signal.SIGTERM, self)
+        if interrupts.taken:  # a Ctrl-C before this whose KeyboardInterrupt was dropped
+            self.set, self.reason = True, interrupts.names()[0]
         return self
 
 
