@@ -101,6 +101,6 @@ def test_sigterm_then_sigint_leave_no_child(tmp_path):
 def test_ctrl_c_early_never_prints_a_traceback(tmp_path, at):
     proc = start(tmp_path)
     seen, out, err = signal_and_watch(proc, [at], from_rig_code=True)
-    assert proc.returncode != 0
+    assert proc.returncode != 0, (out[-1500:], err[-1500:])  # a Ctrl-C lost: say where it went
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
     assert_none_left(seen)
