@@ -80,6 +80,7 @@ def _stop(proc: subprocess.Popen) -> str:
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode in (0, -signal.SIGINT), err
+    proc.said = f"exit {proc.returncode}; stdout {out[-800:]!r}; stderr {err[-1500:]!r}"  # type: ignore[attr-defined]
     return out
 
 
@@ -120,7 +121,7 @@ def test_can_logger_writes_the_frames_with_epoch_timestamps(env, tmp_path, suffi
     with reader:
         got = [m for m in reader if not m.is_error_frame]
     keyed = {_key(m): m for m in got}
-    assert {_key(m) for m in sent} <= set(keyed), "a frame is missing from the log"
+    assert {_key(m) for m in sent} <= set(keyed), f"a frame is missing from the log; can.logger: {proc.said}"
     for m in sent:  # epoch seconds: in the window of the sends (ASC keeps ms, BLF 10 us)
         ts = keyed[_key(m)].timestamp
         assert t0 - 1.0 <= ts <= t1 + 1.0, (suffix, ts, t0)
