@@ -78,20 +78,23 @@ def crc_function(data_id: int, length: int) -> Callable[[bytes], int]:
     Byte-wise in C where ``rig.protocol._codec`` is built, else :func:`python_crc_function`
     (the reference; tests/test_protocol_e2e.py holds the two to the same CRCs).
     """
-    if length < 2:
-        raise ConfigError(f"E2E frame 0x{data_id:03X} needs at least 2 bytes, has {length}")
     try:
         from rig.protocol import _codec
     except ImportError:
         return python_crc_function(data_id, length)
+    _check_length(data_id, length)
     return functools.partial(_codec.crc, *crc_parameters(data_id), length)
+
+
+def _check_length(data_id: int, length: int) -> None:
+    if length < 2:
+        raise ConfigError(f"E2E frame 0x{data_id:03X} needs at least 2 bytes, has {length}")
 
 
 def python_crc_function(data_id: int, length: int) -> Callable[[bytes], int]:
     """:func:`crc_function` in Python: two bytes per table step (``U``), the final
     xorout folded into the last step's table (``UX``, or ``TX`` for an odd last byte)."""
-    if length < 2:
-        raise ConfigError(f"E2E frame 0x{data_id:03X} needs at least 2 bytes, has {length}")
+    _check_length(data_id, length)
     tables = _tables()
     u, odd = tables["U"], (length - 1) % 2
     last = tables["TX"] if odd else tables["UX"]
