@@ -93,11 +93,12 @@ class HeadlessViewer:
         w, h = self.size
         port = _free_port()
         self._log = home / "viewer.log"
-        self._proc = subprocess.Popen(
-            [shutil.which("rerun"), "--headless", "--renderer", "vulkan", "--bind", "127.0.0.1",
-             "--port", str(port), "--window-size", f"{w}x{h}", "--hide-welcome-screen"],
-            env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-            stderr=open(self._log, "wb"), start_new_session=True)
+        with open(self._log, "wb") as log:  # the viewer keeps its own copy of the descriptor
+            self._proc = subprocess.Popen(
+                [shutil.which("rerun"), "--headless", "--renderer", "vulkan", "--bind", "127.0.0.1",
+                 "--port", str(port), "--window-size", f"{w}x{h}", "--hide-welcome-screen"],
+                env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=log,
+                start_new_session=True)
         url = viewer_url(port)
         deadline = time.monotonic() + self.timeout
         while True:
@@ -144,7 +145,7 @@ class HeadlessViewer:
         opened = self._client.open(os.fspath(rrd))
         if opened.store_ids and opened.store_ids[0] in self._shown:
             # a recording ID shown before: the viewer merges the new file into what it keeps of
-            # that ID (its events twice, the first file's layout), so a new viewer shows it
+            # that ID (every event twice in the PNG), so a new viewer shows it
             self.close()
             self.start()
             opened = self._client.open(os.fspath(rrd))
