@@ -337,8 +337,14 @@ class DeviceFirmware:
             self._trip(FaultCode.E2E, float(self._consecutive_invalid))
 
     # -- one tick ------------------------------------------------------------
-    def tick(self) -> list[can.Message]:
-        """Run one 1 ms tick; return the frames to transmit, in order."""
+    def tick(self, catch_up: bool = False) -> list[can.Message]:
+        """Run one 1 ms tick; return the frames to transmit, in order.
+
+        ``catch_up``: the tick runs a period or more behind its deadline (the board's own
+        process was held up).  In the SYNC cycle such a tick does not age the watchdog: the
+        SYNCs and commands sent meanwhile by nodes held up alike are not taken yet, and a
+        burst of catch-up ticks would trip it before they come.
+        """
         out = self._pending
         self._pending = []
         k = self.counters.ticks
@@ -352,7 +358,10 @@ class DeviceFirmware:
         if not self.sync_mode:
             self._cycle(k, out, tpdo=True, watch=True)
         elif self.enabled:
-            self._watch_sync(k)
+            if catch_up:
+                self._hold_watchdog()
+            else:
+                self._watch_sync(k)
         if self.heartbeat_ms and k >= self._heartbeat_due:
             self._heartbeat_due = k + self.heartbeat_ms
             out.append(self._heartbeat(self.nmt))
@@ -404,6 +413,13 @@ class DeviceFirmware:
             self._trip(FaultCode.WATCHDOG, float(k - last))
             return
         self._check_watchdog(k)
+
+    def _hold_watchdog(self) -> None:
+        """The SYNC cycle's watchdog skips this tick: what it measures from moves with it."""
+        if self._last_sync_tick is not None:
+            self._last_sync_tick += 1
+        if self._last_valid_tick is not None:
+            self._last_valid_tick += 1
 
     def _check_range(self, cmd: Mapping[str, float]) -> None:
         get = cmd.get

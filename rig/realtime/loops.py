@@ -79,14 +79,17 @@ class SyncWatch:
 
 def device_loop(bus: can.BusABC, fw: DeviceFirmware, *, duration_s: float | None,
                 stop: StopFlag, on_event: Callable[[str], None] | None = None,
-                clock: TickClock | None = None) -> dict:
+                clock: TickClock | None = None,
+                sleep: Callable[[float], None] = time.sleep) -> dict:
     """Run the board's firmware at 1 kHz until ``duration_s`` or a stop.
 
     The 1 ms clock ticks the firmware.  In the SYNC cycle a received frame is
     taken at once and what it made (the SYNC's TPDO, an SDO reply) is sent at
     once; on the board's own clock the loop sleeps to the tick and takes what
     arrived meanwhile first (a command is applied at the next tick either way),
-    so it wakes once per tick rather than once per frame as well.
+    so it wakes once per tick rather than once per frame as well.  A tick a period or
+    more behind its deadline is a catch-up tick (this process was held up): the SYNC
+    cycle's watchdog does not count it (:meth:`DeviceFirmware.tick`).
     """
     clock = clock or TickClock(1_000_000)
     max_ticks = None if duration_s is None else int(round(duration_s * 1000))
@@ -113,14 +116,15 @@ def device_loop(bus: can.BusABC, fw: DeviceFirmware, *, duration_s: float | None
                 take(msg)
             continue
         if wait > 0:  # the own clock: what arrives waits for the tick, one wake-up per tick
-            time.sleep(wait)
+            sleep(wait)
             waited = False
         if not waited:  # frames that arrived meanwhile (asleep, or behind schedule)
             while (msg := bus.recv(timeout=0)) is not None:
                 take(msg)
         waited = False
+        catch_up = clock.now_ns() - clock.deadline_ns >= clock.period_ns
         clock.begin_tick()
-        for frame in fw.tick():
+        for frame in fw.tick(catch_up):
             _send(bus, frame)
         clock.end_tick()
         if on_event is not None and len(fw.events) > seen_events:
