@@ -6,6 +6,9 @@ import math
 import random
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from same_bits import outcome, same_bits
 from scipy.integrate import solve_ivp
 
 from controllers.electrostatic import Controller
@@ -122,3 +125,98 @@ def test_scaled_constants() -> None:
     assert NOMINAL.slow_motion == pytest.approx(7254.8, rel=1e-3)
     zeta = NOMINAL.damping_gain * (1.0 + 1.0) / 2.0  # x'' + cd D(1) x' + x: D(1) = 2, w = 1
     assert zeta == pytest.approx(0.5, abs=0.01)
+
+
+# -- the stepper in C gives the Python stepper's bits, and its errors ------------------------------
+C0 = Coefficients.of(NOMINAL)
+_eps = st.floats(0.0, 1e-3)
+# anywhere in the gap, hairs from either layer, on and beyond them; any drive, beyond v_max too
+_x1 = (st.floats(C0.lo, C0.hi) | st.sampled_from([C0.lo, C0.hi, 0.0, 2.0 * C0.cg, math.nan])
+       | _eps.map(lambda e: C0.lo + e) | _eps.map(lambda e: C0.hi - e) | st.floats(-1.0, 3.0))
+_v1 = st.floats(-50.0, 50.0) | st.sampled_from([0.0, math.inf, -math.inf, math.nan])
+_volts = st.floats(0.0, 25.0)
+_force = st.floats(-5.0, 5.0)
+
+
+def _pair(c: Coefficients = C0, dt: float = NOMINAL.dtau) -> tuple[Stepper, Stepper]:
+    cs, py = Stepper(c, dt), Stepper(c, dt, compiled=False)
+    if not cs.compiled:
+        pytest.skip("the C stepper is not built (no compiler at install)")
+    assert not py.compiled
+    return cs, py
+
+
+def _alike(cs: Stepper, py: Stepper, *args: float) -> tuple[str, object]:
+    a, b = outcome(cs.step, *args), outcome(py.step, *args)
+    assert a[0] == b[0] and same_bits(a[1], b[1]), (args, a, b)  # exact: the same operations in order
+    return b
+
+
+@settings(max_examples=400, deadline=None)
+@given(seed=st.integers(0, 2**32), x1=_x1, v1=_v1,
+       ticks=st.lists(st.tuples(_volts, _volts, _force), min_size=1, max_size=20))
+def test_the_c_stepper_gives_the_python_steppers_bits(seed, x1, v1, ticks) -> None:
+    cs, py = _pair(Coefficients.of(NOMINAL.spread(random.Random(seed), 0.2)))
+    for va, vb, force in ticks:
+        kind, result = _alike(cs, py, x1, v1, va, vb, force)
+        if kind != "ok" or result[2]:
+            break  # an error, or contact: the device latches it
+        x1, v1, _ = result
+
+
+def test_the_c_stepper_gives_the_python_steppers_contacts() -> None:
+    cs, py = _pair()
+    seen = set()
+    for x1, v1, va in ((0.102, -5.0, 0.0), (1.898, 5.0, 0.0), (C0.lo, 0.0, 0.0), (C0.hi, 0.0, 0.0),
+                       (0.3, 0.0, 20.0), (0.11, 0.0, 0.0), (math.nan, 0.0, 0.0)):
+        for vb in (0.0, 20.0):
+            kind, result = _alike(cs, py, x1, v1, va, vb)
+            seen.add(result[2] if kind == "ok" else kind)
+    assert {-1, 0, 1} <= seen  # both electrodes and free flight are among the cases
+
+
+def test_the_c_stepper_runs_a_scripted_sweep_as_python_does() -> None:
+    cs, py = _pair()
+    state = (1.0, 0.0)
+    for va, vb in scripted_voltages():
+        kind, result = _alike(cs, py, *state, va, vb, 0.01)
+        assert kind == "ok" and result[2] == 0
+        state = result[:2]
+
+
+# each: coefficients (ck, cg, cd, ce, lo, hi), dt, (x1, v1, va, vb) and what Python raises
+_RAISES = [
+    ((1.0, 1.0, 0.1, 0.1, 0.1, 1.9), 1e-2, (0.0, 0.0, 0.0, 0.0), "ZeroDivisionError"),  # 1/x1
+    ((1.0, 1.0, 0.1, 0.1, 0.1, 1.9), 1e-2, (2.0, 0.0, 0.0, 0.0), "ZeroDivisionError"),  # 1/(2cg - x1)
+    ((1.0, 1.0, 0.0, 0.0, 0.1, 1.9), -0.3, (1.0, 0.0, 0.0, 0.0), "ZeroDivisionError"),  # dt / 0 sub-steps
+    ((0.0, 1.5, 0.0, 0.0, -1.0, 3.0), 1.0, (0.5, -1.0, 0.0, 0.0), "ZeroDivisionError"),  # acc at x = 0
+    ((-1.0, 1.0, 0.0, 0.0, 0.1, 1.9), 1e-2, (1.0, 0.0, 0.0, 0.0), "ValueError"),  # sqrt(-1)
+    ((1.0, 1.0, 0.1, 0.1, 0.1, 1.9), 1e-2, (math.nan, 0.0, 0.0, 0.0), "ValueError"),  # int(nan)
+    ((1.0, 1.0, 0.1, 0.1, 0.1, 1.9), 1e-2, (1e-200, 0.0, 1.0, 0.0), "OverflowError"),  # int(inf)
+]
+
+
+@pytest.mark.parametrize("coefficients, dt, args, error", _RAISES)
+def test_the_c_stepper_raises_where_python_raises(coefficients, dt, args, error) -> None:
+    cs, py = _pair(Coefficients(*coefficients), dt)
+    assert _alike(cs, py, *args)[0] == error
+
+
+def test_no_sub_steps_leave_the_state_alike() -> None:
+    # a negative tick makes 1 + int(...) negative: range() does not run, in C neither
+    cs, py = _pair(Coefficients(1.0, 1.0, 0.0, 0.0, 0.1, 1.9), -1.0)
+    assert py.substeps(1.0, 0.0, 0.0) < 0
+    assert _alike(cs, py, 1.0, 0.5, 0.0, 0.0) == ("ok", (1.0, 0.5, 0))
+
+
+def test_the_c_comparison_can_fail() -> None:
+    # a stepper that differs in one sub-step (here: a tick a hair longer) is told apart
+    cs, _ = _pair()
+    _, py = _pair(dt=NOMINAL.dtau * (1.0 + 1e-12))
+    assert not same_bits(cs.step(0.5, 0.0, 2.0, 0.0), py.step(0.5, 0.0, 2.0, 0.0))
+
+
+def test_the_board_steps_in_c_where_built() -> None:
+    cs, _ = _pair()
+    dev = Device()
+    assert dev._stepper.compiled and dev._stepper.c == cs.c and dev._stepper.dt == cs.dt

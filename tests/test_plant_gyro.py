@@ -3,13 +3,19 @@
 from __future__ import annotations
 
 import math
+import random
+from dataclasses import replace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from same_bits import same_bits
 from scipy.integrate import solve_ivp
 
+from firmware_sim.gyro.board import Device
 from firmware_sim.gyro.params import NOMINAL, GyroParams
-from firmware_sim.gyro.plant import dynamics, make_stepper, saturate
+from firmware_sim.gyro.plant import TickStepper, dynamics, make_stepper, runs_in_c, saturate
 
 H = NOMINAL.dtau
 
@@ -137,3 +143,60 @@ def test_saturate(value: float, expected: float) -> None:
 def test_bad_substeps_raise() -> None:
     with pytest.raises(ValueError, match="substeps"):
         make_stepper(NOMINAL, H, 0)
+
+
+# -- the stepper in C gives the Python stepper's bits -----------------------------------------------
+# finite values far beyond a run's range, and the non-finite ones (a stepper must not hide them)
+_special = st.sampled_from([0.0, -0.0, math.inf, -math.inf, math.nan])
+_states = st.tuples(*[st.floats(-1e3, 1e3) | _special] * 4)
+_forces = st.tuples(st.floats(-5e3, 5e3) | _special, st.floats(-5e3, 5e3) | _special)
+
+
+def _pair(p: GyroParams = NOMINAL, substeps: int = 2, dt: float = H) -> tuple[TickStepper, TickStepper]:
+    c, py = make_stepper(p, dt, substeps), make_stepper(p, dt, substeps, compiled=False)
+    if not runs_in_c(c):
+        pytest.skip("the C stepper is not built (no compiler at install)")
+    assert not runs_in_c(py)
+    return c, py
+
+
+@settings(max_examples=300, deadline=None)
+@given(seed=st.integers(0, 2**32), omega=st.floats(-1.0, 1.0), substeps=st.integers(1, 5),
+       s=_states, forces=st.lists(_forces, min_size=1, max_size=20))
+def test_the_c_stepper_gives_the_python_steppers_bits(seed, omega, substeps, s, forces) -> None:
+    p = replace(NOMINAL, omega_z=omega).spread(random.Random(seed), 0.1)
+    c, py = _pair(p, substeps)
+    sc = sp = s
+    for f in forces:
+        sc, sp = c(sc, *f), py(sp, *f)
+        assert same_bits(sc, sp), (sc, sp)  # exact: the same operations in the same order
+
+
+def test_the_c_comparison_can_fail() -> None:
+    # a stepper that differs in one sub-step is told apart by the same comparison
+    c, _ = _pair(substeps=2)
+    _, py = _pair(substeps=3)
+    s = (1.0, 0.5, 0.0, 0.0)
+    assert not same_bits(c(s, 300.0, -200.0), py(s, 300.0, -200.0))
+
+
+def test_the_c_stepper_runs_the_scripted_forces_as_python_does() -> None:
+    c, py = _pair()
+    sc = sp = (0.0, 0.0, 0.0, 0.0)
+    for k, f in enumerate(scripted_forces(6000)):  # 6 model units: every segment of the script
+        sc, sp = c(sc, *f), py(sp, *f)
+        assert sc == sp, k
+
+
+def test_the_c_stepper_takes_what_python_takes() -> None:
+    c, py = _pair()
+    assert c([1, 0, 0, 0], 2, 3) == py([1, 0, 0, 0], 2, 3)  # any 4-sequence, ints as floats
+    for bad in ((1.0, 2.0, 3.0), (1.0, 2.0, 3.0, 4.0, 5.0)):
+        for step in (c, py):
+            with pytest.raises(ValueError):
+                step(bad, 0.0, 0.0)
+
+
+def test_the_board_steps_in_c_where_built() -> None:
+    c, _ = _pair()
+    assert runs_in_c(Device()._step) == runs_in_c(c)

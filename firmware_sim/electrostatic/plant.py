@@ -28,6 +28,11 @@ from typing import Sequence
 
 from firmware_sim.electrostatic.params import NOMINAL, ElectrostaticParams
 
+try:  # the same stepper in C (firmware_sim/electrostatic/_stepper.c), bit for bit; optional
+    from firmware_sim.electrostatic._stepper import Stepper as _CStepper
+except ImportError:
+    _CStepper = None
+
 MAX_SUBSTEPS = 64
 RATE_STEP = 0.25  # h * (local rate) per RK4 sub-step: well inside RK4's stability, error ~1e-6 per step
 
@@ -64,11 +69,35 @@ def dynamics(t: float, x: Sequence[float], u: Sequence[float], p: ElectrostaticP
 
 
 class Stepper:
-    """Advances (x1, v1) by one tick of ``dt`` model time with voltages held (pure floats)."""
+    """Advances (x1, v1) by one tick of ``dt`` model time with voltages held (pure floats).
 
-    def __init__(self, coefficients: Coefficients, dt: float) -> None:
-        self.c = coefficients
-        self.dt = dt
+    ``compiled``: :meth:`step` runs in C where the extension is built (the same bits and
+    errors; see ``_stepper.c``), else in Python.  :attr:`compiled` says which one runs.
+    """
+
+    def __init__(self, coefficients: Coefficients, dt: float, *, compiled: bool = True) -> None:
+        self._coefficients = coefficients
+        self._dt = dt
+        self._c = None
+        if compiled and _CStepper is not None:
+            c = coefficients
+            self._c = _CStepper((c.ck, c.cg, c.cd, c.ce, c.lo, c.hi), dt, MAX_SUBSTEPS, RATE_STEP)
+            self.step = self._c.step  # type: ignore[method-assign]  # no Python frame per tick
+
+    @property
+    def c(self) -> Coefficients:
+        """The coefficients (read-only: the C stepper holds a copy)."""
+        return self._coefficients
+
+    @property
+    def dt(self) -> float:
+        """The tick in model time (read-only, as :attr:`c`)."""
+        return self._dt
+
+    @property
+    def compiled(self) -> bool:
+        """True when the C stepper runs."""
+        return self._c is not None
 
     def substeps(self, x1: float, va2: float, vb2: float) -> int:
         """RK4 sub-steps for the local rate: damping plus electrostatic and spring stiffness."""

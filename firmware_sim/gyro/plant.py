@@ -20,6 +20,11 @@ from typing import Callable, Sequence
 
 from firmware_sim.gyro.params import GyroParams
 
+try:  # the same stepper in C (firmware_sim/gyro/_stepper.c), bit for bit; optional
+    from firmware_sim.gyro._stepper import Stepper as _CStepper
+except ImportError:
+    _CStepper = None
+
 State = tuple[float, float, float, float]
 TickStepper = Callable[[State, float, float], State]
 
@@ -48,12 +53,14 @@ def saturate(value: float, limit: float) -> float:
     return limit if value > limit else -limit if value < -limit else value
 
 
-def make_stepper(p: GyroParams, dt: float, substeps: int = 2) -> TickStepper:
+def make_stepper(p: GyroParams, dt: float, substeps: int = 2, *, compiled: bool = True) -> TickStepper:
     """A per-tick RK4 stepper on Python floats: ``step(state, fx, fy) -> state``.
 
     The matrix entries are bound once as locals; the per-tick path has no
     numpy, no allocation but the result tuple.  ``fx, fy`` (total force) are
-    held over the tick.
+    held over the tick.  ``compiled``: the stepper in C where the extension is
+    built (the same bits; see ``_stepper.c``), else in Python;
+    :func:`runs_in_c` says which one a stepper is.
     """
     if substeps < 1:
         raise ValueError(f"gyro plant substeps {substeps!r} must be >= 1")
@@ -62,6 +69,8 @@ def make_stepper(p: GyroParams, dt: float, substeps: int = 2) -> TickStepper:
     h = dt / substeps
     h2, h6 = 0.5 * h, h / 6.0
     n = substeps
+    if compiled and _CStepper is not None:
+        return _CStepper((kxx, kxy, kyy, cxx, cxy, cyx, cyy), (h, h2, h6), n).step
 
     def step(s: State, fx: float, fy: float) -> State:
         qx, qy, vx, vy = s
@@ -84,3 +93,8 @@ def make_stepper(p: GyroParams, dt: float, substeps: int = 2) -> TickStepper:
         return (qx, qy, vx, vy)
 
     return step
+
+
+def runs_in_c(step: TickStepper) -> bool:
+    """True when ``step`` (from :func:`make_stepper`) is the C stepper."""
+    return _CStepper is not None and isinstance(getattr(step, "__self__", None), _CStepper)
