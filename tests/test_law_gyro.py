@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 import scipy.linalg
 
 from closed_loop_gyro import run
@@ -107,3 +108,79 @@ def test_the_observer_law_beats_plain_pd_under_disturbance() -> None:
 def test_quantisation_matters_little() -> None:
     q, f = (run("rbf-bs", "nominal", duration=10.0, quantised=v) for v in (True, False))
     assert f.rms_x <= q.rms_x < f.rms_x + 1e-3
+
+
+# -- the law's C core gives the Python law's bits ---------------------------------------------------
+_REFS = gyro.SCENARIOS["sine"].reference
+_OPTIONS = [{}, {"u_max": 300.0}, {"f": 1e3, "kappa": 1e-3}, {"phi": 0.0}, {"robust": 0.0, "f": 0.0}]
+
+
+def _pair(law: type = gyro.RbfBackstepping, **options: float) -> tuple:
+    c, py = law(**options), law(compiled=False, **options)
+    if not c.compiled:
+        pytest.skip("the gyro law's C core is not built (no compiler at install)")
+    assert not py.compiled
+    return c, py
+
+
+def _state(law) -> tuple:
+    o = law.obs
+    return (law.u, o.xhat, o.innov, o.robust, o.fhat, o._w, o._sigma, o._sbar, o.w_norm,
+            o.weights.tolist(), law.monitor())
+
+
+# ticks: (tick, measurement error x, y, lost frame); errors up to far off, so that the drive clips
+_ticks = st.lists(st.tuples(st.integers(0, 30000), st.floats(-3.0, 3.0), st.floats(-3.0, 3.0),
+                            st.booleans()), min_size=1, max_size=60)
+
+
+@settings(max_examples=200, deadline=None)
+@given(law=st.sampled_from([gyro.RbfBackstepping, gyro.LinearObserverBackstepping]),
+       options=st.sampled_from(_OPTIONS), ticks=_ticks)
+def test_the_c_law_gives_the_python_laws_bits(law, options, ticks) -> None:
+    c, py = _pair(law, **options)
+    for k, ex, ey, lost in ticks:
+        if lost:
+            c.coast()
+            py.coast()
+        else:
+            t = k * gyro.DT
+            y = (_REFS[0](t)[0] + ex, _REFS[1](t)[0] + ey)
+            mid = [r(t + 0.5 * gyro.DT) for r in _REFS]
+            assert c.step(y, mid, gyro.DT) == py.step(y, mid, gyro.DT)  # exact: the same operations
+        assert _state(c) == _state(py)
+
+
+def test_the_c_law_runs_the_closed_loop_as_python_does() -> None:
+    # the paper's task through the device, with a change of tick length and a reset on the way
+    c, py = _pair()
+    step = make_stepper(NOMINAL, gyro.DT)
+    runs = []
+    for law in (c, py):
+        s, out = (0.0, 0.0, 0.0, 0.0), []
+        for k in range(3000):
+            dt = 2 * gyro.DT if 1000 <= k < 1100 else gyro.DT
+            if k == 2000:
+                law.reset()
+            t = k * gyro.DT
+            u = law.step((s[0], s[1]), [r(t + 0.5 * dt) for r in _REFS], dt)
+            s = step(s, *u)
+            out.append((u, _state(law)))
+        runs.append(out)
+    assert runs[0] == runs[1]
+
+
+def test_the_c_comparison_can_fail() -> None:
+    # a law that differs in one operation (a2 one ulp off) is told apart by the same comparison
+    c, _ = _pair()
+    _, py = _pair(a2=math.nextafter(5.0, 6.0))
+    runs = []
+    for law in (c, py):
+        runs.append([(law.step((0.1, 0.2), [r((k + 0.5) * gyro.DT) for r in _REFS], gyro.DT), _state(law))
+                     for k in range(20)])
+    assert runs[0] != runs[1]
+
+
+def test_the_learning_network_runs_in_python() -> None:
+    law = gyro.RbfBackstepping(grid=3)
+    assert not law.compiled and type(law.obs) is RbfObserver

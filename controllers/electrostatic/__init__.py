@@ -35,6 +35,8 @@ NOMINAL = (1.0, A2_NOMINAL, 1.0)  # (a1, a2, beta)
 V_MAX = 20.0               # drive range per electrode, V
 DT = 1e-2                  # model time per tick: the device's dt
 Y_GUARD = 0.02             # measured x1 kept inside (Y_GUARD, 2 - Y_GUARD) (no 1/0)
+_Y_TOP = 2.0 - Y_GUARD
+_V_SCALE = G0 * W0         # m/s per unit of x2
 
 LAWS = {"blf-fs": BlfFullState, "blf-of": BlfOutputFeedback,
         "quad-fs": QuadFullState, "quad-of": QuadOutputFeedback}
@@ -128,22 +130,24 @@ class Controller:
         self.law_name = law
         self.gains = replace(Gains(), **options)
         self.law = LAWS[law](self.gains, NOMINAL, limits)
-        self._monitor: dict[str, float] = {}
+        self._volts: tuple[float, float] | None = None  # (Va, Vb) of the last step
 
     def reset(self) -> None:
         self.law.reset()
-        self._monitor = {}
+        self._volts = None
 
     def step(self, sensors: Mapping[str, float], k: int) -> dict[str, float]:
         """ES_Sensors at tick k -> ES_Command voltages (Va, Vb in V, within 0..V_MAX)."""
         # a reading inside an insulating layer is impossible; clamp so that 1/x1 stays finite
-        y = min(max(sensors["Gap"] / G0, Y_GUARD), 2.0 - Y_GUARD)
-        x2 = sensors.get("Velocity", 0.0) / (G0 * W0)
+        y = min(max(sensors["Gap"] / G0, Y_GUARD), _Y_TOP)
+        x2 = sensors.get("Velocity", 0.0) / _V_SCALE
         v = self.law.step((y, x2), self.scenario.reference(k * DT), DT)
-        va, vb = allocate(v, y)
-        self._monitor = {**self.law.last, "Va": va, "Vb": vb}
+        va, vb = self._volts = allocate(v, y)
         return {"Va": va, "Vb": vb}
 
     def monitor(self) -> dict[str, float]:
         """Reference, tracking error(s), key estimates and voltages of the last step."""
-        return dict(self._monitor)
+        if self._volts is None:
+            return {}
+        va, vb = self._volts   # the law's `last` is still that step's
+        return {**self.law.last, "Va": va, "Vb": vb}

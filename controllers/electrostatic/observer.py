@@ -25,11 +25,27 @@ with beta^ and rho^ kept >= 1e-2 of nominal (projection: their sign is known).
 
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import numpy as np
 
-from controllers.electrostatic.laws import Gains, Limits, _Law, damping_shape
+from controllers._state import delegated
+from controllers.electrostatic.laws import FLOOR, Gains, Limits, _Law, damping_shape
+
+try:  # the law's tick in C (controllers/electrostatic/_law.c), bit for bit; optional
+    from controllers.electrostatic._law import Core as _Core
+except ImportError:  # not built (no compiler at install): the Python law
+    _Core = None
+
+PROJECTION = 1e-2  # beta^ and rho^ kept >= PROJECTION of nominal (module doc)
+_NO_LIMITS = (-math.inf, math.inf)  # min(max(v, -inf), inf) is v, NaN included
+
+
+class _State:
+    """The Python law's state (the C core holds the same attributes)."""
+
+    __slots__ = ("theta", "rho", "xi", "Xi", "lam", "last")
 
 
 def psi(y: float) -> float:
@@ -49,9 +65,25 @@ def _zoh(a0: np.ndarray, dt: float) -> tuple[list[list[float]], list[list[float]
 
 
 class BlfOutputFeedback(_Law):
-    """Adaptive observer backstepping on y = x1 alone, with the barrier V1."""
+    """Adaptive observer backstepping on y = x1 alone, with the barrier V1.
 
-    def __init__(self, gains: Gains, nominal: Sequence[float], limits: Limits | None = None) -> None:
+    ``compiled``: the tick's arithmetic in C where the extension is built (the same bits;
+    the low-pass filter and ``limits`` stay Python), else Python; :attr:`compiled` says
+    which one runs.  The state attributes live in the holder ``_s`` (the C core or a
+    :class:`_State`); lists read from the core are new lists: write them whole.
+    """
+
+    theta = delegated("_s", "theta", "(a2^, a1^, beta^)")
+    rho = delegated("_s", "rho", "rho^, the estimate of 1/beta")
+    xi = delegated("_s", "xi", "the K-filter xi; None before the first step")
+    Xi = delegated("_s", "Xi", "Xi11, Xi12, Xi21, Xi22")
+    lam = delegated("_s", "lam", "the input filter lambda")
+    last = delegated("_s", "last", "the last step's values")
+
+    def __init__(self, gains: Gains, nominal: Sequence[float], limits: Limits | None = None, *,
+                 compiled: bool = True) -> None:
+        self._compiled = bool(compiled) and _Core is not None
+        self._raw = gains.lowpass <= 0.0   # _filter passes y through
         ko1, ko2 = gains.ko1, gains.ko2
         self._a0 = np.array([[-ko1, 1.0], [-ko2, 0.0]])
         p = np.linalg.solve(np.array([[-2 * ko1, -2 * ko2, 0.0], [1.0, -ko1, -ko2], [0.0, 2.0, 0.0]]),
@@ -61,7 +93,21 @@ class BlfOutputFeedback(_Law):
         self._zoh_dt: float | None = None
         super().__init__(gains, nominal, limits)
 
+    @property
+    def compiled(self) -> bool:
+        """True if the C core runs the ticks."""
+        return self._compiled
+
     def reset(self) -> None:
+        if self._compiled:
+            g, b = self.gains, self.barrier
+            self._s = _Core((g.c0, g.c1, g.c2, g.gamma, g.gamma_rho, g.ko1, g.ko2),
+                            (b.ka2, b.kb2, b.s, FLOOR),
+                            (*self._corr, self.nominal[2], PROJECTION))
+            if self._zoh_dt is not None:
+                self._s.set_zoh(self._ad, self._gd)
+        else:
+            self._s = _State()
         super().reset()
         a1, a2, beta = self.nominal
         self.theta = self._initial((a2, a1, beta))   # (a2^, a1^, beta^)
@@ -74,6 +120,8 @@ class BlfOutputFeedback(_Law):
         if self._zoh_dt != dt:
             self._ad, self._gd = _zoh(self._a0, dt)
             self._zoh_dt = dt
+            if self._compiled:
+                self._s.set_zoh(self._ad, self._gd)
 
     def _advance(self, x: list[float], u0: float, u1: float) -> list[float]:
         """x(k+1) = Ad x + Gd u for the input u held over the tick."""
@@ -83,8 +131,12 @@ class BlfOutputFeedback(_Law):
 
     def step(self, measurement: Sequence[float], reference_sample: Sequence[float], dt: float) -> float:
         """(y, ignored velocity), (yd, yd', yd'', yd''') -> v (clipped to the limits)."""
-        g = self.gains
         self._discrete(dt)
+        if self._compiled:
+            y = measurement[0] if self._raw else self._filter(measurement[0], dt)
+            lo, hi = self.limits(y) if self.limits is not None else _NO_LIMITS
+            return self._s.step(y, reference_sample, dt, lo, hi)
+        g = self.gains
         y = self._filter(measurement[0], dt)
         if self.xi is None:
             self.xi = [y, 0.0]  # X^(0) = (y, 0): at rest, zeta2 = x2 + a2 psi = 0 near g0
@@ -122,10 +174,9 @@ class BlfOutputFeedback(_Law):
         col2 = self._advance([Xi[1], Xi[3]], 0.0, 1.0 - y)
         self.Xi = [col1[0], col2[0], col1[1], col2[1]]
         self.lam = self._advance(lam, 0.0, v)
-        floor = 1e-2
         self.theta = [th1 + dt * dth[0], th2 + dt * dth[1],
-                      max(th3 + dt * dth[2], floor * self.nominal[2])]
-        self.rho = max(rho + dt * drho, floor / self.nominal[2])
+                      max(th3 + dt * dth[2], PROJECTION * self.nominal[2])]
+        self.rho = max(rho + dt * drho, PROJECTION / self.nominal[2])
         x2_hat = xi[1] + Xi[2] * th1 + Xi[3] * th2 + th3 * lam[1] - th1 * ps  # x2 = zeta2 - a2 psi
         self.last = {"yd": yd, "y": y, "z1": z1, "z2": z2, "v": v, "x2_hat": x2_hat,
                      "a2_hat": th1, "a1_hat": th2, "beta_hat": th3, "rho_hat": rho}

@@ -27,7 +27,9 @@ import math
 from dataclasses import fields, replace
 from typing import Any, Mapping, Sequence
 
-from controllers.gyro.observer import NOMINAL_C, NOMINAL_K, ObserverGains, RbfObserver
+from controllers.gyro import observer as _observer
+from controllers.gyro.observer import (NOMINAL_C, NOMINAL_K, CompiledRbfObserver, ObserverGains,
+                                       RbfObserver)
 from controllers.references import RefSample, Sine
 from controllers.scenario import Scenario
 
@@ -65,27 +67,38 @@ class RbfBackstepping:
       bounded by the observer's velocity error (UUB, section 3).
     The drive is clipped to +-u_max inside the law, because the observer must be fed
     the drive the board really applies.
+
+    ``compiled``: one C call per tick where the extension is built and the observer is
+    the paper's (grid 0): :class:`CompiledRbfObserver`, the same bits; else Python.
+    :attr:`compiled` says which one runs.
     """
 
     default_gains = ObserverGains()
 
     def __init__(self, *, a1: float = 5.0, a2: float = 5.0, u_max: float = U_MAX,
-                 **gains: float) -> None:
+                 compiled: bool = True, **gains: float) -> None:
         names = {f.name for f in fields(ObserverGains)}
         for key in gains:
             if key not in names:
                 raise ValueError(f"unknown gyro law option {key!r}; known: "
-                                 f"{sorted(names | {'a1', 'a2', 'u_max'})}")
-        self.a1, self.a2, self.u_max = a1, a2, u_max
+                                 f"{sorted(names | {'a1', 'a2', 'u_max', 'compiled'})}")
+        self.a1, self.a2, self.u_max = a1, a2, u_max  # fixed once the observer is made
         self.gains = replace(self.default_gains, **gains)
+        self._compiled = bool(compiled) and _observer._Core is not None and not self.gains.grid
         self._observers: dict[float, RbfObserver] = {}
         self.obs = self._observer(DT)
         self.reset()
 
     def _observer(self, dt: float) -> RbfObserver:
         if dt not in self._observers:
-            self._observers[dt] = RbfObserver(self.gains, dt)
+            self._observers[dt] = (CompiledRbfObserver(self.gains, dt, (self.a1, self.a2, self.u_max))
+                                   if self._compiled else RbfObserver(self.gains, dt))
         return self._observers[dt]
+
+    @property
+    def compiled(self) -> bool:
+        """True if the C core runs the ticks."""
+        return self._compiled
 
     def reset(self) -> None:
         for o in self._observers.values():
@@ -101,6 +114,9 @@ class RbfBackstepping:
         obs = self._observer(dt)
         if obs is not self.obs:       # a new tick length: carry the estimate over
             obs.xhat, self.obs = list(self.obs.xhat), obs
+        if self._compiled:
+            self.u = obs.core.step(measurement[0], measurement[1], reference_sample, self.u)
+            return self.u
         obs.correct((measurement[0], measurement[1]))
         xm = obs.half_step(self.u)    # mid-tick estimate (the previous drive is close enough)
         a1, a2, k1 = self.a1, self.a2, self.gains.k1
@@ -119,6 +135,8 @@ class RbfBackstepping:
         return self.u
 
     def monitor(self) -> dict[str, float]:
+        if self._compiled:
+            return self.obs.core.monitor()
         o = self.obs
         return {"xhat": o.xhat[0], "yhat": o.xhat[1], "vxhat": o.xhat[2], "vyhat": o.xhat[3],
                 "innov_x": o.innov[0], "innov_y": o.innov[1],
@@ -216,7 +234,7 @@ class Controller:
     def reset(self) -> None:
         self.law.reset()
         self._k: int | None = None
-        self._mon: dict[str, float] = {}
+        self._last: tuple[float, float, float, float, float] | None = None  # t, y, u of the last step
 
     def step(self, sensors: Mapping[str, float], k: int) -> dict[str, float]:
         """Sensor signals at tick k -> command signals (model time k * dt)."""
@@ -224,16 +242,21 @@ class Controller:
             for _ in range(k - self._k - 1):
                 self.law.coast()
         self._k = k
-        t = k * self.dt
-        y = (sensors["PosX"], sensors["PosY"])
-        refs = self.scenario.reference
-        mid = [r(t + 0.5 * self.dt) for r in refs]   # type: ignore[union-attr]
-        ux, uy = self.law.step(y, mid, self.dt)
-        now = [r(t)[0] for r in refs]                 # type: ignore[union-attr]
-        self._mon = {"ref_x": now[0], "ref_y": now[1], "err_x": y[0] - now[0],
-                     "err_y": y[1] - now[1], "u_x": ux, "u_y": uy, **self.law.monitor()}
+        dt = self.dt
+        t = k * dt
+        yx, yy = sensors["PosX"], sensors["PosY"]
+        rx, ry = self.scenario.reference   # type: ignore[misc]
+        tm = t + 0.5 * dt
+        ux, uy = self.law.step((yx, yy), (rx(tm), ry(tm)), dt)
+        self._last = (t, yx, yy, ux, uy)
         return {"ForceX": ux, "ForceY": uy}
 
     def monitor(self) -> dict[str, float]:
         """References, tracking errors (measured - reference) and estimates of the last step."""
-        return dict(self._mon)
+        if self._last is None:
+            return {}
+        t, yx, yy, ux, uy = self._last   # the law's state is still that step's
+        rx, ry = self.scenario.reference   # type: ignore[misc]
+        nx, ny = rx(t)[0], ry(t)[0]
+        return {"ref_x": nx, "ref_y": ny, "err_x": yx - nx, "err_y": yy - ny, "u_x": ux, "u_y": uy,
+                **self.law.monitor()}

@@ -57,6 +57,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from controllers._state import delegated
+
+try:  # one law tick in C (controllers/gyro/_law.c), bit for bit; optional
+    from controllers.gyro._law import Core as _Core
+except ImportError:  # not built (no compiler at install): the Python observer
+    _Core = None
+
 # The controller's copy of the nominal model (firmware_sim.gyro.params [lit]); the
 # plant's true parameters may differ (f_m).  tests/test_law_gyro.py checks they agree.
 NOMINAL_K = ((355.3, 70.99), (70.99, 532.9))
@@ -227,6 +234,44 @@ class RbfObserver:
     def coast(self, u: tuple[float, float]) -> None:
         """Advance X^ over a tick with no measurement (a lost sensor frame)."""
         self.xhat = self._propagate(self._rows, u, (0.0, 0.0))
+
+
+class CompiledRbfObserver(RbfObserver):
+    """:class:`RbfObserver` on the paper's path (grid 0) whose state lives in the C core.
+
+    ``core.step`` is one tick of the backstepping law on it (``RbfBackstepping.step``),
+    ``core.coast`` a tick without a measurement, with the Python code's bits; the state
+    attributes read and write the core (``xhat`` reads as a new list: write it whole).
+    ``law`` is the law's (a1, a2, u_max).
+    """
+
+    xhat = delegated("core", "xhat", "X^ = [x, y, x', y']")
+    innov = delegated("core", "innov", "y~ of the last correct")
+    robust = delegated("core", "robust", "v of the last correct")
+    fhat = delegated("core", "fhat", "W^T sigma of the last correct")
+    _w = delegated("core", "w", "the weight row every node shares")
+    _sigma = delegated("core", "sigma", "the Gaussian of the last correct")
+    _sbar = delegated("core", "sbar", "sigma through L^-1(s)")
+
+    def __init__(self, gains: ObserverGains, h: float, law: tuple[float, float, float]) -> None:
+        if _Core is None:
+            raise RuntimeError("the gyro law's C core (controllers/gyro/_law.c) is not built")
+        if gains.grid:
+            raise ValueError("the C core runs the paper's observer (grid 0) only")
+        self._law = law
+        super().__init__(gains, h)
+
+    def reset(self) -> None:
+        """A new core, then the reference's initial state written through the attributes."""
+        g = self.gains
+        self.core = _Core(self._rows, self._rows_half,
+                          (g.k1, g.robust, g.phi, self._centre, self._inv2b2, g.f, g.kappa, self.h,
+                           self._lag, self._lag_in, g.nodes, math.sqrt(g.nodes)),
+                          self._law, (*NOMINAL_K[0], NOMINAL_K[1][1], *NOMINAL_C[0], *NOMINAL_C[1]))
+        super().reset()
+
+    def coast(self, u: tuple[float, float]) -> None:
+        self.core.coast(u)
 
 
 def _torus(n: int, region: tuple[float, float, float, float]) -> np.ndarray:
