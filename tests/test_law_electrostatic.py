@@ -3,15 +3,17 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import cantools
 import pytest
-from hypothesis import given, strategies as st
+from hypothesis import given, settings, strategies as st
 
 from controllers.electrostatic import (B0, DT, LAWS, SCENARIOS, V_MAX, Controller, allocate, limits)
-from controllers.electrostatic.laws import Barrier
-from firmware_sim.electrostatic.board import Device
+from controllers.electrostatic import NOMINAL as ES_NOMINAL
+from controllers.electrostatic.laws import Barrier, Gains
+from firmware_sim.electrostatic.board import Device, DeviceOptions
 from firmware_sim.electrostatic.params import NOMINAL
 from firmware_sim.electrostatic.plant import dynamics
 from tests.closed_loop_electrostatic import LSB, run
@@ -138,3 +140,79 @@ def test_quadratic_law_comes_closer_or_hits() -> None:
     quad = run("quad-of", "sp1.7-load", 40.0)
     assert not blf_.contact and blf_.min_margin > 0.1
     assert quad.min_margin < blf_.min_margin / 2, (blf_, quad)
+
+
+# -- the output-feedback laws' C core gives the Python laws' bits -----------------------------------
+def _same(a: object, b: object) -> bool:
+    """== with NaN equal to NaN (a law driven far enough diverges alike in C and Python)."""
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, list):
+        return isinstance(b, list) and len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    return a == b or (a != a and b != b)
+
+
+def _of_pair(law: str, gains: Gains, lim) -> tuple:
+    c, py = LAWS[law](gains, ES_NOMINAL, lim), LAWS[law](gains, ES_NOMINAL, lim, compiled=False)
+    if not c.compiled:
+        pytest.skip("the electrostatic law's C core is not built (no compiler at install)")
+    assert not py.compiled
+    return c, py
+
+
+def _of_state(law) -> list:
+    return [law.theta, law.rho, law.xi, law.Xi, law.lam, law.last]
+
+
+# gains: the scenarios' (barriers, low-pass, margin) and a narrow barrier that the floor catches;
+# limits: the adapter's, none, and a narrow band that clips most drives
+_of_gains = st.sampled_from([replace(Gains(), **SCENARIOS[s].law_options)
+                             for s in ("sine", "sp0.3", "sp1.7", "noise0.01", "hold")]
+                            + [replace(Gains(), ka=0.05, kb=0.05)])
+_of_limits = st.sampled_from([limits, None, lambda y: (-0.5 * y, 0.5)])
+
+
+@settings(max_examples=200, deadline=None)
+@given(law=st.sampled_from(["blf-of", "quad-of"]), gains=_of_gains, lim=_of_limits,
+       scenario=st.sampled_from(["sine", "sp1.7-fast"]), k0=st.integers(0, 20000),
+       errors=st.lists(st.floats(-0.3, 0.3), min_size=1, max_size=60))
+def test_the_c_output_feedback_law_gives_the_python_laws_bits(law, gains, lim, scenario, k0, errors) -> None:
+    c, py = _of_pair(law, gains, lim)
+    ref = SCENARIOS[scenario].reference
+    for k, e in enumerate(errors, k0):
+        r = ref(k * DT)
+        y = min(max(r[0] + e, 0.02), 1.98)
+        assert _same(c.step((y, 0.0), r, DT), py.step((y, 0.0), r, DT))
+        assert _same(_of_state(c), _of_state(py))
+
+
+@pytest.mark.parametrize("law", ["blf-of", "quad-of"])
+def test_the_c_law_runs_the_closed_loop_as_python_does(law: str) -> None:
+    # through the device, with the noise variant's filter, a reset on the way: commands and monitors
+    runs = []
+    for compiled in (True, False):
+        ctl = Controller(law, "noise0.01")
+        ctl.law = LAWS[law](ctl.gains, ES_NOMINAL, limits, compiled=compiled)
+        if compiled and not ctl.law.compiled:
+            pytest.skip("the electrostatic law's C core is not built (no compiler at install)")
+        options = {**SCENARIOS["noise0.01"].device_options, "sense_velocity": False}
+        dev, out = Device(seed=3, options=DeviceOptions.from_mapping(options)), []
+        for k in range(1500):
+            if k == 1000:
+                ctl.reset()
+            cmd = ctl.step(dev.sense(), k)
+            dev.apply(cmd)
+            dev.step()
+            out.append((cmd, ctl.monitor()))
+        runs.append(out)
+    assert runs[0] == runs[1] and all(math.isfinite(m["v"]) for _, m in runs[0])
+
+
+def test_the_c_output_feedback_comparison_can_fail() -> None:
+    # a law that differs in one operation (c2 one ulp off) is told apart by the same comparison
+    g = replace(Gains(), **SCENARIOS["sine"].law_options)
+    c, _ = _of_pair("blf-of", g, limits)
+    _, py = _of_pair("blf-of", replace(g, c2=math.nextafter(g.c2, 11.0)), limits)
+    ref = SCENARIOS["sine"].reference
+    runs = [[(law.step((1.05, 0.0), ref(k * DT), DT), _of_state(law)) for k in range(20)] for law in (c, py)]
+    assert not _same(runs[0], runs[1])
