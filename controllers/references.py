@@ -25,10 +25,16 @@ class Sine:
     omega: float
     phase: float = 0.0
 
-    def __call__(self, t: float) -> RefSample:
+    def __post_init__(self) -> None:
+        # the derivatives' factors, each as the sample writes it: a w, -a w w, -a w**3
         a, w = self.amplitude, self.omega
-        s, c = math.sin(w * t + self.phase), math.cos(w * t + self.phase)
-        return (self.offset + a * s, a * w * c, -a * w * w * s, -a * w ** 3 * c)
+        object.__setattr__(self, "_k", (a * w, -a * w * w, -a * w ** 3))
+
+    def __call__(self, t: float) -> RefSample:
+        x = self.omega * t + self.phase
+        s, c = math.sin(x), math.cos(x)
+        k1, k2, k3 = self._k
+        return (self.offset + self.amplitude * s, k1 * c, k2 * s, k3 * c)
 
 
 @dataclass(frozen=True)

@@ -112,6 +112,10 @@ class Backstepping:
         mo = self.model
         self.bm_hat = mo.b / mo.m
         self._a1m, self._a2m = mo.A1 / mo.m, mo.A2 / mo.m
+        # the model's numbers as one tuple, and its two factors, computed as step writes them:
+        # -beta / m * (...) and kq * beta / m * (...) evaluate the factor first
+        self._mo = (mo.Vh, mo.A1, mo.A2, mo.L, mo.Ci, mo.Ps, mo.Pr, mo.dp_reg,
+                    -mo.beta / mo.m, mo.kq * mo.beta / mo.m)
         diff = self.differentiator
         # TD1..TD3 of Fig. 2 (r, alpha, beta) share wt (Remark 4); the velocity comes from
         # a TD on the measured position (the rig measures no velocity) with its own w_vel.
@@ -127,7 +131,6 @@ class Backstepping:
         """One control period: measured (xp, P1, P2) and r -> spool command u (unsaturated)."""
         y, P1, P2 = measurement[0], measurement[1], measurement[2]
         r = reference_sample[0]
-        mo = self.model
         x2 = self._td_vel.update(y, dt)
         x3 = self._a1m * P1 - self._a2m * P2
         # Step 1, (16): alpha = v2^r - k1 e1.
@@ -141,21 +144,22 @@ class Backstepping:
         beta = -e1 - self.k2 * e2 + self.bm_hat * x2 + self._td_a.update(alpha, dt) - k2r * e2
         # Step 3, (24): u = (-e2 - k3 e3 + v2^beta - (A1m f3 - A2m f4)) / (A1m g3 - A2m g4).
         e3 = x3 - beta
-        V1 = mo.Vh + mo.A1 * y
-        V2 = mo.Vh + mo.A2 * (mo.L - y)
-        leak = mo.Ci * (P1 - P2)
+        Vh, A1, A2, L, Ci, Ps, Pr, dp_reg, nbm, kbm = self._mo
+        V1 = Vh + A1 * y
+        V2 = Vh + A2 * (L - y)
+        leak = Ci * (P1 - P2)
         # A1m f3 - A2m f4 from (7); the text's f4 has "A1 x2", a typo for A2 x2 (rod side).
-        f = -mo.beta / mo.m * (mo.A1 * (mo.A1 * x2 + leak) / V1 + mo.A2 * (mo.A2 * x2 + leak) / V2)
+        f = nbm * (A1 * (A1 * x2 + leak) / V1 + A2 * (A2 * x2 + leak) / V2)
         num = -e2 - self.k3 * e3 + self._td_b.update(beta, dt) - f
         # g3, g4 depend on the sign of u through R1, R2; the denominator is positive for
         # either sign, so sign(u) = sign(num) and R1, R2 follow from it.
         if num >= 0.0:
-            d1, d2 = mo.Ps - P1, P2 - mo.Pr
+            d1, d2 = Ps - P1, P2 - Pr
         else:
-            d1, d2 = P1 - mo.Pr, mo.Ps - P2
-        R1 = _orifice(d1, mo.dp_reg)
-        R2 = _orifice(d2, mo.dp_reg)
-        den = mo.kq * mo.beta / mo.m * (mo.A1 * R1 / V1 + mo.A2 * R2 / V2)
+            d1, d2 = P1 - Pr, Ps - P2
+        R1 = _orifice(d1, dp_reg)
+        R2 = _orifice(d2, dp_reg)
+        den = kbm * (A1 * R1 / V1 + A2 * R2 / V2)
         u = num / max(den, 1e-12)
         self.last = {"e1": e1, "v_hat": x2, "PL": x3, "alpha": alpha, "beta": beta,
                      "e2": e2, "e3": e3, "u_raw": u}

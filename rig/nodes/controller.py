@@ -102,6 +102,7 @@ class ControllerNode:
         self.counters = ControllerCounters()
         self._rx = E2EReceiver()
         self._sensors_id = self.proto.sensors.frame_id
+        self._decode_sensors = self.proto.sensors.decode
         self._cmd_seq = 0
         self._last_good: tuple[float, bytes] | None = None  # (time, data) of the last new sensor frame
         self.k = -1
@@ -328,7 +329,7 @@ class ControllerNode:
             self.counters.sensor_crc_errors += 1
             return self._hold() if answer else []
         try:
-            sensors = self.proto.sensors.decode(data)
+            sensors = self._decode_sensors(data)
         except FrameError:
             self.counters.bad_frames += 1
             return self._hold() if answer else []
@@ -342,10 +343,11 @@ class ControllerNode:
         if self.k < 0 or status is _INITIAL:
             self.k = 0
             self.controller.reset()
+        elif status is _WRONG_SEQUENCE:
+            self.counters.sensor_lost += result.lost
+            self.k += 1 + result.lost
         else:
-            lost = result.lost if status is _WRONG_SEQUENCE else 0
-            self.counters.sensor_lost += lost
-            self.k += 1 + lost
+            self.k += 1
         self.counters.sensor_ok += 1
         if not answer:
             self.counters.sensor_skipped += 1

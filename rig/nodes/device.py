@@ -106,13 +106,16 @@ class DeviceFirmware:
         self.node_id = self.proto.node_id
         self._cmd = self.proto.command
         self._nmt_id, self._cmd_id = self.proto.nmt.frame_id, self._cmd.frame_id
-        self._cmd_ranges = tuple((name, lo, hi) for name, (lo, hi) in self._cmd.ranges.items())
+        # checked after decoding: only the signals whose bits can carry a value out of range
+        self._cmd_ranges = tuple((name, lo, hi) for name, (lo, hi) in self._cmd.ranges.items()
+                                 if name in self._cmd.can_exceed)
         self._rx = E2EReceiver()
         stuck = self.config.sensor_stuck_ticks
         if stuck is None:
             noisy = bool(getattr(getattr(device, "options", None), "noise", False))
             stuck = 50 if noisy else None
         self.sensor_stuck_ticks = stuck
+        self._status_ticks = self.config.status_ticks
         self._sdo_rx = 0x600 + self.node_id
         self._sdo_tx = 0x580 + self.node_id
         self._sdo = SdoServer(board_od.load_od(device.name, self.node_id), board_od.BoardObjects(self))
@@ -145,6 +148,7 @@ class DeviceFirmware:
         self.heartbeat_ms = self.config.heartbeat_ticks
         self._heartbeat_due = 0
         self.tpdo_type = 1 if self.config.cycle == "sync" else board_od.DEVICE_CLOCKED  # 0x1800 sub 2
+        self._sync_mode = self.tpdo_type in board_od.SYNC_TYPES
         self._syncs_in_cycle = 0          # SYNCs since the last TPDO (type n: every n-th)
         self._last_sync_tick: int | None = None
         self.error_history: list[int] = []   # 0x1003, newest first
@@ -227,12 +231,13 @@ class DeviceFirmware:
     @property
     def sync_mode(self) -> bool:
         """Whether the cycle runs on the SYNC (TPDO1 transmission type 1..240)."""
-        return self.tpdo_type in board_od.SYNC_TYPES
+        return self._sync_mode
 
     def set_tpdo_type(self, value: int) -> None:
         """0x1800 sub 2: 1..240 the SYNC cycle (TPDO on every n-th SYNC), 0xFE/0xFF the own clock."""
         was = self.sync_mode
         self.tpdo_type = value
+        self._sync_mode = value in board_od.SYNC_TYPES
         self._syncs_in_cycle = 0
         if self.sync_mode != was:
             self._last_sync_tick = self.counters.ticks  # the first SYNC gets a whole watchdog time
@@ -248,13 +253,13 @@ class DeviceFirmware:
             return
         self.counters.syncs += 1
         self._last_sync_tick = self.counters.ticks
-        if not self.sync_mode:
+        if not self._sync_mode:
             return  # a device-clocked board takes no notice of SYNC
         self._syncs_in_cycle += 1
         send = self._syncs_in_cycle >= self.tpdo_type
         if send:
             self._syncs_in_cycle = 0
-        self._cycle(self.counters.ticks, self._pending, tpdo=send, watch=False)
+        self._cycle(self.counters.ticks, self._pending, send, False)
 
     def drain(self) -> list[can.Message]:
         """The frames made since the last tick (a SYNC's TPDO, SDO replies), to send now."""
@@ -355,8 +360,8 @@ class DeviceFirmware:
                           else NmtState.PRE_OPERATIONAL)
         if self.faults and FaultCode.E2E in self.faults and self._consecutive_invalid == 0:
             self.faults.discard(FaultCode.E2E)  # valid commands again: the E2E fault clears
-        if not self.sync_mode:
-            self._cycle(k, out, tpdo=True, watch=True)
+        if not self._sync_mode:
+            self._cycle(k, out, True, True)
         elif self.enabled:
             if catch_up:
                 self._hold_watchdog()
@@ -365,7 +370,7 @@ class DeviceFirmware:
         if self.heartbeat_ms and k >= self._heartbeat_due:
             self._heartbeat_due = k + self.heartbeat_ms
             out.append(self._heartbeat(self.nmt))
-        if k % self.config.status_ticks == 0 and self.nmt == _OPERATIONAL:
+        if k % self._status_ticks == 0 and self.nmt == _OPERATIONAL:
             out.append(self._frame(self.proto.status, self.status_values(), "status"))
         if self._pending:
             out.extend(self._pending)
@@ -373,7 +378,7 @@ class DeviceFirmware:
         self.counters.ticks += 1
         return out
 
-    def _cycle(self, k: int, out: list[can.Message], *, tpdo: bool, watch: bool) -> None:
+    def _cycle(self, k: int, out: list[can.Message], tpdo: bool, watch: bool) -> None:
         """One control cycle: the held command, one model step, the sample and its TPDO."""
         if self.enabled:
             self._apply_command(k, watch)
@@ -434,6 +439,8 @@ class DeviceFirmware:
 
     def _check_limits(self) -> None:
         active = self.device.limit_faults()
+        if not active and not self.faults:
+            return  # every tick but a fault's
         for f in active:
             self._trip(FaultCode(f))
         for f in list(self.faults) if self.faults else ():

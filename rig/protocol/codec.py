@@ -34,6 +34,7 @@ class Codec:
         cycle_ms: the DBC cycle time (0 = on demand).
         signal_names: every signal, in DBC order (CRC and Counter included).
         ranges: physical (min, max) per signal.
+        can_exceed: the signals whose raw bits can decode outside ``ranges``.
         units, comments, choices: per signal, from the DBC.
         saturations: values saturated so far (all signals).
         saturated: values saturated so far, per signal.
@@ -50,6 +51,11 @@ class Codec:
         self.cycle_ms: int = message.cycle_time or 0
         self.signal_names = tuple(s.name for s in message.signals)
         self.ranges = {s.name: _physical_range(self, s) for s in message.signals}
+        # the signals whose raw bits can decode to a value outside their DBC range (the others
+        # need no range check after decoding)
+        self.can_exceed = frozenset(s.name for s in message.signals
+                                    if _decodable_range(s)[0] < self.ranges[s.name][0]
+                                    or _decodable_range(s)[1] > self.ranges[s.name][1])
         self.units = {s.name: s.unit or "" for s in message.signals}
         self.comments = {s.name: s.comment or "" for s in message.signals}
         self.choices = {s.name: {int(k): str(v) for k, v in s.choices.items()}
@@ -112,6 +118,14 @@ def _raw_bounds(sig: Any) -> tuple[int, int]:
     return 0, (1 << sig.length) - 1
 
 
+def _decodable_range(sig: Any) -> tuple[float, float]:
+    """The physical values the signal's raw bits can carry, low to high."""
+    rlo, rhi = _raw_bounds(sig)
+    scale, offset = sig.conversion.scale, sig.conversion.offset
+    lo, hi = sorted((rlo * scale + offset, rhi * scale + offset))
+    return lo, hi
+
+
 def _physical_range(codec: Codec, sig: Any) -> tuple[float, float]:
     """The DBC [min, max], checked to be encodable; the raw range where absent."""
     if sig.byte_order != "little_endian" or sig.conversion.is_float or sig.is_multiplexer \
@@ -120,7 +134,7 @@ def _physical_range(codec: Codec, sig: Any) -> tuple[float, float]:
                           f"signals without multiplexing are compiled")
     rlo, rhi = _raw_bounds(sig)
     scale, offset = sig.conversion.scale, sig.conversion.offset
-    ends = sorted((rlo * scale + offset, rhi * scale + offset))
+    ends = _decodable_range(sig)
     lo = ends[0] if sig.minimum is None else sig.minimum
     hi = ends[1] if sig.maximum is None else sig.maximum
     for x in (lo, hi):

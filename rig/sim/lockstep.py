@@ -122,43 +122,54 @@ def run_lockstep(device: str, law: str | None = None, scenario: str | None = Non
     sensors_id = fw.proto.sensors.frame_id
     link = FaultLink(faults) if faults is not None else None
 
-    def deliver(batch: list[can.Message], t: float, to_device: bool, keep: bool = True) -> list[can.Message]:
+    fw_take, node_take = fw.on_message, node.on_message
+    truth, monitor = dev.truth, node.controller.monitor
+
+    def to_device(batch: list[can.Message], t: float, keep: bool = True) -> None:
         if link is not None:
-            batch = link(batch, t, to_device)
-        replies: list[can.Message] = []
+            batch = link(batch, t, True)
         for msg in batch:
             msg.timestamp = t
             if keep_frames and keep:
                 frames.append(msg)
-            if to_device:
-                fw.on_message(msg)
-            else:
-                k_before = node.k
-                answer = node.on_message(msg)
+            fw_take(msg)
+
+    def to_controller(batch: list[can.Message], t: float) -> list[can.Message]:
+        if link is not None:
+            batch = link(batch, t, False)
+        replies: list[can.Message] = []
+        for msg in batch:
+            msg.timestamp = t
+            if keep_frames:
+                frames.append(msg)
+            k_before = node.k
+            answer = node_take(msg)
+            if answer:
                 replies.extend(answer)
-                if msg.arbitration_id == sensors_id and node.k != k_before and answer:
+                if msg.arbitration_id == sensors_id and node.k != k_before:
                     ks.append(node.k)
-                    monitor_rows.append(node.controller.monitor())
+                    monitor_rows.append(monitor())
                     cmd_rows.append(node.last_command or {})
-                    truth_rows.append(dev.truth())
+                    truth_rows.append(truth())
         return replies
 
+    half_tick = 0.5 * TICK_S
     for tick in range(ticks):
         t = tick * TICK_S
         out = fw.tick()
         if sync:  # the master's SYNC; the board's cycle answers it at once
-            deliver([node.sync()], t, to_device=True)
+            to_device([node.sync()], t)
             out.extend(fw.drain())
         if on_tick is not None:
             out.extend(on_tick(tick, fw, node))
         if faults is not None:
             noise = faults.babble(t)  # a babbling node's frames reach both nodes
-            deliver(list(noise), t, to_device=True, keep=False)  # kept once, as the controller gets it
+            to_device(list(noise), t, keep=False)  # kept once, as the controller gets it
             out.extend(_copy_all(noise))
-        replies = deliver(out, t, to_device=False)
+        replies = to_controller(out, t)
         replies += node.poll(t)
         # commands travel within the same tick period: the device applies them next tick
-        deliver(replies, t + 0.5 * TICK_S, to_device=True)
+        to_device(replies, t + half_tick)
     return RunResult(device=device, law=law, scenario=scenario, seed=seed, dt=dev.dt,
                      k=np.array(ks, dtype=float), monitor=stack_rows(monitor_rows),
                      truth=stack_rows(truth_rows), commands=stack_rows(cmd_rows), firmware=fw, node=node,
