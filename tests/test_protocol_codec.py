@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rig.errors import FrameError, RangeError, RigError
-from rig.protocol import DEVICES, compile_protocol, e2e_crc, load_protocol
+from rig.protocol import DEVICES, compile_protocol, dbc_path, e2e_crc, load_protocol
 
 CODECS = [(dev, c.name) for dev in DEVICES for c in load_protocol(dev).codecs]
 
@@ -256,3 +256,19 @@ def test_a_c_layout_one_bit_off_is_told_apart() -> None:
 def test_every_board_frame_is_compiled_where_the_extension_is_built() -> None:
     pytest.importorskip("rig.protocol._codec", reason="not built here (no C compiler at install)")
     assert all(c.compiled for dev in DEVICES for c in compile_protocol(dev).codecs)
+
+
+@pytest.mark.parametrize("device, name", CODECS)
+def test_can_exceed_names_exactly_the_signals_whose_bits_leave_their_range(device, name):
+    # the board range-checks only these after decoding: every other signal must decode in range
+    import cantools
+
+    codec = next(c for c in load_protocol(device).codecs if c.name == name)
+    msg = cantools.database.load_file(str(dbc_path(device))).get_message_by_name(name)
+    for sig in msg.signals:
+        lo, hi = codec.ranges[sig.name]
+        ends = ((-(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1) if sig.is_signed
+                else (0, (1 << sig.length) - 1))
+        values = [raw * sig.conversion.scale + sig.conversion.offset for raw in ends]
+        outside = any(not lo <= v <= hi for v in values)
+        assert (sig.name in codec.can_exceed) == outside, (name, sig.name, values, (lo, hi))
