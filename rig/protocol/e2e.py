@@ -157,14 +157,16 @@ _ADVANCED = tuple(tuple(E2EResult(E2EStatus.OK if delta == 1 else E2EStatus.WRON
 
 
 class _Track:
-    __slots__ = ("counter", "time", "limit", "timed_out", "last")
+    __slots__ = ("counter", "time", "limit", "timed_out", "last", "length", "crc")
 
-    def __init__(self, counter: int, time: float | None, limit: float | None) -> None:
+    def __init__(self, counter: int, time: float | None, limit: float | None,
+                 length: int, crc: Callable[[bytes], int]) -> None:
         self.counter = counter
         self.time = time
         self.limit = limit
         self.timed_out = False
         self.last = _INITIAL[counter]
+        self.length, self.crc = length, crc  # the CRC of this ID's usual length, at hand
 
 
 class E2EReceiver:
@@ -197,16 +199,17 @@ class E2EReceiver:
         n = len(data)
         if n < 2:
             raise FrameError(f"frame 0x{frame_id:03X}: {n} bytes cannot carry E2E", frame_id)
-        if crc_function(frame_id, n)(data) != data[0]:
+        track = self._tracks.get(frame_id)
+        crc = track.crc if track is not None and track.length == n else crc_function(frame_id, n)
+        if crc(data) != data[0]:
             return _CRC_ERROR
         counter = data[1] & 0x0F
         if counter >= COUNTER_MODULUS:
             return _CRC_ERROR
-        track = self._tracks.get(frame_id)
         if track is None or track.timed_out or (
                 now is not None and track.limit is not None and track.time is not None
                 and now - track.time > track.limit):
-            self._tracks[frame_id] = _Track(counter, now, self._timeout(frame_id))
+            self._tracks[frame_id] = _Track(counter, now, self._timeout(frame_id), n, crc)
             return _INITIAL[counter]
         delta = (counter - track.counter) % COUNTER_MODULUS
         if delta == 0:
