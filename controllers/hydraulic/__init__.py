@@ -116,7 +116,7 @@ class Controller:
     def reset(self) -> None:
         self.law.reset()
         self._k: int | None = None
-        self._monitor: dict[str, float] = {}
+        self._last: tuple[float, float, float] | None = None  # r, e, u of the last step
 
     def step(self, sensors: Mapping[str, float], k: int) -> dict[str, float]:
         """Sensor signals at tick ``k`` -> command signals (lost frames stretch the step's dt)."""
@@ -126,12 +126,15 @@ class Controller:
         y = sensors["Position"]
         u = self.law.step((y, sensors["P1"], sensors["P2"]), ref, gap * DT)
         u_sat = 0.0 if math.isnan(u) else (-1.0 if u < -1.0 else (1.0 if u > 1.0 else u))
-        self._monitor = {"r": ref[0], "e": y - ref[0], "u": u_sat, **self.law.last}
+        self._last = (ref[0], y - ref[0], u_sat)
         return {"SpoolCmd": u_sat}
 
     def monitor(self) -> dict[str, float]:
         """Reference, tracking error (measured - reference), command and the law's estimates."""
-        return dict(self._monitor)
+        if self._last is None:
+            return {}
+        r, e, u = self._last
+        return {"r": r, "e": e, "u": u, **self.law.last}
 
 
 def indices(errors: Sequence[float], commands: Sequence[float]) -> dict[str, float]:

@@ -14,6 +14,13 @@ import math
 from dataclasses import dataclass
 from typing import Sequence
 
+from controllers._state import delegated
+
+try:  # the backstepping laws' tick in C (controllers/hydraulic/_law.c), bit for bit; optional
+    from controllers.hydraulic._law import Core as _Core, Diff as _Diff
+except ImportError:  # not built (no compiler at install): the Python laws
+    _Core = _Diff = None
+
 Measurement = Sequence[float]
 RefSample = Sequence[float]
 
@@ -93,41 +100,73 @@ class BackwardDifference:
         return self.v2
 
 
+class _State:
+    """The Python law's own state (the C core holds the same attribute)."""
+
+    __slots__ = ("last",)
+
+
 class Backstepping:
     """TD-based backstepping (BC-TD), eqs. (13)-(26) with the bounded beta_b of Remark 3.
 
     Defaults are the gains tuned for the emulated rig (beta = 1.5e8, 1 ms, noise-free
     LVDT; see the tuning note in ``controllers/hydraulic.py``).  The paper's own gains are
     ``PAPER_RIG_GAINS`` (1 kHz rig) and ``PAPER_SIM_GAINS`` (Table 1, continuous time).
+
+    ``compiled``: each tick in C where the extension is built (the same bits), else Python;
+    :attr:`compiled` says which one runs.  Compiled, the four differentiators are the C
+    core's (same attributes, ``update`` and ``reset``), shared with it: replace none of them.
     """
 
     differentiator = TrackingDifferentiator
+    last = delegated("_s", "last", "the last step's values (from the C core: a new dict per read)")
 
     def __init__(self, k1: float = 400.0, k2: float = 200.0, k3: float = 300.0, wt: float = 100.0,
                  w_vel: float = 500.0, bm_spread: float = 5.0, delta_b: float = 1.0,
-                 k2r_max: float = 100.0, model: PlantModel | None = None) -> None:
+                 k2r_max: float = 100.0, model: PlantModel | None = None, *,
+                 compiled: bool = True) -> None:
         self.k1, self.k2, self.k3 = k1, k2, k3
         self.bm_spread, self.delta_b, self.k2r_max = bm_spread, delta_b, k2r_max
         self.model = model or PlantModel()
         mo = self.model
         self.bm_hat = mo.b / mo.m
         self._a1m, self._a2m = mo.A1 / mo.m, mo.A2 / mo.m
+        # the model's numbers as one tuple, and its two factors, computed as step writes them:
+        # -beta / m * (...) and kq * beta / m * (...) evaluate the factor first
+        self._mo = (mo.Vh, mo.A1, mo.A2, mo.L, mo.Ci, mo.Ps, mo.Pr, mo.dp_reg,
+                    -mo.beta / mo.m, mo.kq * mo.beta / mo.m)
         diff = self.differentiator
         # TD1..TD3 of Fig. 2 (r, alpha, beta) share wt (Remark 4); the velocity comes from
         # a TD on the measured position (the rig measures no velocity) with its own w_vel.
-        self._td_vel, self._td_r, self._td_a, self._td_b = diff(w_vel), diff(wt), diff(wt), diff(wt)
+        rates = (w_vel, wt, wt, wt)
+        tds = [diff(w) for w in rates]  # (checks the rates)
+        self._compiled = bool(compiled) and _Core is not None and diff in _C_KINDS
+        if self._compiled:  # the C differentiators: the same attributes and methods
+            tds = [_Diff(diff is TrackingDifferentiator, w) for w in rates]
+        self._td_vel, self._td_r, self._td_a, self._td_b = tds
         self.reset()
 
+    @property
+    def compiled(self) -> bool:
+        """True if the C core runs the ticks (``compiled=False``: the Python reference)."""
+        return self._compiled
+
     def reset(self) -> None:
-        for td in (self._td_vel, self._td_r, self._td_a, self._td_b):
+        """Differentiators at rest, no ``last``; the C core takes the gains as they are now."""
+        tds = (self._td_vel, self._td_r, self._td_a, self._td_b)
+        for td in tds:
             td.reset()
+        self._s = (_Core((self.k1, self.k2, self.k3, self.bm_spread, self.delta_b, self.k2r_max,
+                          self.bm_hat, self._a1m, self._a2m), self._mo, tds)
+                   if self._compiled else _State())
         self.last: dict[str, float] = {}
 
     def step(self, measurement: Measurement, reference_sample: RefSample, dt: float) -> float:
         """One control period: measured (xp, P1, P2) and r -> spool command u (unsaturated)."""
+        if self._compiled:
+            return self._s.step(measurement, reference_sample, dt)
         y, P1, P2 = measurement[0], measurement[1], measurement[2]
         r = reference_sample[0]
-        mo = self.model
         x2 = self._td_vel.update(y, dt)
         x3 = self._a1m * P1 - self._a2m * P2
         # Step 1, (16): alpha = v2^r - k1 e1.
@@ -141,21 +180,22 @@ class Backstepping:
         beta = -e1 - self.k2 * e2 + self.bm_hat * x2 + self._td_a.update(alpha, dt) - k2r * e2
         # Step 3, (24): u = (-e2 - k3 e3 + v2^beta - (A1m f3 - A2m f4)) / (A1m g3 - A2m g4).
         e3 = x3 - beta
-        V1 = mo.Vh + mo.A1 * y
-        V2 = mo.Vh + mo.A2 * (mo.L - y)
-        leak = mo.Ci * (P1 - P2)
+        Vh, A1, A2, L, Ci, Ps, Pr, dp_reg, nbm, kbm = self._mo
+        V1 = Vh + A1 * y
+        V2 = Vh + A2 * (L - y)
+        leak = Ci * (P1 - P2)
         # A1m f3 - A2m f4 from (7); the text's f4 has "A1 x2", a typo for A2 x2 (rod side).
-        f = -mo.beta / mo.m * (mo.A1 * (mo.A1 * x2 + leak) / V1 + mo.A2 * (mo.A2 * x2 + leak) / V2)
+        f = nbm * (A1 * (A1 * x2 + leak) / V1 + A2 * (A2 * x2 + leak) / V2)
         num = -e2 - self.k3 * e3 + self._td_b.update(beta, dt) - f
         # g3, g4 depend on the sign of u through R1, R2; the denominator is positive for
         # either sign, so sign(u) = sign(num) and R1, R2 follow from it.
         if num >= 0.0:
-            d1, d2 = mo.Ps - P1, P2 - mo.Pr
+            d1, d2 = Ps - P1, P2 - Pr
         else:
-            d1, d2 = P1 - mo.Pr, mo.Ps - P2
-        R1 = _orifice(d1, mo.dp_reg)
-        R2 = _orifice(d2, mo.dp_reg)
-        den = mo.kq * mo.beta / mo.m * (mo.A1 * R1 / V1 + mo.A2 * R2 / V2)
+            d1, d2 = P1 - Pr, Ps - P2
+        R1 = _orifice(d1, dp_reg)
+        R2 = _orifice(d2, dp_reg)
+        den = kbm * (A1 * R1 / V1 + A2 * R2 / V2)
         u = num / max(den, 1e-12)
         self.last = {"e1": e1, "v_hat": x2, "PL": x3, "alpha": alpha, "beta": beta,
                      "e2": e2, "e3": e3, "u_raw": u}
@@ -166,6 +206,9 @@ class NumericalBackstepping(Backstepping):
     """BC: the same law, each derivative by backward difference (the paper's Fig. 4 baseline)."""
 
     differentiator = BackwardDifference
+
+
+_C_KINDS = (TrackingDifferentiator, BackwardDifference)  # the differentiators the C core has
 
 
 class PI:
