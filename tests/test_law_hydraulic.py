@@ -6,10 +6,14 @@ import math
 from dataclasses import fields
 
 import pytest
+from hypothesis import given, settings, strategies as st
 
-from controllers.hydraulic import (DEFAULT_LAW, DEFAULT_SCENARIO, FRICTION, LAWS, SCENARIOS, Controller,
-                                   indices)
-from controllers.hydraulic.laws import PI, BackwardDifference, PlantModel, TrackingDifferentiator
+from controllers.hydraulic import (DEFAULT_LAW, DEFAULT_SCENARIO, FRICTION, LAWS, SCENARIOS, TUNING,
+                                   Controller, indices)
+from controllers.hydraulic.laws import (PAPER_RIG_GAINS, PAPER_SIM_GAINS, PI, BackwardDifference,
+                                        Backstepping, NumericalBackstepping, PlantModel,
+                                        TrackingDifferentiator)
+from firmware_sim.hydraulic.board import Device, DeviceOptions
 from firmware_sim.hydraulic.params import FC_REC, NOMINAL
 from tests.closed_loop_hydraulic import run, table
 
@@ -153,3 +157,135 @@ def test_fig4_bc_without_td_degrades_under_noise() -> None:
     loud = {"noise_std": 1e-4}
     l_td, l_bc = run("bc-td", "sim", device_options=loud), run("bc", "sim", device_options=loud)
     assert l_bc["IMSE"] > 2 * bc["IMSE"] and l_td["IMSE"] < 1.2 * bctd["IMSE"]
+
+
+# -- the backstepping laws' C core gives the Python laws' bits ---------------------------------------
+BACKSTEPPING = ("bc-td", "bc")
+MODEL = PlantModel()
+
+
+def _same(a: object, b: object) -> bool:
+    """== with NaN equal to NaN (a law driven far enough diverges alike in C and Python)."""
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return type(a) is type(b) and len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    return a == b or (a != a and b != b)
+
+
+def _pair(law: str, **gains: float) -> tuple:
+    c, py = LAWS[law](**gains), LAWS[law](**gains, compiled=False)
+    if not c.compiled:
+        pytest.skip("the hydraulic law's C core is not built (no compiler at install)")
+    assert not py.compiled
+    return c, py
+
+
+def _state(law) -> list:
+    """What a reader sees of the law: the differentiators' state (the TD's coefficients too), last."""
+    names = ("v1", "v2", "_dt", "_c") if isinstance(law, Backstepping) and not isinstance(
+        law, NumericalBackstepping) else ("v1", "v2")
+    tds = (law._td_vel, law._td_r, law._td_a, law._td_b)
+    return [[getattr(td, n, None) for n in names] for td in tds] + [law.last]
+
+
+def _tick(law, m: tuple, r: tuple, dt: float) -> object:
+    try:
+        return law.step(m, r, dt)
+    except ArithmeticError as exc:  # e.g. 0 / 0 in a V1 = 0 chamber: the same error from both
+        return type(exc)
+
+
+# gains: the defaults, the paper's (rig, simulation), the tuning boxes' corners, and a tiny
+# k2r_max / a wide spread so that min(..., k2r_max) picks either side
+_gains = st.sampled_from([dict(SCENARIOS[s].law_options) for s in sorted(SCENARIOS)]
+                         + [dict(PAPER_RIG_GAINS), dict(PAPER_SIM_GAINS),
+                            {g: lo for g, (lo, hi) in TUNING["bc-td"].items()},
+                            {g: hi for g, (lo, hi) in TUNING["bc-td"].items()},
+                            {"k2r_max": 1e-3, "bm_spread": 50.0, "delta_b": 0.01}])
+# pressures: inside, at and beyond the supply and return (the orifice's both sides and zero)
+_pressure = st.one_of(st.floats(-1e6, 5e6), st.sampled_from(
+    [MODEL.Ps, MODEL.Pr, 0.0, MODEL.Ps + MODEL.dp_reg, MODEL.Pr - MODEL.dp_reg, 2 * MODEL.Ps]))
+# dt: the tick, lost frames stretching it (1..5 ticks), and back
+_tick_data = st.tuples(st.floats(-0.02, 0.12), _pressure, _pressure, st.floats(-0.01, 0.01),
+                       st.sampled_from([1, 1, 1, 2, 3, 5]))
+
+
+@settings(max_examples=200, deadline=None)
+@given(law=st.sampled_from(BACKSTEPPING), gains=_gains, scenario=st.sampled_from(sorted(SCENARIOS)),
+       k0=st.integers(0, 20000), ticks=st.lists(_tick_data, min_size=1, max_size=80))
+def test_the_c_backstepping_law_gives_the_python_laws_bits(law, gains, scenario, k0, ticks) -> None:
+    c, py = _pair(law, **gains)
+    ref, k = SCENARIOS[scenario].reference, k0
+    for y, P1, P2, off, gap in ticks:
+        k += gap
+        r = ref(k * 1e-3)
+        m = (r[0] + off if -0.01 <= y <= 0.11 else y, P1, P2)  # near the reference, or anywhere
+        assert _same(_tick(c, m, r, gap * 1e-3), _tick(py, m, r, gap * 1e-3))
+        assert _same(_state(c), _state(py))
+
+
+@pytest.mark.parametrize("law", BACKSTEPPING)
+@pytest.mark.parametrize("m, dt", [((math.nan, 6e5, 9e5), 1e-3), ((0.05, math.inf, 9e5), 1e-3),
+                                   ((0.05, 6e5, -math.inf), 1e-3), ((0.05, 6e5, 9e5), 0.0),
+                                   ((0.05, 6e5, 9e5), 1e6), ((0.05, 6e5, 9e5), -1e6)])
+def test_the_c_law_fails_and_diverges_as_python_does(law: str, m: tuple, dt: float) -> None:
+    # NaN and inf inputs, dt = 0 (the difference divides by it), exp(-wt dt) under- and overflowing
+    c, py = _pair(law)
+    r = (0.055, 0.0, 0.0, 0.0)
+    for k in range(4):
+        assert _same(_tick(c, (0.055, 6e5, 9e5) if k == 0 else m, r, dt), _tick(py, (0.055, 6e5, 9e5) if k == 0 else m, r, dt))
+        assert _same(_state(c), _state(py))
+
+
+@pytest.mark.parametrize("law", BACKSTEPPING)
+def test_the_c_law_runs_the_closed_loop_as_python_does(law: str) -> None:
+    # through the device (sim: LVDT noise), a lost-frame gap, a reset on the way: commands, monitors
+    runs = []
+    for compiled in (True, False):
+        ctl = Controller(law, "sim", compiled=compiled)
+        if compiled and not ctl.law.compiled:
+            pytest.skip("the hydraulic law's C core is not built (no compiler at install)")
+        dev = Device(seed=3, options=DeviceOptions.from_mapping(SCENARIOS["sim"].device_options))
+        out = []
+        for k in range(2000):
+            if k == 1500:
+                ctl.reset()
+            s = dev.sense()
+            if not 700 <= k < 703:  # three sensor frames lost: one step over 4 ms
+                cmd = ctl.step(s, k)
+                out.append((cmd, ctl.monitor()))
+            dev.apply(cmd)
+            dev.step()
+        runs.append(out)
+    assert runs[0] == runs[1] and all(math.isfinite(m["u_raw"]) for _, m in runs[0])
+
+
+@pytest.mark.parametrize("law", BACKSTEPPING)
+def test_the_c_differentiators_are_the_laws_state(law: str) -> None:
+    # written through the attributes (v1, v2) and reset, both laws go on alike
+    c, py = _pair(law)
+    r = SCENARIOS["test2"].reference
+    for k in range(5):
+        assert _tick(c, (0.055, 6e5, 9e5), r(k * 1e-3), 1e-3) == _tick(py, (0.055, 6e5, 9e5), r(k * 1e-3), 1e-3)
+    for lw in (c, py):
+        lw._td_vel.v1, lw._td_a.v2 = 0.06, -3.0
+        lw._td_r.reset()
+    assert c._td_r.v1 is None and c._td_vel.v1 == 0.06
+    for k in range(5, 10):
+        assert _tick(c, (0.055, 6e5, 9e5), r(k * 1e-3), 1e-3) == _tick(py, (0.055, 6e5, 9e5), r(k * 1e-3), 1e-3)
+    assert _same(_state(c), _state(py))
+    c.reset()
+    assert c.last == {} and all(td.v1 is None and td.v2 == 0.0 for td in (c._td_vel, c._td_b))
+    with pytest.raises(ValueError, match="wt > 0"):
+        Backstepping(w_vel=0.0)
+
+
+def test_the_c_backstepping_comparison_can_fail() -> None:
+    # a law that differs in one operation (k3 one ulp off) is told apart by the same comparison
+    c, _ = _pair("bc-td")
+    _, py = _pair("bc-td", k3=math.nextafter(300.0, 301.0))
+    r = SCENARIOS["test2"].reference
+    runs = [[(_tick(lw, (0.055 + 1e-5 * k, 6e5, 9e5), r(k * 1e-3), 1e-3), _state(lw)) for k in range(20)]
+            for lw in (c, py)]
+    assert not _same(runs[0], runs[1])
