@@ -145,4 +145,26 @@ static inline PyObject *py_dict(PyObject *const *keys, const double *values, Py_
     return d;
 }
 
+/* a setter's v == NULL (del obj.name): AttributeError */
+static inline int py_no_delete(PyObject *v, const char *name) {
+    if (v == NULL) PyErr_Format(PyExc_AttributeError, "cannot delete %s", name);
+    return v == NULL ? -1 : 0;
+}
+
+/* a law's `last`: the last step's n values as a new dict, {} before the first (has == 0) */
+static inline PyObject *py_last(int has, PyObject *const *keys, const double *values, Py_ssize_t n) {
+    return has ? py_dict(keys, values, n) : PyDict_New();
+}
+
+/* writing a law's `last`: only {} (its reset), which clears *has */
+static inline int py_clear_last(PyObject *v, int *has, const char *law) {
+    if (py_no_delete(v, "last") < 0) return -1;
+    if (!PyDict_Check(v) || PyDict_GET_SIZE(v) != 0) {
+        PyErr_Format(PyExc_ValueError, "%s last: only {} (reset) can be written", law);
+        return -1;
+    }
+    *has = 0;
+    return 0;
+}
+
 #endif

@@ -163,16 +163,11 @@ static PyObject *Core_new(PyTypeObject *type, PyObject *args, PyObject *kwds) {
     return (PyObject *)c;
 }
 
-static int no_delete(PyObject *v, const char *name) {
-    if (v == NULL) PyErr_Format(PyExc_AttributeError, "cannot delete %s", name);
-    return v == NULL ? -1 : 0;
-}
-
 #define LIST(name, n)                                                                  \
     static PyObject *get_##name(Core *c, void *closure) { return py_list(c->name, n); } \
     static int set_##name(Core *c, PyObject *v, void *closure) {                       \
         double x[n];                                                                   \
-        if (no_delete(v, #name) < 0 || py_doubles(v, n, x, "electrostatic " #name) < 0) \
+        if (py_no_delete(v, #name) < 0 || py_doubles(v, n, x, "electrostatic " #name) < 0) \
             return -1;                                                                 \
         memcpy(c->name, x, sizeof x);                                                  \
         return 0;                                                                      \
@@ -187,7 +182,7 @@ static PyObject *get_xi(Core *c, void *closure) {
 }
 static int set_xi(Core *c, PyObject *v, void *closure) {
     double x[2];
-    if (no_delete(v, "xi") < 0) return -1;
+    if (py_no_delete(v, "xi") < 0) return -1;
     if (v == Py_None) {
         c->has_xi = 0;
         return 0;
@@ -200,21 +195,14 @@ static int set_xi(Core *c, PyObject *v, void *closure) {
 
 static PyObject *get_rho(Core *c, void *closure) { return PyFloat_FromDouble(c->rho); }
 static int set_rho(Core *c, PyObject *v, void *closure) {
-    return no_delete(v, "rho") < 0 ? -1 : py_double(v, &c->rho);
+    return py_no_delete(v, "rho") < 0 ? -1 : py_double(v, &c->rho);
 }
 
-/* the last step's values as the Python law's `last` dict; {} before the first */
 static PyObject *get_last(Core *c, void *closure) {
-    return c->has_last ? py_dict(last_keys, c->last, N_LAST) : PyDict_New();
+    return py_last(c->has_last, last_keys, c->last, N_LAST);
 }
 static int set_last(Core *c, PyObject *v, void *closure) {
-    if (no_delete(v, "last") < 0) return -1;
-    if (!PyDict_Check(v) || PyDict_GET_SIZE(v) != 0) {
-        PyErr_SetString(PyExc_ValueError, "electrostatic last: only {} (reset) can be written");
-        return -1;
-    }
-    c->has_last = 0;
-    return 0;
+    return py_clear_last(v, &c->has_last, "electrostatic");
 }
 
 static PyGetSetDef Core_getset[] = {

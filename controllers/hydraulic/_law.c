@@ -84,17 +84,12 @@ static PyObject *Diff_reset(Diff *d, PyObject *unused) {
     Py_RETURN_NONE;
 }
 
-static int no_delete(PyObject *v, const char *name) {
-    if (v == NULL) PyErr_Format(PyExc_AttributeError, "cannot delete %s", name);
-    return v == NULL ? -1 : 0;
-}
-
 static PyObject *get_v1(Diff *d, void *closure) {
     if (!d->has_v1) Py_RETURN_NONE;
     return PyFloat_FromDouble(d->v1);
 }
 static int set_v1(Diff *d, PyObject *v, void *closure) {
-    if (no_delete(v, "v1") < 0) return -1;
+    if (py_no_delete(v, "v1") < 0) return -1;
     if (v == Py_None) {
         d->has_v1 = 0;
         return 0;
@@ -113,7 +108,7 @@ static PyObject *get_c(Diff *d, void *closure) {
 }
 static int set_c(Diff *d, PyObject *v, void *closure) {
     double c[4];
-    if (no_delete(v, "_c") < 0 || py_doubles(v, 4, c, "hydraulic TD coefficients") < 0) return -1;
+    if (py_no_delete(v, "_c") < 0 || py_doubles(v, 4, c, "hydraulic TD coefficients") < 0) return -1;
     memcpy(d->c, c, sizeof c);
     d->has_c = 1;
     return 0;
@@ -122,7 +117,7 @@ static int set_c(Diff *d, PyObject *v, void *closure) {
 #define SCALAR(type, name, field)                                                              \
     static PyObject *get_##name(type *o, void *closure) { return PyFloat_FromDouble(o->field); } \
     static int set_##name(type *o, PyObject *v, void *closure) {                               \
-        return no_delete(v, #name) < 0 ? -1 : py_double(v, &o->field);                        \
+        return py_no_delete(v, #name) < 0 ? -1 : py_double(v, &o->field);                      \
     }
 SCALAR(Diff, v2, v2)
 SCALAR(Diff, wt, wt)
@@ -254,18 +249,11 @@ static void Core_dealloc(Core *c) {
     Py_TYPE(c)->tp_free((PyObject *)c);
 }
 
-/* the last step's values as the Python law's `last` dict; {} before the first */
 static PyObject *get_last(Core *c, void *closure) {
-    return c->has_last ? py_dict(last_keys, c->last, N_LAST) : PyDict_New();
+    return py_last(c->has_last, last_keys, c->last, N_LAST);
 }
 static int set_last(Core *c, PyObject *v, void *closure) {
-    if (no_delete(v, "last") < 0) return -1;
-    if (!PyDict_Check(v) || PyDict_GET_SIZE(v) != 0) {
-        PyErr_SetString(PyExc_ValueError, "hydraulic last: only {} (reset) can be written");
-        return -1;
-    }
-    c->has_last = 0;
-    return 0;
+    return py_clear_last(v, &c->has_last, "hydraulic");
 }
 
 static PyGetSetDef Core_getset[] = {
