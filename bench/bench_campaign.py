@@ -18,8 +18,11 @@ The machine is shared: every ratio is of figures measured in the same round.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -112,22 +115,60 @@ def lockstep_speed(device: str, ticks: int) -> float:
     return (time.process_time() - t0) / ticks * 1e6
 
 
+def goal(us_per_tick: float) -> str:
+    """The lockstep goal's verdict: 50x real time, i.e. at most 20 us of CPU per 1 ms tick."""
+    return "ok" if 1e3 / us_per_tick >= 50 else "MISS"
+
+
+def extension_modules() -> list[str]:
+    """The C extensions pyproject.toml builds (each optional, each with a Python twin)."""
+    import tomllib
+    with open(Path(__file__).resolve().parents[1] / "pyproject.toml", "rb") as f:
+        return [e["name"] for e in tomllib.load(f)["tool"]["setuptools"]["ext-modules"]]
+
+
+def python_speeds(ticks: int) -> dict[str, float]:
+    """us per tick of each device in a child process where no C extension imports (the
+    Python twins run): the baseline of the same round."""
+    child = ("import json, sys, time\n"
+             f"for name in {extension_modules()!r}:\n"
+             "    sys.modules[name] = None  # import fails: the module's Python fallback runs\n"
+             "from rig import registry\n"
+             "from rig.sim.lockstep import run_lockstep\n"
+             "out = {}\n"
+             "for dev in registry.DEVICES:\n"
+             "    run_lockstep(dev, ticks=200)\n"
+             "    t0 = time.process_time()\n"
+             f"    run_lockstep(dev, ticks={ticks})\n"
+             f"    out[dev] = (time.process_time() - t0) / {ticks} * 1e6\n"
+             "print(json.dumps(out))\n")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(Path(__file__).resolve().parents[1]),
+                                                                   os.environ.get("PYTHONPATH")])))
+    done = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True, env=env, check=True)
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
 def lockstep_table(ticks: int, rounds: int) -> None:
-    """Per device with its paper's law: x real time (uninstrumented) and us per tick per part."""
+    """Per device with its paper's law: x real time (uninstrumented) and us per tick per part,
+    beside the same runs with every C extension left out (the Python twins), in each round."""
     devices = tuple(registry.DEVICES)
     for dev in devices:
         run_lockstep(dev, ticks=200)  # imports, compiled protocols, caches
     speed: dict[str, list[float]] = {d: [] for d in devices}
+    pure: dict[str, list[float]] = {d: [] for d in devices}
     split: dict[str, list[dict[str, float]]] = {d: [] for d in devices}
     print(f"lockstep, {ticks} ticks per run, {rounds} round(s), device order rotated; CPU us per 1 ms tick")
     for rnd in range(max(3, rounds)):
+        py = python_speeds(ticks)
         for dev in common.rotated(devices, rnd):
             speed[dev].append(lockstep_speed(dev, ticks))
+            pure[dev].append(py[dev])
             raw = instrumented(dev, ticks)
             # wrappers slow what they wrap: each part's share of the instrumented run, of this time
             split[dev].append({k: v / sum(raw.values()) * speed[dev][-1] for k, v in raw.items()})
             print(f"  round {rnd}: {dev:14s} {speed[dev][-1]:6.1f} us/tick = {1e3 / speed[dev][-1]:5.1f}x; "
-                  + " ".join(f"{k} {v:.1f}" for k, v in split[dev][-1].items()))
+                  + " ".join(f"{k} {v:.1f}" for k, v in split[dev][-1].items())
+                  + f"; Python only {py[dev]:.1f} us/tick")
     print(f"{'device':14s} {'law':7s} {'us/tick':>8s} {'x real':>7s} "
           + " ".join(f"{p:>9s}" for p in PARTS) + "  (medians; parts: shares of an instrumented run)")
     for dev in devices:
@@ -136,7 +177,12 @@ def lockstep_table(ticks: int, rounds: int) -> None:
         med = common.medians(split[dev])
         print(f"{dev:14s} {law:7s} {us:8.1f} {1e3 / us:6.1f}x "
               + " ".join(f"{med[p]:9.1f}" for p in PARTS)
-              + f"  (goal >= 50x: {'ok' if 1e3 / us >= 50 else 'MISS'})")
+              + f"  (goal >= 50x: {goal(us)})")
+    for dev in devices:
+        us, py = statistics.median(speed[dev]), statistics.median(pure[dev])
+        ratio = statistics.median(p / c for p, c in zip(pure[dev], speed[dev]))
+        print(f"{dev:14s} Python only {py:6.1f} us/tick = {1e3 / py:5.1f}x (goal: {goal(py)}); "
+              f"with the C extensions x{ratio:.2f} faster (median of the rounds' ratios)")
 
 
 def load() -> str:

@@ -353,7 +353,9 @@ class ControllerNode:
             self.counters.sensor_skipped += 1
             return []
         command = self.controller.step(sensors, self.k)
-        return [self._command(command, enable=self.enable, reset_fault=self._recovery_due(now))]
+        # without a recovery policy the healthy-period count is never read: no call per period
+        reset = self.config.recover_after is not None and self._recovery_due(now)
+        return [self._command(command, enable=self.enable, reset_fault=reset)]
 
     def _recovery_due(self, now: float) -> bool:
         """The recovery policy: ResetFault once the device sat fail-safe for ``recover_after`` good periods."""

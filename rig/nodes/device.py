@@ -380,8 +380,16 @@ class DeviceFirmware:
 
     def _cycle(self, k: int, out: list[can.Message], tpdo: bool, watch: bool) -> None:
         """One control cycle: the held command, one model step, the sample and its TPDO."""
-        if self.enabled:
-            self._apply_command(k, watch)
+        if self.enabled:  # the held command: the one received in the last cycle, if any
+            cmd, self._fresh_command = self._fresh_command, None
+            if cmd is not None:
+                self._check_range(cmd)
+                self.device.apply(cmd)
+            else:
+                if self._awaiting_command:
+                    self.counters.deadline_misses += 1  # hold the previous command
+                if watch:
+                    self._check_watchdog(k)
         self.device.step()
         self._check_limits()
         if self.nmt == _OPERATIONAL:
@@ -393,17 +401,6 @@ class DeviceFirmware:
             if tpdo:
                 out.append(self._frame(self.proto.sensors, samples, "sensors"))
                 self._awaiting_command = self.enabled
-
-    def _apply_command(self, k: int, watch: bool) -> None:
-        cmd, self._fresh_command = self._fresh_command, None
-        if cmd is not None:
-            self._check_range(cmd)
-            self.device.apply(cmd)
-            return
-        if self._awaiting_command:
-            self.counters.deadline_misses += 1  # hold the previous command
-        if watch:
-            self._check_watchdog(k)
 
     def _check_watchdog(self, k: int) -> None:
         last = self._last_valid_tick if self._last_valid_tick is not None else k
