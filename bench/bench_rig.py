@@ -50,6 +50,7 @@ import json
 import multiprocessing as mp
 import os
 import select
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -525,7 +526,8 @@ def paired(results: dict[str, list[dict[str, float]]], check: bool) -> bool:
             continue
         base = results[name]
         if (sync := results.get(name + SYNC)) is not None:
-            keys = sorted(k for k in base[0] if k.startswith("index "))
+            # every index any round reported (a round whose run had a problem may lack them)
+            keys = sorted({k for r in base + sync for k in r if k.startswith("index ")})
             print(f"  tracking indices {name[4:]}: SYNC run / device-clocked run, per round "
                   f"(ticks device-clocked / SYNC: "
                   + ", ".join(f"{a['ticks']:.0f}/{b['ticks']:.0f}" for a, b in zip(base, sync)) + ")")
@@ -537,6 +539,20 @@ def paired(results: dict[str, list[dict[str, float]]], check: bool) -> bool:
                 rounds = "; ".join(f"{a.get(key, float('nan')):.4g} / {b.get(key, float('nan')):.4g} = {r:.3f}"
                                    for a, b, r in zip(sync, base, ratios))
                 print(f"    {key[6:]:<16} {rounds};  median {med:.3f}")
+            # two more readings of the same runs: each cycle's own median over the rounds (no
+            # pairing), and how far one cycle's runs scatter among themselves (what a 10 % gap
+            # has to stand out from)
+            own = {key: statistics.median(a) / statistics.median(b) for key in keys
+                   if (a := [r[key] for r in sync if key in r]) and (b := [r[key] for r in base if r.get(key)])}
+            spread = {key: max(v) / min(v) for key in keys
+                      if (v := [r[key] for r in base if r.get(key)]) and min(v) > 0}
+            if own:
+                print("    each cycle's median over the rounds, SYNC / device-clocked: "
+                      + ", ".join(f"{key[6:]} {v:.3f}" for key, v in own.items())
+                      + f"; worst {max(abs(v - 1) for v in own.values()):.1%}")
+            if spread:
+                print("    the device-clocked runs' own spread (max / min over the rounds): "
+                      + ", ".join(f"{key[6:]} x{v:.2f}" for key, v in spread.items()))
             print("    watchdog trips / fail-safe at the end, per round: device-clocked "
                   + ", ".join(f"{a.get('watchdog_trips', 0):.0f}/{a.get('fail_safe', 0):.0f}" for a in base)
                   + "; SYNC " + ", ".join(f"{b.get('watchdog_trips', 0):.0f}/{b.get('fail_safe', 0):.0f}"
