@@ -272,3 +272,28 @@ def test_can_exceed_names_exactly_the_signals_whose_bits_leave_their_range(devic
         values = [raw * sig.conversion.scale + sig.conversion.offset for raw in ends]
         outside = any(not lo <= v <= hi for v in values)
         assert (sig.name in codec.can_exceed) == outside, (name, sig.name, values, (lo, hi))
+
+
+def test_a_compiled_codec_is_freed_and_takes_its_arguments_as_the_python_one() -> None:
+    # the C layout calls the Python codec outside the common case: a reference cycle that the
+    # garbage collector must be able to break, or every codec built would stay
+    import gc
+    import weakref
+
+    import cantools
+    from rig.protocol.codec import Codec
+
+    msg = cantools.database.load_file(str(dbc_path("gyro"))).get_message_by_name("GYR_Command")
+    refs = [weakref.ref(Codec(msg, 0x202)) for _ in range(20)]
+    gc.collect()
+    assert not any(r() is not None for r in refs)
+    fast, slow = Codec(msg, 0x202), Codec(msg, 0x202, compiled=False)
+    if not fast.compiled:
+        pytest.skip("the C codec is not built here (no compiler at install)")
+    for codec in (fast, slow):
+        assert codec.encode({"ForceX": 1.0}, counter=3) == codec.encode({"ForceX": 1.0}, 3) \
+            == slow.encode({"ForceX": 1.0}, counter=3)
+        with pytest.raises(TypeError):
+            codec.encode({"ForceX": 1.0}, countr=3)
+        with pytest.raises(FrameError, match="DLC 3 but 6 expected"):
+            codec.decode(bytes(3))

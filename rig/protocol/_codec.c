@@ -43,9 +43,26 @@ typedef struct {
     long long modulus;
     int crc_init, xorout;
     unsigned char table[256];
+    /* the Python codec's encode and decode, called where this is not the common case (they
+     * reach the codec, which holds this layout's methods: a cycle, hence the GC support) */
+    PyObject *enc_fb, *dec_fb;
 } Layout;
 
+static int Layout_traverse(Layout *s, visitproc visit, void *arg) {
+    Py_VISIT(s->enc_fb);
+    Py_VISIT(s->dec_fb);
+    return 0;
+}
+
+static int Layout_clear(Layout *s) {
+    Py_CLEAR(s->enc_fb);
+    Py_CLEAR(s->dec_fb);
+    return 0;
+}
+
 static void Layout_dealloc(Layout *s) {
+    PyObject_GC_UnTrack(s);
+    Layout_clear(s);
     for (Py_ssize_t i = 0; i < s->n_enc; i++) {
         Py_XDECREF(s->enc[i].name);
         Py_XDECREF(s->enc[i].dflt);
@@ -172,12 +189,8 @@ static int as_double(PyObject *x, double *out) {
     return -1;
 }
 
-static PyObject *Layout_encode(Layout *s, PyObject *const *args, Py_ssize_t nargs) {
-    if (nargs < 1 || nargs > 2) {
-        PyErr_SetString(PyExc_TypeError, "encode(values, counter=None)");
-        return NULL;
-    }
-    PyObject *values = args[0], *counter = nargs > 1 ? args[1] : Py_None;
+/* the common case's bytes, or None (a new reference either way), or NULL with an error */
+static PyObject *encode_common(Layout *s, PyObject *values, PyObject *counter) {
     if (!PyDict_CheckExact(values)) Py_RETURN_NONE;
     Py_ssize_t pos = 0;
     PyObject *key, *val;
@@ -231,7 +244,71 @@ static PyObject *Layout_encode(Layout *s, PyObject *const *args, Py_ssize_t narg
     return PyBytes_FromStringAndSize((const char *)buf, s->length);
 }
 
-static PyObject *Layout_decode(Layout *s, PyObject *data) {
+static PyObject *Layout_encode(Layout *s, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs < 1 || nargs > 2) {
+        PyErr_SetString(PyExc_TypeError, "encode(values, counter=None)");
+        return NULL;
+    }
+    return encode_common(s, args[0], nargs > 1 ? args[1] : Py_None);
+}
+
+/* encode_or_fallback(values, counter=None): the common case, else the Python codec's encode */
+static PyObject *Layout_encode_or_fallback(Layout *s, PyObject *const *args, Py_ssize_t nargs,
+                                           PyObject *kwnames) {
+    PyObject *values = NULL, *counter = Py_None;
+    Py_ssize_t nkw = kwnames ? PyTuple_GET_SIZE(kwnames) : 0;
+    if (nargs >= 1) values = args[0];
+    if (nargs == 2) counter = args[1];
+    for (Py_ssize_t i = 0; i < nkw; i++) {
+        PyObject *key = PyTuple_GET_ITEM(kwnames, i);
+        if (PyUnicode_CompareWithASCIIString(key, "counter") == 0 && nargs < 2) {
+            counter = args[nargs + i];
+        } else if (PyUnicode_CompareWithASCIIString(key, "values") == 0 && nargs < 1) {
+            values = args[nargs + i];
+        } else {
+            PyErr_Format(PyExc_TypeError, "encode() got an unexpected keyword argument %R", key);
+            return NULL;
+        }
+    }
+    if (values == NULL || nargs > 2) {
+        PyErr_SetString(PyExc_TypeError, "encode(values, counter=None)");
+        return NULL;
+    }
+    PyObject *out = encode_common(s, values, counter);
+    if (out != Py_None || s->enc_fb == NULL) return out;
+    Py_DECREF(out);
+    PyObject *call[2] = {values, counter};
+    return PyObject_Vectorcall(s->enc_fb, call, 2, NULL);
+}
+
+static PyObject *decode_common(Layout *s, PyObject *data);
+
+/* decode_or_fallback(data): the common case, else the Python codec's decode */
+static PyObject *Layout_decode_or_fallback(Layout *s, PyObject *data) {
+    PyObject *out = decode_common(s, data);
+    if (out != Py_None || s->dec_fb == NULL) return out;
+    Py_DECREF(out);
+    return PyObject_CallOneArg(s->dec_fb, data);
+}
+
+/* fall_back_to(encode, decode): what *_or_fallback call outside the common case */
+static PyObject *Layout_fall_back_to(Layout *s, PyObject *args) {
+    PyObject *enc, *dec;
+    if (!PyArg_ParseTuple(args, "OO:fall_back_to", &enc, &dec)) return NULL;
+    if (!PyCallable_Check(enc) || !PyCallable_Check(dec)) {
+        PyErr_SetString(PyExc_TypeError, "fall_back_to(encode, decode) takes two callables");
+        return NULL;
+    }
+    Py_INCREF(enc);
+    Py_INCREF(dec);
+    Py_XSETREF(s->enc_fb, enc);
+    Py_XSETREF(s->dec_fb, dec);
+    Py_RETURN_NONE;
+}
+
+static PyObject *Layout_decode(Layout *s, PyObject *data) { return decode_common(s, data); }
+
+static PyObject *decode_common(Layout *s, PyObject *data) {
     const unsigned char *p;
     Py_ssize_t n;
     if (PyBytes_Check(data)) {
@@ -305,6 +382,13 @@ static PyMethodDef Layout_methods[] = {
      "encode(values, counter=None) -> bytes, or None: not the common case (the Python codec does it)"},
     {"decode", (PyCFunction)Layout_decode, METH_O,
      "decode(data) -> {signal: value}, or None: not the common case"},
+    {"encode_or_fallback", (PyCFunction)(void (*)(void))Layout_encode_or_fallback,
+     METH_FASTCALL | METH_KEYWORDS,
+     "encode_or_fallback(values, counter=None) -> bytes: the common case, else fall_back_to's encode"},
+    {"decode_or_fallback", (PyCFunction)Layout_decode_or_fallback, METH_O,
+     "decode_or_fallback(data) -> {signal: value}: the common case, else fall_back_to's decode"},
+    {"fall_back_to", (PyCFunction)Layout_fall_back_to, METH_VARARGS,
+     "fall_back_to(encode, decode): the Python codec's pair, for everything but the common case"},
     {NULL, NULL, 0, NULL},
 };
 
@@ -313,7 +397,9 @@ static PyTypeObject LayoutType = {
     .tp_name = "rig.protocol._codec.Layout",
     .tp_basicsize = sizeof(Layout),
     .tp_dealloc = (destructor)Layout_dealloc,
-    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_HAVE_GC,
+    .tp_traverse = (traverseproc)Layout_traverse,
+    .tp_clear = (inquiry)Layout_clear,
     .tp_doc = "Layout(length, enc_rows, dec_rows, known, counter, modulus, crc_table, crc_init, xorout)",
     .tp_new = Layout_new,
     .tp_methods = Layout_methods,

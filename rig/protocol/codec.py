@@ -213,17 +213,8 @@ def _build(codec: Codec, message: Any,
     if layout is None:
         return encode, decode
     codec.compiled = True
-    fast_encode, fast_decode = layout.encode, layout.decode
-
-    def encode_c(values: Mapping[str, Any], counter: int | None = None) -> bytes:
-        data = fast_encode(values, counter)
-        return encode(values, counter) if data is None else data
-
-    def decode_c(data: bytes) -> dict[str, float]:
-        out = fast_decode(data)
-        return decode(data) if out is None else out
-
-    return encode_c, decode_c
+    layout.fall_back_to(encode, decode)  # everything but the common case, and every error
+    return layout.encode_or_fallback, layout.decode_or_fallback
 
 
 def _layout(codec: Codec, to_raw: list, to_phys: list) -> Any:
