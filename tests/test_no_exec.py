@@ -26,8 +26,13 @@ def test_no_exec_eval_or_compile_in_the_package():
 
 
 def test_the_codecs_run_code_of_the_codec_module():
+    # the closures of codec.py, or the methods of its C layout (rig/protocol/_codec.c), which
+    # fall back to those closures: code written once, tables built from the DBC
     codec_file = str(ROOT / "rig" / "protocol" / "codec.py")
     for device in ("hydraulic", "gyro", "electrostatic"):
         for codec in load_protocol(device).codecs:
-            assert codec.encode.__code__.co_filename == codec_file
-            assert codec.decode.__code__.co_filename == codec_file
+            for f in (codec.encode, codec.decode):
+                if hasattr(f, "__code__"):
+                    assert f.__code__.co_filename == codec_file
+                else:
+                    assert codec.compiled and type(f.__self__).__module__ == "rig.protocol._codec"
