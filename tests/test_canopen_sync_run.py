@@ -82,12 +82,14 @@ def test_sync_run_tracks_as_the_device_clocked_cycle(runs) -> None:
     # A late cycle in real time holds a command one more ms (in either cycle). The means over
     # 3000 cycles (RMS, IMSC) moved by 1 to 15 % for it at load average 2 to 11, but the
     # electrostatic plate runs in slow motion (one ms is 7 ms of its time): there the RMS came
-    # out x2.9 in one quiet run.  A factor 5 says the loop tracks (an open or wrong loop is
-    # 100x off); the exact agreement of the two cycles is test_canopen_sync.py's, in lockstep.
-    # IAPE and IMSE, a single worst sample and a square, are not bounded here.
+    # out x2.9 in one quiet run and x9.6 in a suite run with both cores busy.  A factor 20 says
+    # the loop tracks: an open loop is x1000 off (the plate at rest against the 0.6 sine, RMS
+    # about 0.4 against 0.00025); the exact agreement of the two cycles is
+    # test_canopen_sync.py's, in lockstep.  IAPE and IMSE, a single worst sample and a square,
+    # are not bounded here.
     for key in ours:
         if key.startswith(("RMS", "IMSC")):
-            assert 0.2 <= ours[key] / theirs[key] <= 5.0, (key, ours[key], theirs[key])
+            assert 0.05 <= ours[key] / theirs[key] <= 20.0, (key, ours[key], theirs[key])
 
 
 def test_sync_run_replays_bit_identically(runs) -> None:
