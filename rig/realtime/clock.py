@@ -84,6 +84,7 @@ class TickClock:
         self.t0_ns = 0
         self.k = 0
         self.overruns = 0
+        self.overrun = False  # whether the tick begun last started a whole period or more late
         self._tick_start = 0
         self.lateness = StatsRing()
         self.work = StatsRing()
@@ -121,7 +122,8 @@ class TickClock:
         now = self._now()
         late = now - self.deadline_ns
         self.lateness.add(late)
-        if late >= self.period_ns:
+        self.overrun = late >= self.period_ns
+        if self.overrun:
             self.overruns += 1
         elif late < 0:
             self.early += 1

@@ -122,9 +122,8 @@ def device_loop(bus: can.BusABC, fw: DeviceFirmware, *, duration_s: float | None
             while (msg := bus.recv(timeout=0)) is not None:
                 take(msg)
         waited = False
-        catch_up = clock.now_ns() - clock.deadline_ns >= clock.period_ns
         clock.begin_tick()
-        for frame in fw.tick(catch_up):
+        for frame in fw.tick(clock.overrun):  # an overrun is a catch-up tick
             _send(bus, frame)
         clock.end_tick()
         if on_event is not None and len(fw.events) > seen_events:
