@@ -120,31 +120,11 @@ def goal(us_per_tick: float) -> str:
     return "ok" if 1e3 / us_per_tick >= 50 else "MISS"
 
 
-def extension_modules() -> list[str]:
-    """The C extensions pyproject.toml builds (each optional, each with a Python twin)."""
-    import tomllib
-    with open(Path(__file__).resolve().parents[1] / "pyproject.toml", "rb") as f:
-        return [e["name"] for e in tomllib.load(f)["tool"]["setuptools"]["ext-modules"]]
-
-
 def python_speeds(ticks: int) -> dict[str, float]:
-    """us per tick of each device in a child process where no C extension imports (the
-    Python twins run): the baseline of the same round."""
-    child = ("import json, sys, time\n"
-             f"for name in {extension_modules()!r}:\n"
-             "    sys.modules[name] = None  # import fails: the module's Python fallback runs\n"
-             "from rig import registry\n"
-             "from rig.sim.lockstep import run_lockstep\n"
-             "out = {}\n"
-             "for dev in registry.DEVICES:\n"
-             "    run_lockstep(dev, ticks=200)\n"
-             "    t0 = time.process_time()\n"
-             f"    run_lockstep(dev, ticks={ticks})\n"
-             f"    out[dev] = (time.process_time() - t0) / {ticks} * 1e6\n"
-             "print(json.dumps(out))\n")
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(Path(__file__).resolve().parents[1]),
-                                                                   os.environ.get("PYTHONPATH")])))
-    done = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True, env=env, check=True)
+    """us per tick of each device in a child where no C extension imports (the Python twins
+    run, :mod:`lockstep_python_only`): the baseline of the same round."""
+    done = subprocess.run([sys.executable, str(Path(__file__).with_name("lockstep_python_only.py")),
+                           "--ticks", str(ticks)], capture_output=True, text=True, check=True)
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 

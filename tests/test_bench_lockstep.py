@@ -19,6 +19,7 @@ from conftest import timeout_scale
 BENCH = Path(__file__).resolve().parents[1] / "bench"
 sys.path.insert(0, str(BENCH))
 import bench_campaign  # noqa: E402
+import lockstep_python_only  # noqa: E402
 
 
 def test_the_goal_is_20_us_per_tick_and_can_fail() -> None:
@@ -27,7 +28,7 @@ def test_the_goal_is_20_us_per_tick_and_can_fail() -> None:
 
 
 def test_every_extension_the_project_builds_is_left_out_of_the_baseline() -> None:
-    names = bench_campaign.extension_modules()
+    names = lockstep_python_only.extension_modules()
     assert {"rig.protocol._codec", "firmware_sim.hydraulic._stepper", "controllers.gyro._law"} <= set(names)
 
 
