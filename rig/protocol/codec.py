@@ -54,8 +54,7 @@ class Codec:
         # the signals whose raw bits can decode to a value outside their DBC range (the others
         # need no range check after decoding)
         self.can_exceed = frozenset(s.name for s in message.signals
-                                    if _decodable_range(s)[0] < self.ranges[s.name][0]
-                                    or _decodable_range(s)[1] > self.ranges[s.name][1])
+                                    if not _within(_decodable_range(s), self.ranges[s.name]))
         self.units = {s.name: s.unit or "" for s in message.signals}
         self.comments = {s.name: s.comment or "" for s in message.signals}
         self.choices = {s.name: {int(k): str(v) for k, v in s.choices.items()}
@@ -124,6 +123,10 @@ def _decodable_range(sig: Any) -> tuple[float, float]:
     scale, offset = sig.conversion.scale, sig.conversion.offset
     lo, hi = sorted((rlo * scale + offset, rhi * scale + offset))
     return lo, hi
+
+
+def _within(inner: tuple[float, float], outer: tuple[float, float]) -> bool:
+    return outer[0] <= inner[0] and inner[1] <= outer[1]
 
 
 def _physical_range(codec: Codec, sig: Any) -> tuple[float, float]:
