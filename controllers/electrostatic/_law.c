@@ -242,12 +242,10 @@ static struct PyModuleDef module = {
 
 PyMODINIT_FUNC PyInit__law(void) {
     last_keys = py_keys(LAST_NAMES, N_LAST);
-    if (last_keys == NULL || PyType_Ready(&CoreType) < 0) return NULL;
+    if (last_keys == NULL) return NULL;
     PyObject *m = PyModule_Create(&module);
     if (m == NULL) return NULL;
-    Py_INCREF(&CoreType);
-    if (PyModule_AddObject(m, "Core", (PyObject *)&CoreType) < 0) {
-        Py_DECREF(&CoreType);
+    if (PyModule_AddType(m, &CoreType) < 0) {  /* readies the type, adds it under its own name */
         Py_DECREF(m);
         return NULL;
     }

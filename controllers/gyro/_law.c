@@ -276,12 +276,10 @@ PyMODINIT_FUNC PyInit__law(void) {
     Py_DECREF(math);
     if (hypot_fn == NULL) return NULL;
     monitor_keys = py_keys(MONITOR_NAMES, N_MONITOR);
-    if (monitor_keys == NULL || PyType_Ready(&CoreType) < 0) return NULL;
+    if (monitor_keys == NULL) return NULL;
     PyObject *m = PyModule_Create(&module);
     if (m == NULL) return NULL;
-    Py_INCREF(&CoreType);
-    if (PyModule_AddObject(m, "Core", (PyObject *)&CoreType) < 0) {
-        Py_DECREF(&CoreType);
+    if (PyModule_AddType(m, &CoreType) < 0) {  /* readies the type, adds it under its own name */
         Py_DECREF(m);
         return NULL;
     }

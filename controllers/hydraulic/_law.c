@@ -287,18 +287,13 @@ static struct PyModuleDef module = {
 
 PyMODINIT_FUNC PyInit__law(void) {
     last_keys = py_keys(LAST_NAMES, N_LAST);
-    if (last_keys == NULL || PyType_Ready(&DiffType) < 0 || PyType_Ready(&CoreType) < 0) return NULL;
+    if (last_keys == NULL) return NULL;
     PyObject *m = PyModule_Create(&module);
     if (m == NULL) return NULL;
-    PyTypeObject *types[] = {&DiffType, &CoreType};
-    const char *names[] = {"Diff", "Core"};
-    for (int i = 0; i < 2; i++) {
-        Py_INCREF(types[i]);
-        if (PyModule_AddObject(m, names[i], (PyObject *)types[i]) < 0) {
-            Py_DECREF(types[i]);
-            Py_DECREF(m);
-            return NULL;
-        }
+    /* each readies its type and adds it under its own name */
+    if (PyModule_AddType(m, &DiffType) < 0 || PyModule_AddType(m, &CoreType) < 0) {
+        Py_DECREF(m);
+        return NULL;
     }
     return m;
 }

@@ -147,12 +147,9 @@ static struct PyModuleDef module = {
 };
 
 PyMODINIT_FUNC PyInit__stepper(void) {
-    if (PyType_Ready(&StepperType) < 0) return NULL;
     PyObject *m = PyModule_Create(&module);
     if (m == NULL) return NULL;
-    Py_INCREF(&StepperType);
-    if (PyModule_AddObject(m, "Stepper", (PyObject *)&StepperType) < 0) {
-        Py_DECREF(&StepperType);
+    if (PyModule_AddType(m, &StepperType) < 0) {  /* readies the type, adds it under its own name */
         Py_DECREF(m);
         return NULL;
     }

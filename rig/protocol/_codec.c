@@ -411,12 +411,9 @@ static struct PyModuleDef module = {
 };
 
 PyMODINIT_FUNC PyInit__codec(void) {
-    if (PyType_Ready(&LayoutType) < 0) return NULL;
     PyObject *m = PyModule_Create(&module);
     if (m == NULL) return NULL;
-    Py_INCREF(&LayoutType);
-    if (PyModule_AddObject(m, "Layout", (PyObject *)&LayoutType) < 0) {
-        Py_DECREF(&LayoutType);
+    if (PyModule_AddType(m, &LayoutType) < 0) {  /* readies the type, adds it under its own name */
         Py_DECREF(m);
         return NULL;
     }
