@@ -37,6 +37,51 @@ REALTIME_MODULES = {"test_killed_controller", "test_shared_bus", "test_recorder_
 SLOW_MODULES = {"test_reproduce"}
 
 
+# ``--dist loadfile`` work units that take the most CPU, started first in this order (xdist
+# otherwise starts the files with the most tests first, and a file of a few long tests, started
+# last, runs alone at the end while the other workers idle).  A module in SPLIT_BY_PARAM is one
+# unit per parameter of its tests (``test_x[p]``): its module fixture, made per parameter, is made
+# on the worker of that parameter only.
+FIRST_UNITS = ("test_reproduce[gyro]", "test_view_layout", "test_campaign_file", "test_reproduce[hydraulic]",
+               "test_protocol_codec", "test_reproduce[electrostatic]")
+SPLIT_BY_PARAM = {"test_reproduce"}
+
+
+def _work_unit(nodeid: str) -> str:
+    """A test's ``--dist loadfile`` unit: its file, with its parameter in SPLIT_BY_PARAM."""
+    path, _, name = nodeid.partition("::")
+    if Path(path).stem in SPLIT_BY_PARAM and name.endswith("]"):
+        return f"{path}[{name.rsplit('[', 1)[1]}"
+    return path
+
+
+def _unit_rank(unit: str) -> int:
+    name = Path(unit).name.replace(".py", "", 1)  # test_x.py[p] -> test_x[p]
+    return FIRST_UNITS.index(name) if name in FIRST_UNITS else len(FIRST_UNITS)
+
+
+def pytest_xdist_make_scheduler(config: pytest.Config, log: object) -> object | None:
+    """``--dist loadfile`` by :func:`_work_unit`, FIRST_UNITS first; other modes: xdist's own."""
+    if config.getvalue("dist") != "loadfile":
+        return None
+    from xdist.scheduler import LoadFileScheduling
+
+    class FirstUnitsFirst(LoadFileScheduling):
+        ordered = False
+
+        def _split_scope(self, nodeid: str) -> str:
+            return _work_unit(nodeid)
+
+        def _assign_work_unit(self, node: object) -> None:
+            if not self.ordered:  # the queue is built (by test count) when the first unit goes out
+                for unit in sorted(self.workqueue, key=_unit_rank):  # stable: by count otherwise
+                    self.workqueue.move_to_end(unit)
+                self.ordered = True
+            super()._assign_work_unit(node)
+
+    return FirstUnitsFirst(config, log)
+
+
 def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
     """``-n auto``: a worker per core and one more.
 
