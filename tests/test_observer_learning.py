@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from controllers.gyro.observer import LEARNING, ObserverGains, RbfObserver
 from rig.sim.reproduce import CaseResult, Case, run_case
@@ -46,12 +45,3 @@ def test_the_learning_network_explains_f_m_within_10_tau():
     t, ev = explained_over_time(_run("smooth", {**LEARNING, "phi": WIDE_PHI}, 10.0))
     assert ev[-1] > 0.6, (t, ev)
 
-
-@pytest.mark.slow
-def test_sigma_modification_keeps_a_large_gain_bounded():
-    # F = 1e7 over 25 tau: without sigma-modification the weights drift off f_m; with it they stay useful
-    with_sm = _run("sm", {**LEARNING, "f": 1e7}, 25.0)
-    without = _run("nosm", {**LEARNING, "f": 1e7, "kappa": 0.0}, 25.0)
-    assert explained_over_time(with_sm)[1][-1] > 0.3
-    assert explained_over_time(without)[1][-1] < 0.0
-    assert without.run.monitor["w_norm"][-1] > 3 * with_sm.run.monitor["w_norm"][-1]

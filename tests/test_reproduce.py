@@ -111,3 +111,15 @@ def test_adaptive_estimates_and_observer_errors_against_the_truth(reproduced, tm
                 cells = row.split()[4:]
                 # the paper's Table 4 beside the rig's tests 1-3; blank ("-") for the rig's own tasks
                 assert cells == [_cell(mod.PAPER[t][first + j]) for t in mod.TESTS] + ["-"] * 3, row
+
+
+@pytest.mark.parametrize("reproduced", ["gyro"], indirect=True)
+def test_sigma_modification_keeps_a_large_gain_bounded(reproduced):
+    """F = 1e7 over the reproduction's 30 tau: without sigma-modification the weights drift off
+    f_m (and grow); with it they stay useful to the end of the run."""
+    from rig.sim.reproduce.gyro import explained_over_time
+    _, _, results = reproduced
+    with_sm, without = results["rbf-fast sine"], results["rbf-fast-nosm sine"]
+    assert explained_over_time(with_sm)[1][-1] > 0.3
+    assert explained_over_time(without)[1][-1] < 0.0
+    assert without.run.monitor["w_norm"][-1] > 3 * with_sm.run.monitor["w_norm"][-1]
