@@ -101,6 +101,22 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             item.add_marker(pytest.mark.slow)
 
 
+def rig_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    """``rig ARGS`` in this process (``rig.cli.main.main``, in ``cwd``): its exit status and output as a
+    finished process's.  For a command refused before it starts anything: a process of its own
+    would spend ~0.3 s of CPU on its imports alone."""
+    import contextlib
+    import io
+    from rig.cli.main import main
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.chdir(cwd or os.getcwd()), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main(list(args))
+        except SystemExit as exc:  # argparse's refusal
+            code = exc.code if isinstance(exc.code, int) else 1
+    return subprocess.CompletedProcess(["rig", *args], code, out.getvalue(), err.getvalue())
+
+
 def cantools_cli(*args: str, stdin: str = "") -> str:
     """``python -m cantools ARGS`` run in this process by its own entry (runpy), ``stdin`` as its
     input: what it prints.  A process of its own would spend ~1.5 s of CPU starting, most of it

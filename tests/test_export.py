@@ -17,7 +17,7 @@ from pathlib import Path
 import can
 import pytest
 
-from conftest import NO_MF4_ENV, cantools_cli
+from conftest import NO_MF4_ENV, cantools_cli, rig_cli
 from rig.sim.lockstep import run_lockstep
 from rig.protocol import dbc_path, load_protocol
 from rig.recording import McapRecorder
@@ -100,12 +100,12 @@ def test_cantools_decodes_the_exported_log(recording, tmp_path):
 
 
 def test_export_refuses_what_it_cannot_write(recording, tmp_path):
-    bad = rig("export", str(recording), "--to", str(tmp_path / "x.pdf"))
+    bad = rig_cli("export", str(recording), "--to", str(tmp_path / "x.pdf"))
     assert bad.returncode == 2 and "suffix" in bad.stderr
-    missing = rig("export", str(recording), "--to", str(tmp_path / "no" / "x.asc"))
+    missing = rig_cli("export", str(recording), "--to", str(tmp_path / "no" / "x.asc"))
     assert missing.returncode == 2 and "no folder" in missing.stderr
     (tmp_path / "y.asc").write_text("")
-    exists = rig("export", str(recording), "--to", str(tmp_path / "y.asc"))
+    exists = rig_cli("export", str(recording), "--to", str(tmp_path / "y.asc"))
     assert exists.returncode == 2 and "exists" in exists.stderr
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from conftest import rig_cli
 from rig.sim.replay import read_frames, read_settings, read_skipped, through_controller
 from rig.sim.tune import TuneResult, tuned_controller, write_gains
 
@@ -37,8 +38,8 @@ def rig(*argv: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
 ])
 def test_a_gains_file_of_another_device_or_law_is_refused_in_one_line(tmp_path, argv, named):
     path = gains_file(tmp_path / "pi.toml")
-    out = rig(*argv, "--gains", str(path), "--out", str(tmp_path)) if argv[0] == "run" else \
-        rig(*argv, "--gains", str(path), "--duration", "0.1")
+    out = rig_cli(*argv, "--gains", str(path), "--out", str(tmp_path)) if argv[0] == "run" else \
+        rig_cli(*argv, "--gains", str(path), "--duration", "0.1")
     assert out.returncode == 2, out  # a ConfigError: the command line asked for it
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1, out.stderr
@@ -48,7 +49,7 @@ def test_a_gains_file_of_another_device_or_law_is_refused_in_one_line(tmp_path, 
 
 def test_a_bad_gains_file_is_refused(tmp_path):
     path = gains_file(tmp_path / "bad.toml", gains={"kp": 1.0, "nonsense": 2.0})
-    out = rig("control", "hydraulic", "--gains", str(path), "--duration", "0.1")
+    out = rig_cli("control", "hydraulic", "--gains", str(path), "--duration", "0.1")
     assert out.returncode == 2 and "nonsense" in out.stderr, out
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from conftest import timeout_scale
+from conftest import rig_cli, timeout_scale
 from rig.protocol import load_protocol
 from rig.sim.replay import board_settings, read_frames, read_settings, read_skipped, through_controller
 
@@ -128,12 +128,12 @@ def test_the_view_rebuilds_every_boards_controller(three):
     (["--cycle", "sync", "--sync-producer", "controller"], "one SYNC producer per network"),
 ])
 def test_an_option_naming_one_board_is_refused_before_anything_starts(tmp_path, args, message):
-    proc = rig("run", "hydraulic", "gyro", "--duration", "1", "--out", str(tmp_path), *args)
+    proc = rig_cli("run", "hydraulic", "gyro", "--duration", "1", "--out", str(tmp_path), *args)
     assert proc.returncode != 0
     assert message in proc.stderr, proc.stderr
     assert not list(Path(tmp_path).glob("*.mcap"))
 
 
 def test_a_board_named_twice_is_refused(tmp_path):
-    proc = rig("run", "gyro", "gyro", "--duration", "1", "--out", str(tmp_path))
+    proc = rig_cli("run", "gyro", "gyro", "--duration", "1", "--out", str(tmp_path))
     assert proc.returncode != 0 and "names one twice" in proc.stderr, proc.stderr

@@ -4,15 +4,15 @@ python-can's in-process ``virtual`` interface, an unknown interface (said once).
 from __future__ import annotations
 
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
+from conftest import rig_cli
+
 
 def rig_run(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "rig.cli.main", "run", "hydraulic", "--duration", "1",
-                           *args], capture_output=True, text=True, timeout=120, cwd=cwd)
+    return rig_cli("run", "hydraulic", "--duration", "1", *args, cwd=cwd)
 
 
 def test_an_out_folder_whose_parent_is_missing_is_an_error(tmp_path):

@@ -24,7 +24,7 @@ from pathlib import Path
 import can
 import pytest
 
-from conftest import ROOT, bus_stats, wait_for
+from conftest import ROOT, bus_stats, rig_cli, wait_for
 from rig.errors import ConfigError
 from rig.realtime.clock import TickClock
 from rig.realtime.conductor import Rig, RigSettings, RunOutcome
@@ -134,9 +134,7 @@ def test_tick_clock_skip_missed() -> None:
     (["sync", "--fault", "nosuchkind"], "nosuchkind"),
 ])
 def test_sync_flags_refused(argv: list[str], text: str, tmp_path: Path) -> None:
-    proc = subprocess.run([sys.executable, "-m", "rig.cli.main", *argv, "--out", str(tmp_path)]
-                          if argv[0] == "run" else [sys.executable, "-m", "rig.cli.main", *argv],
-                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    proc = rig_cli(*argv, "--out", str(tmp_path)) if argv[0] == "run" else rig_cli(*argv)
     assert proc.returncode == 2 and text in proc.stderr, proc.stderr
 
 
