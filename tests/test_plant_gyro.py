@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import random
 from dataclasses import replace
@@ -41,19 +42,29 @@ def scripted_forces(n: int) -> list[tuple[float, float]]:
     return out
 
 
+@functools.cache
+def held_input_reference() -> tuple[list[tuple[float, float]], list[np.ndarray]]:
+    """12 model units = 12 000 ticks of :func:`scripted_forces` and solve_ivp's state after each:
+    LSODA restarts at every tick with the held force, so it integrates the zero-order-held input
+    a stepper does (one reference for every stepper compared with it)."""
+    forces = scripted_forces(12_000)
+    x, states = np.zeros(4), []
+    for u in forces:
+        x = solve_ivp(dynamics, (0.0, H), x, method="LSODA", rtol=1e-10, atol=1e-13,
+                      args=(u, NOMINAL)).y[:, -1]
+        states.append(x)
+    return forces, states
+
+
 @pytest.mark.slow  # solve_ivp at tight tolerances
 @pytest.mark.parametrize("substeps", [1, 2])
 def test_stepper_matches_solve_ivp_on_held_inputs(substeps: int) -> None:
-    # 12 model units = 12 000 ticks; LSODA restarts at every tick with the held force,
-    # so both integrate the same zero-order-held input.
-    forces = scripted_forces(12_000)
+    forces, states = held_input_reference()
     step = make_stepper(NOMINAL, H, substeps)
-    s, x = (0.0, 0.0, 0.0, 0.0), np.zeros(4)
+    s = (0.0, 0.0, 0.0, 0.0)
     worst = span = 0.0
-    for u in forces:
+    for u, x in zip(forces, states):
         s = step(s, *u)
-        x = solve_ivp(dynamics, (0.0, H), x, method="LSODA", rtol=1e-10, atol=1e-13,
-                      args=(u, NOMINAL)).y[:, -1]
         worst = max(worst, abs(s[0] - x[0]), abs(s[1] - x[1]))
         span = max(span, abs(x[0]), abs(x[1]))
     # Range = the trajectory's amplitude; issue 4 asks for 1e-4 of it.
