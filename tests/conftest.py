@@ -37,13 +37,13 @@ REALTIME_MODULES = {"test_killed_controller", "test_shared_bus", "test_recorder_
 SLOW_MODULES = {"test_reproduce"}
 
 
-# ``--dist loadfile`` work units that take the most CPU, started first in this order (xdist
+# ``--dist loadfile`` work units that take the longest, started first in this order (xdist
 # otherwise starts the files with the most tests first, and a file of a few long tests, started
-# last, runs alone at the end while the other workers idle).  A module in SPLIT_BY_PARAM is one
-# unit per parameter of its tests (``test_x[p]``): its module fixture, made per parameter, is made
-# on the worker of that parameter only.
-FIRST_UNITS = ("test_reproduce[gyro]", "test_view_layout", "test_campaign_file", "test_reproduce[hydraulic]",
-               "test_protocol_codec", "test_reproduce[electrostatic]")
+# last, runs alone at the end while the other workers idle): the vcan group's QEMU guest (minutes),
+# then the most CPU.  A module in SPLIT_BY_PARAM is one unit per parameter of its tests
+# (``test_x[p]``): its module fixture, made per parameter, is made on the worker of that parameter only.
+FIRST_UNITS = ("test_vcan_guest", "test_reproduce[gyro]", "test_view_layout", "test_campaign_file",
+               "test_reproduce[hydraulic]", "test_protocol_codec", "test_reproduce[electrostatic]")
 SPLIT_BY_PARAM = {"test_reproduce"}
 
 

@@ -47,4 +47,5 @@ def test_the_vcan_group_passes_in_the_guest():
     print(proc.stdout[-4000:])
     assert line is not None, f"no group line (exit {proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
     assert proc.returncode == 0, f"{line}\n{proc.stdout[-6000:]}"
-    assert re.search(r"\b\d+ passed\b", line) and not re.search(r"failed|error", line), line
+    # an xfailed test (its reason in tests/vcan) is no failure: "1 xfailed" holds no word "failed"
+    assert re.search(r"\b\d+ passed\b", line) and not re.search(r"\b(failed|errors?)\b", line), line
