@@ -62,6 +62,7 @@
 #include <structmember.h>
 
 #include <errno.h>
+#include <math.h>
 #include <poll.h>
 #include <stdint.h>
 #include <string.h>
@@ -276,13 +277,11 @@ static Header read_header(const unsigned char *r)
     return h;
 }
 
-static PyObject *new_message(Parser *self, PyObject *channel, const unsigned char *r)
+/* a message of a frame's fields, bus times plus the parser's epoch offset */
+static PyObject *message_of(Parser *self, PyObject *channel, unsigned flags, unsigned dlc,
+                            uint32_t aid, double sof, double eof, const unsigned char *data,
+                            Py_ssize_t length)
 {
-    unsigned flags = r[1];
-    Header h = read_header(r);
-    uint16_t length = h.length;
-    uint32_t aid = h.aid;
-    double sof = h.sof, eof = h.eof;
     PyObject *m = self->cls->tp_alloc(self->cls, 0);
     if (m == NULL)
         return NULL;
@@ -293,10 +292,9 @@ static PyObject *new_message(Parser *self, PyObject *channel, const unsigned cha
     v[F_REMOTE] = PyBool_FromLong(flags & FLAG_RTR);
     v[F_ERROR] = Py_NewRef(Py_False);
     v[F_CHANNEL] = Py_NewRef(channel);
-    v[F_DLC] = PyLong_FromLong(r[2]);
+    v[F_DLC] = PyLong_FromLong(dlc);
     /* can.Message.__init__: a remote frame's data is an empty bytearray */
-    v[F_DATA] = PyByteArray_FromStringAndSize((const char *)r + HSIZE,
-                                              flags & FLAG_RTR ? 0 : length);
+    v[F_DATA] = PyByteArray_FromStringAndSize((const char *)data, flags & FLAG_RTR ? 0 : length);
     v[F_FD] = PyBool_FromLong(flags & FLAG_FD);
     v[F_RX] = PyBool_FromLong(!(flags & FLAG_OWN));
     v[F_BRS] = PyBool_FromLong(flags & FLAG_BRS);
@@ -313,6 +311,12 @@ static PyObject *new_message(Parser *self, PyObject *channel, const unsigned cha
         return NULL;
     }
     return m;
+}
+
+static PyObject *new_message(Parser *self, PyObject *channel, const unsigned char *r)
+{
+    Header h = read_header(r);
+    return message_of(self, channel, r[1], r[2], h.aid, h.sof, h.eof, r + HSIZE, h.length);
 }
 
 static int fd_length(unsigned n)
@@ -853,19 +857,10 @@ static void put_bits(BitString *b, uint32_t value, int width)
         b->bits[b->n++] = (value >> i) & 1;
 }
 
-static PyObject *classic_bits(PyObject *unused, PyObject *args)
+/* bitlen.frame_bits(...).nominal of a classic frame (n <= 8 data bytes, checked) */
+static long classic_count(unsigned long aid, int extended, int remote, int dlc,
+                          const unsigned char *p, Py_ssize_t n)
 {
-    unsigned long aid;
-    int extended, remote, dlc;
-    Py_buffer data;
-    if (!PyArg_ParseTuple(args, "kppiy*", &aid, &extended, &remote, &dlc, &data))
-        return NULL;
-    Py_ssize_t n = remote ? 0 : data.len;
-    if (n > 8 || dlc < 0 || dlc > 15 || aid > (extended ? 0x1FFFFFFFUL : 0x7FFUL)) {
-        PyBuffer_Release(&data);
-        PyErr_SetString(PyExc_ValueError, "not a classic frame");
-        return NULL;
-    }
     BitString b = {.n = 0};
     b.bits[b.n++] = 0;                                   /* SOF */
     if (extended) {
@@ -880,10 +875,8 @@ static PyObject *classic_bits(PyObject *unused, PyObject *args)
         put_bits(&b, 0, 2);                              /* IDE r0 */
     }
     put_bits(&b, (uint32_t)dlc, 4);
-    const unsigned char *p = data.buf;
     for (Py_ssize_t i = 0; i < n; i++)
         put_bits(&b, p[i], 8);
-    PyBuffer_Release(&data);
     uint32_t crc = 0;                                    /* CRC-15, polynomial 0x4599 */
     for (int i = 0; i < b.n; i++) {
         uint32_t top = ((crc >> 14) & 1) ^ b.bits[i];
@@ -907,7 +900,25 @@ static PyObject *classic_bits(PyObject *unused, PyObject *args)
             run = 1;
         }
     }
-    return PyLong_FromLong(b.n + stuff + 13);          /* CRC delim, ACK, ACK delim, EOF, IFS */
+    return b.n + stuff + 13;                           /* CRC delim, ACK, ACK delim, EOF, IFS */
+}
+
+static PyObject *classic_bits(PyObject *unused, PyObject *args)
+{
+    unsigned long aid;
+    int extended, remote, dlc;
+    Py_buffer data;
+    if (!PyArg_ParseTuple(args, "kppiy*", &aid, &extended, &remote, &dlc, &data))
+        return NULL;
+    Py_ssize_t n = remote ? 0 : data.len;
+    if (n > 8 || dlc < 0 || dlc > 15 || aid > (extended ? 0x1FFFFFFFUL : 0x7FFUL)) {
+        PyBuffer_Release(&data);
+        PyErr_SetString(PyExc_ValueError, "not a classic frame");
+        return NULL;
+    }
+    long bits = classic_count(aid, extended, remote, dlc, data.buf, n);
+    PyBuffer_Release(&data);
+    return PyLong_FromLong(bits);
 }
 
 /* -- wait_wanted ---------------------------------------------------------------- */
@@ -1003,6 +1014,632 @@ static PyObject *wait_wanted(PyObject *unused, PyObject *args)
     return out;
 }
 
+/* -- the bitrate timeline: timeline.Timeline and View, and client._recv_timed ------- */
+typedef struct {
+    double t0;           /* waiting: its send time; decided: its start of frame */
+    double t1;           /* waiting: its slot; decided: its end of frame */
+    uint64_t key, seq;   /* arbitration (lower wins), then submission order */
+    uint32_t aid;
+    uint16_t length;
+    uint8_t flags, dlc, tag, wanted;
+    unsigned char data[MAX_PAYLOAD];
+} TFrame;
+
+typedef struct { TFrame *a; size_t cap, head, n; } Ring;  /* first in, first out */
+typedef struct { TFrame *a; size_t cap, n; } Heap;         /* by (key, seq) */
+
+static int grow(TFrame **a, size_t *cap, size_t n, size_t head)
+{
+    size_t more = *cap ? 2 * *cap : 64;
+    TFrame *b = PyMem_Malloc(more * sizeof *b);
+    if (b == NULL) {
+        PyErr_NoMemory();
+        return -1;
+    }
+    for (size_t i = 0; i < n; i++)
+        b[i] = (*a)[(head + i) % (*cap ? *cap : 1)];
+    PyMem_Free(*a);
+    *a = b;
+    *cap = more;
+    return 0;
+}
+
+static int ring_push(Ring *r, const TFrame *f)
+{
+    if (r->n == r->cap) {
+        if (grow(&r->a, &r->cap, r->n, r->head) < 0)
+            return -1;
+        r->head = 0;
+    }
+    r->a[(r->head + r->n) % r->cap] = *f;
+    r->n++;
+    return 0;
+}
+
+static TFrame *ring_at(Ring *r, size_t i) { return &r->a[(r->head + i) % r->cap]; }
+
+static void ring_pop(Ring *r)
+{
+    r->head = (r->head + 1) % r->cap;
+    r->n--;
+}
+
+static int heap_before(const TFrame *x, const TFrame *y)
+{
+    return x->key < y->key || (x->key == y->key && x->seq < y->seq);
+}
+
+static int heap_push(Heap *h, const TFrame *f)
+{
+    if (h->n == h->cap && grow(&h->a, &h->cap, h->n, 0) < 0)
+        return -1;
+    size_t i = h->n++;
+    while (i > 0 && heap_before(f, &h->a[(i - 1) / 2])) {
+        h->a[i] = h->a[(i - 1) / 2];
+        i = (i - 1) / 2;
+    }
+    h->a[i] = *f;
+    return 0;
+}
+
+static void heap_pop(Heap *h, TFrame *out)
+{
+    *out = h->a[0];
+    TFrame last = h->a[--h->n];
+    size_t i = 0;
+    for (;;) {
+        size_t c = 2 * i + 1;
+        if (c >= h->n)
+            break;
+        if (c + 1 < h->n && heap_before(&h->a[c + 1], &h->a[c]))
+            c++;
+        if (!heap_before(&h->a[c], &last))
+            break;
+        h->a[i] = h->a[c];
+        i = c;
+    }
+    if (h->n)
+        h->a[i] = last;
+}
+
+/* wire.arbitration_key */
+static uint64_t arbitration_key(uint32_t aid, unsigned flags)
+{
+    uint64_t rtr = (flags & FLAG_RTR) && !(flags & FLAG_FD) ? 1 : 0;
+    if (flags & FLAG_EXT)
+        return (((uint64_t)(aid >> 18) << 2 | 3) << 19) | (uint64_t)(aid & 0x3FFFF) << 1 | rtr;
+    return ((uint64_t)aid << 2 | rtr << 1) << 19;
+}
+
+typedef struct {
+    PyObject_HEAD
+    int fifo, sock, syncfd;
+    int has_map;
+    Py_buffer map;          /* the bus file's table: the last send time at stamp_at */
+    Py_ssize_t stamp_at;
+    Parser *parser;         /* builds the messages (its class, the epoch offset) */
+    PyObject *channel;
+    PyObject *duration;     /* the slot of a CAN FD record (flags, dlc, aid, data), seconds */
+    PyObject *accept;       /* the filter, (aid, flags) -> bool, for extended IDs; or NULL */
+    unsigned char bits[257]; /* the filter's standard IDs (257th byte unused) */
+    int filtered, keep_own;
+    double bitrate, min_time;
+    Ring arrivals, decided;
+    Heap contending;
+    uint64_t seq;
+    double bus_free, horizon, last;
+    Py_ssize_t wanted_pending; /* frames submitted, not yet decided, that it hands out */
+    unsigned char *buf;     /* bytes read that are no whole record yet */
+    Py_ssize_t nbuf, capbuf;
+    int skipping;
+    unsigned long long bad;
+} Timed;
+
+static int timed_init(Timed *self, PyObject *args, PyObject *kwds)
+{
+    PyObject *map, *parser, *channel, *duration;
+    long bitrate;
+    static char *kw[] = {"fifo", "sock", "syncfd", "map", "stamp_at", "parser", "channel",
+                         "bitrate", "duration", "min_time", "keep_own", NULL};
+    if (self->parser != NULL) {
+        PyErr_SetString(PyExc_RuntimeError, "_fast.Timed is initialised once");
+        return -1;
+    }
+    self->keep_own = 0;
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "iiiOnO!OlOd|p:Timed", kw, &self->fifo,
+                                     &self->sock, &self->syncfd, &map, &self->stamp_at,
+                                     &ParserType, &parser, &channel, &bitrate, &duration,
+                                     &self->min_time, &self->keep_own))
+        return -1;
+    if (((Parser *)parser)->cls == NULL || bitrate <= 0 || !PyCallable_Check(duration)) {
+        PyErr_SetString(PyExc_ValueError, "_fast.Timed: an initialised parser, a positive "
+                        "bitrate and a callable duration");
+        return -1;
+    }
+    if (PyObject_GetBuffer(map, &self->map, PyBUF_WRITABLE) < 0)
+        return -1;
+    self->has_map = 1;
+    if (self->stamp_at < 0 || self->map.len < self->stamp_at + 8) {
+        PyErr_SetString(PyExc_ValueError, "_fast.Timed: the bus map is too short");
+        return -1;
+    }
+    self->parser = (Parser *)Py_NewRef(parser);
+    self->channel = Py_NewRef(channel);
+    self->duration = Py_NewRef(duration);
+    self->bitrate = (double)bitrate;
+    return 0;
+}
+
+static void timed_dealloc(Timed *self)
+{
+    if (self->has_map)
+        PyBuffer_Release(&self->map);
+    Py_XDECREF(self->parser);
+    Py_XDECREF(self->channel);
+    Py_XDECREF(self->duration);
+    Py_XDECREF(self->accept);
+    PyMem_Free(self->arrivals.a);
+    PyMem_Free(self->decided.a);
+    PyMem_Free(self->contending.a);
+    PyMem_Free(self->buf);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+/* View._hands_out: 1 if this node hands the frame out, 0 if not, -1 on an error */
+static int hands_out(Timed *self, const TFrame *f)
+{
+    if (f->tag && !self->keep_own)
+        return 0;
+    if (!self->filtered)
+        return 1;
+    if (!(f->flags & FLAG_EXT))
+        return (self->bits[f->aid >> 3] >> (f->aid & 7)) & 1;
+    PyObject *r = PyObject_CallFunction(self->accept, "kI", (unsigned long)f->aid,
+                                        (unsigned)f->flags);
+    if (r == NULL)
+        return -1;
+    int yes = PyObject_IsTrue(r);
+    Py_DECREF(r);
+    return yes;
+}
+
+/* Timeline.duration */
+static int slot_of(Timed *self, TFrame *f)
+{
+    if (!(f->flags & FLAG_FD)) {
+        long bits = classic_count(f->aid, f->flags & FLAG_EXT, (f->flags & FLAG_RTR) != 0,
+                                  f->dlc, f->data, f->flags & FLAG_RTR ? 0 : f->length);
+        f->t1 = (double)bits / self->bitrate;
+        return 0;
+    }
+    PyObject *r = PyObject_CallFunction(self->duration, "((IIky#))", (unsigned)f->flags,
+                                        (unsigned)f->dlc, (unsigned long)f->aid,
+                                        (const char *)f->data, (Py_ssize_t)f->length);
+    if (r == NULL)
+        return -1;
+    f->t1 = PyFloat_AsDouble(r);
+    Py_DECREF(r);
+    return f->t1 == -1.0 && PyErr_Occurred() ? -1 : 0;
+}
+
+/* Timeline.next_decision: 1 and *t, or 0 when nothing waits */
+static int next_decision(Timed *self, double *t)
+{
+    if (self->contending.n) {
+        *t = self->bus_free;
+        return 1;
+    }
+    if (self->arrivals.n) {
+        double ready = ring_at(&self->arrivals, 0)->t0;
+        *t = self->bus_free >= ready ? self->bus_free : ready;
+        return 1;
+    }
+    return 0;
+}
+
+/* Timeline.advance and View._decide: every start at or before `horizon` */
+static int decide(Timed *self, double horizon)
+{
+    double t;
+    TFrame f;
+    while (next_decision(self, &t) && t <= horizon) {
+        while (self->arrivals.n && ring_at(&self->arrivals, 0)->t0 <= t) {
+            if (heap_push(&self->contending, ring_at(&self->arrivals, 0)) < 0)
+                return -1;
+            ring_pop(&self->arrivals);
+        }
+        heap_pop(&self->contending, &f);
+        double eof = t + f.t1;
+        self->bus_free = eof;
+        if (f.wanted) {
+            f.t0 = t;
+            f.t1 = eof;
+            if (ring_push(&self->decided, &f) < 0)
+                return -1;
+            self->wanted_pending--;
+        }
+    }
+    return 0;
+}
+
+/* View.feed of the bytes in buf (read already): the records that hand out, or -1 */
+static Py_ssize_t parse_fed(Timed *self, int have_now, double now)
+{
+    const unsigned char *b = self->buf;
+    Py_ssize_t n = self->nbuf, off = 0, taken = 0;
+    double last = self->last;
+    int any = 0;
+    while (n - off >= HSIZE) {
+        if (!frame_ok(b + off, self->min_time)) {
+            if (!self->skipping) {
+                self->bad++;
+                self->skipping = 1;
+            }
+            const unsigned char *next = memchr(b + off + 1, KIND_FRAME, (size_t)(n - off - 1));
+            off = next == NULL ? n : next - b;
+            continue;
+        }
+        self->skipping = 0;
+        Header h = read_header(b + off);
+        if (off + HSIZE + h.length > n)
+            break;
+        if (!have_now) {
+            now = ns_to_s(monotonic_ns());
+            have_now = 1;
+        }
+        /* writers stamp under the bus lock, so honest times rise along the FIFO; any
+         * other joins at the last one's: it moves no decision, nor the horizon */
+        if (last < h.sof && h.sof <= now)
+            last = h.sof;
+        TFrame f;
+        f.t0 = last;
+        f.seq = ++self->seq;
+        f.aid = h.aid;
+        f.length = h.length;
+        f.tag = b[off + 1] & FLAG_OWN;
+        f.flags = b[off + 1] & ~FLAG_OWN;
+        f.dlc = b[off + 2];
+        f.key = arbitration_key(f.aid, f.flags);
+        memcpy(f.data, b + off + HSIZE, h.length);
+        int yes = hands_out(self, &f);
+        if (yes < 0 || slot_of(self, &f) < 0)
+            goto fail;
+        f.wanted = (uint8_t)yes;
+        if (ring_push(&self->arrivals, &f) < 0)
+            goto fail;
+        self->wanted_pending += yes;
+        taken += yes;
+        any = 1;
+        off += HSIZE + h.length;
+    }
+    memmove(self->buf, b + off, (size_t)(n - off));
+    self->nbuf = n - off;
+    if (any) {
+        self->last = last;
+        if (last > self->horizon)
+            self->horizon = last;
+    }
+    return decide(self, self->horizon) < 0 ? -1 : taken;
+fail:
+    memmove(self->buf, b + off, (size_t)(n - off));
+    self->nbuf = n - off;
+    return -1;
+}
+
+static int reserve(Timed *self, Py_ssize_t more)
+{
+    if (self->capbuf - self->nbuf >= more)
+        return 0;
+    Py_ssize_t cap = self->capbuf ? self->capbuf : 4096;
+    while (cap - self->nbuf < more)
+        cap *= 2;
+    unsigned char *b = PyMem_Realloc(self->buf, (size_t)cap);
+    if (b == NULL) {
+        PyErr_NoMemory();
+        return -1;
+    }
+    self->buf = b;
+    self->capbuf = cap;
+    return 0;
+}
+
+/* read what the FIFO holds (DirectPort.drain) into buf: bytes read, or -1 */
+static Py_ssize_t drain_fifo(Timed *self)
+{
+    Py_ssize_t total = 0;
+    for (;;) {
+        if (reserve(self, READ_SIZE) < 0)
+            return -1;
+        ssize_t got = read(self->fifo, self->buf + self->nbuf, READ_SIZE);
+        if (got < 0) {
+            if (errno == EINTR) {
+                if (PyErr_CheckSignals() < 0)
+                    return -1;
+                continue;
+            }
+            if (errno == EAGAIN)
+                return total;
+            PyErr_SetFromErrno(PyExc_OSError);
+            return -1;
+        }
+        self->nbuf += got;
+        total += got;
+        if (got < READ_SIZE)
+            return total;
+    }
+}
+
+/* View.sync: hold the bus lock, stamp now, read the FIFO: every frame sent by now is known */
+static int timed_sync(Timed *self)
+{
+    if (!self->has_map) {
+        PyErr_SetString(PyExc_OSError, "the embedded bus port is closed");
+        return -1;
+    }
+    if (lock_bus(self->syncfd) < 0)
+        return -1;
+    double now = ns_to_s(monotonic_ns()), last;
+    char *at = (char *)self->map.buf + self->stamp_at;
+    memcpy(&last, at, 8);
+    if (!(now > last))
+        now = nextafter(last, INFINITY);
+    memcpy(at, &now, 8);
+    Py_ssize_t got = drain_fifo(self);
+    unlock_bus(self->syncfd);
+    if (got < 0 || (got > 0 && parse_fed(self, 1, now) < 0))
+        return -1;
+    if (now > self->horizon)
+        self->horizon = now;
+    return decide(self, self->horizon);
+}
+
+/* View.due as messages; NULL on an error */
+static PyObject *due_messages(Timed *self, double now)
+{
+    PyObject *out = PyList_New(0);
+    while (out != NULL && self->decided.n && ring_at(&self->decided, 0)->t1 <= now) {
+        TFrame *f = ring_at(&self->decided, 0);
+        PyObject *m = message_of(self->parser, self->channel, f->flags | f->tag, f->dlc, f->aid,
+                                 f->t0, f->t1, f->data, f->length);
+        if (m == NULL || PyList_Append(out, m) < 0)
+            Py_CLEAR(out);
+        Py_XDECREF(m);
+        ring_pop(&self->decided);
+    }
+    return out;
+}
+
+/* sleep until the deadline (ns), woken by nothing but a signal */
+static int sleep_until(int64_t deadline)
+{
+    for (;;) {
+        int64_t left = deadline - monotonic_ns();
+        if (left <= 0)
+            return 0;
+        struct timespec ts = {(time_t)(left / 1000000000), (long)(left % 1000000000)};
+        int r;
+        Py_BEGIN_ALLOW_THREADS
+        r = ppoll(NULL, 0, &ts, NULL);
+        Py_END_ALLOW_THREADS
+        if (r >= 0)
+            return 0;
+        if (errno != EINTR) {
+            PyErr_SetFromErrno(PyExc_OSError);
+            return -1;
+        }
+        if (PyErr_CheckSignals() < 0)
+            return -1;
+    }
+}
+
+/* client._recv_timed in one call: the frames whose slot ended (a list, never empty),
+ * None when `timeout` s passed first, False when only the server's socket spoke */
+static PyObject *timed_call(Timed *self, PyObject *args, PyObject *kwds)
+{
+    PyObject *timeout;
+    int64_t deadline = -1;
+    if (kwds != NULL || !PyArg_UnpackTuple(args, "Timed", 1, 1, &timeout))
+        return NULL;
+    if (self->parser == NULL) {
+        PyErr_SetString(PyExc_RuntimeError, "_fast.Timed was not initialised");
+        return NULL;
+    }
+    if (timeout != Py_None) {
+        double t = PyFloat_AsDouble(timeout);
+        if (t == -1.0 && PyErr_Occurred())
+            return NULL;
+        deadline = monotonic_ns() + (t > 0 ? (int64_t)(t * 1e9) : 0);
+    }
+    for (int first = 1;; first = 0) {
+        int64_t now_ns = monotonic_ns();
+        double now = ns_to_s(now_ns), t;
+        /* the bus fell idle with frames waiting: who else sent? */
+        if (next_decision(self, &t) && self->horizon < t && t <= now && timed_sync(self) < 0)
+            return NULL;
+        PyObject *out = due_messages(self, now);
+        if (out == NULL || PyList_GET_SIZE(out) > 0)
+            return out;
+        Py_DECREF(out);
+        if (deadline >= 0 && deadline <= now_ns && !first)
+            Py_RETURN_NONE;
+        /* the next time this node needs attention without a new record */
+        int64_t until = deadline;
+        if (self->wanted_pending > 0 && next_decision(self, &t)) {
+            int64_t at = now_ns + (int64_t)((t - now) * 1e9);
+            until = until < 0 || at < until ? at : until;
+        }
+        if (self->decided.n) {
+            int64_t at = now_ns + (int64_t)((ring_at(&self->decided, 0)->t1 - now) * 1e9);
+            until = until < 0 || at < until ? at : until;
+        }
+        if (self->decided.n && until > now_ns) {
+            /* a frame decided ends first whatever comes meanwhile: sleep to its eof unwoken */
+            if (sleep_until(until) < 0)
+                return NULL;
+            continue;
+        }
+        Py_ssize_t got = drain_fifo(self);
+        if (got < 0 || (got > 0 && parse_fed(self, 0, 0.0) < 0))
+            return NULL;
+        if (got > 0)
+            continue; /* decisions may have moved, or a frame to hand out came */
+        int w = wait_readable(self->fifo, self->sock, until);
+        if (w < 0)
+            return NULL;
+        if (w == 2)
+            Py_RETURN_FALSE; /* only the server's socket: the caller looks at it */
+    }
+}
+
+static PyObject *timed_feed(Timed *self, PyObject *args)
+{
+    Py_buffer data;
+    PyObject *now = Py_None;
+    if (!PyArg_ParseTuple(args, "y*|O:feed", &data, &now))
+        return NULL;
+    unsigned long long bad = self->bad;
+    double t = now == Py_None ? 0.0 : PyFloat_AsDouble(now);
+    Py_ssize_t r = -1;
+    if (!(t == -1.0 && PyErr_Occurred()) && reserve(self, data.len) == 0) {
+        memcpy(self->buf + self->nbuf, data.buf, (size_t)data.len);
+        self->nbuf += data.len;
+        r = data.len ? parse_fed(self, now != Py_None, t) : 0;
+    }
+    PyBuffer_Release(&data);
+    return r < 0 ? NULL : PyLong_FromUnsignedLongLong(self->bad - bad);
+}
+
+static PyObject *timed_settle(Timed *self, PyObject *arg)
+{
+    double h = PyFloat_AsDouble(arg);
+    if (h == -1.0 && PyErr_Occurred())
+        return NULL;
+    if (h > self->horizon)
+        self->horizon = h;
+    if (decide(self, self->horizon) < 0)
+        return NULL;
+    Py_RETURN_NONE;
+}
+
+static PyObject *timed_take(Timed *self, PyObject *arg)
+{
+    double now = PyFloat_AsDouble(arg);
+    if (now == -1.0 && PyErr_Occurred())
+        return NULL;
+    PyObject *out = PyList_New(0);
+    while (out != NULL && self->decided.n && ring_at(&self->decided, 0)->t1 <= now) {
+        TFrame *f = ring_at(&self->decided, 0);
+        PyObject *item = Py_BuildValue("(IIkddy#)", (unsigned)(f->flags | f->tag),
+                                       (unsigned)f->dlc, (unsigned long)f->aid, f->t0, f->t1,
+                                       (const char *)f->data, (Py_ssize_t)f->length);
+        if (item == NULL || PyList_Append(out, item) < 0)
+            Py_CLEAR(out);
+        Py_XDECREF(item);
+        ring_pop(&self->decided);
+    }
+    return out;
+}
+
+/* the hands-out flag of every frame waiting, anew */
+static int recount(Timed *self)
+{
+    self->wanted_pending = 0;
+    for (size_t i = 0; i < self->arrivals.n + self->contending.n; i++) {
+        TFrame *f = i < self->arrivals.n ? ring_at(&self->arrivals, i)
+                                          : &self->contending.a[i - self->arrivals.n];
+        int yes = hands_out(self, f);
+        if (yes < 0)
+            return -1;
+        f->wanted = (uint8_t)yes;
+        self->wanted_pending += yes;
+    }
+    return 0;
+}
+
+static PyObject *timed_set_filter(Timed *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "set_filter(map, accept): both, or both None");
+        return NULL;
+    }
+    if (args[0] == Py_None) {
+        self->filtered = 0;
+        Py_CLEAR(self->accept);
+    } else {
+        Py_buffer b;
+        if (PyObject_GetBuffer(args[0], &b, PyBUF_SIMPLE) < 0)
+            return NULL;
+        int ok = b.len == 257 && PyCallable_Check(args[1]);
+        if (ok)
+            memcpy(self->bits, b.buf, 257);
+        PyBuffer_Release(&b);
+        if (!ok) {
+            PyErr_SetString(PyExc_ValueError, "set_filter: a 257-byte map and a callable");
+            return NULL;
+        }
+        self->filtered = 1;
+        Py_XSETREF(self->accept, Py_NewRef(args[1]));
+    }
+    if (recount(self) < 0)
+        return NULL;
+    Py_RETURN_NONE;
+}
+
+static PyObject *timed_close(Timed *self, PyObject *unused)
+{
+    if (self->has_map) {
+        PyBuffer_Release(&self->map);
+        self->has_map = 0;
+    }
+    Py_RETURN_NONE;
+}
+
+static PyObject *timed_pending(Timed *self, void *unused)
+{
+    return PyLong_FromSize_t(self->arrivals.n + self->contending.n);
+}
+
+static PyMethodDef timed_methods[] = {
+    {"feed", (PyCFunction)timed_feed, METH_VARARGS,
+     "feed(data, now=None) -> bad runs: records read from the FIFO (View.feed)"},
+    {"settle", (PyCFunction)timed_settle, METH_O,
+     "settle(horizon): every frame sent by then is known; decide up to it"},
+    {"take", (PyCFunction)timed_take, METH_O,
+     "take(now) -> [(flags, dlc, aid, sof, eof, data)]: the frames decided that ended by then"},
+    {"set_filter", (PyCFunction)(void (*)(void))timed_set_filter, METH_FASTCALL,
+     "set_filter(map, accept): Acceptance.map and the Acceptance (None, None: every frame)"},
+    {"close", (PyCFunction)timed_close, METH_NOARGS, "release the bus map (no sync after it)"},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyMemberDef timed_members[] = {
+    {"bad", T_ULONGLONG, offsetof(Timed, bad), READONLY, "runs of bytes that were no valid record"},
+    {"horizon", T_DOUBLE, offsetof(Timed, horizon), READONLY, "every frame sent by then is known"},
+    {"bus_free", T_DOUBLE, offsetof(Timed, bus_free), READONLY, "when the last decided slot ends"},
+    {NULL, 0, 0, 0, NULL},
+};
+
+static PyGetSetDef timed_getset[] = {
+    {"pending", (getter)timed_pending, NULL, "frames submitted and not yet on the wire", NULL},
+    {NULL, NULL, NULL, NULL, NULL},
+};
+
+static PyTypeObject TimedType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "rig.bus.embedded._fast.Timed",
+    .tp_basicsize = sizeof(Timed),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "Timed(fifo, sock, syncfd, map, stamp_at, parser, channel, bitrate, duration, "
+              "min_time, keep_own=False)(timeout) -> list | None | False",
+    .tp_methods = timed_methods,
+    .tp_members = timed_members,
+    .tp_getset = timed_getset,
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)timed_init,
+    .tp_dealloc = (destructor)timed_dealloc,
+    .tp_call = (ternaryfunc)timed_call,
+};
+
 static PyMethodDef module_methods[] = {
     {"classic_bits", classic_bits, METH_VARARGS,
      "classic_bits(arbitration_id, extended, remote, dlc, data) -> bits on the wire"},
@@ -1022,7 +1659,7 @@ PyMODINIT_FUNC PyInit__fast(void)
     for (int f = 0; f < N_FIELDS; f++)
         if ((field_str[f] = PyUnicode_InternFromString(field_names[f])) == NULL)
             return NULL;
-    PyTypeObject *types[] = {&ParserType, &ReceiverType, &SenderType};
+    PyTypeObject *types[] = {&ParserType, &ReceiverType, &SenderType, &TimedType};
     for (size_t i = 0; i < sizeof types / sizeof types[0]; i++)
         if (PyType_Ready(types[i]) < 0)
             return NULL;
@@ -1031,7 +1668,8 @@ PyMODINIT_FUNC PyInit__fast(void)
         return NULL;
     if (PyModule_AddObjectRef(m, "Parser", (PyObject *)&ParserType) < 0
             || PyModule_AddObjectRef(m, "Receiver", (PyObject *)&ReceiverType) < 0
-            || PyModule_AddObjectRef(m, "Sender", (PyObject *)&SenderType) < 0) {
+            || PyModule_AddObjectRef(m, "Sender", (PyObject *)&SenderType) < 0
+            || PyModule_AddObjectRef(m, "Timed", (PyObject *)&TimedType) < 0) {
         Py_DECREF(m);
         return NULL;
     }

@@ -123,6 +123,8 @@ class EmbeddedBus(can.BusABC):
         self._view: timeline.View | None = None  # bitrate timing, direct: this node's timeline
         self._accept: Acceptance | None = None  # python-can's filters (see _apply_filters)
         self._wait_wanted: Any = None  # the C wait of a bitrate-timed node, if built
+        self._timed: Any = None  # bitrate timing, direct, C: the timeline and its wait (_fast.Timed)
+        self._duration: Any = None  # bitrate timing: a frame's slot, timeline.Timeline.duration
         self._tx_ends: deque[float] = deque()  # the slots' ends of its frames, as if alone
         self._sender = self._receiver = None  # the C path's, in ideal timing
         self._offset = messages.epoch_offset()  # until the server says the bus's (WELCOME)
@@ -144,7 +146,7 @@ class EmbeddedBus(can.BusABC):
         if self._direct is not None:
             self._direct_fds = (self._direct.fileno(), self._sock.fileno())
             fast = self._direct.fast
-            if fast is not None and self._frames is not None and self._view is None:
+            if fast is not None and self._frames is not None and not self._direct.timed:
                 self._receiver = fast.Receiver(*self._direct_fds, self._frames, self.channel)
             self._sender = self._direct.sender(self._own, self._frames)
         self._sock.settimeout(0.0)  # sends and receives try first, then select()
@@ -198,11 +200,19 @@ class EmbeddedBus(can.BusABC):
         try:
             self._direct = DirectPort(self.channel, timed=self.timing != "ideal")
             if self._direct.timed:
-                self._view = timeline.View(timeline.Timeline(self.bitrate, self.data_bitrate),
-                                           self._direct.sync, self._min_time,
-                                           keep_own=self._own)
-                self._view.set_filter(self._accept)
-                self._wait_wanted = getattr(self._direct.fast, "wait_wanted", None)
+                line = timeline.Timeline(self.bitrate, self.data_bitrate)
+                self._duration = line.duration
+                fast = self._direct.fast
+                if fast is not None and self._frames is not None and hasattr(fast, "Timed"):
+                    self._timed = fast.Timed(self._direct.fileno(), self._sock.fileno(),
+                                             *self._direct.sync_args(), self._frames,
+                                             self.channel, self.bitrate, line.duration,
+                                             self._min_time, self._own)
+                else:
+                    self._view = timeline.View(line, self._direct.sync, self._min_time,
+                                               keep_own=self._own)
+                    self._wait_wanted = getattr(fast, "wait_wanted", None)
+                self._apply_filters(None)
             self._sock.sendall(wire.HEADER.pack(wire.JOIN, 0, 0, 8, 0, 0.0, 0.0)
                                + self._direct.token.to_bytes(8, "little"))
         except BaseException:
@@ -219,7 +229,7 @@ class EmbeddedBus(can.BusABC):
                     got = False if self._sender is None else self._sender(msg)
                     if got is False:  # not a plain classic frame, or no C path: Python
                         flags, dlc, aid, data = self._frame_of(msg)
-                        if self._view is not None:
+                        if self._duration is not None:
                             self._tx_wait(msg, (flags, dlc, aid, data), timeout)
                         self._direct.send(flags, dlc, aid, data, timeout, self._own)
                     elif got is not True:  # some members' writes failed; C holds the lock
@@ -274,7 +284,7 @@ class EmbeddedBus(can.BusABC):
                     f"(the bus is saturated)")
             time.sleep(free - now)
             now = time.monotonic()
-        slot = self._view.timeline.duration(rec)  # type: ignore[union-attr]
+        slot = self._duration(rec)
         ends.append((max(now, ends[-1]) if ends else now) + slot)
 
     def _frame_of(self, msg: can.Message) -> tuple[int, int, int, bytes]:
@@ -293,9 +303,11 @@ class EmbeddedBus(can.BusABC):
     def _apply_filters(self, filters: Any) -> None:
         """python-can's filters; in bitrate timing this node's timeline applies them too, so
         it never wakes for a frame it filters out (as a controller's acceptance filter)."""
-        self._accept = Acceptance(filters) if filters else None
+        self._accept = accept = Acceptance(filters) if filters else None
         if self._view is not None:
-            self._view.set_filter(self._accept)
+            self._view.set_filter(accept)
+        if self._timed is not None:
+            self._timed.set_filter(None if accept is None else accept.map, accept)
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         """python-can's ``recv``, straight from this bus (the 1 ms path).
@@ -308,7 +320,7 @@ class EmbeddedBus(can.BusABC):
         if _RECV_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):
             return super().recv(timeout)  # python-can's receive log (and its filtering)
         accept = self._accept
-        if accept is None or self._view is not None:
+        if accept is None or self._view is not None or self._timed is not None:
             return self._recv_one(timeout)
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
@@ -326,12 +338,16 @@ class EmbeddedBus(can.BusABC):
                 rx.extend(got)
                 return rx.popleft()
             # False: the server's socket spoke, which it does only when it goes away
+        elif self._timed is not None and not rx:  # bitrate timing, the C path
+            return self._recv_timed_c(timeout)
         return self._recv_internal(timeout)[0]
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         rx = self._rx
         if rx:
             return rx.popleft(), False
+        if self._timed is not None:
+            return self._recv_timed_c(timeout), False
         deadline = None if timeout is None else time.monotonic() + timeout
         if self._view is not None:
             return self._recv_timed(deadline)
@@ -395,6 +411,25 @@ class EmbeddedBus(can.BusABC):
                 readable = sock in ready
             if readable:
                 self._check_server()
+
+    def _recv_timed_c(self, timeout: float | None) -> can.Message | None:
+        """Bitrate timing, direct, in C: ``_fast.Timed`` runs this node's timeline and waits."""
+        timed, rx = self._timed, self._rx
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            bad = timed.bad
+            try:
+                got = timed(None if deadline is None else max(0.0, deadline - time.monotonic()))
+            except OSError as exc:
+                raise BusDeadError(f"embedded bus channel {self.channel!r}: {exc}") from exc
+            finally:
+                self._count_bad(timed.bad - bad)
+            if got is None:
+                return None
+            if got is not False:
+                rx.extend(got)
+                return rx.popleft()
+            self._check_server()
 
     def _recv_timed(self, deadline: float | None) -> tuple[can.Message | None, bool]:
         """Bitrate timing, direct: run this node's timeline; hand each frame out at its eof."""
@@ -502,6 +537,8 @@ class EmbeddedBus(can.BusABC):
         """Runs of bytes received that were no valid frame record, skipped."""
         if self._view is not None:
             return self._view.bad
+        if self._timed is not None:
+            return self._timed.bad
         return self._frames.bad_records if self._frames is not None else self._bad
 
     @property
@@ -515,6 +552,8 @@ class EmbeddedBus(can.BusABC):
 
     def shutdown(self) -> None:
         if not self._is_shutdown:
+            if self._timed is not None:
+                self._timed.close()  # it holds the bus map: release it before the map closes
             if self._direct is not None:
                 self._direct.close()
             self._sock.close()

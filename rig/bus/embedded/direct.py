@@ -387,6 +387,10 @@ class DirectPort:
         finally:
             fcntl.flock(self._syncfd, fcntl.LOCK_UN)
 
+    def sync_args(self) -> tuple[int, mmap.mmap, int]:
+        """What :meth:`sync` uses, for the C timeline (``_fast.Timed``): lock, map, stamp's offset."""
+        return self._syncfd, self._map, STAMP_AT
+
     def sender(self, own: bool, parser: Any) -> Any:
         """The C path for this node's plain classic frames (``_fast.Sender``), or None.
 
