@@ -123,9 +123,10 @@ def test_the_parser_is_not_used_for_a_message_class_it_cannot_fill(monkeypatch):
         messages._parser_fits.cache_clear()
 
 
-def _pair(**rx_args):
-    tx = EmbeddedBus("t", timing="ideal", linger=0.3, receive_own_messages=True)
-    rx = EmbeddedBus("t", timing="ideal", linger=0.3, **rx_args)
+def _pair(timing: str = "ideal", **rx_args):
+    channel = "t" if timing == "ideal" else f"t{timing}"  # a server per timing
+    tx = EmbeddedBus(channel, timing=timing, linger=0.3, receive_own_messages=True)
+    rx = EmbeddedBus(channel, timing=timing, linger=0.3, **rx_args)
     return tx, rx
 
 
@@ -137,9 +138,11 @@ def _raw_records(bus: EmbeddedBus) -> list[tuple]:
     return [(wire.FRAME, *r) for r in records]
 
 
-def test_both_paths_write_the_same_records(nodes, per_frame_path):
-    """The C sender's records are the Python path's, byte for byte, times rising."""
-    tx, rx = _pair()
+@pytest.mark.parametrize("timing", ["ideal", "bitrate"])
+def test_both_paths_write_the_same_records(nodes, per_frame_path, timing):
+    """The C sender's records are the Python path's, byte for byte, times rising (in bitrate
+    timing stamped under the lock, strictly after the last)."""
+    tx, rx = _pair(timing)
     try:
         assert (tx._sender is not None) == (per_frame_path == "c")
         frames = [(0x100, b"\x01" * 8), (0x7FF, b""), (0x001, b"\xaa\xbb\xcc")]

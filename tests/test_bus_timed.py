@@ -19,7 +19,7 @@ from hypothesis import given, settings, strategies as st
 
 from rig.bus.embedded import direct, messages, wire
 from rig.bus.embedded.client import Acceptance
-from rig.bus.embedded.timeline import Timeline, View
+from rig.bus.embedded.timeline import TX_QUEUE_LIMIT, Timeline, TxQueue, View
 
 pytestmark = pytest.mark.skipif(not direct.available(), reason="no named pipes here")
 BITRATE, DATA_BITRATE = 500_000, 2_000_000
@@ -174,3 +174,21 @@ def test_the_c_timeline_hands_out_messages_at_the_end_of_frame(fast, ends):
     assert (msg.arbitration_id, msg.sof_timestamp, msg.timestamp) == (0x123, now, now + slot)
     assert time.monotonic() >= now + slot  # handed out at its end of frame, not before
     assert c(0.0) is None  # nothing more
+
+
+@settings(max_examples=200, deadline=None)
+@given(steps=st.lists(st.tuples(st.floats(0.0, 5e-4), st.sampled_from([4.4e-5, 1.1e-4, 2.2e-4])),
+                      max_size=700))
+def test_the_c_tx_queue_is_the_python_one(fast, ends, steps):
+    """The C sender's TX FIFO (``Sender.queue``) against ``timeline.TxQueue``: the same
+    answers, full at the same frames, for any send times and slots."""
+    m = mmap.mmap(-1, 4096)
+    sender = fast.Sender(ends[0], m, ends[0], 0, 32, None, 3000, BITRATE, False)
+    py, now, answers = TxQueue(), 0.0, []
+    for gap, slot in steps:
+        now += gap * 0.01  # mostly faster than the bus: the FIFO fills
+        got = sender.queue(now, slot)
+        assert got == py.queue(now, slot)
+        answers.append(got)
+    if len(steps) > TX_QUEUE_LIMIT and max(g for g, _s in steps) * 0.01 < 4.4e-5:
+        assert any(a is not None for a in answers)  # it did fill

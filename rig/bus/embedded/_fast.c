@@ -23,10 +23,16 @@
  *     the read waits inside for its rest).  The messages (never an empty
  *     list), None on timeout, False when only the socket is readable.
  *
- * Sender(busfd, map, own_fd, own_slot, overruns_at, parser)(msg) -> True | False | tuple
+ * Sender(busfd, map, own_fd, own_slot, overruns_at, parser, stamp_at=-1, bitrate=0,
+ *        own=True)(msg) -> True | False | tuple | float
  *     One node's send of a plain classic frame (11-bit ID, data, DLC <= 8):
  *     flock(busfd) ... write the record to every member's FIFO ... count it
- *     ... unlock, as DirectPort.send does.  A full FIFO (EAGAIN) is its
+ *     ... unlock, as DirectPort.send does.  In bitrate timing (`stamp_at`, the
+ *     offset of the last send time in the map): the frame joins this node's
+ *     TX FIFO first (timeline.TxQueue; a float: full until then, nothing
+ *     sent), the send time is stamped as DirectPort._stamp does, and the own
+ *     copy (own_fd, marked OWN) is written always, its overrun counted only
+ *     with `own`.  A full FIFO (EAGAIN) is its
  *     reader's overrun: counted in the u64 at map[overruns_at + 8 * slot] and
  *     in the total, never waited for.  True when the send is done; False when
  *     it does not take the frame (any other kind, or the member table changed
@@ -45,6 +51,16 @@
  *     Anything that is no frame record ends the wait too (Python checks it).
  *     None: `timeout` s passed (None: no limit) with nothing read; False: only
  *     the server's socket is readable; on either with bytes read, the bytes.
+ *
+ * Timed(fifo, sock, syncfd, map, stamp_at, parser, channel, bitrate, duration, min_time,
+ *       keep_own=False)(timeout) -> list | None | False
+ *     A bitrate-timed node's timeline and wait (timeline.View and
+ *     client._recv_timed in one): it reads its FIFO, runs the arbitration
+ *     and bit timing on every record, takes the bus lock to sync when a
+ *     decision is due that the records known cannot settle, and hands out
+ *     the frames its filter takes at their end of frame, as messages.  The
+ *     same floats as the Python View, bit for bit (tests/test_bus_timed.py);
+ *     CAN FD slots come from `duration` (timeline.Timeline.duration).
  *
  * classic_bits(arbitration_id, extended, remote, dlc, data) -> int
  *     The bits a classic (not FD) frame holds the bus for, as
@@ -92,6 +108,7 @@
 #define MAP_MIN 32
 #define MAX_SLOTS 64
 #define READ_SIZE (1 << 16)
+#define TX_QUEUE_LIMIT 256 /* timeline.TX_QUEUE_LIMIT: a node's TX FIFO */
 
 /* a read lands after the previous read's cut record; used with the GIL held only */
 static char read_buf[MAX_CUT + READ_SIZE];
@@ -149,6 +166,10 @@ static int write_record(int fd, const char *rec, size_t n)
             return errno;
     }
 }
+
+/* the bits a classic frame holds the bus for (see classic_bits, below) */
+static long classic_count(unsigned long aid, int extended, int remote, int dlc,
+                          const unsigned char *p, Py_ssize_t n);
 
 /* -- messages ---------------------------------------------------------------- */
 enum { F_TIMESTAMP, F_ID, F_EXT, F_REMOTE, F_ERROR, F_CHANNEL, F_DLC, F_DATA, F_FD, F_RX,
@@ -574,16 +595,46 @@ typedef struct {
     PyObject *slots;      /* tuple: their slots, index for index */
     long long generation; /* the table's generation `fds` was read at; -1: none */
     Parser *parser;       /* its slot offsets read a message's fields; or NULL */
+    /* bitrate timing: the last send time at map[stamp_at] (else -1), the bitrate, and
+     * whether a full own FIFO is an overrun (receive_own_messages) */
+    Py_ssize_t stamp_at;
+    double bitrate;
+    int own;
+    double tx_ends[TX_QUEUE_LIMIT]; /* its frames' slot ends, as if alone on the bus */
+    int tx_head, tx_n;
 } Sender;
+
+/* timeline.TxQueue.queue: the frame's slot joins the TX FIFO (-1.0), or the FIFO is full
+ * until the time returned */
+static double tx_queue(Sender *self, double now, double slot)
+{
+    while (self->tx_n && self->tx_ends[self->tx_head] <= now) {
+        self->tx_head = (self->tx_head + 1) % TX_QUEUE_LIMIT;
+        self->tx_n--;
+    }
+    if (self->tx_n >= TX_QUEUE_LIMIT)
+        return self->tx_ends[self->tx_head];
+    double last = self->tx_n ? self->tx_ends[(self->tx_head + self->tx_n - 1) % TX_QUEUE_LIMIT]
+                             : now;
+    self->tx_ends[(self->tx_head + self->tx_n) % TX_QUEUE_LIMIT] = (last > now ? last : now) + slot;
+    self->tx_n++;
+    return -1.0;
+}
 
 static int sender_init(Sender *self, PyObject *args, PyObject *kwds)
 {
     PyObject *map, *parser;
-    static char *kw[] = {"busfd", "map", "own_fd", "own_slot", "overruns_at", "parser", NULL};
-    if (!PyArg_ParseTupleAndKeywords(args, kwds, "iOiinO:Sender", kw, &self->busfd, &map,
+    long bitrate = 0;
+    static char *kw[] = {"busfd", "map", "own_fd", "own_slot", "overruns_at", "parser",
+                         "stamp_at", "bitrate", "own", NULL};
+    self->stamp_at = -1;
+    self->own = 1;
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "iOiinO|nlp:Sender", kw, &self->busfd, &map,
                                      &self->own_fd, &self->own_slot, &self->overruns_at,
-                                     &parser))
+                                     &parser, &self->stamp_at, &bitrate, &self->own))
         return -1;
+    self->bitrate = (double)bitrate;
+    self->tx_head = self->tx_n = 0;
     if (parser != Py_None && !Py_IS_TYPE(parser, &ParserType)) {
         PyErr_SetString(PyExc_TypeError, "_fast.Sender: parser must be a Parser or None");
         return -1;
@@ -597,9 +648,12 @@ static int sender_init(Sender *self, PyObject *args, PyObject *kwds)
     self->has_map = 1;
     if (self->map.len < MAP_MIN || self->overruns_at < MAP_MIN
             || self->map.len < self->overruns_at + 8 * MAX_SLOTS
-            || self->own_slot < 0 || self->own_slot >= MAX_SLOTS) {
+            || self->own_slot < 0 || self->own_slot >= MAX_SLOTS
+            || (self->stamp_at >= 0 && (self->map.len < self->stamp_at + 8 || bitrate <= 0
+                                        || self->own_fd < 0))) {
         PyErr_SetString(PyExc_ValueError, "_fast.Sender: the bus map is too short for its "
-                        "counters, or the slot is out of range");
+                        "counters, the slot is out of range, or a timed sender lacks its "
+                        "bitrate or own FIFO");
         return -1;
     }
     Py_XSETREF(self->parser, parser == Py_None ? NULL : (Parser *)Py_NewRef(parser));
@@ -738,6 +792,14 @@ static PyObject *sender_call(Sender *self, PyObject *args, PyObject *kwds)
         return plain < 0 ? NULL : Py_NewRef(Py_False);
 
     char *m = (char *)self->map.buf;
+    if (self->stamp_at >= 0) { /* bitrate timing: its TX FIFO first */
+        long bits = classic_count((unsigned long)aid, 0, 0, (int)dlc, data.buf, data.len);
+        double free = tx_queue(self, ns_to_s(monotonic_ns()), (double)bits / self->bitrate);
+        if (free >= 0.0) {
+            PyBuffer_Release(&data);
+            return PyFloat_FromDouble(free);
+        }
+    }
     /* set_peers may run while the lock is awaited: this send keeps the pair it began with */
     PyObject *fds = Py_NewRef(self->fds), *slots = Py_NewRef(self->slots);
     Py_ssize_t n = PyTuple_GET_SIZE(fds);
@@ -752,10 +814,19 @@ static PyObject *sender_call(Sender *self, PyObject *args, PyObject *kwds)
     memcpy(&gen, m + OFF_GENERATION, 8);
     if (gen != (uint64_t)self->generation) { /* the Python path refreshes the table */
         unlock_bus(self->busfd);
+        if (self->stamp_at >= 0)
+            self->tx_n--; /* and queues the frame itself */
         result = Py_NewRef(Py_False);
         goto done;
     }
     double now = ns_to_s(monotonic_ns());
+    if (self->stamp_at >= 0) { /* DirectPort._stamp: strictly after every stamp before */
+        double last;
+        memcpy(&last, m + self->stamp_at, 8);
+        if (!(now > last))
+            now = nextafter(last, INFINITY);
+        memcpy(m + self->stamp_at, &now, 8);
+    }
     rec[0] = KIND_FRAME;
     rec[1] = 0;
     rec[2] = (char)dlc;
@@ -800,8 +871,10 @@ static PyObject *sender_call(Sender *self, PyObject *args, PyObject *kwds)
         rec[1] = FLAG_OWN;
         int err = write_record(self->own_fd, rec, size);
         if (err == EAGAIN) { /* this node does not read its own FIFO */
-            count_overrun(self, self->own_slot);
-            lost += 1;
+            if (self->own) { /* a timed node that only sends never reads: no loss */
+                count_overrun(self, self->own_slot);
+                lost += 1;
+            }
         } else if (err) {
             errno = err;
             PyErr_SetFromErrno(PyExc_OSError);
@@ -828,7 +901,18 @@ done:
     return result;
 }
 
+static PyObject *sender_queue(Sender *self, PyObject *args)
+{
+    double now, slot;
+    if (!PyArg_ParseTuple(args, "dd:queue", &now, &slot))
+        return NULL;
+    double free = tx_queue(self, now, slot);
+    return free < 0.0 ? Py_NewRef(Py_None) : PyFloat_FromDouble(free);
+}
+
 static PyMethodDef sender_methods[] = {
+    {"queue", (PyCFunction)sender_queue, METH_VARARGS,
+     "queue(now, slot) -> None | float: timeline.TxQueue.queue on this sender's TX FIFO"},
     {"set_peers", (PyCFunction)(void (*)(void))sender_set_peers, METH_FASTCALL,
      "set_peers(fds, generation, slots): the members' FIFOs and slots as of that generation"},
     {"close", (PyCFunction)sender_close, METH_NOARGS, "release the bus map"},
@@ -840,7 +924,8 @@ static PyTypeObject SenderType = {
     .tp_name = "rig.bus.embedded._fast.Sender",
     .tp_basicsize = sizeof(Sender),
     .tp_flags = Py_TPFLAGS_DEFAULT,
-    .tp_doc = "Sender(busfd, map, own_fd, own_slot, overruns_at, parser)(msg) -> True | False | tuple",
+    .tp_doc = "Sender(busfd, map, own_fd, own_slot, overruns_at, parser, stamp_at=-1, bitrate=0, "
+              "own=True)(msg) -> True | False | tuple | float",
     .tp_new = PyType_GenericNew,
     .tp_init = (initproc)sender_init,
     .tp_dealloc = (destructor)sender_dealloc,

@@ -125,7 +125,7 @@ class EmbeddedBus(can.BusABC):
         self._wait_wanted: Any = None  # the C wait of a bitrate-timed node, if built
         self._timed: Any = None  # bitrate timing, direct, C: the timeline and its wait (_fast.Timed)
         self._duration: Any = None  # bitrate timing: a frame's slot, timeline.Timeline.duration
-        self._tx_ends: deque[float] = deque()  # the slots' ends of its frames, as if alone
+        self._txq: Any = None  # bitrate timing: its TX FIFO's queue (the C sender's, if built)
         self._sender = self._receiver = None  # the C path's, in ideal timing
         self._offset = messages.epoch_offset()  # until the server says the bus's (WELCOME)
         self._min_time = max(0.0, time.monotonic() - messages.JOIN_SLACK_S)
@@ -148,7 +148,9 @@ class EmbeddedBus(can.BusABC):
             fast = self._direct.fast
             if fast is not None and self._frames is not None and not self._direct.timed:
                 self._receiver = fast.Receiver(*self._direct_fds, self._frames, self.channel)
-            self._sender = self._direct.sender(self._own, self._frames)
+            self._sender = self._direct.sender(self._own, self._frames, self.bitrate)
+            if self._direct.timed:
+                self._txq = (timeline.TxQueue() if self._sender is None else self._sender).queue
         self._sock.settimeout(0.0)  # sends and receives try first, then select()
         self._can_protocol = can.CanProtocol.CAN_FD if self.fd else can.CanProtocol.CAN_20
         self.channel_info = (f"hilrig embedded bus {self.channel!r} ({self.bitrate} bit/s"
@@ -223,13 +225,16 @@ class EmbeddedBus(can.BusABC):
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Hand ``msg`` to the bus; :class:`FrameError` if it is not a valid frame."""
-        if self._direct is not None:  # ideal timing: straight into the other nodes' FIFOs
+        if self._direct is not None:  # straight into the other nodes' FIFOs
             with self._send_lock:
                 try:
                     got = False if self._sender is None else self._sender(msg)
+                    while isinstance(got, float):  # bitrate timing: its TX FIFO is full
+                        self._tx_full(msg, got, timeout)
+                        got = self._sender(msg)  # type: ignore[misc]
                     if got is False:  # not a plain classic frame, or no C path: Python
                         flags, dlc, aid, data = self._frame_of(msg)
-                        if self._duration is not None:
+                        if self._txq is not None:
                             self._tx_wait(msg, (flags, dlc, aid, data), timeout)
                         self._direct.send(flags, dlc, aid, data, timeout, self._own)
                     elif got is not True:  # some members' writes failed; C holds the lock
@@ -264,28 +269,25 @@ class EmbeddedBus(can.BusABC):
                         f"(the bus is saturated)")
 
     def _tx_wait(self, msg: can.Message, rec: timeline.Record, timeout: float | None) -> None:
-        """Bitrate timing, direct: wait while this node has a full TX FIFO.
+        """Bitrate timing, direct: the frame joins this node's TX FIFO (:class:`timeline.TxQueue`).
 
-        Its queue is counted as if it were alone on the bus (each frame
-        starts when its previous one ends, or when sent): a lower bound,
-        since others' frames only delay its own.  :data:`timeline.TX_QUEUE_LIMIT`
-        frames waiting by that count: the send waits (sleeps) until one
-        would be done, or raises ``can.CanOperationError`` if ``timeout``
-        ends first.
+        :data:`timeline.TX_QUEUE_LIMIT` frames waiting by its count: the
+        send waits (sleeps) until one would be done, or raises
+        ``can.CanOperationError`` if ``timeout`` ends first.
         """
-        ends, now = self._tx_ends, time.monotonic()
-        while ends and ends[0] <= now:
-            ends.popleft()
-        if len(ends) >= timeline.TX_QUEUE_LIMIT:
-            free = ends[len(ends) - timeline.TX_QUEUE_LIMIT]
-            if timeout is not None and free - now > timeout:
-                raise can.CanOperationError(
-                    f"send of frame 0x{msg.arbitration_id:X} timed out after {timeout} s "
-                    f"(the bus is saturated)")
-            time.sleep(free - now)
-            now = time.monotonic()
         slot = self._duration(rec)
-        ends.append((max(now, ends[-1]) if ends else now) + slot)
+        while (free := self._txq(time.monotonic(), slot)) is not None:
+            self._tx_full(msg, free, timeout)
+
+    @staticmethod
+    def _tx_full(msg: can.Message, free: float, timeout: float | None) -> None:
+        """The TX FIFO is full until ``free``: sleep to then, or raise if ``timeout`` ends first."""
+        left = free - time.monotonic()
+        if timeout is not None and left > timeout:
+            raise can.CanOperationError(
+                f"send of frame 0x{msg.arbitration_id:X} timed out after {timeout} s "
+                f"(the bus is saturated)")
+        time.sleep(max(0.0, left))
 
     def _frame_of(self, msg: can.Message) -> tuple[int, int, int, bytes]:
         """(flags, dlc, arbitration_id, data) of ``msg``; :class:`FrameError` if invalid."""

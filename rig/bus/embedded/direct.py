@@ -337,7 +337,9 @@ class DirectPort:
 
     def _peers_changed(self) -> None:
         self._peer_fds = tuple(self._peers.values())
-        if self._sender is not None:
+        if self._sender is not None and self._server_died:
+            self._sender.close()  # it hands every send to the Python path, which fails it
+        elif self._sender is not None:
             self._sender.set_peers(self._peer_fds, self._generation,
                                    tuple(self._slots[t] for t in self._peers))
 
@@ -391,21 +393,25 @@ class DirectPort:
         """What :meth:`sync` uses, for the C timeline (``_fast.Timed``): lock, map, stamp's offset."""
         return self._syncfd, self._map, STAMP_AT
 
-    def sender(self, own: bool, parser: Any) -> Any:
+    def sender(self, own: bool, parser: Any, bitrate: int = 0) -> Any:
         """The C path for this node's plain classic frames (``_fast.Sender``), or None.
 
         ``parser``: the client's ``_fast.Parser`` (or None); the sender reads
         the fields of messages of its classes straight from their slots.
+        ``bitrate``: a timed port's (its sender keeps the node's TX FIFO).
 
         It writes as :meth:`send` does (a full FIFO: that reader's overrun,
-        counted), and keeps to this port's member table (the port tells it of
-        every change); it leaves every other frame to :meth:`send`.
+        counted; timed: the send time stamped as :meth:`_stamp` does, the own
+        copy always), and keeps to this port's member table (the port tells it
+        of every change); it leaves every other frame to :meth:`send`.
         """
-        if self.fast is None or self.timed:  # a timed send stamps as only _stamp does
+        if self.fast is None:
             return None
         if self._sender is None:
-            self._sender = self.fast.Sender(self._busfd, self._map, self._fd if own else -1,
-                                            self.slot, OVERRUNS_AT, parser)
+            timed = (STAMP_AT, bitrate, own) if self.timed else ()
+            self._sender = self.fast.Sender(self._busfd, self._map,
+                                            self._fd if own or self.timed else -1,
+                                            self.slot, OVERRUNS_AT, parser, *timed)
             self._sender.set_peers(self._peer_fds, self._generation,
                                    tuple(self._slots[t] for t in self._peers))
         return self._sender

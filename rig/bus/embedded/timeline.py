@@ -39,6 +39,29 @@ TX_QUEUE_LIMIT = 256  # frames a node may have waiting (its TX FIFO); beyond, it
 Record = tuple[int, int, int, bytes]
 
 
+class TxQueue:
+    """A node's TX FIFO, its frames counted as if it were alone on the bus.
+
+    Each frame starts when its previous one ends, or when sent: a lower bound,
+    since others' frames only delay its own.  (The C sender keeps its own,
+    ``_fast.Sender.queue``, with the same rule.)
+    """
+
+    def __init__(self, limit: int = TX_QUEUE_LIMIT) -> None:
+        self.limit = limit
+        self._ends: deque[float] = deque()
+
+    def queue(self, now: float, slot: float) -> float | None:
+        """The frame's ``slot`` joins the FIFO (None), or it is full until the time returned."""
+        ends = self._ends
+        while ends and ends[0] <= now:
+            ends.popleft()
+        if len(ends) >= self.limit:
+            return ends[0]
+        ends.append((max(now, ends[-1]) if ends else now) + slot)
+        return None
+
+
 class Timeline:
     """One bus's arbitration and bit timing; see the module's docstring."""
 
