@@ -83,6 +83,9 @@ INDEX_GOAL = 0.10  # the SYNC run's tracking indices within 10 % of the device-c
 WORK_GOAL = 1.10  # the tick work p99 with SDO traffic at most 10 % over without
 SETTLE_S = 2.0  # CPU is counted from this long after a process appears (imports, start-up)
 THREE = "three boards"  # the contestant of rig run hydraulic gyro electrostatic (--three)
+# the default mode's goals (bitrate timing at 1 Mbit/s): one board's misses over the floor's,
+# its round trip over the floor's plus both frames' wire time, the rig's CPU; per board of three
+BITRATE_MISSES, BITRATE_RTT_US, BITRATE_CPU, THREE_MISSES = 1.25, 100.0, 35.0, 2.0
 
 
 def _rt(priority: int, realtime: bool) -> None:
@@ -501,6 +504,27 @@ def three_boards(results: dict[str, list[dict[str, float]]]) -> bool:
     return met
 
 
+def rig_cpu(m: dict[str, float]) -> float:
+    """The rig's CPU, % of one core: every process of the run but the conductor."""
+    return sum(v for k, v in m.items() if k.startswith("cpu ") and k[4:] not in ("conductor", "other"))
+
+
+def bitrate_goals(name: str, m: dict[str, float], floor: dict[str, float]) -> dict[str, bool]:
+    """The default mode's goals of one board's medians ``m`` against the floor's."""
+    sensor, command = wire_us(_rig_contestant(name)[0])
+    return {f"misses <= {BITRATE_MISSES:g}x floor": m["misses_1e5"] <= BITRATE_MISSES * floor["misses_1e5"],
+            f"rtt p99 <= floor + wire {sensor + command:.0f} + {BITRATE_RTT_US:.0f} us":
+                m["rtt_p99"] <= floor["rtt_p99"] + sensor + command + BITRATE_RTT_US,
+            f"CPU <= {BITRATE_CPU:.0f} % of a core": rig_cpu(m) <= BITRATE_CPU}
+
+
+def three_goals(rows: list[dict[str, float]], floor: list[dict[str, float]]) -> dict[str, bool]:
+    """Three boards: each board's median over the rounds of its misses over the round's floor's."""
+    return {f"{d} misses <= {THREE_MISSES:g}x floor": statistics.median(
+        [r[f"misses_1e5 {d}"] / f["misses_1e5"] if f["misses_1e5"] else float("inf")
+         for r, f in zip(rows, floor)]) <= THREE_MISSES for d in DEVICES}
+
+
 def wire_us(device: str) -> tuple[float, float]:
     """Modelled wire time (us at 1 Mbit/s, stuffing of zero payload) of the sensor and command frames."""
     import can
@@ -624,6 +648,18 @@ def report(timing: str, results: dict[str, list[dict[str, float]]], check: bool)
                       f"(the bus round trip includes the command's)")
     ok = paired(results, check)
     ok &= three_boards(results) or not check
+    if timing == "bitrate":  # the default mode's own goals, printed; the run's verdict is ideal's
+        for name, m in med.items():
+            if name.startswith("rig ") and _rig_contestant(name)[1:] == (False, False, "device", None) \
+                    and not name.endswith(RELAY):
+                goals = bitrate_goals(name, m, med["floor"])
+                print(f"  goals (bitrate) {name}: "
+                      + ", ".join(f"{g} {'met' if v else 'NOT met'}" for g, v in goals.items()))
+        if results.get(THREE) and results.get("floor"):
+            goals = three_goals(results[THREE], results["floor"])
+            print(f"  goals (bitrate) {THREE}: "
+                  + ", ".join(f"{g} {'met' if v else 'NOT met'}" for g, v in goals.items())
+                  + f"; CPU {rig_cpu(med[THREE]):.1f} % of a core")
     if not check:
         return True
     floor = med["floor"]
