@@ -1533,7 +1533,10 @@ static PyObject *timed_call(Timed *self, PyObject *args, PyObject *kwds)
         double t = PyFloat_AsDouble(timeout);
         if (t == -1.0 && PyErr_Occurred())
             return NULL;
-        deadline = monotonic_ns() + (t > 0 ? (int64_t)(t * 1e9) : 0);
+        if (!(t < 1e9)) /* beyond 31 years (or NaN): no limit, not an overflow */
+            timeout = Py_None;
+        else
+            deadline = monotonic_ns() + (t > 0 ? (int64_t)(t * 1e9) : 0);
     }
     for (int first = 1;; first = 0) {
         int64_t now_ns = monotonic_ns();
