@@ -117,24 +117,6 @@ def rig_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
     return subprocess.CompletedProcess(["rig", *args], code, out.getvalue(), err.getvalue())
 
 
-def cantools_cli(*args: str, stdin: str = "") -> str:
-    """``python -m cantools ARGS`` run in this process by its own entry (runpy), ``stdin`` as its
-    input: what it prints.  A process of its own would spend ~1.5 s of CPU starting, most of it
-    python-can's MF4 support, which this process keeps out."""
-    import contextlib
-    import io
-    import runpy
-    from unittest import mock
-    out = io.StringIO()
-    with (mock.patch.object(sys, "argv", ["cantools", *args]), mock.patch.object(sys, "stdin", io.StringIO(stdin)),
-          contextlib.redirect_stdout(out)):
-        try:
-            runpy.run_module("cantools", run_name="__main__", alter_sys=False)
-        except SystemExit as exc:  # its error exit: the message as the code
-            raise AssertionError(f"cantools {' '.join(args)}: {exc.code}\n{out.getvalue()}") from None
-    return out.getvalue()
-
-
 def timeout_scale() -> float:
     """``$HILRIG_TEST_TIMEOUT_SCALE`` (default 1): how much longer than here a wait may take."""
     raw = os.environ.get(SCALE_ENV, "1")

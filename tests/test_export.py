@@ -17,7 +17,7 @@ from pathlib import Path
 import can
 import pytest
 
-from conftest import NO_MF4_ENV, cantools_cli, rig_cli
+from conftest import NO_MF4_ENV, rig_cli
 from rig.sim.lockstep import run_lockstep
 from rig.protocol import dbc_path, load_protocol
 from rig.recording import McapRecorder
@@ -95,8 +95,10 @@ print(json.dumps({{"start": mdf.header.start_time.timestamp(), "names": names,
 def test_cantools_decodes_the_exported_log(recording, tmp_path):
     out = tmp_path / "x.log"
     assert rig("export", str(recording), "--to", str(out)).returncode == 0
-    decoded = cantools_cli("decode", str(dbc_path("hydraulic")), stdin=out.read_text())
-    assert "HYD_Sensors(" in decoded and "Position:" in decoded and " m," in decoded
+    res = subprocess.run([sys.executable, "-m", "cantools", "decode", str(dbc_path("hydraulic"))],
+                         input=out.read_text(), capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr  # cantools' CLI in a process of its own, as a user runs it
+    assert "HYD_Sensors(" in res.stdout and "Position:" in res.stdout and " m," in res.stdout
 
 
 def test_export_refuses_what_it_cannot_write(recording, tmp_path):

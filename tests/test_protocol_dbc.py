@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import cantools
 import pytest
 
-from conftest import cantools_cli
 from rig.errors import ConfigError, UnknownFrameError
 from rig.protocol import DEFAULT_NODE_IDS, DEVICES, dbc_path, load_protocol
 from rig.states import FaultCode, NmtCommand, NmtState
@@ -16,10 +18,13 @@ ROLES = list(FUNCTION_CODES)
 
 
 @pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.slow  # cantools' CLI in a process of its own, as a user runs it: ~1.7 s each
 def test_cantools_dump_works(device: str) -> None:
-    out = cantools_cli("dump", str(dbc_path(device)))
+    out = subprocess.run([sys.executable, "-m", "cantools", "dump", str(dbc_path(device))],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
     for codec in load_protocol(device).codecs:
-        assert codec.name in out
+        assert codec.name in out.stdout
 
 
 @pytest.mark.parametrize("device", DEVICES)
