@@ -17,7 +17,9 @@ direct node run their own copy and agree.
 
 :class:`View` is one member's copy fed from its direct FIFO
 (:mod:`rig.bus.embedded.direct`); each member computes every frame's slot
-itself (a difference of two bus times would lose its last bits).  Records
+itself (a difference of two bus times would lose its last bits).  A node
+with the C module runs its twin, ``_fast.Timed`` (the same floats, bit for
+bit: tests/test_bus_timed.py); the server runs this one.  Records
 are checked as any received
 record (:func:`messages.split_frames`); a send time outside
 ``(last send time, now]`` is taken as the last one, so a forged record
