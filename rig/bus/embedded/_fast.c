@@ -129,6 +129,21 @@ static double ns_to_s(int64_t ns)
     return (double)ns / 1e9;
 }
 
+/* a python-can timeout (None, or seconds) as a CLOCK_MONOTONIC deadline in ns (-1: none);
+ * -1 with an exception set if it is no number.  Beyond 31 years (or NaN) is no limit. */
+static int deadline_of(PyObject *timeout, int64_t *deadline)
+{
+    *deadline = -1;
+    if (timeout == Py_None)
+        return 0;
+    double t = PyFloat_AsDouble(timeout);
+    if (t == -1.0 && PyErr_Occurred())
+        return -1;
+    if (t < 1e9)
+        *deadline = monotonic_ns() + (t > 0 ? (int64_t)(t * 1e9) : 0);
+    return 0;
+}
+
 /* flock; when another node holds it, sleep without the GIL; EINTR runs the
  * signal handlers (PEP 475) */
 static int lock_bus(int fd)
@@ -486,11 +501,10 @@ static void receiver_dealloc(Receiver *self)
     Py_TYPE(self)->tp_free((PyObject *)self);
 }
 
-/* sleep until the FIFO (1) or only the server's socket (2) is readable, or the
- * deadline (ns, -1: none) passes (0); -1 on an error */
-static int wait_readable(int fifo, int sock, int64_t deadline)
+/* ppoll() the fds until one is ready (> 0) or the deadline (ns, -1: none) passes (0),
+ * without the GIL; EINTR runs the signal handlers (PEP 475); -1 on an error */
+static int poll_until(struct pollfd *p, nfds_t n, int64_t deadline)
 {
-    struct pollfd p[2] = {{fifo, POLLIN, 0}, {sock, POLLIN, 0}};
     for (;;) {
         struct timespec ts, *tsp = NULL;
         if (deadline >= 0) {
@@ -503,12 +517,10 @@ static int wait_readable(int fifo, int sock, int64_t deadline)
         }
         int r;
         Py_BEGIN_ALLOW_THREADS
-        r = ppoll(p, 2, tsp, NULL);
+        r = ppoll(p, n, tsp, NULL);
         Py_END_ALLOW_THREADS
-        if (r > 0)
-            return p[0].revents ? 1 : 2;
-        if (r == 0)
-            return 0;
+        if (r >= 0)
+            return r;
         if (errno != EINTR) {
             PyErr_SetFromErrno(PyExc_OSError);
             return -1;
@@ -516,6 +528,15 @@ static int wait_readable(int fifo, int sock, int64_t deadline)
         if (PyErr_CheckSignals() < 0)
             return -1;
     }
+}
+
+/* sleep until the FIFO (1) or only the server's socket (2) is readable, or the
+ * deadline (ns, -1: none) passes (0); -1 on an error */
+static int wait_readable(int fifo, int sock, int64_t deadline)
+{
+    struct pollfd p[2] = {{fifo, POLLIN, 0}, {sock, POLLIN, 0}};
+    int r = poll_until(p, 2, deadline);
+    return r <= 0 ? r : p[0].revents ? 1 : 2;
 }
 
 /* the frames of one read of the FIFO (after the record the last read cut) */
@@ -544,19 +565,15 @@ static PyObject *read_frames(Receiver *self)
 static PyObject *receiver_call(Receiver *self, PyObject *args, PyObject *kwds)
 {
     PyObject *timeout;
-    int64_t deadline = -1;
+    int64_t deadline;
     if (kwds != NULL || !PyArg_UnpackTuple(args, "Receiver", 1, 1, &timeout))
         return NULL;
     if (self->parser == NULL) {
         PyErr_SetString(PyExc_RuntimeError, "_fast.Receiver was not initialised");
         return NULL;
     }
-    if (timeout != Py_None) {
-        double t = PyFloat_AsDouble(timeout);
-        if (t == -1.0 && PyErr_Occurred())
-            return NULL;
-        deadline = monotonic_ns() + (t > 0 ? (int64_t)(t * 1e9) : 0);
-    }
+    if (deadline_of(timeout, &deadline) < 0)
+        return NULL;
     for (;;) {
         int w = wait_readable(self->fifo, self->sock, deadline);
         if (w <= 0)
@@ -1020,14 +1037,10 @@ static PyObject *wait_wanted(PyObject *unused, PyObject *args)
         return NULL;
     }
     const unsigned char *bits = accept.buf;
-    int64_t deadline = -1;
-    if (timeout != Py_None) {
-        double t = PyFloat_AsDouble(timeout);
-        if (t == -1.0 && PyErr_Occurred()) {
-            PyBuffer_Release(&accept);
-            return NULL;
-        }
-        deadline = monotonic_ns() + (t > 0 ? (int64_t)(t * 1e9) : 0);
+    int64_t deadline;
+    if (deadline_of(timeout, &deadline) < 0) {
+        PyBuffer_Release(&accept);
+        return NULL;
     }
     Py_ssize_t cap = 1 << 16, n = 0, pos = 0;
     unsigned char *buf = PyMem_Malloc((size_t)cap);
@@ -1497,24 +1510,7 @@ static PyObject *due_messages(Timed *self, double now)
 /* sleep until the deadline (ns), woken by nothing but a signal */
 static int sleep_until(int64_t deadline)
 {
-    for (;;) {
-        int64_t left = deadline - monotonic_ns();
-        if (left <= 0)
-            return 0;
-        struct timespec ts = {(time_t)(left / 1000000000), (long)(left % 1000000000)};
-        int r;
-        Py_BEGIN_ALLOW_THREADS
-        r = ppoll(NULL, 0, &ts, NULL);
-        Py_END_ALLOW_THREADS
-        if (r >= 0)
-            return 0;
-        if (errno != EINTR) {
-            PyErr_SetFromErrno(PyExc_OSError);
-            return -1;
-        }
-        if (PyErr_CheckSignals() < 0)
-            return -1;
-    }
+    return poll_until(NULL, 0, deadline) < 0 ? -1 : 0;
 }
 
 /* client._recv_timed in one call: the frames whose slot ended (a list, never empty),
@@ -1522,22 +1518,15 @@ static int sleep_until(int64_t deadline)
 static PyObject *timed_call(Timed *self, PyObject *args, PyObject *kwds)
 {
     PyObject *timeout;
-    int64_t deadline = -1;
+    int64_t deadline;
     if (kwds != NULL || !PyArg_UnpackTuple(args, "Timed", 1, 1, &timeout))
         return NULL;
     if (self->parser == NULL) {
         PyErr_SetString(PyExc_RuntimeError, "_fast.Timed was not initialised");
         return NULL;
     }
-    if (timeout != Py_None) {
-        double t = PyFloat_AsDouble(timeout);
-        if (t == -1.0 && PyErr_Occurred())
-            return NULL;
-        if (!(t < 1e9)) /* beyond 31 years (or NaN): no limit, not an overflow */
-            timeout = Py_None;
-        else
-            deadline = monotonic_ns() + (t > 0 ? (int64_t)(t * 1e9) : 0);
-    }
+    if (deadline_of(timeout, &deadline) < 0)
+        return NULL;
     for (int first = 1;; first = 0) {
         int64_t now_ns = monotonic_ns();
         double now = ns_to_s(now_ns), t;
