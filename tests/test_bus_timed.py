@@ -192,3 +192,16 @@ def test_the_c_tx_queue_is_the_python_one(fast, ends, steps):
         answers.append(got)
     if len(steps) > TX_QUEUE_LIMIT and max(g for g, _s in steps) * 0.01 < 4.4e-5:
         assert any(a is not None for a in answers)  # it did fill
+
+
+def test_a_flood_past_every_members_tx_fifo_is_skipped_alike(fast, ends):
+    """More frames waiting than every member's full TX FIFO can hold is a forged flood: both
+    timelines skip the excess as bad records, so a writer cannot grow a reader's memory."""
+    from rig.bus.embedded.timeline import MAX_PENDING
+    n = MAX_PENDING + 50
+    rec = wire.HEADER.pack(wire.FRAME, 0, 8, 8, 0x100, T0, T0) + bytes(8)  # all at one time
+    c = _timed(fast, ends, Timeline(BITRATE), False)
+    py = View(Timeline(BITRATE), lambda: (NOW, b""))
+    assert c.feed(rec * n, NOW) == py.feed(rec * n, NOW) == n - MAX_PENDING
+    assert c.pending == py.timeline.pending == MAX_PENDING - 1  # the first holds the bus
+    assert c.bad == py.bad == n - MAX_PENDING

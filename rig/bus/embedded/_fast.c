@@ -109,6 +109,7 @@
 #define MAX_SLOTS 64
 #define READ_SIZE (1 << 16)
 #define TX_QUEUE_LIMIT 256 /* timeline.TX_QUEUE_LIMIT: a node's TX FIFO */
+#define MAX_PENDING (MAX_SLOTS * TX_QUEUE_LIMIT) /* timeline.MAX_PENDING */
 
 /* a read lands after the previous read's cut record; used with the GIL held only */
 static char read_buf[MAX_CUT + READ_SIZE];
@@ -1381,6 +1382,11 @@ static Py_ssize_t parse_fed(Timed *self, int have_now, double now)
         Header h = read_header(b + off);
         if (off + HSIZE + h.length > n)
             break;
+        if (self->arrivals.n + self->contending.n >= MAX_PENDING) {
+            self->bad++; /* every member's TX FIFO is full already: forged, skipped */
+            off += HSIZE + h.length;
+            continue;
+        }
         if (!have_now) {
             now = ns_to_s(monotonic_ns());
             have_now = 1;

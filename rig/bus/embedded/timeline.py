@@ -37,6 +37,8 @@ from rig.bus.bitlen import frame_bits
 from rig.bus.embedded import messages, wire
 
 TX_QUEUE_LIMIT = 256  # frames a node may have waiting (its TX FIFO); beyond, its sends wait
+# every member's TX FIFO full (64 members: direct.MAX_NODES): a record beyond is forged, skipped
+MAX_PENDING = 64 * TX_QUEUE_LIMIT
 # (flags, dlc, arbitration_id, data): a frame as the timeline holds it
 Record = tuple[int, int, int, bytes]
 
@@ -179,11 +181,13 @@ class View:
         records, used, bad, self._skipping = messages.split_frames(buf, self._skipping,
                                                                    self._min_time)
         del buf[:used]
-        self.bad += bad
         if records:
             now = time.monotonic() if now is None else now
             submit, last, own_tag = self.timeline.submit, self._last, self._own_tag
             for flags, dlc, aid, sent, _t2, payload in records:
+                if self.timeline.pending >= MAX_PENDING:  # a flood costs its writer's frames
+                    bad += 1
+                    continue
                 # writers stamp under the bus lock, so honest times rise along the FIFO;
                 # any other joins at the last one's: it moves no decision, nor the horizon
                 if last < sent <= now:
@@ -196,6 +200,7 @@ class View:
                 submit(rec, last, tag)
             self._last = last
             self.horizon = max(self.horizon, last)
+        self.bad += bad
         self._decide(self.horizon)
         return bad
 
