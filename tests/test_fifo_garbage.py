@@ -69,13 +69,16 @@ def test_the_garbage_holds_no_valid_header():
         assert records == [] and bad == 1, name
 
 
+@pytest.mark.parametrize("timing", ["ideal", "bitrate"])
 def test_a_node_skips_garbage_in_its_fifo_and_keeps_receiving(per_frame_path, tmp_path,
-                                                              monkeypatch):
+                                                              monkeypatch, timing):
     monkeypatch.setenv("HILRIG_RUNTIME_DIR", str(tmp_path / "rt"))
-    tx = EmbeddedBus("g", timing="ideal", linger=0.3)
-    rx = EmbeddedBus("g", timing="ideal", linger=0.3)
+    tx = EmbeddedBus("g", timing=timing, linger=0.3)
+    rx = EmbeddedBus("g", timing=timing, linger=0.3)
     try:
         assert (rx._frames is not None) == (per_frame_path == "c")
+        if timing == "bitrate":  # the C timeline, or the Python View
+            assert (rx._timed is not None) == (per_frame_path == "c")
         fifo = rx._direct._fifo
         k = 0
         for name, data in GARBAGE.items():
@@ -85,8 +88,9 @@ def test_a_node_skips_garbage_in_its_fifo_and_keeps_receiving(per_frame_path, tm
             for m in sent:
                 tx.send(m)
             got = [rx.recv(10) for _ in sent]  # 10 s: a loaded machine delivers in ms
-            assert [bytes(m.data) for m in got if m is not None] == \
-                [bytes(m.data) for m in sent], f"after {name}"
+            order = sorted if timing == "bitrate" else list  # bitrate: arbitration reorders IDs
+            assert order(bytes(m.data) for m in got if m is not None) == \
+                order(bytes(m.data) for m in sent), f"after {name}"
             assert all(abs(m.timestamp - time.time()) < 60 for m in got)  # epoch seconds
         assert rx.recv(0.05) is None  # nothing forged out of the garbage
         assert rx.bad_records == len(GARBAGE)  # one per write: honest frames between
