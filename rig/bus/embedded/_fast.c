@@ -42,16 +42,6 @@
  *     caller deals with those, writes the own copy, counts the frame and
  *     unlocks.
  *
- * wait_wanted(fifo, sock, accept, own, timeout) -> bytes | None | False
- *     A bitrate-timed node's wait: read the FIFO (non-blocking) and sleep in
- *     ppoll() until a whole record arrives whose ID the node takes, then hand
- *     back every byte read (the node times every frame, taken or not).
- *     `accept`: 257 bytes, a bitmap of the 2048 standard IDs and a last byte,
- *     nonzero: every extended ID; a record marked OWN counts only with `own`.
- *     Anything that is no frame record ends the wait too (Python checks it).
- *     None: `timeout` s passed (None: no limit) with nothing read; False: only
- *     the server's socket is readable; on either with bytes read, the bytes.
- *
  * Timed(fifo, sock, syncfd, map, stamp_at, parser, channel, bitrate, duration, min_time,
  *       keep_own=False)(timeout) -> list | None | False
  *     A bitrate-timed node's timeline and wait (timeline.View and
@@ -1024,95 +1014,6 @@ static PyObject *classic_bits(PyObject *unused, PyObject *args)
     return PyLong_FromLong(bits);
 }
 
-/* -- wait_wanted ---------------------------------------------------------------- */
-static PyObject *wait_wanted(PyObject *unused, PyObject *args)
-{
-    int fifo, sock, own;
-    Py_buffer accept;
-    PyObject *timeout;
-    if (!PyArg_ParseTuple(args, "iiy*pO", &fifo, &sock, &accept, &own, &timeout))
-        return NULL;
-    if (accept.len != 257) {
-        PyBuffer_Release(&accept);
-        PyErr_SetString(PyExc_ValueError, "accept: 257 bytes (standard ID bitmap, extended flag)");
-        return NULL;
-    }
-    const unsigned char *bits = accept.buf;
-    int64_t deadline;
-    if (deadline_of(timeout, &deadline) < 0) {
-        PyBuffer_Release(&accept);
-        return NULL;
-    }
-    Py_ssize_t cap = 1 << 16, n = 0, pos = 0;
-    unsigned char *buf = PyMem_Malloc((size_t)cap);
-    PyObject *out = NULL;
-    int found = 0;
-    if (buf == NULL) {
-        PyBuffer_Release(&accept);
-        return PyErr_NoMemory();
-    }
-    for (;;) {
-        ssize_t got = read(fifo, buf + n, (size_t)(cap - n));
-        if (got > 0) {
-            n += got;
-            while (!found && pos + HSIZE <= n) {   /* the records whole so far */
-                const unsigned char *r = buf + pos;
-                uint16_t len = (uint16_t)(r[3] | r[4] << 8);
-                uint32_t aid = (uint32_t)r[5] | (uint32_t)r[6] << 8 | (uint32_t)r[7] << 16
-                               | (uint32_t)r[8] << 24;
-                if (r[0] != KIND_FRAME || len > MAX_PAYLOAD
-                        || (!(r[1] & FLAG_EXT) && aid > 0x7FF)) {
-                    found = 1;                      /* no frame record: Python looks */
-                    break;
-                }
-                if (pos + HSIZE + len > n)
-                    break;                          /* its rest comes with the next read */
-                if (!(r[1] & FLAG_OWN) || own)
-                    found = (r[1] & FLAG_EXT) ? bits[256] != 0 : (bits[aid >> 3] >> (aid & 7)) & 1;
-                pos += HSIZE + len;
-            }
-            if (cap - n < 4096) {
-                unsigned char *more = PyMem_Realloc(buf, (size_t)(cap * 2));
-                if (more == NULL) {
-                    PyErr_NoMemory();
-                    break;
-                }
-                buf = more;
-                cap *= 2;
-            }
-            continue;                               /* read all there is first */
-        }
-        if (got == 0) {                             /* never for our own read-write FIFO */
-            PyErr_SetString(PyExc_OSError, "the node's FIFO reads end-of-file");
-            break;
-        }
-        if (errno == EINTR) {
-            if (PyErr_CheckSignals() < 0)
-                break;
-            continue;
-        }
-        if (errno != EAGAIN) {
-            PyErr_SetFromErrno(PyExc_OSError);
-            break;
-        }
-        if (found) {
-            out = PyBytes_FromStringAndSize((const char *)buf, n);
-            break;
-        }
-        int w = wait_readable(fifo, sock, deadline);
-        if (w < 0)
-            break;
-        if (w != 1) {                              /* timed out, or only the socket */
-            out = n ? PyBytes_FromStringAndSize((const char *)buf, n)
-                    : Py_NewRef(w == 0 ? Py_None : Py_False);
-            break;
-        }
-    }
-    PyMem_Free(buf);
-    PyBuffer_Release(&accept);
-    return out;
-}
-
 /* -- the bitrate timeline: timeline.Timeline and View, and client._recv_timed ------- */
 typedef struct {
     double t0;           /* waiting: its send time; decided: its start of frame */
@@ -1726,8 +1627,6 @@ static PyTypeObject TimedType = {
 static PyMethodDef module_methods[] = {
     {"classic_bits", classic_bits, METH_VARARGS,
      "classic_bits(arbitration_id, extended, remote, dlc, data) -> bits on the wire"},
-    {"wait_wanted", wait_wanted, METH_VARARGS,
-     "wait_wanted(fifo, sock, accept, own, timeout) -> bytes | None | False"},
     {NULL, NULL, 0, NULL},
 };
 

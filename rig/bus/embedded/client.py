@@ -122,7 +122,6 @@ class EmbeddedBus(can.BusABC):
         self._direct = None
         self._view: timeline.View | None = None  # bitrate timing, direct: this node's timeline
         self._accept: Acceptance | None = None  # python-can's filters (see _apply_filters)
-        self._wait_wanted: Any = None  # the C wait of a bitrate-timed node, if built
         self._timed: Any = None  # bitrate timing, direct, C: the timeline and its wait (_fast.Timed)
         self._duration: Any = None  # bitrate timing: a frame's slot, timeline.Timeline.duration
         self._txq: Any = None  # bitrate timing: its TX FIFO's queue (the C sender's, if built)
@@ -213,7 +212,6 @@ class EmbeddedBus(can.BusABC):
                 else:
                     self._view = timeline.View(line, self._direct.sync, self._min_time,
                                                keep_own=self._own)
-                    self._wait_wanted = getattr(fast, "wait_wanted", None)
                 self._apply_filters(None)
             self._sock.sendall(wire.HEADER.pack(wire.JOIN, 0, 0, 8, 0, 0.0, 0.0)
                                + self._direct.token.to_bytes(8, "little"))
@@ -340,8 +338,6 @@ class EmbeddedBus(can.BusABC):
                 rx.extend(got)
                 return rx.popleft()
             # False: the server's socket spoke, which it does only when it goes away
-        elif self._timed is not None and not rx:  # bitrate timing, the C path
-            return self._recv_timed_c(timeout)
         return self._recv_internal(timeout)[0]
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
@@ -425,7 +421,8 @@ class EmbeddedBus(can.BusABC):
             except OSError as exc:
                 raise BusDeadError(f"embedded bus channel {self.channel!r}: {exc}") from exc
             finally:
-                self._count_bad(timed.bad - bad)
+                if timed.bad != bad:
+                    self._count_bad(timed.bad - bad)
             if got is None:
                 return None
             if got is not False:
@@ -439,7 +436,6 @@ class EmbeddedBus(can.BusABC):
         assert view is not None
         fifo = fds[0]
         channel, offset, first = self.channel, self._offset, True
-        wanted = Acceptance.ALL if self._accept is None else self._accept.map
         while True:
             now = time.monotonic()
             if view.need_sync(now):  # the bus fell idle with frames waiting: who else sent?
@@ -458,16 +454,6 @@ class EmbeddedBus(can.BusABC):
             wait = max(0.0, min(waits)) if waits else None
             # a frame decided ends first whatever comes meanwhile: sleep to its eof unwoken
             watch = not (view.decided and wait is not None and wait > 0)
-            if watch and self._wait_wanted is not None:  # C: wake only for a frame taken
-                try:
-                    got = self._wait_wanted(fifo, fds[1], wanted, self._own, wait)
-                except OSError as exc:
-                    raise BusDeadError(f"embedded bus channel {channel!r}: {exc}") from exc
-                if got is False:
-                    self._check_server()
-                elif got is not None:
-                    self._count_bad(view.feed(got))
-                continue
             ready = select.select(fds if watch else (), (), (), wait)[0]
             if fifo in ready:
                 try:
@@ -572,9 +558,7 @@ class EmbeddedBus(can.BusABC):
 
 class Acceptance:
     """python-can's filter list as (arbitration_id, flags) -> bool (BusABC._matches_filters'), the
-    standard IDs' answers in a bitmap, which ``map`` hands to the C wait (_fast.wait_wanted)."""
-
-    ALL = b"\xff" * 257  # ``map`` without filters: every frame wakes
+    standard IDs' answers in a bitmap, which ``map`` hands to the C timeline (_fast.Timed)."""
 
     def __init__(self, filters: Any) -> None:
         self._rules = [(int(f["can_id"]), int(f["can_mask"]), f.get("extended")) for f in filters]
