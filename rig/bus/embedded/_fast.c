@@ -135,6 +135,25 @@ static int deadline_of(PyObject *timeout, int64_t *deadline)
     return 0;
 }
 
+/* the deadline of a `__call__(timeout)` of `_fast.<name>`; -1 with an exception set if the
+ * call is not one positional timeout or the object was not initialised (`ready` 0) */
+static int call_deadline(PyObject *args, PyObject *kwds, const char *name, int ready,
+                         int64_t *deadline)
+{
+    PyObject *timeout;
+    if (kwds != NULL && PyDict_GET_SIZE(kwds) > 0) {
+        PyErr_Format(PyExc_TypeError, "_fast.%s takes no keyword arguments", name);
+        return -1;
+    }
+    if (!PyArg_UnpackTuple(args, name, 1, 1, &timeout))
+        return -1;
+    if (!ready) {
+        PyErr_Format(PyExc_RuntimeError, "_fast.%s was not initialised", name);
+        return -1;
+    }
+    return deadline_of(timeout, deadline);
+}
+
 /* flock; when another node holds it, sleep without the GIL; EINTR runs the
  * signal handlers (PEP 475) */
 static int lock_bus(int fd)
@@ -555,15 +574,8 @@ static PyObject *read_frames(Receiver *self)
 
 static PyObject *receiver_call(Receiver *self, PyObject *args, PyObject *kwds)
 {
-    PyObject *timeout;
     int64_t deadline;
-    if (kwds != NULL || !PyArg_UnpackTuple(args, "Receiver", 1, 1, &timeout))
-        return NULL;
-    if (self->parser == NULL) {
-        PyErr_SetString(PyExc_RuntimeError, "_fast.Receiver was not initialised");
-        return NULL;
-    }
-    if (deadline_of(timeout, &deadline) < 0)
+    if (call_deadline(args, kwds, "Receiver", self->parser != NULL, &deadline) < 0)
         return NULL;
     for (;;) {
         int w = wait_readable(self->fifo, self->sock, deadline);
@@ -1424,15 +1436,8 @@ static int sleep_until(int64_t deadline)
  * None when `timeout` s passed first, False when only the server's socket spoke */
 static PyObject *timed_call(Timed *self, PyObject *args, PyObject *kwds)
 {
-    PyObject *timeout;
     int64_t deadline;
-    if (kwds != NULL || !PyArg_UnpackTuple(args, "Timed", 1, 1, &timeout))
-        return NULL;
-    if (self->parser == NULL) {
-        PyErr_SetString(PyExc_RuntimeError, "_fast.Timed was not initialised");
-        return NULL;
-    }
-    if (deadline_of(timeout, &deadline) < 0)
+    if (call_deadline(args, kwds, "Timed", self->parser != NULL, &deadline) < 0)
         return NULL;
     for (int first = 1;; first = 0) {
         int64_t now_ns = monotonic_ns();
