@@ -392,28 +392,38 @@ static int frame_ok(const unsigned char *r, double min_time)
 
 /* the messages of the whole valid records in b[0:n]; *used: the bytes they
  * take and the bytes skipped (messages.split_frames) */
+/* the length of the next whole valid record, at b[*off] once it returns, or -1 when no
+ * whole one is left (*off: where the bytes left begin); what is no valid record is skipped
+ * to the next byte that can start one, each run counted in *bad (messages.split_frames) */
+static Py_ssize_t next_record(const unsigned char *b, Py_ssize_t n, Py_ssize_t *off,
+                              double min_time, unsigned long long *bad, int *skipping)
+{
+    while (n - *off >= HSIZE) {
+        if (!frame_ok(b + *off, min_time)) {
+            if (!*skipping) {
+                (*bad)++;
+                *skipping = 1;
+            }
+            const unsigned char *next = memchr(b + *off + 1, KIND_FRAME, (size_t)(n - *off - 1));
+            *off = next == NULL ? n : next - b;
+            continue;
+        }
+        *skipping = 0;
+        uint16_t length;
+        memcpy(&length, b + *off + 3, 2);
+        return *off + HSIZE + length > n ? -1 : HSIZE + length;
+    }
+    return -1;
+}
+
 static PyObject *parse_records(Parser *self, PyObject *channel, const unsigned char *b,
                                Py_ssize_t n, Py_ssize_t *used)
 {
     PyObject *out = PyList_New(0);
-    Py_ssize_t off = 0;
+    Py_ssize_t off = 0, size;
     if (out == NULL)
         return NULL;
-    while (n - off >= HSIZE) {
-        if (!frame_ok(b + off, self->min_time)) {
-            if (!self->skipping) {
-                self->bad++;
-                self->skipping = 1;
-            }
-            const unsigned char *next = memchr(b + off + 1, KIND_FRAME, (size_t)(n - off - 1));
-            off = next == NULL ? n : next - b;
-            continue;
-        }
-        self->skipping = 0;
-        uint16_t length;
-        memcpy(&length, b + off + 3, 2);
-        if (off + HSIZE + length > n)
-            break;
+    while ((size = next_record(b, n, &off, self->min_time, &self->bad, &self->skipping)) >= 0) {
         PyObject *m = new_message(self, channel, b + off);
         if (m == NULL || PyList_Append(out, m) < 0) {
             Py_XDECREF(m);
@@ -421,7 +431,7 @@ static PyObject *parse_records(Parser *self, PyObject *channel, const unsigned c
             return NULL;
         }
         Py_DECREF(m);
-        off += HSIZE + length;
+        off += size;
     }
     *used = off;
     return out;
@@ -1278,26 +1288,14 @@ static int decide(Timed *self, double horizon)
 static Py_ssize_t parse_fed(Timed *self, int have_now, double now)
 {
     const unsigned char *b = self->buf;
-    Py_ssize_t n = self->nbuf, off = 0, taken = 0;
+    Py_ssize_t n = self->nbuf, off = 0, taken = 0, size;
     double last = self->last;
     int any = 0;
-    while (n - off >= HSIZE) {
-        if (!frame_ok(b + off, self->min_time)) {
-            if (!self->skipping) {
-                self->bad++;
-                self->skipping = 1;
-            }
-            const unsigned char *next = memchr(b + off + 1, KIND_FRAME, (size_t)(n - off - 1));
-            off = next == NULL ? n : next - b;
-            continue;
-        }
-        self->skipping = 0;
+    while ((size = next_record(b, n, &off, self->min_time, &self->bad, &self->skipping)) >= 0) {
         Header h = read_header(b + off);
-        if (off + HSIZE + h.length > n)
-            break;
         if (self->arrivals.n + self->contending.n >= MAX_PENDING) {
             self->bad++; /* every member's TX FIFO is full already: forged, skipped */
-            off += HSIZE + h.length;
+            off += size;
             continue;
         }
         if (!have_now) {
@@ -1327,7 +1325,7 @@ static Py_ssize_t parse_fed(Timed *self, int have_now, double now)
         self->wanted_pending += yes;
         taken += yes;
         any = 1;
-        off += HSIZE + h.length;
+        off += size;
     }
     memmove(self->buf, b + off, (size_t)(n - off));
     self->nbuf = n - off;
