@@ -419,17 +419,36 @@ def test_the_c_parser_reads_any_stream_as_the_python_one(records, cuts, junk):
     assert len(whole) == len(py_msgs) and whole_bad == py_bad
 
 
-@settings(max_examples=3000, deadline=None)
-@given(extended=st.booleans(), remote=st.booleans(), aid=st.integers(0, 0x1FFFFFFF),
-       data=st.lists(st.sampled_from([0x00, 0xFF, 0x0F, 0xAA]) | st.integers(0, 255),
-                     max_size=8).map(bytes), dlc=st.integers(0, 8))
-def test_the_c_bit_count_is_the_python_one(extended, remote, aid, data, dlc):
-    """classic_bits (the bitrate timeline's per-frame count) against bitlen.frame_bits."""
+_RUN_BYTES = (0x00, 0xFF, 0x0F, 0xAA)  # constant bytes make long runs: stuffing and its carry
+
+
+def _bits_agree(extended: bool, remote: bool, aid: int, data: bytes, dlc: int) -> None:
     from rig.bus.bitlen import frame_bits
     aid &= 0x1FFFFFFF if extended else 0x7FF
-    dlc = dlc if remote else len(data)  # constant bytes make long runs: stuffing and its carry
+    dlc = dlc if remote else len(data)
     assert _fast().classic_bits(aid, extended, remote, dlc, data) == \
-        frame_bits(aid, data, extended=extended, remote=remote, dlc=dlc).nominal
+        frame_bits(aid, data, extended=extended, remote=remote, dlc=dlc).nominal, \
+        (hex(aid), extended, remote, dlc, data.hex())
+
+
+@settings(max_examples=300, deadline=None)
+@given(extended=st.booleans(), remote=st.booleans(), aid=st.integers(0, 0x1FFFFFFF),
+       data=st.lists(st.sampled_from(_RUN_BYTES) | st.integers(0, 255), max_size=8).map(bytes),
+       dlc=st.integers(0, 8))
+def test_the_c_bit_count_is_the_python_one(extended, remote, aid, data, dlc):
+    """classic_bits (the bitrate timeline's per-frame count) against bitlen.frame_bits."""
+    _bits_agree(extended, remote, aid, data, dlc)
+
+
+def test_the_c_bit_count_is_the_python_one_over_many_frames():
+    """The same comparison over 30,000 frames of the same mix, seeded: the volume, at ~11 us a
+    frame, that the property test above would spend ~4 ms of example generation per frame on."""
+    import random
+    rng = random.Random(20261225)
+    for _ in range(30_000):
+        data = bytes(rng.choice(_RUN_BYTES) if rng.random() < 0.5 else rng.randrange(256)
+                     for _ in range(rng.randrange(9)))
+        _bits_agree(rng.random() < 0.5, rng.random() < 0.5, rng.getrandbits(29), data, rng.randrange(9))
 
 
 def test_the_c_bit_count_refuses_what_is_no_classic_frame():

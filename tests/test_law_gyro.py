@@ -11,7 +11,7 @@ import scipy.linalg
 
 from closed_loop_gyro import run
 from controllers import gyro
-from controllers.gyro.observer import (NOMINAL_C, NOMINAL_K, ObserverGains, RbfObserver,
+from controllers.gyro.observer import (LEARNING, NOMINAL_C, NOMINAL_K, ObserverGains, RbfObserver,
                                        expm, model_matrix)
 from firmware_sim.gyro.params import NOMINAL
 from firmware_sim.gyro.plant import make_stepper
@@ -112,7 +112,8 @@ def test_quantisation_matters_little() -> None:
 
 # -- the law's C core gives the Python law's bits ---------------------------------------------------
 _REFS = gyro.SCENARIOS["sine"].reference
-_OPTIONS = [{}, {"u_max": 300.0}, {"f": 1e3, "kappa": 1e-3}, {"phi": 0.0}, {"robust": 0.0, "f": 0.0}]
+_OPTIONS = [{}, {"u_max": 300.0}, {"f": 1e3, "kappa": 1e-3}, {"phi": 0.0}, {"robust": 0.0, "f": 0.0},
+            {"grid": 3, "f": 1e6, "kappa": 5e-8}, {"grid": 4, "width": 0.05, "f": 1e7, "kappa": 0.0}]
 
 
 def _pair(law: type = gyro.RbfBackstepping, **options: float) -> tuple:
@@ -125,8 +126,9 @@ def _pair(law: type = gyro.RbfBackstepping, **options: float) -> tuple:
 
 def _state(law) -> tuple:
     o = law.obs
+    torus = (o._wg, o._sigma_g, o._sbar_g) if o.gains.grid else ()
     return (law.u, o.xhat, o.innov, o.robust, o.fhat, o._w, o._sigma, o._sbar, o.w_norm,
-            o.weights.tolist(), law.monitor())
+            o.weights.tolist(), law.monitor(), *torus)
 
 
 # ticks: (tick, measurement error x, y, lost frame); errors up to far off, so that the drive clips
@@ -181,6 +183,29 @@ def test_the_c_comparison_can_fail() -> None:
     assert runs[0] != runs[1]
 
 
-def test_the_learning_network_runs_in_python() -> None:
-    law = gyro.RbfBackstepping(grid=3)
-    assert not law.compiled and type(law.obs) is RbfObserver
+def test_the_learning_network_runs_in_c_with_the_python_bits() -> None:
+    # the reproduction's 196 nodes (LEARNING) over the paper's task, through the device
+    c, py = _pair(**LEARNING)
+    assert type(py.obs) is RbfObserver and len(c.obs._wg) == LEARNING["grid"] ** 2
+    step = make_stepper(NOMINAL, gyro.DT)
+    runs = []
+    for law in (c, py):
+        s, out = (0.0, 0.0, 0.0, 0.0), []
+        for k in range(1500):
+            t = k * gyro.DT
+            u = law.step((s[0], s[1]), [r(t + 0.5 * gyro.DT) for r in _REFS], gyro.DT)
+            s = step(s, *u)
+            out.append(u)
+        runs.append((out, _state(law)))
+    assert runs[0] == runs[1]
+    assert c.obs.w_norm > 0  # the network learned something on the way
+
+
+def test_the_torus_state_is_written_whole() -> None:
+    c, _ = _pair(grid=3)
+    with pytest.raises(ValueError, match="9 nodes"):
+        c.obs._wg = [(0.0, 0.0)] * 8
+    with pytest.raises(TypeError):
+        c.obs._sigma_g = [0.0] * 8 + ["x"]
+    c.obs._sbar_g = [0.5] * 9
+    assert c.obs._sbar_g == [0.5] * 9

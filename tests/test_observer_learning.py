@@ -32,7 +32,7 @@ def test_the_network_sits_near_every_reference_state():
         for o in (obs_paper, obs_grid):
             o.xhat = list(x)
             o.correct((x[0], x[1]))
-        assert obs_grid._sigma_g.max() > 0.5
+        assert max(obs_grid._sigma_g) > 0.5
     assert obs_paper._sigma < 1e-3
 
 

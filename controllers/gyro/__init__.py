@@ -68,8 +68,8 @@ class RbfBackstepping:
     The drive is clipped to +-u_max inside the law, because the observer must be fed
     the drive the board really applies.
 
-    ``compiled``: one C call per tick where the extension is built and the observer is
-    the paper's (grid 0): :class:`CompiledRbfObserver`, the same bits; else Python.
+    ``compiled``: one C call per tick where the extension is built
+    (:class:`CompiledRbfObserver`, the same bits, the torus too); else Python.
     :attr:`compiled` says which one runs.
     """
 
@@ -84,7 +84,7 @@ class RbfBackstepping:
                                  f"{sorted(names | {'a1', 'a2', 'u_max', 'compiled'})}")
         self.a1, self.a2, self.u_max = a1, a2, u_max  # fixed once the observer is made
         self.gains = replace(self.default_gains, **gains)
-        self._compiled = bool(compiled) and _observer._Core is not None and not self.gains.grid
+        self._compiled = bool(compiled) and _observer._Core is not None
         self._observers: dict[float, RbfObserver] = {}
         self.obs = self._observer(DT)
         self.reset()

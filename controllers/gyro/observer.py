@@ -149,7 +149,10 @@ class RbfObserver:
         self._centre = gains.centre  # every node's centre (see the module doc)
         self._inv2b2 = 1.0 / (2.0 * gains.width ** 2)
         self._grid = _torus(gains.grid, gains.region) if gains.grid else None
-        self._inv_region = 1.0 / np.asarray(gains.region, float)
+        # the torus as float rows: the per-tick loops below are plain float arithmetic in a
+        # fixed order, which the C core repeats bit for bit (numpy's exp and sums would not be)
+        self._centres = [tuple(map(float, row)) for row in self._grid] if gains.grid else []
+        self._inv_region = tuple(1.0 / float(v) for v in gains.region)
         self._lag = math.exp(-gains.filter_pole * h)
         self._lag_in = (1.0 - self._lag) / gains.filter_pole
         self.reset()
@@ -160,7 +163,8 @@ class RbfObserver:
         self._w = (0.0, 0.0)  # the weight row every node shares
         if self._grid is not None:
             n = len(self._grid)
-            self._wg, self._sigma_g, self._sbar_g = np.zeros((n, 2)), np.zeros(n), np.zeros(n)
+            self._wg = [(0.0, 0.0)] * n       # W^, a row (x, y) per node
+            self._sigma_g, self._sbar_g = [0.0] * n, [0.0] * n
         self._sigma = 0.0
         self._sbar = 0.0
         self.innov = (0.0, 0.0)
@@ -171,14 +175,17 @@ class RbfObserver:
     def weights(self) -> np.ndarray:
         """W^, nodes x 2 (with the paper's shared centre its rows are all the same)."""
         if self._grid is not None:
-            return self._wg.copy()
+            return np.array(self._wg, float)
         return np.tile(self._w, (self.gains.nodes, 1))
 
     @property
     def w_norm(self) -> float:
         """Frobenius norm of W^."""
         if self._grid is not None:
-            return float(np.sqrt(np.einsum("ij,ij->", self._wg, self._wg)))
+            acc = 0.0
+            for wx, wy in self._wg:
+                acc = acc + wx * wx + wy * wy
+            return math.sqrt(acc)
         return math.sqrt(self.gains.nodes) * math.hypot(*self._w)
 
     def correct(self, y: tuple[float, float]) -> None:
@@ -194,16 +201,29 @@ class RbfObserver:
             self.robust = (math.copysign(g.robust, ex) if ex else 0.0,
                            math.copysign(g.robust, ey) if ey else 0.0)
         if self._grid is not None:
-            d = (np.asarray(x) - self._grid) * self._inv_region
-            self._sigma_g = np.exp(-np.einsum("ij,ij->i", d, d) * self._inv2b2)
-            fx, fy = self._sigma_g @ self._wg
-            self.fhat = (float(fx), float(fy))
+            self._correct_grid(x)
             return
         c = self._centre
         dist2 = (x[0] - c) ** 2 + (x[1] - c) ** 2 + (x[2] - c) ** 2 + (x[3] - c) ** 2
         self._sigma = math.exp(-dist2 * self._inv2b2)
         scale = g.nodes * self._sigma
         self.fhat = (scale * self._w[0], scale * self._w[1])
+
+    def _correct_grid(self, x: list[float]) -> None:
+        """sigma_i = exp(-|(X^ - c_i) / region|^2 / (2 b^2)) per node, W^T sigma summed in node order."""
+        x0, x1, x2, x3 = x
+        r0, r1, r2, r3 = self._inv_region
+        k = self._inv2b2
+        fx = fy = 0.0
+        sigma = []
+        for (c0, c1, c2, c3), (wx, wy) in zip(self._centres, self._wg):
+            d0, d1, d2, d3 = (x0 - c0) * r0, (x1 - c1) * r1, (x2 - c2) * r2, (x3 - c3) * r3
+            s = math.exp(-(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3) * k)
+            sigma.append(s)
+            fx = fx + s * wx
+            fy = fy + s * wy
+        self._sigma_g = sigma
+        self.fhat = (fx, fy)
 
     def _propagate(self, rows: list, u: tuple[float, float], innov: tuple[float, float]) -> list[float]:
         ix, iy = u[0] + self.fhat[0] + self.robust[0], u[1] + self.fhat[1] + self.robust[1]
@@ -219,9 +239,12 @@ class RbfObserver:
         """Advance X^ over the tick with the held drive; adapt W^ (eq. (29))."""
         self.xhat = self._propagate(self._rows, u, self.innov)
         if self._grid is not None:
-            g = self.gains
-            self._wg += self.h * g.f * (np.outer(self._sbar_g, self.innov) - g.kappa * self._wg)
-            self._sbar_g = self._lag * self._sbar_g + self._lag_in * self._sigma_g
+            hf, kappa = self.h * self.gains.f, self.gains.kappa
+            ex, ey = self.innov
+            self._wg = [(wx + hf * (sb * ex - kappa * wx), wy + hf * (sb * ey - kappa * wy))
+                        for (wx, wy), sb in zip(self._wg, self._sbar_g)]
+            lag, lag_in = self._lag, self._lag_in
+            self._sbar_g = [lag * sb + lag_in * s for sb, s in zip(self._sbar_g, self._sigma_g)]
             return
         if self.gains.kappa:
             keep = 1.0 - self.h * self.gains.f * self.gains.kappa
@@ -237,7 +260,7 @@ class RbfObserver:
 
 
 class CompiledRbfObserver(RbfObserver):
-    """:class:`RbfObserver` on the paper's path (grid 0) whose state lives in the C core.
+    """:class:`RbfObserver` whose state lives in the C core (the paper's path and the torus).
 
     ``core.step`` is one tick of the backstepping law on it (``RbfBackstepping.step``),
     ``core.coast`` a tick without a measurement, with the Python code's bits; the state
@@ -252,12 +275,13 @@ class CompiledRbfObserver(RbfObserver):
     _w = delegated("core", "w", "the weight row every node shares")
     _sigma = delegated("core", "sigma", "the Gaussian of the last correct")
     _sbar = delegated("core", "sbar", "sigma through L^-1(s)")
+    _wg = delegated("core", "wg", "the torus: W^, a row (x, y) per node")
+    _sigma_g = delegated("core", "sigma_g", "the torus: each node's Gaussian")
+    _sbar_g = delegated("core", "sbar_g", "the torus: each node's filtered Gaussian")
 
     def __init__(self, gains: ObserverGains, h: float, law: tuple[float, float, float]) -> None:
         if _Core is None:
             raise RuntimeError("the gyro law's C core (controllers/gyro/_law.c) is not built")
-        if gains.grid:
-            raise ValueError("the C core runs the paper's observer (grid 0) only")
         self._law = law
         super().__init__(gains, h)
 
@@ -267,7 +291,8 @@ class CompiledRbfObserver(RbfObserver):
         self.core = _Core(self._rows, self._rows_half,
                           (g.k1, g.robust, g.phi, self._centre, self._inv2b2, g.f, g.kappa, self.h,
                            self._lag, self._lag_in, g.nodes, math.sqrt(g.nodes)),
-                          self._law, (*NOMINAL_K[0], NOMINAL_K[1][1], *NOMINAL_C[0], *NOMINAL_C[1]))
+                          self._law, (*NOMINAL_K[0], NOMINAL_K[1][1], *NOMINAL_C[0], *NOMINAL_C[1]),
+                          (self._centres, self._inv_region) if self._centres else None)
         super().reset()
 
     def coast(self, u: tuple[float, float]) -> None:
