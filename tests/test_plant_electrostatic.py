@@ -8,8 +8,8 @@ import random
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from held_ivp import held_states
 from same_bits import outcome, same_bits
-from scipy.integrate import solve_ivp
 
 from controllers.electrostatic import Controller
 from firmware_sim.electrostatic.board import Device
@@ -35,20 +35,19 @@ def scripted_voltages() -> list[tuple[float, float]]:
 
 @pytest.mark.slow  # solve_ivp at tight tolerances
 def test_stepper_matches_solve_ivp() -> None:
-    """Largest |x1 error| < 1e-4 of the range (x1 in 0..2: 2e-4), Radau at rtol 1e-10, same ZOH input."""
+    """Largest |x1 error| < 1e-4 of the range (x1 in 0..2: 2e-4), DOP853 at rtol 1e-10, the same
+    held input.  (Radau at the same tolerances gives the same 5.4e-9, at 4x the time; LSODA's
+    own error, 3.6e-8, shows through.)"""
     seq = scripted_voltages()
     stepper = Stepper(Coefficients.of(NOMINAL), NOMINAL.dtau)
+    refs = held_states(dynamics, seq, [1.0, 0.0], NOMINAL.dtau, NOMINAL, method="DOP853",
+                       rtol=1e-10, atol=1e-12)
     x, v = 1.0, 0.0
-    ref = [1.0, 0.0]
-    dt = NOMINAL.dtau
     worst, lo, hi = 0.0, 2.0, 0.0
-    for k, (va, vb) in enumerate(seq):
+    for (va, vb), ref in zip(seq, refs):
         x, v, contact = stepper.step(x, v, va, vb)
         assert contact == 0
-        sol = solve_ivp(dynamics, (k * dt, (k + 1) * dt), ref, method="Radau", rtol=1e-10, atol=1e-12,
-                        args=((va, vb), NOMINAL))
-        ref = [float(sol.y[0, -1]), float(sol.y[1, -1])]
-        worst = max(worst, abs(x - ref[0]))
+        worst = max(worst, abs(x - float(ref[0])))
         lo, hi = min(lo, x), max(hi, x)
     assert hi - lo > 1.0, "the script must cover the range"
     print(f"largest |x1 error| {worst:.2e} over {len(seq)} ticks, x1 in {lo:.3f}..{hi:.3f}")

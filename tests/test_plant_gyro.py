@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from held_ivp import held_states
 from same_bits import same_bits
-from scipy.integrate import solve_ivp
 
 from firmware_sim.gyro.board import Device
 from firmware_sim.gyro.params import NOMINAL, GyroParams
@@ -45,15 +45,11 @@ def scripted_forces(n: int) -> list[tuple[float, float]]:
 @functools.cache
 def held_input_reference() -> tuple[list[tuple[float, float]], list[np.ndarray]]:
     """12 model units = 12 000 ticks of :func:`scripted_forces` and solve_ivp's state after each:
-    LSODA restarts at every tick with the held force, so it integrates the zero-order-held input
-    a stepper does (one reference for every stepper compared with it)."""
+    LSODA restarts wherever the held force changes, so it integrates the zero-order-held input a
+    stepper does (one reference for every stepper compared with it)."""
     forces = scripted_forces(12_000)
-    x, states = np.zeros(4), []
-    for u in forces:
-        x = solve_ivp(dynamics, (0.0, H), x, method="LSODA", rtol=1e-10, atol=1e-13,
-                      args=(u, NOMINAL)).y[:, -1]
-        states.append(x)
-    return forces, states
+    return forces, held_states(dynamics, forces, np.zeros(4), H, NOMINAL, method="LSODA",
+                               rtol=1e-10, atol=1e-13)
 
 
 @pytest.mark.slow  # solve_ivp at tight tolerances

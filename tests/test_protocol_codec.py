@@ -205,34 +205,80 @@ def _wild_values(message) -> st.SearchStrategy[dict]:
                                       number))
 
 
+def _wild_sample(rng, message) -> dict:
+    """One caller's values from a seeded generator, the mix of :func:`_wild_values` with the
+    edges a property search would look for: each range's ends and just past them, +-0, NaN,
+    the infinities, ints at 2^53, 2^63 and 2^64, bools, None, a string, an unknown key."""
+    def number(sig):
+        lo, hi = float(sig.minimum), float(sig.maximum)
+        lsb = float(sig.conversion.scale)
+        pick = rng.randrange(12)
+        if pick < 4:
+            return rng.uniform(lo, hi)
+        if pick == 4:
+            return rng.choice([lo, hi, lo - lsb / 2, hi + lsb / 2, math.nextafter(hi, math.inf),
+                               math.nextafter(lo, -math.inf)])
+        if pick == 5:
+            return rng.choice([0.0, -0.0, math.nan, math.inf, -math.inf, 5e-324, 1.7976931348623157e308])
+        if pick == 6:
+            return rng.choice([2**53 + 1, 2**63, -2**63 - 1, 2**64, -2**70, rng.randint(-2**70, 2**70)])
+        if pick == 7:
+            return rng.randint(int(lo) - 2, int(hi) + 2)
+        if pick == 8:
+            return rng.choice([True, False, None, "0.5"])
+        return rng.uniform(-1e6, 1e6) * rng.choice([1e-12, 1.0, 1e6])
+    out = {sig.name: number(sig) for sig in message.signals if rng.random() < 0.7}
+    if rng.random() < 0.1:
+        out[rng.choice(["Nope", 7])] = rng.choice([1.0, None, math.nan])
+    return out
+
+
 @pytest.mark.parametrize("device,name", CODECS)
 def test_c_codec_gives_the_python_codecs_bytes_errors_and_counts(device: str, name: str) -> None:
     c, py, message = _twins(device, name)
     counters = st.one_of(st.none(), st.integers(-2**65, 2**65), st.booleans(), st.just(3.0))
 
-    @settings(max_examples=300, deadline=None)
-    @given(_wild_values(message), counters)
-    def check(values: dict, counter) -> None:
-        assert _outcome(c.encode, values, counter) == _outcome(py.encode, values, counter)
+    def same(values: dict, counter) -> None:
+        assert _outcome(c.encode, values, counter) == _outcome(py.encode, values, counter), (values, counter)
         assert (c.saturations, dict(c.saturated)) == (py.saturations, dict(py.saturated))
 
+    @settings(max_examples=60, deadline=None)
+    @given(_wild_values(message), counters)
+    def check(values: dict, counter) -> None:
+        same(values, counter)
+
     check()
+    # the volume from a seeded generator: ~50 us a case against ~4 ms of property-example generation
+    import random
+    rng = random.Random(f"{device}/{name}")
+    for _ in range(3000):
+        counter = rng.choice([None, True, False, 3.0, rng.randint(-2**65, 2**65), rng.randrange(16)])
+        same(_wild_sample(rng, message), counter)
 
 
 @pytest.mark.parametrize("device,name", CODECS)
 def test_c_codec_decodes_any_payload_as_the_python_one(device: str, name: str) -> None:
     c, py, _message = _twins(device, name)
 
-    @settings(max_examples=200, deadline=None)
-    @given(st.binary(min_size=0, max_size=9), st.booleans())
-    def check(data: bytes, as_bytearray: bool) -> None:
-        payload = bytearray(data) if as_bytearray else data
+    def same(payload) -> None:
         got, want = _outcome(c.decode, payload), _outcome(py.decode, payload)
-        assert got == want
+        assert got == want, payload
         if isinstance(want, dict):  # the same types too: a raw signal stays an int
             assert [type(v) for v in got.values()] == [type(v) for v in want.values()]
 
+    @settings(max_examples=50, deadline=None)
+    @given(st.binary(min_size=0, max_size=9), st.booleans())
+    def check(data: bytes, as_bytearray: bool) -> None:
+        same(bytearray(data) if as_bytearray else data)
+
     check()
+    import random
+    rng = random.Random(f"{device}/{name}")
+    for _ in range(3000):  # mostly the frame's own length, constant bytes among them
+        size = c.length if rng.random() < 0.8 else rng.randrange(10)
+        data = bytes(rng.choice([0x00, 0xFF, 0x80, 0x7F]) if rng.random() < 0.3 else rng.randrange(256)
+                     for _ in range(size))
+        same(bytearray(data) if rng.random() < 0.5 else data)
 
 
 def test_a_c_layout_one_bit_off_is_told_apart() -> None:
