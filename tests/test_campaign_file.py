@@ -78,6 +78,18 @@ def reference(tmp_path_factory) -> tuple[Path, Path]:
     return path, out
 
 
+@pytest.fixture(scope="module")
+def few(tmp_path_factory) -> tuple[Path, Path]:
+    """The same campaign with 4 seeds a case (8 runs), in this process: what the pool and the
+    Dask clusters must give (they spend their time on starting, not on the runs)."""
+    tmp = tmp_path_factory.mktemp("few")
+    path = _file(tmp, CAMPAIGN.replace("runs = 20", "runs = 4"))
+    out = tmp / "w1"
+    assert main(["campaign", "run", str(path), "--workers", "1", "--out", str(out), "--no-plots"]) == 0
+    assert _table(out).num_rows == 8
+    return path, out
+
+
 @pytest.mark.slow  # the forty-run reference campaign: ~5 s of CPU
 def test_forty_runs_one_row_each_with_inputs_and_outputs(reference):
     t = _table(reference[1])
@@ -94,17 +106,17 @@ def test_forty_runs_one_row_each_with_inputs_and_outputs(reference):
 
 
 @pytest.mark.slow
-def test_two_local_workers_give_the_same_table(reference, tmp_path):
-    path, out1 = reference
+def test_two_local_workers_give_the_same_table(few, tmp_path):
+    path, out1 = few
     out = tmp_path / "w2"
     assert main(["campaign", "run", str(path), "--workers", "2", "--out", str(out), "--no-plots"]) == 0
     assert _table(out).equals(_table(out1))
 
 
 @pytest.mark.slow
-def test_dask_local_cluster_gives_the_same_table(reference, tmp_path):
+def test_dask_local_cluster_gives_the_same_table(few, tmp_path):
     from distributed import LocalCluster
-    path, out1 = reference
+    path, out1 = few
     out = tmp_path / "dask"
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                       dashboard_address=None) as cluster:
@@ -124,9 +136,9 @@ def _wait(predicate, what: str, deadline_s: float, procs=()) -> None:
 
 
 @pytest.mark.slow
-def test_dask_scheduler_and_workers_as_processes(reference, tmp_path):
+def test_dask_scheduler_and_workers_as_processes(few, tmp_path):
     from distributed import Client
-    path, out1 = reference
+    path, out1 = few
     sched_file = tmp_path / "scheduler.json"
     procs = []
     env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
