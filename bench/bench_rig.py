@@ -33,7 +33,8 @@ runs, in an order rotated per round, each contestant for ``--seconds/--rounds``:
   target (PM QoS; 0 us is what cyclictest holds), interleaved with the rest.
 
 Figures: deadline misses per 1e5 ticks (a tick whose previous sensor frame got
-no command), round trip p50/p99 (rig and naive: sensor end of frame to command
+no command; behind its clock the floor's ticker and the rig's board catch up paced,
+each tick once the one before is answered or a period on), round trip p50/p99 (rig and naive: sensor end of frame to command
 end of frame on the bus; floor: send to echo received), tick lateness p99
 (naive: each interval's excess over 1 ms), CPU of each process (% of one core,
 steady state), recorder loss (frames on the bus minus recorded). Medians of
@@ -138,6 +139,12 @@ def _floor_ticker(conn, n: int, realtime: bool, out) -> None:
         conn.send_bytes(b"tick%07d" % clock.k)
         awaiting = True
         clock.end_tick()
+        if clock.remaining_s() <= 0:  # catching up: the next tick once this one is answered or a
+            # period on, as the rig's board (rig.realtime.loops._await_command) and SYNC producer
+            if select.select([conn], [], [], clock.period_ns / 1e9)[0]:
+                conn.recv_bytes()
+                rtt.add(time.perf_counter_ns() - sent)
+                awaiting = False
     cpu = 100 * (time.process_time() - c0) / (time.perf_counter() - t0)
     out.put(_figures(misses, n, rtt, clock.lateness.values_us(), {"ticker": cpu}))
 

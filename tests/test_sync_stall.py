@@ -11,6 +11,7 @@ not come back must still trip it, within a watchdog time of on-time ticks.
 from __future__ import annotations
 
 import can
+from fake_host import StallingHost
 
 from rig.nodes.device import DeviceFirmware, FirmwareConfig
 from rig.protocol import load_protocol
@@ -25,7 +26,7 @@ STALL_NS = 30 * MS        # ... for longer than the 20 ms watchdog
 WAKE_NS = MS // 5         # the producer's first SYNC after the stall comes this long after it
 
 
-class Host:
+class Host(StallingHost):
     """Fake time and a bus: a master sending SYNC then a valid command every period.
 
     The board's process and the master stall together over [STALL_AT, STALL_AT + STALL_NS);
@@ -33,10 +34,8 @@ class Host:
     """
 
     def __init__(self, master_back: bool = True, end_ns: int = 200 * MS) -> None:
-        self.ns = 0
-        self.sent: list[can.Message] = []
+        super().__init__(STALL_AT, STALL_NS)
         codec = load_protocol("gyro").command
-        frames: list[tuple[int, can.Message]] = []
         t, n = MS // 2, 0
         while t < end_ns:
             if STALL_AT <= t < STALL_AT + STALL_NS:
@@ -45,35 +44,10 @@ class Host:
                     break
             data = codec.encode({"ForceX": 0.0, "ForceY": 0.0, "Enable": 1, "ResetFault": 0},
                                 counter=n % 15)
-            frames.append((t, can.Message(arbitration_id=SYNC_COB_ID, data=b"", is_extended_id=False)))
-            frames.append((t + MS // 10, can.Message(arbitration_id=codec.frame_id, data=data,
-                                                     is_extended_id=False)))
+            self.queue.append((t, can.Message(arbitration_id=SYNC_COB_ID, data=b"", is_extended_id=False)))
+            self.queue.append((t + MS // 10, can.Message(arbitration_id=codec.frame_id, data=data,
+                                                         is_extended_id=False)))
             t, n = t + MS, n + 1
-        self.frames = frames
-        self.stalled = False
-
-    def __call__(self) -> int:
-        return self.ns
-
-    def _advance(self, to_ns: int) -> None:
-        if not self.stalled and self.ns < STALL_AT <= to_ns:
-            self.stalled = True
-            to_ns = max(to_ns, STALL_AT + STALL_NS)  # the board's process wakes after the stall
-        self.ns = max(self.ns, to_ns)
-
-    def sleep(self, seconds: float) -> None:
-        self._advance(self.ns + int(seconds * 1e9) + 1)
-
-    def recv(self, timeout: float) -> can.Message | None:
-        if self.frames and self.frames[0][0] <= self.ns + int(timeout * 1e9):
-            t, msg = self.frames.pop(0)
-            self._advance(t)
-            return msg
-        self._advance(self.ns + int(timeout * 1e9))
-        return None
-
-    def send(self, msg: can.Message) -> None:
-        self.sent.append(msg)
 
 
 def _run(host: Host, fw: DeviceFirmware, ms: int = 180) -> dict:

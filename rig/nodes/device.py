@@ -336,6 +336,12 @@ class DeviceFirmware:
         self._last_valid_tick = self.counters.ticks
         self.counters.commands_ok += 1
 
+    @property
+    def awaiting_command(self) -> bool:
+        """A sample went out while enabled and no valid command has answered it yet: a tick
+        now would hold the last command (a deadline miss)."""
+        return self._awaiting_command and self._fresh_command is None
+
     def _invalid_command(self) -> None:
         self._consecutive_invalid += 1
         if self._consecutive_invalid == self.e2e_error_limit:

@@ -77,6 +77,18 @@ class SyncWatch:
                 "deviation_max_us": dmax, "gaps": self.gaps, "work_p50_us": w50, "work_p99_us": w99}
 
 
+def _await_command(bus: can.BusABC, fw: DeviceFirmware, take: Callable[[can.Message], None],
+                   clock: TickClock) -> None:
+    """Behind the clock, on the board's own cycle: take frames for up to a period until the
+    command answering the sample just sent has come (the SYNC producer paces its catch-up so)."""
+    deadline = clock.now_ns() + clock.period_ns
+    while fw.awaiting_command and (left := deadline - clock.now_ns()) > 0:
+        msg = bus.recv(timeout=left / 1e9)
+        if msg is None:
+            return
+        take(msg)
+
+
 def device_loop(bus: can.BusABC, fw: DeviceFirmware, *, duration_s: float | None,
                 stop: StopFlag, on_event: Callable[[str], None] | None = None,
                 clock: TickClock | None = None,
@@ -89,7 +101,12 @@ def device_loop(bus: can.BusABC, fw: DeviceFirmware, *, duration_s: float | None
     arrived meanwhile first (a command is applied at the next tick either way),
     so it wakes once per tick rather than once per frame as well.  A tick a period or
     more behind its deadline is a catch-up tick (this process was held up): the SYNC
-    cycle's watchdog does not count it (:meth:`DeviceFirmware.tick`).
+    cycle's watchdog does not count it (:meth:`DeviceFirmware.tick`).  On the own clock
+    the catch-up is paced by the loop, as the SYNC producer's: each tick due once the
+    command answering the sample before has come, or a period after that sample, never
+    faster.  A host stall holds up the controller too; ticks run back to back would step
+    the model on one held command, a deadline miss each, and trip the watchdog on a stall
+    longer than its time, the controller never having had its turn.
     """
     clock = clock or TickClock(1_000_000)
     max_ticks = None if duration_s is None else int(round(duration_s * 1000))
@@ -126,6 +143,8 @@ def device_loop(bus: can.BusABC, fw: DeviceFirmware, *, duration_s: float | None
         for frame in fw.tick(clock.overrun):  # an overrun is a catch-up tick
             _send(bus, frame)
         clock.end_tick()
+        if not fw.sync_mode and fw.awaiting_command and clock.remaining_s() <= 0:
+            _await_command(bus, fw, take, clock)  # catching up: paced by the loop
         if on_event is not None and len(fw.events) > seen_events:
             for _tick, text in fw.events[seen_events:]:
                 on_event(text)
