@@ -120,6 +120,13 @@ def _floor_ticker(conn, n: int, realtime: bool, out) -> None:
     _rt(60, realtime)
     clock, rtt = TickClock(1_000_000), StatsRing()
     misses, awaiting, sent = 0, False, 0
+
+    def answer() -> None:
+        nonlocal awaiting
+        conn.recv_bytes()
+        if awaiting:
+            rtt.add(time.perf_counter_ns() - sent)
+            awaiting = False
     conn.recv_bytes()  # the echo is up: start ticking (rig run's device too waits for its NMT start)
     t0, c0 = time.perf_counter(), time.process_time()
     clock.start()
@@ -128,10 +135,7 @@ def _floor_ticker(conn, n: int, realtime: bool, out) -> None:
         if wait > 0:
             # select(2), not conn.poll(): poll(2) rounds the timeout up to whole milliseconds
             if select.select([conn], [], [], wait)[0]:
-                conn.recv_bytes()
-                if awaiting:
-                    rtt.add(time.perf_counter_ns() - sent)
-                    awaiting = False
+                answer()
             continue
         clock.begin_tick()
         misses += awaiting
@@ -139,12 +143,9 @@ def _floor_ticker(conn, n: int, realtime: bool, out) -> None:
         conn.send_bytes(b"tick%07d" % clock.k)
         awaiting = True
         clock.end_tick()
-        if clock.remaining_s() <= 0:  # catching up: the next tick once this one is answered or a
-            # period on, as the rig's board (rig.realtime.loops._await_command) and SYNC producer
-            if select.select([conn], [], [], clock.period_ns / 1e9)[0]:
-                conn.recv_bytes()
-                rtt.add(time.perf_counter_ns() - sent)
-                awaiting = False
+        if clock.remaining_s() <= 0 and select.select([conn], [], [], clock.period_ns / 1e9)[0]:
+            answer()  # catching up: the next tick once this one is answered or a period on, as
+            # the rig's board and SYNC producer (rig.realtime.loops.await_answer)
     cpu = 100 * (time.process_time() - c0) / (time.perf_counter() - t0)
     out.put(_figures(misses, n, rtt, clock.lateness.values_us(), {"ticker": cpu}))
 

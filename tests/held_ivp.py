@@ -21,8 +21,7 @@ def held_states(f: Callable, inputs: Sequence[tuple], x0: Sequence[float], h: fl
     for u, run in groupby(inputs):
         n = sum(1 for _ in run)
         ends = h * np.arange(k + 1, k + n + 1)
-        sol = solve_ivp(f, (k * h, ends[-1]), x, t_eval=ends if n > 1 else None, args=(u, *args), **options)
-        states = sol.y.T if n > 1 else sol.y[:, -1:].T
+        states = solve_ivp(f, (k * h, ends[-1]), x, t_eval=ends, args=(u, *args), **options).y.T
         out.extend(states)
         x, k = states[-1], k + n
     return out

@@ -100,14 +100,9 @@ def test_a_stopped_controller_with_the_board_on_time_is_not_waited_for() -> None
     assert 68 <= int(trip.split(":")[0].split()[1]) <= 72, trip
 
 
-def test_back_to_back_catch_up_trips_on_the_same_stall() -> None:
+def test_back_to_back_catch_up_trips_on_the_same_stall(monkeypatch) -> None:
     # must fail: the board that does not wait for the loop (the catch-up before) trips on this stall
-    import rig.realtime.loops as loops
-    paced = loops._await_command
-    loops._await_command = lambda *args: None
-    try:
-        fw, report = _run(Host())
-    finally:
-        loops._await_command = paced
+    monkeypatch.setattr("rig.realtime.loops.await_answer", lambda *args: None)
+    fw, report = _run(Host())
     assert fw.counters.watchdog_trips == 1 and fw.fail_safe, report["events"]
     assert fw.counters.deadline_misses >= 20

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import random
 
 import pytest
 from hypothesis import given, settings
@@ -249,7 +250,6 @@ def test_c_codec_gives_the_python_codecs_bytes_errors_and_counts(device: str, na
 
     check()
     # the volume from a seeded generator: ~50 us a case against ~4 ms of property-example generation
-    import random
     rng = random.Random(f"{device}/{name}")
     for _ in range(3000):
         counter = rng.choice([None, True, False, 3.0, rng.randint(-2**65, 2**65), rng.randrange(16)])
@@ -272,7 +272,6 @@ def test_c_codec_decodes_any_payload_as_the_python_one(device: str, name: str) -
         same(bytearray(data) if as_bytearray else data)
 
     check()
-    import random
     rng = random.Random(f"{device}/{name}")
     for _ in range(3000):  # mostly the frame's own length, constant bytes among them
         size = c.length if rng.random() < 0.8 else rng.randrange(10)

@@ -77,16 +77,15 @@ class SyncWatch:
                 "deviation_max_us": dmax, "gaps": self.gaps, "work_p50_us": w50, "work_p99_us": w99}
 
 
-def _await_command(bus: can.BusABC, fw: DeviceFirmware, take: Callable[[can.Message], None],
-                   clock: TickClock) -> None:
-    """Behind the clock, on the board's own cycle: take frames for up to a period until the
-    command answering the sample just sent has come (the SYNC producer paces its catch-up so)."""
+def await_answer(bus: can.BusABC, clock: TickClock, answered: Callable[[can.Message], bool]) -> None:
+    """Catching up behind the clock: take frames for up to a period until ``answered`` says one
+    closed the cycle just started, so that the next cycle goes out only once the loop has had
+    its turn (the device-clocked board and the SYNC producer pace their catch-up so)."""
     deadline = clock.now_ns() + clock.period_ns
-    while fw.awaiting_command and (left := deadline - clock.now_ns()) > 0:
+    while (left := deadline - clock.now_ns()) > 0:
         msg = bus.recv(timeout=left / 1e9)
-        if msg is None:
+        if msg is None or answered(msg):
             return
-        take(msg)
 
 
 def device_loop(bus: can.BusABC, fw: DeviceFirmware, *, duration_s: float | None,
@@ -122,6 +121,10 @@ def device_loop(bus: can.BusABC, fw: DeviceFirmware, *, duration_s: float | None
             fw.on_message(msg)
         for frame in fw.drain():
             _send(bus, frame)
+
+    def answered(msg: can.Message) -> bool:
+        take(msg)
+        return not fw.awaiting_command
     clock.start()
     waited = True
     while not stop.set:
@@ -143,8 +146,8 @@ def device_loop(bus: can.BusABC, fw: DeviceFirmware, *, duration_s: float | None
         for frame in fw.tick(clock.overrun):  # an overrun is a catch-up tick
             _send(bus, frame)
         clock.end_tick()
-        if not fw.sync_mode and fw.awaiting_command and clock.remaining_s() <= 0:
-            _await_command(bus, fw, take, clock)  # catching up: paced by the loop
+        if clock.remaining_s() <= 0 and not fw.sync_mode and fw.awaiting_command:
+            await_answer(bus, clock, answered)  # catching up: paced by the loop
         if on_event is not None and len(fw.events) > seen_events:
             for _tick, text in fw.events[seen_events:]:
                 on_event(text)

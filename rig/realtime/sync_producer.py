@@ -39,7 +39,7 @@ import can
 
 from rig.errors import BusError
 from rig.realtime.clock import TickClock
-from rig.realtime.loops import StopFlag
+from rig.realtime.loops import StopFlag, await_answer
 from rig.states import SYNC_COB_ID, TICK_NS
 
 
@@ -53,17 +53,8 @@ def _is_rpdo(msg: can.Message) -> bool:
     return 0x201 <= msg.arbitration_id <= 0x27F and not msg.is_extended_id and not msg.is_error_frame
 
 
-def _await_answer(bus: can.BusABC, clock: TickClock) -> int:
-    """Wait up to a period for the command of the cycle a SYNC just started; return the foreign SYNCs seen."""
-    foreign = 0
-    deadline = clock.now_ns() + clock.period_ns
-    while (left := deadline - clock.now_ns()) > 0:
-        msg = bus.recv(timeout=left / 1e9)
-        if msg is None or _is_rpdo(msg):
-            break
-        if msg.arbitration_id == SYNC_COB_ID and not msg.is_extended_id and not msg.is_error_frame:
-            foreign += 1
-    return foreign
+def _is_sync(msg: can.Message) -> bool:
+    return msg.arbitration_id == SYNC_COB_ID and not msg.is_extended_id and not msg.is_error_frame
 
 
 def sync_loop(bus: can.BusABC, *, duration_s: float | None, stop: StopFlag,
@@ -78,6 +69,14 @@ def sync_loop(bus: can.BusABC, *, duration_s: float | None, stop: StopFlag,
     max_syncs = None if duration_s is None else int(round(duration_s * 1e9 / clock.period_ns))
     sent = missed = foreign = 0
     frame = sync_frame()
+
+    def answered(msg: can.Message) -> bool:
+        """The master's command (an RPDO1) closes the cycle; another producer's SYNC is counted."""
+        nonlocal foreign
+        if _is_rpdo(msg):
+            return True
+        foreign += _is_sync(msg)
+        return False
     clock.start()
     while not stop.set:
         wait = clock.remaining_s()
@@ -91,13 +90,12 @@ def sync_loop(bus: can.BusABC, *, duration_s: float | None, stop: StopFlag,
             raise BusError(f"sending SYNC failed: {exc}") from exc
         sent += 1
         while (msg := bus.recv(timeout=0)) is not None:
-            if msg.arbitration_id == SYNC_COB_ID and not msg.is_extended_id and not msg.is_error_frame:
-                foreign += 1  # not ours: a node does not receive its own frames
+            foreign += _is_sync(msg)  # not ours: a node does not receive its own frames
         clock.end_tick()
         if not catch_up:
             missed += clock.skip_missed()
         elif clock.remaining_s() <= 0:  # catching up: the next SYNC only once this cycle is answered
-            foreign += _await_answer(bus, clock)
+            await_answer(bus, clock, answered)
         if max_syncs is not None and sent >= max_syncs:
             break
     return {"role": "sync", "stopped_by": stop.reason or "duration", "syncs_sent": sent,
