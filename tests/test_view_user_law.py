@@ -56,8 +56,11 @@ def test_rig_view_of_a_run_with_a_users_law(tmp_path: Path) -> None:
     env = dict(os.environ, HILRIG_RUNTIME_DIR=str(tmp_path / "rt"))
     with_law = dict(env, PYTHONPATH=os.pathsep.join((str(mod), str(ROOT))))
     rig = [sys.executable, "-m", "rig.cli.main"]
+    # the view is the subject, not the watchdog: in a CI run with every worker busy the
+    # controller was held up often enough that the 20 ms default tripped (once in five suite runs)
     run = subprocess.run([*rig, "run", "electrostatic", "--controller", "userlaw:Hold", "--duration", "1",
-                          "--out", str(tmp_path)], env=with_law, capture_output=True, text=True, timeout=120)
+                          "--watchdog-ms", "500", "--out", str(tmp_path)], env=with_law,
+                         capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
     (mcap,) = tmp_path.glob("*.mcap")
     # its module on the path: the law rebuilt offline, the commands it gives are the recorded ones
