@@ -7,6 +7,10 @@ Figures, measured in the same run:
   protobuf, no decoding), same chunking and compression;
 - the maximum frame rate of a 1 Mbit/s classic bus for this frame mix (worst-case
   stuffing; ~7,400/s for 8-byte frames, ~9,000/s for the rig's 4..7-byte ones);
+- the MCAP writer alone, per message: the recorder's ``ChunkedWriter`` against mcap's
+  ``Writer`` on the same records (the raw frame and its decoded signals, as the recorder
+  serialises them), same chunk size, compression and flushing, in interleaved rounds
+  (CPU time, every round and the median);
 - a sustained run: frames offered on a python-can virtual bus at a fixed rate
   by a sender thread, recorded by ``record()``; frames lost (sent - recorded)
   and how long after the last frame the recorder had caught up.
@@ -19,6 +23,7 @@ from __future__ import annotations
 import argparse
 import os
 import random
+import statistics
 import struct
 import sys
 import tempfile
@@ -35,6 +40,7 @@ from mcap.writer import Writer  # noqa: E402
 
 from rig.bus.bitlen import worst_case_bits  # noqa: E402
 from rig.recording import McapRecorder, SignalDecoders  # noqa: E402
+from rig.recording.mcapfile import ChunkedWriter  # noqa: E402
 from rig.recording.node import record  # noqa: E402
 from rig.recording.signals import DEFAULT_NODES  # noqa: E402
 
@@ -87,6 +93,50 @@ def bench_raw(msgs: list[can.Message], path: str) -> float:
     return len(msgs) / (time.perf_counter() - t)
 
 
+def recorded_records(msgs: list[can.Message], dec: SignalDecoders, path: str) -> list[tuple[int, int, bytes]]:
+    """(channel id, log time, data) of every message the recorder wrote for ``msgs``."""
+    from mcap.reader import make_reader
+    with McapRecorder(path, decoders=dec) as rec:
+        for m in msgs:
+            rec.write_frame(m)
+    with open(path, "rb") as f:
+        return [(c.id, m.log_time, m.data) for _, c, m in make_reader(f).iter_messages()
+                if c.topic.startswith("/can/")]
+
+
+def bench_writers(records: list[tuple[int, int, bytes]], path: str, rounds: int) -> dict[str, list[float]]:
+    """CPU us per message of each writer, rounds interleaved (the order alternates)."""
+    from mcap.writer import CompressionType
+    every = 400  # messages between flushes: the recorder's 100 ms at 2 frames a ms, 2 messages each
+    channels = sorted({ch for ch, _, _ in records})
+    out: dict[str, list[float]] = {"ChunkedWriter": [], "mcap Writer": []}
+
+    def one(name: str) -> float:
+        with open(path, "wb") as f:
+            if name == "mcap Writer":
+                w = Writer(f, chunk_size=64 * 1024, compression=CompressionType.ZSTD)
+                add = lambda ch, t, d, i: w.add_message(ch, t, d, t, i)  # noqa: E731
+            else:
+                w = ChunkedWriter(f, chunk_size=64 * 1024, compression="zstd")
+                add = w.add_message
+            w.start()
+            schema = w.register_schema("s", "protobuf", b"")
+            for _ in range(max(channels)):
+                w.register_channel(f"/c{_}", "protobuf", schema)
+            c = time.process_time()
+            for i, (ch, t, d) in enumerate(records):
+                add(ch, t, d, i)
+                if i % every == every - 1:
+                    w.flush()
+            w.finish()
+            return (time.process_time() - c) / len(records) * 1e6
+
+    for r in range(rounds):
+        for name in (sorted(out) if r % 2 == 0 else sorted(out, reverse=True)):
+            out[name].append(one(name))
+    return out
+
+
 def bench_sustained(rate: float, seconds: float, dec: SignalDecoders, path: str) -> dict:
     channel = f"bench-{os.getpid()}"
     rx = can.Bus(interface="virtual", channel=channel)
@@ -130,6 +180,7 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=60_000)
     ap.add_argument("--rate", type=float, default=9_000.0, help="sustained run: frames/s offered")
     ap.add_argument("--seconds", type=float, default=5.0, help="sustained run: duration")
+    ap.add_argument("--rounds", type=int, default=5, help="writer comparison: interleaved rounds")
     args = ap.parse_args()
     dec, source = decoders()
     msgs = frames(args.frames, dec)
@@ -138,6 +189,8 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         rec_fps, decoded = bench_recorder(msgs, dec, os.path.join(tmp, "rec.mcap"))
         raw_fps = bench_raw(msgs, os.path.join(tmp, "raw.mcap"))
+        writers = bench_writers(recorded_records(msgs, dec, os.path.join(tmp, "w.mcap")),
+                                os.path.join(tmp, "w2.mcap"), args.rounds)
         sus = bench_sustained(args.rate, args.seconds, dec, os.path.join(tmp, "sus.mcap"))
     print(f"decoding with {source}; {args.frames} frames (the rig's sensor and command "
           f"frames of 3 devices), {decoded} decoded")
@@ -147,6 +200,11 @@ def main() -> int:
           "  (recorder / raw)")
     print(f"{'1 Mbit/s bus maximum, this mix, worst stuffing':44s} {bus_max:12.0f} "
           f"{rec_fps / bus_max:8.2f}  (recorder / bus)")
+    ours, theirs = (statistics.median(writers[k]) for k in ("ChunkedWriter", "mcap Writer"))
+    for name, values in writers.items():
+        print(f"MCAP writer {name:13s} CPU per message, {len(values)} interleaved rounds: "
+              + ", ".join(f"{v:.2f}" for v in values) + f" us; median {statistics.median(values):.2f} us")
+    print(f"{'ChunkedWriter / mcap Writer, per message':44s} {ours / theirs:12.3f}")
     lost = sus["sent"] - sus["recorded"]
     print(f"sustained at {args.rate:.0f} frames/s for {args.seconds:.0f} s on a virtual bus: "
           f"sent {sus['sent']}, recorded {sus['recorded']}, lost {lost}, caught up "

@@ -16,27 +16,24 @@ from types import TracebackType
 from typing import Any, Callable, Mapping
 
 import can
-from mcap.writer import CompressionType, IndexType, Writer
 
 from rig.errors import FrameError, RecordingError
+from rig.recording.mcapfile import ChunkedWriter
 from rig.recording.reader import seconds_to_ns
 from rig.recording.schemas import TIMING_FIELDS, rig_schemas
 from rig.recording.signals import SignalDecoders
 from rig.recording.topics import EVENTS_TOPIC, RAW_TOPIC, TIMING_TOPIC
 
 PROFILE = "hilrig"
-# every index MCAP has: Foxglove's reader (@mcap/core McapIndexedReader) refuses to play chunks
-# without message index records (tests/test_foxglove_reader.py)
-INDEXES = IndexType.ALL
 DBC_MEDIA_TYPE = "application/x-dbc"  # no registered type exists; the common one
 
 
 class Compression(Enum):
     """Chunk compression."""
 
-    NONE = CompressionType.NONE
-    LZ4 = CompressionType.LZ4
-    ZSTD = CompressionType.ZSTD
+    NONE = ""
+    LZ4 = "lz4"
+    ZSTD = "zstd"
 
 
 class McapRecorder:
@@ -70,7 +67,7 @@ class McapRecorder:
         self.flush_interval_ns = flush_interval_ns
         self.metadata = dict(metadata or {})
         self._clock = clock
-        self._writer: Writer | None = None
+        self._writer: ChunkedWriter | None = None
         self._stream: Any = None
         self._next_flush = 0
         self._decoded: dict[int, tuple[int, Any, Any]] = {}
@@ -91,8 +88,10 @@ class McapRecorder:
             self._stream = open(self.path, "wb")
         except OSError as exc:
             raise RecordingError(f"cannot create recording {self.path}: {exc}") from exc
-        w = self._writer = Writer(self._stream, chunk_size=self.chunk_size,
-                                  compression=self.compression.value, index_types=INDEXES)
+        # every index MCAP has: Foxglove's reader (@mcap/core McapIndexedReader) refuses to play
+        # chunks without message index records (tests/test_foxglove_reader.py)
+        w = self._writer = ChunkedWriter(self._stream, chunk_size=self.chunk_size,
+                                         compression=self.compression.value)
         w.start(profile=PROFILE, library="hilrig")
         fixed = rig_schemas()
         self._raw = self._channel(RAW_TOPIC, fixed["CanFrame"])
@@ -143,7 +142,7 @@ class McapRecorder:
         self.close()
 
     # writing -----------------------------------------------------------------
-    def _require(self) -> Writer:
+    def _require(self) -> ChunkedWriter:
         if self._writer is None:
             raise RecordingError(f"recording {self.path} is not open")
         return self._writer
@@ -168,7 +167,7 @@ class McapRecorder:
             is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch,
             error_state_indicator=msg.error_state_indicator, dlc=msg.dlc, data=data,
             channel="" if msg.channel is None else str(msg.channel), is_rx=msg.is_rx)
-        w.add_message(self._raw, t, raw.SerializeToString(), t, self.frames)
+        w.add_message(self._raw, t, raw.SerializeToString(), self.frames)
         self.frames += 1
         decoded = False
         target = self._decoded.get(msg.arbitration_id)
@@ -181,7 +180,7 @@ class McapRecorder:
             else:
                 fields = {f: float(values[s]) for f, s in zip(entry.schema.fields, entry.signals)
                           if s in values}
-                w.add_message(channel, t, cls(**fields).SerializeToString(), t, self.decoded)
+                w.add_message(channel, t, cls(**fields).SerializeToString(), self.decoded)
                 self.decoded += 1
                 decoded = True
         self.flush_if_due()
@@ -201,7 +200,7 @@ class McapRecorder:
             raise RecordingError(f"event {kind!r}: detail is not JSON: {exc}") from exc
         event = rig_schemas()["RigEvent"].cls(time_ns=t, kind=kind, source=source, text=text,
                                               detail_json=detail_json)
-        w.add_message(self._events, t, event.SerializeToString(), t, self.events)
+        w.add_message(self._events, t, event.SerializeToString(), self.events)
         self.events += 1
         self.flush_if_due()
 
@@ -213,7 +212,7 @@ class McapRecorder:
             raise RecordingError(f"timing statistics: unknown field(s) {sorted(unknown)}")
         msg = rig_schemas()["TimingStats"].cls(time_ns=time_ns, **{
             k: v for k, v in stats.items() if k != "time_ns" and v is not None})
-        w.add_message(self._timing, time_ns, msg.SerializeToString(), time_ns, self.timing)
+        w.add_message(self._timing, time_ns, msg.SerializeToString(), self.timing)
         self.timing += 1
         self.flush_if_due()
 
