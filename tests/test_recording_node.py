@@ -184,3 +184,24 @@ def test_kill_9_loses_at_most_half_a_second(tmp_path):
     print(f"kill -9: sent {last_seq + 1}, read back {len(seqs)}, last read {lost_s:.3f} s "
           f"before the last sent")
     assert lost_s <= 0.5
+
+
+def test_batches_fit_the_receive_queue_of_a_full_bus():
+    """100 ms batches where the queue holds four of them on a bus full of the shortest frames;
+    shorter ones on a shallow SocketCAN buffer (an unprivileged user's 2 x rmem_max); 10 ms on a
+    bus that does not say how deep its queue is."""
+    from rig.bus.bitlen import frame_bits
+    from rig.bus.embedded.client import EmbeddedBus
+    from rig.recording.kernelq import QueueInfo
+    from rig.recording.node import BATCH_S, QUEUE_MARGIN, SHORT_BATCH_S, batch_seconds
+
+    fastest = 1e6 / frame_bits(0, b"").total
+    assert batch_seconds(EmbeddedBus, None, 1e6) == BATCH_S
+    assert EmbeddedBus.receive_queue_frames >= QUEUE_MARGIN * BATCH_S * fastest
+    shallow = QueueInfo(queued_bytes=0, rcvbuf_bytes=2 * 212_992, drops=0)
+    b = batch_seconds(object(), shallow, 1e6)
+    assert 0.001 < b < BATCH_S and b * fastest * QUEUE_MARGIN <= shallow.frames
+    assert batch_seconds(object(), shallow, 125_000) == pytest.approx(b * 8) or \
+        batch_seconds(object(), shallow, 125_000) == BATCH_S  # a slower bus fills it slower
+    assert batch_seconds(object(), QueueInfo(0, 32 << 20, 0), 1e6) == BATCH_S
+    assert batch_seconds(object(), None, 1e6) == SHORT_BATCH_S

@@ -24,6 +24,7 @@ SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
 # struct sk_meminfo (include/uapi/linux/sock_diag.h): SK_MEMINFO_RMEM_ALLOC .. SK_MEMINFO_DROPS
 _MEMINFO = struct.Struct("=9I")
 _RMEM_ALLOC, _RCVBUF, _DROPS = 0, 1, 8
+FRAME_BYTES = 768  # skb memory a queued classic CAN frame takes (x86-64)
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,11 @@ class QueueInfo:
     queued_bytes: int
     rcvbuf_bytes: int
     drops: int
+
+    @property
+    def frames(self) -> int:
+        """Classic frames the buffer holds."""
+        return self.rcvbuf_bytes // FRAME_BYTES
 
 
 def can_socket(bus: Any) -> socket.socket | None:

@@ -2,9 +2,11 @@
 
 It sleeps in ``bus.recv(timeout)``; the timeout is the time to the next due
 flush or statistics window, so an idle recorder wakes ~10 times a second.  A
-busy one takes every frame waiting, then sleeps ``batch_s`` (10 ms) while the
-bus's receive queue fills: it wakes ~100 times a second, not once per frame,
-and leaves the CPU to the loop it watches.  Rig events arrive as JSON lines (from the process
+busy one takes every frame waiting, then sleeps while the bus's receive queue fills
+(:func:`batch_seconds`: 100 ms where the queue holds four times that of a full bus, less where
+it does not): it wakes ~10 times a second, not once per frame, and leaves the CPU to the loop
+it watches.  Each wake-up starts on caches the loops have filled: a frame costs the recorder
+x0.71 the CPU in 100 ms batches that it does in 10 ms ones (docs/benchmarks.md).  Rig events arrive as JSON lines (from the process
 that started it, on its stdin) through a reader thread that blocks in
 ``readline``.
 
@@ -26,6 +28,7 @@ from typing import IO, Any, Callable, Iterable, Mapping, NoReturn
 
 import can
 
+from rig.bus.bitlen import frame_bits
 from rig.errors import BusError, RecordingError
 from rig.recording import kernelq
 from rig.recording.signals import SignalDecoders, parse_devices
@@ -37,6 +40,9 @@ STOP_KIND = "stop"  # an event of this kind ends the recording after it is writt
 # SocketCAN's receive queue: ~40,000 classic frames at 768 bytes of kernel memory each (the kernel
 # doubles the request), 4 s of a full 1 Mbit/s bus; memory is used only while frames wait
 KERNEL_QUEUE_BYTES = 16 << 20
+BATCH_S = 0.1  # the longest sleep between batches: the writer's flush interval
+SHORT_BATCH_S = 0.01  # a bus that does not say how deep its receive queue is
+QUEUE_MARGIN = 4  # a batch fills at most a quarter of the receive queue, on a full bus
 
 
 @dataclass(frozen=True)
@@ -74,6 +80,18 @@ def e2e_checker(decoders: SignalDecoders) -> Callable[[int, bytes], tuple[bool, 
     return check if decoders.by_id else None
 
 
+def batch_seconds(bus: can.BusABC, queue: kernelq.QueueInfo | None, bitrate: float) -> float:
+    """The recorder's sleep between batches of frames: :data:`BATCH_S`, or less where the bus's
+    receive queue (a SocketCAN socket's buffer, the embedded bus's FIFO) would hold fewer than
+    :data:`QUEUE_MARGIN` batches of a bus full of the shortest frames; :data:`SHORT_BATCH_S`
+    for a bus that does not say."""
+    frames = queue.frames if queue is not None else getattr(bus, "receive_queue_frames", None)
+    if not frames:
+        return SHORT_BATCH_S
+    fastest = bitrate / frame_bits(0, b"").total  # frames a second
+    return min(BATCH_S, frames / fastest / QUEUE_MARGIN)
+
+
 def _read_events(stream: IO[str], out: "queue.SimpleQueue[dict[str, Any] | None]") -> None:
     for line in iter(stream.readline, ""):
         line = line.strip()
@@ -106,7 +124,7 @@ def record(bus: can.BusABC, path: str | os.PathLike, *,
            window_s: float = 1.0, compression: Compression = Compression.ZSTD,
            flush_interval_ns: int = 100_000_000, settings: Mapping[str, Any] | None = None,
            on_window: Callable[[RecordSummary], None] | None = None,
-           batch_s: float = 0.01) -> RecordSummary:
+           batch_s: float | None = None) -> RecordSummary:
     """Record every frame on ``bus`` to ``path`` until stopped.
 
     Args:
@@ -121,9 +139,9 @@ def record(bus: can.BusABC, path: str | os.PathLike, *,
         window_s: period of the ``/rig/timing`` window statistics.
         settings: written as MCAP metadata and as the ``start`` event's detail.
         on_window: called after each statistics window (for progress display).
-        batch_s: sleep between batches of frames (0: wake for each frame); the
-            bus's receive queue must hold this long's frames (the embedded bus:
-            1 MiB, ~30,000 frames; SocketCAN: its socket buffer, deepened to
+        batch_s: sleep between batches of frames (0: wake for each frame; None:
+            :func:`batch_seconds`); the bus's receive queue must hold this long's frames (the
+            embedded bus: its FIFO, ~30,000 frames; SocketCAN: its socket buffer, deepened to
             ``KERNEL_QUEUE_BYTES`` where the kernel allows).
     """
     if decoders is None:
@@ -145,6 +163,8 @@ def record(bus: can.BusABC, path: str | os.PathLike, *,
                        flush_interval_ns=flush_interval_ns, metadata=meta)
     kernelq.deepen(bus, KERNEL_QUEUE_BYTES)
     queue0 = kernelq.read(bus)
+    if batch_s is None:
+        batch_s = batch_seconds(bus, queue0, bitrate)
 
     def kernel_drops() -> int | None:  # since the recording began, not since the bus opened
         now = kernelq.read(bus)

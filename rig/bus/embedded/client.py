@@ -49,7 +49,7 @@ from typing import Any
 
 import can
 
-from rig.bus.embedded import connect, messages, timeline, wire
+from rig.bus.embedded import connect, direct, messages, timeline, wire
 from rig.bus.embedded.messages import EmbeddedMessage
 from rig.errors import BusDeadError, BusError, BusOpenError, ConfigError, FrameError
 
@@ -93,6 +93,10 @@ class EmbeddedBus(can.BusABC):
     Other keywords: those in :data:`PYTHON_CAN_GENERIC` are ignored; any other
     raises :class:`ConfigError` naming the nearest known one.
     """
+
+    # frames this node's receive queue holds unread before it overruns: its FIFO, the smallest
+    # of its queues (a reader that batches, as the recorder, sizes its batches by it)
+    receive_queue_frames = direct.QUEUE_FRAMES
 
     def __init__(self, channel: Any = DEFAULT_CHANNEL, can_filters: Any = None, *,
                  bitrate: int | None = None, data_bitrate: int | None = None,

@@ -79,6 +79,7 @@ STAMP = struct.Struct("<d")  # the last send time (or sync) taken under the lock
 STAMP_AT = OVERRUNS_AT + MAX_NODES * OVERRUN.size
 SIZE = STAMP_AT + STAMP.size
 PIPE_SIZE = 1 << 20
+QUEUE_FRAMES = PIPE_SIZE // (wire.HEADER.size + 8)  # classic frames a receiver's FIFO holds
 _OPEN = os.O_NOFOLLOW | os.O_CLOEXEC if hasattr(os, "O_NOFOLLOW") else 0
 _FREE, _USED, _COUNTER = 0, 1, 2  # slot states; _COUNTER: the server, written last
 
