@@ -43,7 +43,10 @@ from rig.errors import FrameError, RigError
 
 OUT_LIMIT = 4 << 20  # bytes buffered for a node that does not read; beyond, it overruns
 _HSIZE = wire.HEADER.size
-DIRECT_BATCH_S = 0.02  # direct delivery: how often the server reads its copy to count it
+# direct delivery: how often the server reads its copy to count it (a STATS request reads it first,
+# so counts are exact when asked): in 100 ms batches it takes x0.69 the CPU of 20 ms ones (each
+# wake-up starts on caches the loops have filled; docs/benchmarks.md)
+DIRECT_BATCH_S = 0.1
 
 
 class _Client:
