@@ -175,6 +175,8 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=1, help="rounds, order rotated (default 1)")
     ap.add_argument("--ticks", type=int, default=5000, help="ticks per lockstep speed run")
     ap.add_argument("--lockstep-only", action="store_true", help="only the lockstep speed table")
+    ap.add_argument("--no-lockstep", action="store_true",
+                    help="without the lockstep speed table (its own run: --lockstep-only)")
     args = ap.parse_args()
     print(load())
     if args.lockstep_only:
@@ -213,7 +215,8 @@ def main() -> None:
     o = statistics.median(over)
     print(f"Dask per-task overhead: {o * 1e3:.2f} ms per task per worker = {o / per_run:.2%} of a run's "
           f"{per_run * 1e3:.0f} ms CPU (goal < 5 %: {'ok' if o / per_run < 0.05 else 'MISS'})")
-    lockstep_table(args.ticks, args.rounds)
+    if not args.no_lockstep:
+        lockstep_table(args.ticks, args.rounds)
     # the projection takes CPU per run: on a core of its own a run's wall time is its CPU time
     proj = 10_000 * (per_run + o) / 64
     busy = {h: statistics.median(cpus[h]) / (statistics.median(walls[h]) * (1 if h == "1 worker" else 2))

@@ -643,6 +643,9 @@ def report(timing: str, results: dict[str, list[dict[str, float]]], check: bool)
         total = sum(v for k, v in cpu.items() if k not in ("conductor", "other"))
         print(f"  CPU {name:<20} " + ", ".join(f"{k} {v:.1f} %" for k, v in sorted(cpu.items()))
               + (f"  (total {total:.1f} % of one core)" if len(cpu) > 1 else ""))
+    for name, runs in results.items():  # every round's figures, not only the medians
+        print(f"  rounds {name:<20} misses/1e5 " + " / ".join(bc.fmt(r["misses_1e5"], 0) for r in runs)
+              + "; CPU " + " / ".join(f"{rig_cpu(r):.1f}" for r in runs) + " % of a core")
     for name, m in med.items():
         if "work_p99" in m:
             print(f"  board cycle work p99 {name:<24} {m['work_p99']:.0f} us"

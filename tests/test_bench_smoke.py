@@ -35,7 +35,8 @@ CASES: dict[str, tuple[tuple[str, ...], str]] = {
     "rig": (("--seconds", "2", "--rounds", "1", "--devices", "hydraulic", "--timing", "ideal"),
             r"rig hydraulic\s+\d+\s+[\d.]+\s+[\d.]+\s+[\d.]+\s+0"),
     "tune": (("--budget", "10"), r"evaluations per CPU second\s+[\d.]+"),
-    "campaign": (("--runs", "4", "--ticks", "500"), r"2 workers\s+[\d.]+\s+[\d.]+\s+[\d.]+%"),
+    # the lockstep table has its own test (test_bench_lockstep.py)
+    "campaign": (("--runs", "4", "--no-lockstep"), r"2 workers\s+[\d.]+\s+[\d.]+\s+[\d.]+%"),
     "memory": (("--duration", "4", "--every", "1"), r"baseline: python -c 'import can, numpy'\s+[\d.]+ MB"),
     "stall": ((), r"round 0\s+20\s+\S+\s+\S+[\s\S]*goal fail-safe within watchdog \+ 1 tick"),
     "tick": (("--ticks", "100", "--rounds", "1"), r"\n  total\s+[\d.]+ us x\s*[\d.]+"),

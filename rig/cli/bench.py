@@ -19,7 +19,7 @@ from rig.errors import ConfigError
 # the few scripts without a --short flag: the arguments that make them quick
 SHORT_ARGS: dict[str, tuple[str, ...]] = {
     "codec": ("--number", "100", "--repeat", "10"),
-    "recorder": ("--frames", "10000", "--seconds", "1"),
+    "recorder": ("--frames", "10000", "--seconds", "1", "--rounds", "2"),
     "soak": ("--seconds", "5"),
 }
 
