@@ -37,24 +37,32 @@ class RigThread:
         return next((c for c in self.rig.children if c.name == name and c.proc is not None), None)
 
     def wait_commands(self, n: int, timeout: float = 60.0) -> None:
-        """Until the recording holds ``n`` commands: the controller answers the device.
+        """Until the recording holds ``n`` commands: the controller answers the device."""
+        self.wait_frames(load_protocol("hydraulic").command.frame_id, n, timeout=timeout)
+
+    def wait_frames(self, frame_id: int, n: int, *, after: tuple[float, float] | None = None,
+                    timeout: float = 60.0) -> None:
+        """Until the recording holds ``n`` frames of ``frame_id`` (stamped later than ``after``,
+        ``(time.time(), time.monotonic())``: the bus clock is either).
 
         The recorder flushes every 100 ms, so a partial read of the file sees them.
         """
-        command = load_protocol("hydraulic").command.frame_id
         path = self.rig.s.path
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             assert self.thread.is_alive(), f"the run ended early: {self.outcome and self.outcome.problems}"
             try:
-                seen = sum(1 for m in read_messages(path, truncation=Truncation.STOP)
-                           if m.arbitration_id == command)
+                stamps = [m.timestamp for m in read_messages(path, truncation=Truncation.STOP)
+                          if m.arbitration_id == frame_id]
             except RigError:
-                seen = 0  # not written yet
-            if seen >= n:
+                stamps = []  # not written yet
+            if after is not None and stamps:
+                t = after[0] if stamps[0] > 1e9 else after[1]
+                stamps = [s for s in stamps if s > t]
+            if len(stamps) >= n:
                 return
-            time.sleep(0.3)
-        raise AssertionError(f"{n} commands not recorded within {timeout:.0f} s")
+            time.sleep(0.1)
+        raise AssertionError(f"{n} frames 0x{frame_id:03X} not recorded within {timeout:.0f} s")
 
     def join(self, timeout: float = 120.0):
         self.thread.join(timeout)

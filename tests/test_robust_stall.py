@@ -1,4 +1,4 @@
-"""SIGSTOP of the controller for 200 ms in a real-time ``rig run``, then SIGCONT.
+"""SIGSTOP of the controller for 200 ms or more in a real-time ``rig run``, then SIGCONT.
 
 The device must go fail-safe on its watchdog; the controller, when it runs again,
 must answer only the newest sensor frame (latest-value semantics: no command for a
@@ -24,6 +24,11 @@ from robust_helpers import RigThread, settings
 pytestmark = pytest.mark.realtime
 
 STALL_S = 0.2
+# ...and until the board has sent this many samples the stopped controller could not answer: a
+# host stall over the window holds the board up too, and a board that did not tick then saw no
+# stalled controller (its catch-up is paced by the answers, rig/realtime/loops.py): the fault is
+# made, not assumed
+STALL_SAMPLES = 150
 WATCHDOG_MS = 20
 # the EMCY follows the last command by the watchdog; the device is SCHED_FIFO where root,
 # and 10 ms covers a tick that a loaded 2-core host delays (still half the watchdog)
@@ -40,11 +45,14 @@ def test_stalled_controller_answers_only_fresh_samples_and_the_run_fails(tmp_pat
         os.kill(controller.pid, signal.SIGSTOP)
         t_stop = (time.time(), time.monotonic())
         time.sleep(STALL_S)  # the fault itself: the controller is stopped this long
+        run.wait_frames(load_protocol("hydraulic").sensors.frame_id, STALL_SAMPLES, after=t_stop)
         os.kill(controller.pid, signal.SIGCONT)
         t_cont = (time.time(), time.monotonic())
     finally:
         outcome = run.join()
-    assert not outcome.ok
+    device = outcome.reports.get("device", {})
+    assert not outcome.ok, (outcome.problems, device.get("counters"), device.get("events"),
+                            t_stop, t_cont)
     assert any("watchdog tripped" in p for p in outcome.problems), outcome.problems
     assert any("fail-safe" in p for p in outcome.problems), outcome.problems
 
