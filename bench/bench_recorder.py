@@ -121,8 +121,8 @@ def bench_writers(records: list[tuple[int, int, bytes]], path: str, rounds: int)
                 add = w.add_message
             w.start()
             schema = w.register_schema("s", "protobuf", b"")
-            for _ in range(max(channels)):
-                w.register_channel(f"/c{_}", "protobuf", schema)
+            for i in range(max(channels)):
+                w.register_channel(f"/c{i}", "protobuf", schema)
             c = time.process_time()
             for i, (ch, t, d) in enumerate(records):
                 add(ch, t, d, i)

@@ -1,8 +1,8 @@
 """``ChunkedWriter``: an indexed, chunked MCAP file whose per-message cost is one ``struct.pack``.
 
-mcap's ``Writer`` builds a ``Message`` object and makes seven stream writes per message, about
-7 us of CPU each on this project's 2-core machine: at 1 kHz, two messages a frame and two frames a
-tick, that is most of the recorder's CPU (docs/benchmarks.md). This writer packs a message's
+mcap's ``Writer`` builds a ``Message`` object and makes seven stream writes per message: 10.2 us
+of CPU on this project's 2-core machine against 2.6 us here (``bench/bench_recorder.py``), and the
+recorder writes two messages a frame, two frames a tick at 1 kHz. This writer packs a message's
 record in one call into the chunk in progress and its index entry into a flat list; everything
 written once (header, schemas, channels, attachments, metadata, chunk and summary records) is
 written by mcap's own record classes, so the file is what mcap's readers and Foxglove's read:

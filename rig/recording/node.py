@@ -6,9 +6,9 @@ busy one takes every frame waiting, then sleeps while the bus's receive queue fi
 (:func:`batch_seconds`: 100 ms where the queue holds four times that of a full bus, less where
 it does not): it wakes ~10 times a second, not once per frame, and leaves the CPU to the loop
 it watches.  Each wake-up starts on caches the loops have filled: a frame costs the recorder
-x0.71 the CPU in 100 ms batches that it does in 10 ms ones (docs/benchmarks.md).  Rig events arrive as JSON lines (from the process
-that started it, on its stdin) through a reader thread that blocks in
-``readline``.
+x0.71 the CPU in 100 ms batches that it does in 10 ms ones (docs/benchmarks.md).  Rig events
+arrive as JSON lines (from the process that started it, on its stdin) through a reader thread
+that blocks in ``readline``.
 
 On SocketCAN the kernel's socket queue is the recorder's only buffer: while the loop writes or
 flushes a chunk (or the machine does not schedule it), frames wait there, and what does not fit
