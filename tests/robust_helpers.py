@@ -12,6 +12,12 @@ from rig.protocol import load_protocol
 from rig.recording.reader import Truncation, read_messages
 
 
+def on_bus_clock(stamp: float, when: tuple[float, float]) -> float:
+    """``when``, ``(time.time(), time.monotonic())``, on the clock of a frame stamped ``stamp``:
+    python-can's epoch, or CLOCK_MONOTONIC (as rig.realtime.loops.bus_age_s tells them apart)."""
+    return when[0] if stamp > 1e9 else when[1]
+
+
 def settings(tmp_path: Path, seconds: float, **extra) -> RigSettings:
     extra.setdefault("bus_flags", ())
     return RigSettings(device="hydraulic", law="bc-td", scenario="test2", duration_s=seconds, seed=0,
@@ -57,7 +63,7 @@ class RigThread:
             except RigError:
                 stamps = []  # not written yet
             if after is not None and stamps:
-                t = after[0] if stamps[0] > 1e9 else after[1]
+                t = on_bus_clock(stamps[0], after)
                 stamps = [s for s in stamps if s > t]
             if len(stamps) >= n:
                 return

@@ -19,7 +19,7 @@ from rig.protocol import load_protocol
 from rig.recording.reader import Truncation, iter_recorded, read_messages
 from rig.recording.topics import EVENTS_TOPIC
 from rig.states import FaultCode
-from robust_helpers import RigThread, settings
+from robust_helpers import RigThread, on_bus_clock, settings
 
 pytestmark = pytest.mark.realtime
 
@@ -64,8 +64,7 @@ def test_stalled_controller_answers_only_fresh_samples_and_the_run_fails(tmp_pat
 
     proto = load_protocol("hydraulic")
     frames = list(read_messages(outcome.settings.path, truncation=Truncation.STOP))
-    epoch = frames[0].timestamp > 1e9  # the bus clock: python-can's epoch, or CLOCK_MONOTONIC
-    stop_t, cont_t = (t_stop[0], t_cont[0]) if epoch else (t_stop[1], t_cont[1])
+    stop_t, cont_t = (on_bus_clock(frames[0].timestamp, t) for t in (t_stop, t_cont))
     commands = [m.timestamp for m in frames if m.arbitration_id == proto.command.frame_id]
     sensors = [m.timestamp for m in frames if m.arbitration_id == proto.sensors.frame_id]
     emcy = [m.timestamp for m in frames if m.arbitration_id == proto.emcy.frame_id

@@ -33,14 +33,14 @@ from rig.errors import BusError, RecordingError
 from rig.recording import kernelq
 from rig.recording.signals import SignalDecoders, parse_devices
 from rig.recording.timing import PassiveTiming
-from rig.recording.writer import Compression, McapRecorder
+from rig.recording.writer import FLUSH_INTERVAL_NS, Compression, McapRecorder
 
 MAX_BATCH = 20_000  # frames taken in one go before the loop looks at flushes and events
 STOP_KIND = "stop"  # an event of this kind ends the recording after it is written
 # SocketCAN's receive queue: ~40,000 classic frames at 768 bytes of kernel memory each (the kernel
 # doubles the request), 4 s of a full 1 Mbit/s bus; memory is used only while frames wait
 KERNEL_QUEUE_BYTES = 16 << 20
-BATCH_S = 0.1  # the longest sleep between batches: the writer's flush interval
+BATCH_S = FLUSH_INTERVAL_NS / 1e9  # the longest sleep between batches: the flush interval
 SHORT_BATCH_S = 0.01  # a bus that does not say how deep its receive queue is
 QUEUE_MARGIN = 4  # a batch fills at most a quarter of the receive queue, on a full bus
 
@@ -80,8 +80,10 @@ def e2e_checker(decoders: SignalDecoders) -> Callable[[int, bytes], tuple[bool, 
     return check if decoders.by_id else None
 
 
-def batch_seconds(bus: can.BusABC, queue: kernelq.QueueInfo | None, bitrate: float) -> float:
-    """The recorder's sleep between batches of frames: :data:`BATCH_S`, or less where the bus's
+def batch_seconds(bus: can.BusABC, queue: kernelq.QueueInfo | None, bitrate: float,
+                  longest_s: float = BATCH_S) -> float:
+    """The recorder's sleep between batches of frames: ``longest_s`` (the flush interval: a batch
+    never holds frames longer than the writer would), or less where the bus's
     receive queue (a SocketCAN socket's buffer, the embedded bus's FIFO) would hold fewer than
     :data:`QUEUE_MARGIN` batches of a bus full of the shortest frames; :data:`SHORT_BATCH_S`
     for a bus that does not say."""
@@ -89,7 +91,7 @@ def batch_seconds(bus: can.BusABC, queue: kernelq.QueueInfo | None, bitrate: flo
     if not frames:
         return SHORT_BATCH_S
     fastest = bitrate / frame_bits(0, b"").total  # frames a second
-    return min(BATCH_S, frames / fastest / QUEUE_MARGIN)
+    return min(longest_s, frames / fastest / QUEUE_MARGIN)
 
 
 def _read_events(stream: IO[str], out: "queue.SimpleQueue[dict[str, Any] | None]") -> None:
@@ -122,7 +124,7 @@ def record(bus: can.BusABC, path: str | os.PathLike, *,
            events_in: IO[str] | None = None, decoders: SignalDecoders | None = None,
            bitrate: float = 1_000_000, data_bitrate: float | None = None,
            window_s: float = 1.0, compression: Compression = Compression.ZSTD,
-           flush_interval_ns: int = 100_000_000, settings: Mapping[str, Any] | None = None,
+           flush_interval_ns: int = FLUSH_INTERVAL_NS, settings: Mapping[str, Any] | None = None,
            on_window: Callable[[RecordSummary], None] | None = None,
            batch_s: float | None = None) -> RecordSummary:
     """Record every frame on ``bus`` to ``path`` until stopped.
@@ -164,7 +166,7 @@ def record(bus: can.BusABC, path: str | os.PathLike, *,
     kernelq.deepen(bus, KERNEL_QUEUE_BYTES)
     queue0 = kernelq.read(bus)
     if batch_s is None:
-        batch_s = batch_seconds(bus, queue0, bitrate)
+        batch_s = batch_seconds(bus, queue0, bitrate, flush_interval_ns / 1e9)
 
     def kernel_drops() -> int | None:  # since the recording began, not since the bus opened
         now = kernelq.read(bus)

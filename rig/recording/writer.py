@@ -26,6 +26,7 @@ from rig.recording.topics import EVENTS_TOPIC, RAW_TOPIC, TIMING_TOPIC
 
 PROFILE = "hilrig"
 DBC_MEDIA_TYPE = "application/x-dbc"  # no registered type exists; the common one
+FLUSH_INTERVAL_NS = 100_000_000  # the most a crash loses, by default
 
 
 class Compression(Enum):
@@ -54,7 +55,7 @@ class McapRecorder:
 
     def __init__(self, path: str | os.PathLike, *, decoders: SignalDecoders | None = None,
                  compression: Compression = Compression.ZSTD, chunk_size: int = 64 * 1024,
-                 flush_interval_ns: int = 100_000_000,
+                 flush_interval_ns: int = FLUSH_INTERVAL_NS,
                  metadata: Mapping[str, str] | None = None,
                  clock: Callable[[], int] = time.monotonic_ns) -> None:
         if flush_interval_ns <= 0 or chunk_size <= 0:
@@ -94,6 +95,7 @@ class McapRecorder:
                                          compression=self.compression.value)
         w.start(profile=PROFILE, library="hilrig")
         fixed = rig_schemas()
+        self._frame_cls = fixed["CanFrame"].cls
         self._raw = self._channel(RAW_TOPIC, fixed["CanFrame"])
         self._events = self._channel(EVENTS_TOPIC, fixed["RigEvent"])
         self._timing = self._channel(TIMING_TOPIC, fixed["TimingStats"])
@@ -161,7 +163,7 @@ class McapRecorder:
         t = seconds_to_ns(msg.timestamp) if timestamp_ns is None else timestamp_ns
         self.last_timestamp_ns = t
         data = bytes(msg.data)
-        raw = rig_schemas()["CanFrame"].cls(
+        raw = self._frame_cls(
             timestamp_ns=t, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
             is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame,
             is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch,
