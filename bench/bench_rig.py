@@ -24,6 +24,9 @@ runs, in an order rotated per round, each contestant for ``--seconds/--rounds``:
   beside the ``rig DEVICE`` row, its tick work; ``rig DEVICE +SDO fifo`` (``--sdo fifo`` or
   ``both``): the same master at SCHED_FIFO 50, below the loops (the bus's send lock is one
   lock for every sender: a preempted SCHED_OTHER sender holding it delays the board's send);
+  ``rig DEVICE +SDO noceil`` (``--sdo ceiling``, with ``+SDO``): the SCHED_OTHER master with the
+  lock's priority ceiling off (``HILRIG_LOCK_CEILING=0``, rig.bus.embedded.ceiling), so that the
+  two rows show what the ceiling does;
 - ``three boards`` (with ``--three``): ``rig run hydraulic gyro electrostatic``, the three
   boards on one bus (one bus server and recorder, a device and a controller per board); per
   board its misses per 1e5 ticks and their ratio to the round's floor, the recorder's loss,
@@ -77,6 +80,7 @@ PY = " (python)"  # ... and of one run with the bus's per-frame path in Python
 SYNC = " sync"  # ... and of one run in the SYNC cycle (rig run --cycle sync)
 SDO = " +SDO"  # ... and of one with a canopen master uploading from the board's SDO server
 FIFO = " fifo"  # ... that master at SCHED_FIFO (after SDO: " +SDO fifo")
+NOCEIL = " noceil"  # ... that master SCHED_OTHER without the bus lock's ceiling (" +SDO noceil")
 RELAY = " relay"  # ... and of one whose bus server relays every frame (rig bus serve --relay)
 SDO_MASTER_PRIORITY = 50  # below the device (60) and the controller (59)
 SDO_PERIOD_S = 0.01  # one upload of 0x1001 and one of 0x1018 per period
@@ -252,8 +256,11 @@ def run_naive(ctx, n: int, realtime: bool, timing: str) -> dict[str, float]:
 
 
 # -- a canopen master beside the rig: SDO uploads from the board's server -----------------------
-def _sdo_master(channel: str, device: str, fifo: bool, stop, out) -> None:
+def _sdo_master(channel: str, device: str, fifo: bool, stop, out, ceiling_off: bool = False) -> None:
     """Upload 0x1001 and 0x1018.1-4 (in turn) every ``SDO_PERIOD_S`` until ``stop`` or the bus ends."""
+    if ceiling_off:  # before the bus is opened: its ports read it then
+        from rig.bus.embedded.ceiling import CEILING_ENV
+        os.environ[CEILING_ENV] = "0"
     import logging
     import canopen
     from rig.nodes import od as board_od
@@ -366,11 +373,14 @@ class CpuSampler(threading.Thread):
 
 
 def _rig_contestant(name: str) -> tuple[str, bool, bool, str, str | None]:
-    """``rig DEVICE[ +QoS| (python)| sync| +SDO| +SDO fifo]`` -> (DEVICE, CPU latency target,
-    Python path, cycle, SDO master's scheduling: None (no master), "other" or "fifo")."""
+    """``rig DEVICE[ +QoS| (python)| sync| +SDO| +SDO fifo| +SDO noceil]`` -> (DEVICE, CPU latency
+    target, Python path, cycle, SDO master's scheduling: None (no master), "other", "fifo" or
+    "noceil" (SCHED_OTHER, the lock's ceiling off))."""
     device = name[4:]
-    sdo = "fifo" if device.endswith(SDO + FIFO) else "other" if device.endswith(SDO) else None
+    sdo = ("fifo" if device.endswith(SDO + FIFO) else "noceil" if device.endswith(SDO + NOCEIL)
+           else "other" if device.endswith(SDO) else None)
     return (device.removesuffix(QOS).removesuffix(PY).removesuffix(SYNC).removesuffix(FIFO)
+            .removesuffix(NOCEIL)
             .removesuffix(SDO).removesuffix(RELAY), device.endswith(QOS), device.endswith(PY),
             "sync" if device.endswith(SYNC) else "device", sdo)
 
@@ -398,7 +408,7 @@ def run_rig(device: str, seconds: float, realtime: bool, timing: str, tmp: Path,
         ctx = mp.get_context("spawn")
         stop, out = ctx.Event(), ctx.Queue()
         master = ctx.Process(target=_sdo_master, args=(channel, device, sdo == "fifo" and realtime,
-                                                       stop, out))
+                                                       stop, out, sdo == "noceil"))
         master.start()
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, cwd=REPO)
     sampler = CpuSampler(proc.pid)
@@ -601,10 +611,11 @@ def paired(results: dict[str, list[dict[str, float]]], check: bool) -> bool:
                   f"run's (median ratio, every index) {'met' if met else 'NOT met'}"
                   f" (worst {worst:.1%})")
             ok &= met or not check
-        for suffix in (SDO, SDO + FIFO):
+        for suffix in (SDO, SDO + NOCEIL, SDO + FIFO):
             if (sdo := results.get(name + suffix)) is None:
                 continue
-            policy = "SCHED_FIFO" if suffix.endswith(FIFO) else "SCHED_OTHER"
+            policy = ("SCHED_FIFO" if suffix.endswith(FIFO) else
+                      "SCHED_OTHER, lock ceiling off" if suffix.endswith(NOCEIL) else "SCHED_OTHER")
             print(f"  board tick work {name[4:]}: with SDO traffic (master {policy}) / without, per round")
             for key in ("work_p50", "work_p99", "late_p99"):
                 ratios = _ratios(sdo, base, key)
@@ -708,10 +719,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--relay", action="store_true",
                     help="also run each rig DEVICE with its bus server relaying every frame "
                          "(rig bus serve --relay: the path before node-to-node delivery; 'relay' rows)")
-    ap.add_argument("--sdo", choices=("other", "fifo", "both"), default=None,
+    ap.add_argument("--sdo", choices=("other", "fifo", "both", "ceiling"), default=None,
                     help="also run each rig DEVICE device-clocked with a canopen master uploading "
                          "0x1001 and 0x1018 every 10 ms, the master SCHED_OTHER ('+SDO' rows), "
-                         "SCHED_FIFO 50 ('+SDO fifo') or both; adds the device-clocked rows")
+                         "SCHED_FIFO 50 ('+SDO fifo') or both; 'ceiling': SCHED_OTHER with and "
+                         "without the bus lock's priority ceiling ('+SDO', '+SDO noceil'); adds the "
+                         "device-clocked rows")
     args = ap.parse_args(argv)
     seconds, rounds = (10.0, 2) if args.short else (args.seconds, args.rounds)
     if seconds <= 0 or rounds < 1:
@@ -732,7 +745,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.sdo:
         names += [f"rig {d}" for d in args.devices if f"rig {d}" not in names]
         names += [f"rig {d}{SDO}" for d in args.devices if args.sdo != "fifo"]
-        names += [f"rig {d}{SDO}{FIFO}" for d in args.devices if args.sdo != "other"]
+        names += [f"rig {d}{SDO}{FIFO}" for d in args.devices if args.sdo in ("fifo", "both")]
+        names += [f"rig {d}{SDO}{NOCEIL}" for d in args.devices if args.sdo == "ceiling"]
     if args.relay:
         names += [f"rig {d}{RELAY}" for d in args.devices]
     if args.three:

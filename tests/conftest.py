@@ -210,6 +210,16 @@ def private_runtime_dir(tmp_path_factory: pytest.TempPathFactory) -> Iterable[Pa
     finally:
         del os.environ["HILRIG_RUNTIME_DIR"]
 
+@pytest.fixture
+def rt(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """A private runtime directory for this test's buses: a server another test left lingering on
+    the same channel name is never met."""
+    run_dir = tmp_path / "rt"
+    run_dir.mkdir(mode=0o700)
+    monkeypatch.setenv("HILRIG_RUNTIME_DIR", str(run_dir))
+    return run_dir
+
+
 # One node: opens the bus, says "ready", then follows commands from stdin
 # ("send <json frames>", "periodic <json frame> <period> <count>", "recv <n> <timeout>",
 # "quit"), printing every received frame as a JSON line.

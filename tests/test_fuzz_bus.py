@@ -89,14 +89,6 @@ def _send(session: tuple) -> None:
         sock.close()
 
 
-@pytest.fixture
-def rt(tmp_path, monkeypatch):
-    run_dir = tmp_path / "rt"
-    run_dir.mkdir(mode=0o700)
-    monkeypatch.setenv("HILRIG_RUNTIME_DIR", str(run_dir))
-    return run_dir
-
-
 @pytest.mark.parametrize("timing", ["bitrate", "ideal"])
 def test_random_records_never_kill_the_server(rt, timing):
     honest = Honest(timing)

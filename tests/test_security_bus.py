@@ -38,15 +38,6 @@ needs_root = pytest.mark.skipif(os.geteuid() != 0, reason="becoming another user
                                 "to plant the attack needs root; not root here")
 
 
-@pytest.fixture
-def rt(tmp_path, monkeypatch) -> Path:
-    """A private runtime directory for this test's buses."""
-    run_dir = tmp_path / "rt"
-    run_dir.mkdir(mode=0o700)
-    monkeypatch.setenv("HILRIG_RUNTIME_DIR", str(run_dir))
-    return run_dir
-
-
 def _wait_for(cond, what: str, limit: float = 20.0) -> None:
     """Poll ``cond`` until true; the limit covers a loaded machine's process start-up."""
     deadline = time.monotonic() + limit

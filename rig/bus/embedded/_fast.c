@@ -70,6 +70,7 @@
 #include <errno.h>
 #include <math.h>
 #include <poll.h>
+#include <sched.h>
 #include <stdint.h>
 #include <string.h>
 #include <sys/file.h>
@@ -180,6 +181,57 @@ static void unlock_bus(int fd)
 {
     while (flock(fd, LOCK_UN) != 0 && errno == EINTR)
         ;
+}
+
+/* The lock's priority ceiling (rig/bus/embedded/ceiling.py): a thread on the normal
+ * scheduler holds the lock at SCHED_FIFO `ceiling_prio`, from before it takes it until it
+ * has let go; 0: off, and once SCHED_FIFO was refused (EPERM) */
+static int ceiling_prio = 0;
+
+typedef struct { int raised, policy; } Boost;
+
+static void boost_raise(Boost *b)
+{
+    b->raised = 0;
+    if (ceiling_prio <= 0)
+        return;
+    int policy = sched_getscheduler(0);
+    if (policy < 0 || (policy & ~SCHED_RESET_ON_FORK) == SCHED_FIFO
+            || (policy & ~SCHED_RESET_ON_FORK) == SCHED_RR)
+        return;
+    struct sched_param p = {.sched_priority = ceiling_prio};
+    int saved = errno;
+    if (sched_setscheduler(0, SCHED_FIFO, &p) == 0) {
+        b->raised = 1;
+        b->policy = policy;
+    } else if (errno == EPERM) {
+        ceiling_prio = 0;
+    }
+    errno = saved;
+}
+
+static void boost_drop(Boost *b)
+{
+    if (!b->raised)
+        return;
+    struct sched_param p = {.sched_priority = 0};
+    int saved = errno;
+    sched_setscheduler(0, b->policy, &p);
+    errno = saved;
+    b->raised = 0;
+}
+
+static PyObject *set_ceiling(PyObject *Py_UNUSED(mod), PyObject *arg)
+{
+    long prio = PyLong_AsLong(arg);
+    if (prio == -1 && PyErr_Occurred())
+        return NULL;
+    if (prio < 0 || prio > 99) {
+        PyErr_SetString(PyExc_ValueError, "set_ceiling: a priority 0..99 (0: off)");
+        return NULL;
+    }
+    ceiling_prio = (int)prio;
+    Py_RETURN_NONE;
 }
 
 static int write_record(int fd, const char *rec, size_t n)
@@ -812,6 +864,7 @@ static PyObject *sender_call(Sender *self, PyObject *args, PyObject *kwds)
     long aid, dlc;
     Py_buffer data;
     char rec[HSIZE + MAX_PAYLOAD];
+    Boost boost = {0, 0};
 
     if (kwds != NULL || !PyArg_UnpackTuple(args, "Sender", 1, 1, &msg))
         return NULL;
@@ -838,6 +891,7 @@ static PyObject *sender_call(Sender *self, PyObject *args, PyObject *kwds)
     uint16_t length = (uint16_t)data.len;
     uint32_t id32 = (uint32_t)aid;
 
+    boost_raise(&boost); /* held at the ceiling: a preempted holder stalls every sender */
     if (lock_bus(self->busfd) < 0)
         goto done;
     uint64_t gen;
@@ -923,7 +977,8 @@ static PyObject *sender_call(Sender *self, PyObject *args, PyObject *kwds)
 
 fail_locked:
     unlock_bus(self->busfd);
-done:
+done: /* a failed write's finish (DirectPort.finish) holds the lock at its own ceiling */
+    boost_drop(&boost);
     Py_DECREF(fds);
     Py_DECREF(slots);
     Py_XDECREF(failed);
@@ -1391,8 +1446,12 @@ static int timed_sync(Timed *self)
         PyErr_SetString(PyExc_OSError, "the embedded bus port is closed");
         return -1;
     }
-    if (lock_bus(self->syncfd) < 0)
+    Boost boost;
+    boost_raise(&boost);
+    if (lock_bus(self->syncfd) < 0) {
+        boost_drop(&boost);
         return -1;
+    }
     double now = ns_to_s(monotonic_ns()), last;
     char *at = (char *)self->map.buf + self->stamp_at;
     memcpy(&last, at, 8);
@@ -1401,6 +1460,7 @@ static int timed_sync(Timed *self)
     memcpy(at, &now, 8);
     Py_ssize_t got = drain_fifo(self);
     unlock_bus(self->syncfd);
+    boost_drop(&boost);
     if (got < 0 || (got > 0 && parse_fed(self, 1, now) < 0))
         return -1;
     if (now > self->horizon)
@@ -1630,6 +1690,8 @@ static PyTypeObject TimedType = {
 static PyMethodDef module_methods[] = {
     {"classic_bits", classic_bits, METH_VARARGS,
      "classic_bits(arbitration_id, extended, remote, dlc, data) -> bits on the wire"},
+    {"set_ceiling", set_ceiling, METH_O,
+     "set_ceiling(priority): the bus lock's SCHED_FIFO ceiling for threads on the normal scheduler (0: off)"},
     {NULL, NULL, 0, NULL},
 };
 

@@ -64,7 +64,7 @@ import time
 from pathlib import Path
 from typing import Any, Iterator
 
-from rig.bus.embedded import wire
+from rig.bus.embedded import ceiling, wire
 from rig.errors import BusDeadError, BusError
 
 MAGIC = b"hilrigD3"
@@ -187,6 +187,9 @@ class DirectPort:
         self._counters: set[int] = set()  # the server's token(s)
         self._server_died = False  # timed: its FIFO met EPIPE; every send fails from then on
         self.fast = wire.fast_module()  # the C path, or None
+        self._ceiling = ceiling.priority()  # the lock's, for a holder on the normal scheduler
+        if self.fast is not None:
+            self.fast.set_ceiling(self._ceiling)
         self._sender: Any = None  # the C path's sender, told of each new member table
         self._generation = -1
         self._seen: dict[int, tuple[int, int]] = {}  # slot -> (pid, overruns) at the last look
@@ -220,12 +223,14 @@ class DirectPort:
     # -- membership ------------------------------------------------------------
     @contextlib.contextmanager
     def _locked(self) -> Iterator[None]:
-        """Hold the bus file's lock (membership changes); it sleeps while another holds it."""
-        fcntl.flock(self._busfd, fcntl.LOCK_EX)  # EINTR is retried by Python (PEP 475)
-        try:
-            yield
-        finally:
-            fcntl.flock(self._busfd, fcntl.LOCK_UN)
+        """Hold the bus file's lock (membership changes) at the ceiling (rig.bus.embedded.ceiling);
+        it sleeps while another holds it."""
+        with ceiling.boosted(self._ceiling):
+            fcntl.flock(self._busfd, fcntl.LOCK_EX)  # EINTR is retried by Python (PEP 475)
+            try:
+                yield
+            finally:
+                fcntl.flock(self._busfd, fcntl.LOCK_UN)
 
     def _take_slot(self) -> int:
         m, pid = self._map, os.getpid()
@@ -354,16 +359,17 @@ class DirectPort:
         python-can's; unused: a send never waits for a reader.
         """
         busfd = self._busfd
-        fcntl.flock(busfd, fcntl.LOCK_EX)
-        try:
-            if _GEN.unpack_from(self._map, 8)[0] != self._generation:
-                self._refresh()
-            if self._server_died:
-                raise BusDeadError(f"embedded bus channel {self.channel!r}: the bus server died")
-            now = self._stamp() if self.timed else time.monotonic()
-            self._deliver(now, flags, dlc, aid, data, own, None)
-        finally:
-            fcntl.flock(busfd, fcntl.LOCK_UN)
+        with ceiling.boosted(self._ceiling):
+            fcntl.flock(busfd, fcntl.LOCK_EX)
+            try:
+                if _GEN.unpack_from(self._map, 8)[0] != self._generation:
+                    self._refresh()
+                if self._server_died:
+                    raise BusDeadError(f"embedded bus channel {self.channel!r}: the bus server died")
+                now = self._stamp() if self.timed else time.monotonic()
+                self._deliver(now, flags, dlc, aid, data, own, None)
+            finally:
+                fcntl.flock(busfd, fcntl.LOCK_UN)
         return now
 
     def _stamp(self) -> float:
@@ -383,12 +389,13 @@ class DirectPort:
         send is strictly later.  (The lock is this port's own file
         description: a sending thread of this process excludes it too.)
         """
-        fcntl.flock(self._syncfd, fcntl.LOCK_EX)
-        try:
-            now = self._stamp()
-            return now, self.drain()
-        finally:
-            fcntl.flock(self._syncfd, fcntl.LOCK_UN)
+        with ceiling.boosted(self._ceiling):
+            fcntl.flock(self._syncfd, fcntl.LOCK_EX)
+            try:
+                now = self._stamp()
+                return now, self.drain()
+            finally:
+                fcntl.flock(self._syncfd, fcntl.LOCK_UN)
 
     def sync_args(self) -> tuple[int, mmap.mmap, int]:
         """What :meth:`sync` uses, for the C timeline (``_fast.Timed``): lock, map, stamp's offset."""
@@ -421,12 +428,13 @@ class DirectPort:
                aid: int, data: bytes, timeout: float | None, own: bool) -> float:
         """The rest of a C send that met a dead reader (EPIPE); it holds the lock."""
         now, failed = got
-        try:
-            tokens = tuple(self._peers)
-            self._deliver(now, flags, dlc, aid, data, own,
-                          [(tokens[i], self._peer_fds[i], err) for i, err in failed])
-        finally:
-            fcntl.flock(self._busfd, fcntl.LOCK_UN)
+        with ceiling.boosted(self._ceiling):
+            try:
+                tokens = tuple(self._peers)
+                self._deliver(now, flags, dlc, aid, data, own,
+                              [(tokens[i], self._peer_fds[i], err) for i, err in failed])
+            finally:
+                fcntl.flock(self._busfd, fcntl.LOCK_UN)
         return now
 
     def _deliver(self, now: float, flags: int, dlc: int, aid: int, data: bytes,
