@@ -84,6 +84,7 @@ NOCEIL = " noceil"  # ... that master SCHED_OTHER without the bus lock's ceiling
 RELAY = " relay"  # ... and of one whose bus server relays every frame (rig bus serve --relay)
 SDO_MASTER_PRIORITY = 50  # below the device (60) and the controller (59)
 SDO_PERIOD_S = 0.01  # one upload of 0x1001 and one of 0x1018 per period
+SDO_MARGIN_S = 0.2  # the master's uploads end this long before the run's control time
 INDEX_GOAL = 0.10  # the SYNC run's tracking indices within 10 % of the device-clocked run's
 WORK_GOAL = 1.10  # the tick work p99 with SDO traffic at most 10 % over without
 SETTLE_S = 2.0  # CPU is counted from this long after a process appears (imports, start-up)
@@ -256,8 +257,13 @@ def run_naive(ctx, n: int, realtime: bool, timing: str) -> dict[str, float]:
 
 
 # -- a canopen master beside the rig: SDO uploads from the board's server -----------------------
-def _sdo_master(channel: str, device: str, fifo: bool, stop, out, ceiling_off: bool = False) -> None:
-    """Upload 0x1001 and 0x1018.1-4 (in turn) every ``SDO_PERIOD_S`` until ``stop`` or the bus ends."""
+def _sdo_master(channel: str, device: str, fifo: bool, stop, out, ceiling_off: bool = False,
+                seconds: float = float("inf")) -> None:
+    """Upload 0x1001 and 0x1018.1-4 (in turn) every ``SDO_PERIOD_S`` from the board's first
+    heartbeat for ``seconds`` (the run's control time), or until ``stop`` or the bus ends.
+
+    Not into the run's shutdown: a request sent after the bus server's last count but before the
+    recorder's would be a frame recorded and never counted on the bus."""
     if ceiling_off:  # before the bus is opened: its ports read it then
         from rig.bus.embedded.ceiling import CEILING_ENV
         os.environ[CEILING_ENV] = "0"
@@ -290,7 +296,8 @@ def _sdo_master(channel: str, device: str, fifo: bool, stop, out, ceiling_off: b
         node.nmt.wait_for_heartbeat(timeout=30)  # the board is up
         t0, c0 = time.perf_counter(), time.process_time()
         k, due = 0, time.perf_counter()
-        while not stop.is_set():
+        end = due + seconds - SDO_MARGIN_S
+        while not stop.is_set() and time.perf_counter() < end:
             for index, sub in ((0x1001, 0), (0x1018, 1 + k % 4)):
                 s0 = time.perf_counter_ns()
                 try:
@@ -408,7 +415,7 @@ def run_rig(device: str, seconds: float, realtime: bool, timing: str, tmp: Path,
         ctx = mp.get_context("spawn")
         stop, out = ctx.Event(), ctx.Queue()
         master = ctx.Process(target=_sdo_master, args=(channel, device, sdo == "fifo" and realtime,
-                                                       stop, out, sdo == "noceil"))
+                                                       stop, out, sdo == "noceil", seconds))
         master.start()
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, cwd=REPO)
     sampler = CpuSampler(proc.pid)
@@ -537,10 +544,15 @@ def bitrate_goals(name: str, m: dict[str, float], floor: dict[str, float]) -> di
 
 
 def three_goals(rows: list[dict[str, float]], floor: list[dict[str, float]]) -> dict[str, bool]:
-    """Three boards: each board's median over the rounds of its misses over the round's floor's."""
+    """Three boards: each board's median over the rounds of its misses over the round's floor's
+    (no miss on a floor of none is ratio 0: not worse than the floor; a miss on it, infinite)."""
     return {f"{d} misses <= {THREE_MISSES:g}x floor": statistics.median(
-        [r[f"misses_1e5 {d}"] / f["misses_1e5"] if f["misses_1e5"] else float("inf")
-         for r, f in zip(rows, floor)]) <= THREE_MISSES for d in DEVICES}
+        [_over_floor(r[f"misses_1e5 {d}"], f["misses_1e5"]) for r, f in zip(rows, floor)])
+        <= THREE_MISSES for d in DEVICES}
+
+
+def _over_floor(misses: float, floor: float) -> float:
+    return misses / floor if floor else (0.0 if misses == 0 else float("inf"))
 
 
 def wire_us(device: str) -> tuple[float, float]:

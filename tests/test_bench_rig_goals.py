@@ -38,3 +38,11 @@ def test_three_boards_fail_on_the_median_round_only() -> None:
     assert all(bench_rig.three_goals(rows, floor).values())  # one bad round of three
     rows[2] = {f"misses_1e5 {d}": 201.0 for d in bench_rig.DEVICES}
     assert not any(bench_rig.three_goals(rows, floor).values())  # must fail: median 2.01x
+
+
+def test_three_boards_on_a_floor_of_no_miss_pass_only_without_a_miss() -> None:
+    floor = [{"misses_1e5": 0.0}] * 3
+    none = {f"misses_1e5 {d}": 0.0 for d in bench_rig.DEVICES}
+    one = {f"misses_1e5 {d}": 7.0 for d in bench_rig.DEVICES}
+    assert all(bench_rig.three_goals([none, none, one], floor).values())  # 0 on 0: not worse
+    assert not any(bench_rig.three_goals([none, one, one], floor).values())  # must fail: a miss on 0
