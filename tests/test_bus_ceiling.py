@@ -27,6 +27,8 @@ pytestmark = pytest.mark.skipif(not direct.available(), reason="no named pipes h
 
 NODE = r'''
 import os, sys
+from rig.lean import keep_mf4_out
+keep_mf4_out()  # started as the rig's own processes are: ~0.9 s of CPU less
 import can
 from rig.bus.embedded.client import EmbeddedBus
 timing, action = sys.argv[1:3]

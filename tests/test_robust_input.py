@@ -70,3 +70,5 @@ def test_dropping_every_sensor_frame_is_called_injected(tmp_path):
     assert proc.returncode == 1
     assert "the loss was injected" in problems[0] and "heartbeats were seen" in problems[0], proc.stdout
     assert "is the device running" not in proc.stdout
+    # the board's heartbeats said it was up: the controller stopped waiting 2 s on, not 15
+    assert "no sensor frame within 2 s of the board's heartbeat in OPERATIONAL" in proc.stdout, proc.stdout

@@ -20,7 +20,7 @@ from rig.realtime.clock import TickClock
 from rig.states import TICK_NS, TICK_S
 from rig.metrics import StatsRing, percentiles_us
 from rig.nodes.controller import ControllerNode
-from rig.states import SYNC_COB_ID
+from rig.states import SYNC_COB_ID, NmtState
 from rig.errors import BusError
 from rig.metrics import RunningIndices
 from rig.realtime import interrupts
@@ -167,13 +167,16 @@ def bus_age_s(timestamp: float) -> float:
 
 
 SKIPPED_KEEP = 5000  # skipped sensor frames whose timestamps the report lists (for replay)
+# a board whose heartbeat says OPERATIONAL sends a sample every period (or every SYNC): none for
+# this long after that is no slow start but a fault (a filter, a lost ID, no SYNC producer)
+SILENT_OPERATIONAL_S = 2.0
 
 
 def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float | None,
                     stop: StopFlag, indices: RunningIndices | None = None,
                     on_event: Callable[[str], None] | None = None,
                     first_frame_timeout_s: float = 15.0, max_age_s: float = TICK_S,
-                    produce_sync: bool = True) -> dict:
+                    produce_sync: bool = True, silent_operational_s: float = SILENT_OPERATIONAL_S) -> dict:
     """Answer the newest sensor frame with a command for ``duration_s`` (wall) or until a stop.
 
     Latest-value semantics, as a CAN controller's receive mailbox: on a sensor
@@ -184,7 +187,8 @@ def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float 
 
     The duration counts from the first sensor frame, so a device that starts
     later does not shorten the run; none within ``first_frame_timeout_s`` ends
-    it.  Records the compute latency (frame received to command sent) and feeds
+    it, nor within ``silent_operational_s`` of the board's first heartbeat in
+    OPERATIONAL (a board that is up and sends no sample).  Records the compute latency (frame received to command sent) and feeds
     the law's monitor values to ``indices``.  In the SYNC cycle with
     ``produce_sync`` it sends SYNC on a 1 kHz clock of its own, waiting for
     frames in between (behind its clock, each SYNC once the sample of the one
@@ -194,6 +198,8 @@ def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float 
     as master) ends the run.
     """
     first_frame_timeout_s = scaled(first_frame_timeout_s)
+    silent_operational_s = scaled(silent_operational_s)
+    t_operational: float | None = None  # the board's first OPERATIONAL heartbeat, before any sample
     max_age_s = scaled(max_age_s)  # a slower machine takes longer from the kernel's stamp to here
     compute = StatsRing()
     skipped_at: list[float] = []  # bus timestamps of skipped sensor frames (the first SKIPPED_KEEP)
@@ -223,6 +229,16 @@ def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float 
         if t_start is None:
             if now - t_open >= first_frame_timeout_s:
                 stop.reason = f"no sensor frame within {first_frame_timeout_s:g} s"
+                break
+            if t_operational is None and node.device_nmt == NmtState.OPERATIONAL \
+                    and node.counters.sensor_ok == 0:
+                t_operational = now
+            if t_operational is not None and node.counters.sensor_ok == 0 \
+                    and now - t_operational >= silent_operational_s:
+                stop.reason = (f"no sensor frame within {silent_operational_s:g} s of the board's "
+                               f"heartbeat in OPERATIONAL"
+                               + (" (in the SYNC cycle: is a SYNC producer running?)"
+                                  if node.config.cycle == "sync" and sync_clock is None else ""))
                 break
         elif duration_s is not None and now - t_start >= duration_s:
             break
