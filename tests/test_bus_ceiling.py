@@ -147,7 +147,7 @@ def test_a_real_time_thread_keeps_its_priority():
         pytest.skip("this process may not use SCHED_FIFO")
     probe = ("import os\nfrom rig.bus.embedded import ceiling\n"
              "os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(59))\n"
-             "with ceiling.boosted(70) as raised:\n"
+             "with ceiling.boosted() as raised:\n"
              "    print(raised, os.sched_getparam(0).sched_priority)\n")
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
                          env=dict(os.environ, PYTHONPATH=str(ROOT)))
@@ -175,3 +175,30 @@ def test_the_ceiling_is_above_every_loop_of_the_rig(monkeypatch):
     for mod in (bus, control, device, sync):
         mod.add_parser(argparse.ArgumentParser().add_subparsers())
     assert len(seen) == 4 and max(seen + [RECORDER_PRIORITY]) < ceiling.DEFAULT, seen
+
+
+PROCESS_STATE = r'''
+import argparse, os
+from rig.bus.embedded import ceiling
+from rig.cli.common import apply_realtime_from_args
+from rig.realtime.sched import apply_realtime, leave_fifo
+report = apply_realtime(priority=10, lock_memory=False, freeze_gc=False)
+print(bool(report.fifo_priority), ceiling._realtime)
+leave_fifo(report)
+print(ceiling._realtime, ceiling.current())
+args = argparse.Namespace(realtime="off", priority=59, cpu=None, cpu_latency=None)
+apply_realtime_from_args(args, print)
+print(ceiling.current())
+with ceiling.boosted() as raised:
+    print(raised)
+'''
+
+
+def test_the_rigs_loops_declare_themselves_and_realtime_off_turns_it_off():
+    """A loop at SCHED_FIFO skips even the check (declared by apply_realtime, undone by
+    leave_fifo); ``--realtime off`` takes no SCHED_FIFO at all, the lock's ceiling included."""
+    if not _may_use_fifo():
+        pytest.skip("this process may not use SCHED_FIFO")
+    out = subprocess.run([sys.executable, "-c", PROCESS_STATE], capture_output=True, text=True,
+                         env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert out.stdout.splitlines() == ["True True", f"False {ceiling.DEFAULT}", "0", "False"], out.stderr

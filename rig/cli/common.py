@@ -115,6 +115,8 @@ def apply_realtime_from_args(args: argparse.Namespace, log) -> Any:
     from rig.realtime.sched import apply_realtime
     check_realtime_args(args)
     if args.realtime == "off":
+        from rig.bus.embedded import ceiling
+        ceiling.set_priority(0)  # no SCHED_FIFO at all: nor the bus lock's ceiling
         return None
     report = apply_realtime(priority=args.priority, cpus=tuple(args.cpu) if args.cpu else None,
                             cpu_latency_us=args.cpu_latency)

@@ -22,6 +22,8 @@ import os
 import struct
 from dataclasses import dataclass, field
 
+from rig.bus.embedded import ceiling
+
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 _PR_SET_TIMERSLACK = 29
 PM_QOS_DEVICE = "/dev/cpu_dma_latency"
@@ -120,6 +122,7 @@ def apply_realtime(priority: int | None = 50, cpus: tuple[int, ...] | None = Non
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
             report.fifo_priority = priority
+            ceiling.declare_realtime(True)  # its sends need no boost, nor the check for one
         except (OSError, AttributeError) as exc:
             report.notes.append(f"SCHED_FIFO not permitted: {exc}")
     return report
@@ -132,6 +135,7 @@ def leave_fifo(report: RealtimeReport | None) -> None:
         return
     try:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        ceiling.declare_realtime(False)
     except OSError:
         pass
 

@@ -12,10 +12,14 @@ the rig: controller 59, device 60, bus server and SYNC producer 61) from just be
 it takes the lock until it has let go, then goes back to its own policy.
 
 A thread already at SCHED_FIFO or SCHED_RR keeps its priority: the loops hold the lock
-for microseconds, and a syscall pair per send would cost them more than it saves.
-Where the process may not use SCHED_FIFO (no CAP_SYS_NICE, RLIMIT_RTPRIO below the
-ceiling), nothing changes: its loops then run on the fair scheduler too.
-``HILRIG_LOCK_CEILING`` sets the priority (1-99), ``0`` turns the boost off.
+for microseconds, and a syscall pair per send would cost them more than it saves.  A
+process that says its threads run real-time (:func:`declare_realtime`, as the rig's loops
+do when they take SCHED_FIFO) skips even the check.  Where the process may not use
+SCHED_FIFO (no CAP_SYS_NICE, RLIMIT_RTPRIO below the ceiling), nothing changes: its loops
+then run on the fair scheduler too.  ``HILRIG_LOCK_CEILING`` sets the priority (1-99),
+``0`` turns the boost off, and so does :func:`set_priority` ``(0)`` (the rig's processes
+under ``--realtime off``: no SCHED_FIFO at all).  The raise and the return cost about 8 us
+a send here, for a process on the normal scheduler only.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ import contextlib
 import os
 from typing import Iterator
 
+from rig.bus.embedded import wire
 from rig.errors import ConfigError
 
 CEILING_ENV = "HILRIG_LOCK_CEILING"
@@ -31,6 +36,8 @@ DEFAULT = 70
 _RT_POLICIES = frozenset(getattr(os, name) for name in ("SCHED_FIFO", "SCHED_RR") if hasattr(os, name))
 _RESET_ON_FORK = getattr(os, "SCHED_RESET_ON_FORK", 0)
 _denied = False  # SCHED_FIFO refused once: refused for the process's life, so not asked again
+_prio: int | None = None  # the process's ceiling; None: read from the environment on first use
+_realtime = False  # the process's threads run at SCHED_FIFO already (declare_realtime)
 
 
 def priority() -> int:
@@ -47,13 +54,46 @@ def priority() -> int:
     return value
 
 
+def current() -> int:
+    """This process's ceiling: :func:`set_priority`'s, else :func:`priority`'s (read once)."""
+    global _prio
+    if _prio is None:
+        _prio = priority()
+    return _prio
+
+
+def set_priority(prio: int) -> None:
+    """Set this process's ceiling (0: off), for the Python and the C path alike."""
+    global _prio
+    if not 0 <= prio <= 99:
+        raise ValueError(f"lock ceiling {prio} is outside 0-99")
+    _prio = prio
+    tell(wire.fast_module())
+
+
+def declare_realtime(flag: bool) -> None:
+    """Say that this process's threads run at SCHED_FIFO (True) or no longer (False)."""
+    global _realtime
+    _realtime = flag
+    tell(wire.fast_module())
+
+
+def tell(fast: object | None) -> None:
+    """Hand the process's ceiling to the C path (``rig.bus.embedded._fast``), if it is built."""
+    if fast is not None:
+        fast.set_ceiling(0 if _realtime else current())
+
+
 @contextlib.contextmanager
-def boosted(prio: int | None = None) -> Iterator[bool]:
-    """Run the block at SCHED_FIFO ``prio`` (default :func:`priority`) if this thread is on
-    the normal scheduler and may; yields whether it was raised."""
+def boosted() -> Iterator[bool]:
+    """Run the block at SCHED_FIFO :func:`current` if this thread is on the normal scheduler
+    and may; yields whether it was raised."""
     global _denied
-    prio = priority() if prio is None else prio
-    if prio <= 0 or _denied or not hasattr(os, "sched_setscheduler"):
+    if _realtime or _denied or not hasattr(os, "sched_setscheduler"):
+        yield False
+        return
+    prio = current()
+    if prio <= 0:
         yield False
         return
     try:

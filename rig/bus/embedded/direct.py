@@ -187,9 +187,7 @@ class DirectPort:
         self._counters: set[int] = set()  # the server's token(s)
         self._server_died = False  # timed: its FIFO met EPIPE; every send fails from then on
         self.fast = wire.fast_module()  # the C path, or None
-        self._ceiling = ceiling.priority()  # the lock's, for a holder on the normal scheduler
-        if self.fast is not None:
-            self.fast.set_ceiling(self._ceiling)
+        ceiling.tell(self.fast)  # the lock's, for a holder on the normal scheduler
         self._sender: Any = None  # the C path's sender, told of each new member table
         self._generation = -1
         self._seen: dict[int, tuple[int, int]] = {}  # slot -> (pid, overruns) at the last look
@@ -225,7 +223,7 @@ class DirectPort:
     def _locked(self) -> Iterator[None]:
         """Hold the bus file's lock (membership changes) at the ceiling (rig.bus.embedded.ceiling);
         it sleeps while another holds it."""
-        with ceiling.boosted(self._ceiling):
+        with ceiling.boosted():
             fcntl.flock(self._busfd, fcntl.LOCK_EX)  # EINTR is retried by Python (PEP 475)
             try:
                 yield
@@ -359,7 +357,7 @@ class DirectPort:
         python-can's; unused: a send never waits for a reader.
         """
         busfd = self._busfd
-        with ceiling.boosted(self._ceiling):
+        with ceiling.boosted():
             fcntl.flock(busfd, fcntl.LOCK_EX)
             try:
                 if _GEN.unpack_from(self._map, 8)[0] != self._generation:
@@ -389,7 +387,7 @@ class DirectPort:
         send is strictly later.  (The lock is this port's own file
         description: a sending thread of this process excludes it too.)
         """
-        with ceiling.boosted(self._ceiling):
+        with ceiling.boosted():
             fcntl.flock(self._syncfd, fcntl.LOCK_EX)
             try:
                 now = self._stamp()
@@ -428,7 +426,7 @@ class DirectPort:
                aid: int, data: bytes, timeout: float | None, own: bool) -> float:
         """The rest of a C send that met a dead reader (EPIPE); it holds the lock."""
         now, failed = got
-        with ceiling.boosted(self._ceiling):
+        with ceiling.boosted():
             try:
                 tokens = tuple(self._peers)
                 self._deliver(now, flags, dlc, aid, data, own,
