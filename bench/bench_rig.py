@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import multiprocessing as mp
 import os
 import select
@@ -517,7 +518,7 @@ def three_boards(results: dict[str, list[dict[str, float]]]) -> bool:
     for i, (row, f) in enumerate(zip(rows, floor), 1):
         boards = ", ".join(
             f"{d} {row[f'misses_1e5 {d}']:.0f}"
-            + (f" ({row[f'misses_1e5 {d}'] / f['misses_1e5']:.1f}x)" if f["misses_1e5"] else " (floor 0)")
+            + _ratio_text(_over_floor(row[f'misses_1e5 {d}'], f['misses_1e5']))
             + f" rtt p99 {row[f'rtt_p99 {d}']:.0f} us" for d in DEVICES)
         cpu = {k[4:]: v for k, v in row.items() if k.startswith("cpu ")}
         print(f"    round {i}: floor {f['misses_1e5']:.0f}; {boards}")
@@ -553,6 +554,10 @@ def three_goals(rows: list[dict[str, float]], floor: list[dict[str, float]]) -> 
 
 def _over_floor(misses: float, floor: float) -> float:
     return misses / floor if floor else (0.0 if misses == 0 else float("inf"))
+
+
+def _ratio_text(ratio: float) -> str:
+    return f" ({ratio:.1f}x)" if math.isfinite(ratio) else " (misses on a floor of 0)"
 
 
 def wire_us(device: str) -> tuple[float, float]:

@@ -9,13 +9,14 @@ from pathlib import Path
 from rig.errors import RigError
 from rig.realtime.conductor import Rig, RigSettings
 from rig.protocol import load_protocol
+from rig.realtime.loops import EPOCH_STAMP_MIN
 from rig.recording.reader import Truncation, read_messages
 
 
 def on_bus_clock(stamp: float, when: tuple[float, float]) -> float:
     """``when``, ``(time.time(), time.monotonic())``, on the clock of a frame stamped ``stamp``:
     python-can's epoch, or CLOCK_MONOTONIC (as rig.realtime.loops.bus_age_s tells them apart)."""
-    return when[0] if stamp > 1e9 else when[1]
+    return when[0] if stamp > EPOCH_STAMP_MIN else when[1]
 
 
 def settings(tmp_path: Path, seconds: float, **extra) -> RigSettings:

@@ -9,6 +9,7 @@ outside meanwhile.  ``HILRIG_LOCK_CEILING=0`` is the case that must come out the
 from __future__ import annotations
 
 import fcntl
+import functools
 import os
 import subprocess
 import sys
@@ -46,6 +47,7 @@ bus.shutdown()
 '''
 
 
+@functools.cache
 def _may_use_fifo() -> bool:
     probe = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(%d))" % ceiling.DEFAULT
     return subprocess.run([sys.executable, "-c", probe], capture_output=True).returncode == 0

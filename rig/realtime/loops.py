@@ -161,9 +161,12 @@ def device_loop(bus: can.BusABC, fw: DeviceFirmware, *, duration_s: float | None
             "events": [f"tick {k}: {text}" for k, text in fw.events[-200:]]}
 
 
+EPOCH_STAMP_MIN = 1e9  # a bus timestamp above this is epoch seconds (python-can), else CLOCK_MONOTONIC
+
+
 def bus_age_s(timestamp: float) -> float:
     """Seconds since a frame's bus timestamp: epoch seconds (python-can) or CLOCK_MONOTONIC."""
-    return (time.time() if timestamp > 1e9 else time.monotonic()) - timestamp
+    return (time.time() if timestamp > EPOCH_STAMP_MIN else time.monotonic()) - timestamp
 
 
 SKIPPED_KEEP = 5000  # skipped sensor frames whose timestamps the report lists (for replay)
@@ -199,7 +202,7 @@ def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float 
     """
     first_frame_timeout_s = scaled(first_frame_timeout_s)
     silent_operational_s = scaled(silent_operational_s)
-    t_operational: float | None = None  # the board's first OPERATIONAL heartbeat, before any sample
+    t_operational: float | None = None  # since when the board's heartbeat says OPERATIONAL, no sample
     max_age_s = scaled(max_age_s)  # a slower machine takes longer from the kernel's stamp to here
     compute = StatsRing()
     skipped_at: list[float] = []  # bus timestamps of skipped sensor frames (the first SKIPPED_KEEP)
@@ -230,11 +233,11 @@ def controller_loop(bus: can.BusABC, node: ControllerNode, *, duration_s: float 
             if now - t_open >= first_frame_timeout_s:
                 stop.reason = f"no sensor frame within {first_frame_timeout_s:g} s"
                 break
-            if t_operational is None and node.device_nmt == NmtState.OPERATIONAL \
-                    and node.counters.sensor_ok == 0:
+            if node.device_nmt != NmtState.OPERATIONAL or node.counters.sensor_ok:
+                t_operational = None  # not up (again), or samples came (skipped as stale: not silent)
+            elif t_operational is None:
                 t_operational = now
-            if t_operational is not None and node.counters.sensor_ok == 0 \
-                    and now - t_operational >= silent_operational_s:
+            elif now - t_operational >= silent_operational_s:
                 stop.reason = (f"no sensor frame within {silent_operational_s:g} s of the board's "
                                f"heartbeat in OPERATIONAL"
                                + (" (in the SYNC cycle: is a SYNC producer running?)"

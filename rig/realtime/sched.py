@@ -20,9 +20,8 @@ import ctypes.util
 import gc
 import os
 import struct
+import sys
 from dataclasses import dataclass, field
-
-from rig.bus.embedded import ceiling
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 _PR_SET_TIMERSLACK = 29
@@ -122,10 +121,19 @@ def apply_realtime(priority: int | None = 50, cpus: tuple[int, ...] | None = Non
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
             report.fifo_priority = priority
-            ceiling.declare_realtime(True)  # its sends need no boost, nor the check for one
+            _tell_bus_ceiling(True)  # its sends need no boost, nor the check for one
         except (OSError, AttributeError) as exc:
             report.notes.append(f"SCHED_FIFO not permitted: {exc}")
     return report
+
+
+def _tell_bus_ceiling(realtime: bool) -> None:
+    """Tell the embedded bus's lock ceiling (rig.bus.embedded.ceiling) whether this process runs
+    real-time; only where it uses that bus (the module is loaded: the rig's loops open their bus
+    first), since importing it would load python-can into a process that has no bus."""
+    ceiling = sys.modules.get("rig.bus.embedded.ceiling")
+    if ceiling is not None:
+        ceiling.declare_realtime(realtime)
 
 
 def leave_fifo(report: RealtimeReport | None) -> None:
@@ -135,7 +143,7 @@ def leave_fifo(report: RealtimeReport | None) -> None:
         return
     try:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        ceiling.declare_realtime(False)
+        _tell_bus_ceiling(False)  # its bus's leave, after the loop, holds the lock boosted again
     except OSError:
         pass
 
