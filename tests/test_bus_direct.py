@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 import os
 import signal
@@ -17,7 +18,7 @@ import pytest
 from rig.bus.embedded import direct, wire
 from rig.bus.embedded.client import EmbeddedBus, stats
 
-from conftest import ROOT, std
+from conftest import ROOT, std, timeout_scale
 
 # every test here runs on both per-frame paths: the C module and the Python fallback
 pytestmark = [pytest.mark.skipif(not direct.available(), reason="no named pipes here"),
@@ -274,3 +275,65 @@ def test_nodes_are_written_before_the_counting_server(nodes):
     finally:
         for bus in buses:
             bus.shutdown()
+
+
+def test_a_node_that_cannot_open_a_new_members_fifo_fails_alone(nodes):
+    """Its own failure (here no file descriptor left, as EMFILE): its send is the error, and the
+    member it could not reach keeps its slot and the other nodes' frames. Before, every failure to
+    open a FIFO counted as that member being dead: one node out of descriptors freed everyone."""
+    import resource
+
+    first = EmbeddedBus("t", timing="ideal", linger=0.3)
+    joined_r, joined_w = os.pipe()
+    go_r, go_w = os.pipe()
+    out_r, out_w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: no pytest, no exceptions out of here
+        code = 1
+        try:
+            bus = EmbeddedBus("t", timing="ideal", linger=0.3)
+            bus.send(can.Message(arbitration_id=0x01, data=b"\x01", is_extended_id=False))
+            os.write(joined_w, b"j")
+            os.read(go_r, 1)  # a new member has joined: its FIFO is opened at the next send
+            soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+            resource.setrlimit(resource.RLIMIT_NOFILE, (max(map(int, os.listdir("/proc/self/fd"))) + 1, hard))
+            filler = []
+            with contextlib.suppress(OSError):  # every descriptor below the limit taken
+                while True:
+                    filler.append(os.open(os.devnull, os.O_RDONLY))
+            try:
+                bus.send(can.Message(arbitration_id=0x02, data=b"\x02", is_extended_id=False))
+                said = "sent"
+            except can.CanOperationError as exc:
+                said = f"{type(exc).__name__}: {exc}"
+            finally:
+                for fd in filler:
+                    os.close(fd)
+                resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
+            bus.send(can.Message(arbitration_id=0x03, data=b"\x03", is_extended_id=False))
+            os.write(out_w, said.encode() + b"\n")
+            bus.shutdown()
+            code = 0
+        except BaseException as exc:  # reported to the test through the pipe
+            os.write(out_w, f"error {exc!r}\n".encode())
+        os._exit(code)
+    late = None
+    try:
+        assert os.read(joined_r, 1) == b"j"
+        late = EmbeddedBus("t", timing="ideal", linger=0.3)
+        os.write(go_w, b"g")
+        with os.fdopen(out_r) as lines:
+            said = lines.readline().strip()
+        os.waitpid(pid, 0)
+        first.send(can.Message(arbitration_id=0x10, data=b"\x10", is_extended_id=False))
+        to_late = [late.recv(10 * timeout_scale()) for _ in range(2)]
+        to_first = [first.recv(10 * timeout_scale()) for _ in range(2)]
+    finally:
+        for bus in (first, late):
+            if bus is not None:
+                bus.shutdown()
+        for fd in (joined_r, joined_w, go_r, go_w, out_w):
+            os.close(fd)
+    assert said.startswith("BusDeadError") and "Too many open files" in said, said
+    assert [m.arbitration_id for m in to_late if m is not None] == [0x03, 0x10]
+    assert [m.arbitration_id for m in to_first if m is not None] == [0x01, 0x03]

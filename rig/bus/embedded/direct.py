@@ -81,6 +81,9 @@ SIZE = STAMP_AT + STAMP.size
 PIPE_SIZE = 1 << 20
 QUEUE_FRAMES = PIPE_SIZE // (wire.HEADER.size + 8)  # classic frames a receiver's FIFO holds
 _OPEN = os.O_NOFOLLOW | os.O_CLOEXEC if hasattr(os, "O_NOFOLLOW") else 0
+# a member's FIFO that no one reads (ENXIO), that is gone (ENOENT) or a symlink put in its
+# place (ELOOP): a dead node's slot, freed
+_NO_LIVE_FIFO = frozenset({errno.ENXIO, errno.ENOENT, errno.ELOOP})
 _FREE, _USED, _COUNTER = 0, 1, 2  # slot states; _COUNTER: the server, written last
 
 
@@ -304,12 +307,18 @@ class DirectPort:
         (fifo_dir(self.channel) / f"{token:016x}").unlink(missing_ok=True)
 
     def _open_peer(self, tok: int) -> int | None:
-        """The write end of ``tok``'s FIFO, non-blocking; None if it is no live FIFO."""
+        """The write end of ``tok``'s FIFO, non-blocking; None if it is no live FIFO.
+
+        Any other failure (no descriptor left, no permission) is this node's own:
+        it is raised, and the peer keeps its slot.
+        """
         try:
             fd = os.open(fifo_dir(self.channel) / f"{tok:016x}",
                          os.O_WRONLY | os.O_NONBLOCK | _OPEN)
-        except OSError:  # ENXIO: no reader; ENOENT: gone: a dead node's slot
-            return None
+        except OSError as exc:
+            if exc.errno in _NO_LIVE_FIFO:
+                return None
+            raise
         if not stat.S_ISFIFO(os.fstat(fd).st_mode):
             os.close(fd)
             return None
@@ -325,10 +334,15 @@ class DirectPort:
         self._counters = set(counters)
         for tok in [t for t in self._peers if t not in live]:
             self._forget(tok)
+        failed: OSError | None = None
         for tok in live:
             if tok in self._peers:
                 continue
-            fd = self._open_peer(tok)
+            try:
+                fd = self._open_peer(tok)
+            except OSError as exc:
+                failed = failed or exc
+                continue
             if fd is None:
                 self._server_died |= self.timed and tok in counters
                 self._free(tok)
@@ -336,8 +350,11 @@ class DirectPort:
                 self._peers[tok] = fd
         self._peers = {tok: self._peers[tok] for tok in live if tok in self._peers}
         self._slots = {tok: live[tok] for tok in self._peers}
-        self._generation = HEAD.unpack_from(self._map)[1]
+        # a peer not opened: the next send refreshes again (and fails again until it can open it)
+        self._generation = HEAD.unpack_from(self._map)[1] if failed is None else -1
         self._peers_changed()
+        if failed is not None:
+            raise failed
 
     def _peers_changed(self) -> None:
         self._peer_fds = tuple(self._peers.values())
