@@ -203,7 +203,6 @@ def private_runtime_dir(tmp_path_factory: pytest.TempPathFactory) -> Iterable[Pa
         yield Path(os.environ["HILRIG_RUNTIME_DIR"])
         return
     path = tmp_path_factory.mktemp("rt")
-    assert len(str(path)) + 40 < 100  # AF_UNIX path limit, with room for a channel name
     os.environ["HILRIG_RUNTIME_DIR"] = str(path)
     try:
         yield path
@@ -332,7 +331,6 @@ def per_frame_path(request, monkeypatch):
 @pytest.fixture
 def nodes(tmp_path, monkeypatch):
     run_dir = tmp_path / "rt"
-    assert len(str(run_dir / "t.sock")) < 100  # AF_UNIX path limit
     monkeypatch.setenv("HILRIG_RUNTIME_DIR", str(run_dir))
     script = tmp_path / "node.py"
     script.write_text(NODE)

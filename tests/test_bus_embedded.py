@@ -232,3 +232,25 @@ def test_ideal_timing_delivers_at_once(per_frame_path, nodes):
     b.do("recv", [5, 10])
     assert all(r[7] == r[8] for r in b.rx)  # sof == eof: no bit time
     assert all(sent - 1 < r[7] < time.time() for r in b.rx)  # epoch seconds, as python-can's
+
+
+@pytest.mark.parametrize("timing", ["ideal", "bitrate"])
+def test_a_runtime_directory_longer_than_a_unix_socket_address(tmp_path, monkeypatch, timing):
+    """sun_path holds 108 bytes: a deeper runtime directory (a user's, or pytest's own with a long
+    name) is reached through a descriptor of the directory, and the bus works as anywhere."""
+    deep = tmp_path / ("d" * 60) / ("e" * 60)
+    deep.mkdir(parents=True, mode=0o700)
+    monkeypatch.setenv("HILRIG_RUNTIME_DIR", str(deep))
+    channel = "a-long-channel-name-0123456789"
+    assert len(str(wire.socket_path(channel))) > 108
+    a = EmbeddedBus(channel, timing=timing, linger=0.3)
+    b = EmbeddedBus(channel, timing=timing, linger=0.3)
+    try:
+        a.send(can.Message(arbitration_id=0x42, data=b"\x01\x02", is_extended_id=False))
+        got = b.recv(10)
+        st = stats(channel)
+    finally:
+        a.shutdown()
+        b.shutdown()
+    assert got is not None and got.arbitration_id == 0x42 and bytes(got.data) == b"\x01\x02"
+    assert st["nodes"] == 2 and wire.socket_path(channel).is_socket()

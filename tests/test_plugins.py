@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import sysconfig
 from pathlib import Path
 
 import pytest
@@ -94,6 +95,12 @@ def test_example_package_in_a_fresh_venv(tmp_path):
     """The example installed (not editable) beside hilrig; its own suite passes with the plugin."""
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], check=True, timeout=300)
+    if sys.prefix != sys.base_prefix:
+        # this suite runs in a venv itself: --system-site-packages reached the base interpreter's
+        # packages, not this venv's (hilrig, pytest); the new venv sees them after its own
+        own = next((venv / "lib").glob("python*/site-packages"))
+        outer = sorted({sysconfig.get_paths()[k] for k in ("purelib", "platlib")})
+        (own / "outer_env.pth").write_text("".join(f"import site; site.addsitedir({p!r})\n" for p in outer))
     py = venv / "bin" / "python"
     pip = subprocess.run([str(py), "-m", "pip", "install", "-q", "--no-deps", str(EXAMPLE)],
                          capture_output=True, text=True, timeout=600)

@@ -117,7 +117,8 @@ class BusServer:
             sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
             old = os.umask(0o177)  # the socket file 0600 whatever the caller's umask
             try:
-                sock.bind(str(path))
+                with wire.unix_address(path) as address:
+                    sock.bind(address)
             except BaseException:
                 sock.close()
                 raise

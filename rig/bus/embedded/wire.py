@@ -181,6 +181,29 @@ def socket_path(channel: str) -> Path:
     return runtime_dir() / (f"{channel}.sock" if use_unix() else f"{channel}.port")
 
 
+# sun_path holds 108 bytes, its NUL included (Linux); pytest's temporary directories, or a deep
+# HILRIG_RUNTIME_DIR, pass that with a long channel name
+_SUN_PATH_MAX = 107
+
+
+@contextlib.contextmanager
+def unix_address(path: Path) -> Iterator[str]:
+    """``path`` as an AF_UNIX address for ``bind`` or ``connect``, for the length of the block.
+
+    A path longer than ``sun_path`` holds is the same file reached through a
+    descriptor of its directory (``/proc/self/fd/N/NAME``, Linux).
+    """
+    if len(os.fsencode(path)) <= _SUN_PATH_MAX or not os.path.isdir("/proc/self/fd"):
+        yield str(path)
+        return
+    dfd = os.open(path.parent, os.O_RDONLY | os.O_DIRECTORY | getattr(os, "O_PATH", 0)
+                  | getattr(os, "O_CLOEXEC", 0))
+    try:
+        yield f"/proc/self/fd/{dfd}/{path.name}"
+    finally:
+        os.close(dfd)
+
+
 class ServerGoneError(BusDeadError):
     """The bus server of a channel exited (or was killed) while this node was on it."""
 
@@ -212,7 +235,7 @@ def connect(channel: str, timeout: float) -> socket.socket:
         if hasattr(os, "getuid"):
             _check_socket_file(path)
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        target: object = str(path)
+        target: object = path
     else:
         port = int(path.read_text())  # FileNotFoundError / ValueError: no server
         sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -220,7 +243,11 @@ def connect(channel: str, timeout: float) -> socket.socket:
         target = ("127.0.0.1", port)
     sock.settimeout(timeout)
     try:
-        sock.connect(target)
+        if isinstance(target, Path):
+            with unix_address(target) as address:
+                sock.connect(address)
+        else:
+            sock.connect(target)
         if use_unix() and hasattr(socket, "SO_PEERCRED"):
             pid, uid, _gid = peer_credentials(sock)
             if uid != _uid():
