@@ -66,8 +66,12 @@ def test_contending_frames_go_out_in_arbitration_order(per_frame_path, nodes):
 
 @pytest.mark.parametrize("fd", [False, True])
 def test_back_to_back_frames_are_spaced_by_their_bit_time(nodes, fd):
-    opts = dict(fd=True, data_bitrate=4_000_000) if fd else {}
-    tx, rx = nodes(channel="t", **opts), nodes(channel="t", **opts)
+    # at 125 kbit/s a frame holds the bus for about 1 ms, far longer than a send takes: the
+    # frames queue even when the sender is descheduled for a few ms (at 1 Mbit/s 0.1 ms sufficed
+    # to let the queue drain, and a loaded machine failed the count below)
+    bitrate, data_bitrate = 125_000, 1_000_000
+    opts = dict(fd=True, data_bitrate=data_bitrate) if fd else {}
+    tx, rx = (nodes(channel="t", bitrate=bitrate, **opts) for _ in range(2))
     nodes.ready(tx, rx)
     sizes = [0, 1, 8, 12, 64] if fd else [0, 1, 3, 8]
     frames = [[0x200 + k // 4, k % 3 == 0, False, fd, fd and k % 2 == 1,
@@ -79,14 +83,14 @@ def test_back_to_back_frames_are_spaced_by_their_bit_time(nodes, fd):
     for prev, cur in zip(rx.rx, rx.rx[1:]):
         msg = can.Message(arbitration_id=cur[0], is_extended_id=cur[1], is_fd=cur[3],
                           bitrate_switch=cur[4], data=bytes.fromhex(cur[5]))
-        bit_time = message_bits(msg).duration_s(1_000_000, 4_000_000 if fd else None)
+        bit_time = message_bits(msg).duration_s(bitrate, data_bitrate if fd else None)
         assert cur[7] - cur[8] == pytest.approx(bit_time, abs=EPOCH_ULP)  # eof - sof
         if cur[8] <= prev[7] + EPOCH_ULP:  # queued behind prev: starts the moment it ends
             assert cur[7] - prev[7] == pytest.approx(bit_time, abs=EPOCH_ULP)
     back_to_back = sum(cur[8] == pytest.approx(prev[7], abs=EPOCH_ULP)
                        for prev, cur in zip(rx.rx, rx.rx[1:]))
     # the sender outruns the bus, so frames queue and the rule above is exercised (nearly all 59
-    # pairs on a quiet machine); a sender descheduled by a neighbour lets the queue drain at times
+    # pairs); a sender descheduled by a neighbour for many frame times lets the queue drain
     assert back_to_back >= 20
 
 

@@ -79,11 +79,13 @@ def test_bad_settings_give_one_clear_bus_error(monkeypatch, kwargs, env, words):
 
 
 def test_a_server_that_cannot_start(monkeypatch, tmp_path):
-    deep = tmp_path / ("d" * 100)  # the socket path exceeds AF_UNIX's 108 bytes
-    monkeypatch.setenv("HILRIG_RUNTIME_DIR", str(deep))
+    run_dir = tmp_path / "rt"
+    (run_dir / "x.bus").mkdir(parents=True)  # where the server writes its bus file
+    run_dir.chmod(0o700)
+    monkeypatch.setenv("HILRIG_RUNTIME_DIR", str(run_dir))
     with pytest.raises(BusError, match="did not start") as err:
         open_bus(channel="x")
-    assert "too long" in str(err.value)
+    assert "Is a directory" in str(err.value) and "x.log" in str(err.value)
 
 
 def test_socketcan_without_af_can_says_what_to_do():

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rig.viewing.live import ensure_viewer, viewer_url
+from rig.viewing.live import ensure_viewer, next_due, viewer_url
 from rig.realtime.conductor import Rig, RigSettings
 from rig.sim.replay import monitor_series, read_frames
 from rig.viewing.view import display
@@ -90,11 +90,17 @@ def test_live_rows_are_decimated_to_200_hz(saved):
     frames = read_frames(outcome.settings.path)
     rows = _rows(rrd)
     for fid, msg in ((SENSOR_ID, "HYD_Sensors/Position"), (COMMAND_ID, "HYD_Command/SpoolCmd")):
-        times = [m.timestamp for m in frames if m.arbitration_id == fid]
-        span_s = times[-1] - times[0]
-        expected = span_s * 200.0
+        times = [int(round(m.timestamp * 1e9)) for m in frames if m.arbitration_id == fid]
         assert len(times) > 1500  # the full rate is in the MCAP ...
-        assert abs(rows[f"/signals/hydraulic/{msg}"] - expected) <= 0.05 * expected + 3  # ... 200 Hz live
+        # ... 200 Hz live: as many rows as the rule keeps of these bus times (a host stall's gap
+        # keeps fewer than span x 200), give or take the frames before the view joined
+        kept, due = 0, None
+        for t in times:
+            if due is None or t >= due:
+                kept, due = kept + 1, next_due(t if due is None else due, t, int(1e9 / 200))
+        live = rows[f"/signals/hydraulic/{msg}"]
+        assert abs(live - kept) <= 3, (live, kept)
+        assert live <= (times[-1] - times[0]) * 200e-9 + 3
     status = sum(m.arbitration_id == 0x281 for m in frames)
     assert rows["/signals/hydraulic/HYD_Status/FaultBits"] == status  # 10 Hz frames: all of them
 

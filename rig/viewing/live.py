@@ -150,6 +150,16 @@ def ensure_viewer(port: int | None = None, timeout: float = 15.0) -> tuple[str, 
     return viewer_url(port), proc
 
 
+
+def next_due(due: int, t: int, period_ns: int) -> int:
+    """When a frame ID is next kept, after a frame at ``t`` (ns) that was due at ``due``.
+
+    Phase-locked to the first kept frame, so 1 kHz frames give 1/period rows a second
+    exactly; after a gap longer than a period, locked to the frame that ended it.
+    """
+    nxt = due + period_ns
+    return nxt if nxt > t else t + period_ns
+
 class LiveView:
     """Decimated columns of one device's frames, sent to a Rerun stream in batches.
 
@@ -225,9 +235,7 @@ class LiveView:
                 values = self.node.controller.monitor()
                 self._series[f"/tracking/{self.device}"].add(t, {**values, **standard_tracking(self.device, values)})
         if due:
-            # phase-locked to the first kept frame, so 1 kHz frames give rate_hz rows exactly
-            nxt = self._due.get(fid, t) + self.period_ns
-            self._due[fid] = nxt if nxt > t else t + self.period_ns
+            self._due[fid] = next_due(self._due.get(fid, t), t, self.period_ns)
             self._decode(t, fid, data)
 
     def _decode(self, t: int, fid: int, data: bytes) -> None:

@@ -71,6 +71,7 @@
 #include <math.h>
 #include <poll.h>
 #include <sched.h>
+#include <signal.h>
 #include <stdint.h>
 #include <string.h>
 #include <sys/file.h>
@@ -155,10 +156,46 @@ static int call_deadline(PyObject *args, PyObject *kwds, const char *name, int r
     return deadline_of(timeout, deadline);
 }
 
+/* A stop from the terminal (SIGTSTP: Ctrl-Z) waits while this process holds a bus lock
+ * (rig/bus/embedded/holding.py): a process stopped holding it would stop every member of
+ * the bus. `held` counts the locks held or awaited by every thread; whichever of the
+ * handler and the last let_go finds both no lock held and the stop pending takes it. */
+static int held = 0;
+static int stop_pending = 0;
+
+static void stop_now(void)
+{
+    int saved = errno;
+    kill(getpid(), SIGSTOP); /* as SIGTSTP's default would have: the shell sees the job stop */
+    errno = saved;
+}
+
+static void on_tstp(int sig)
+{
+    (void)sig;
+    __atomic_store_n(&stop_pending, 1, __ATOMIC_SEQ_CST);
+    if (__atomic_load_n(&held, __ATOMIC_SEQ_CST) == 0
+            && __atomic_exchange_n(&stop_pending, 0, __ATOMIC_SEQ_CST))
+        stop_now();
+}
+
+static void hold_lock(void)
+{
+    __atomic_add_fetch(&held, 1, __ATOMIC_SEQ_CST);
+}
+
+static void let_go_lock(void)
+{
+    if (__atomic_sub_fetch(&held, 1, __ATOMIC_SEQ_CST) == 0
+            && __atomic_exchange_n(&stop_pending, 0, __ATOMIC_SEQ_CST))
+        stop_now();
+}
+
 /* flock; when another node holds it, sleep without the GIL; EINTR runs the
  * signal handlers (PEP 475) */
 static int lock_bus(int fd)
 {
+    hold_lock();
     if (flock(fd, LOCK_EX | LOCK_NB) == 0)
         return 0; /* free: most sends, and releasing the GIL costs more than the lock */
     for (;;) {
@@ -168,12 +205,15 @@ static int lock_bus(int fd)
         Py_END_ALLOW_THREADS
         if (r == 0)
             return 0;
-        if (errno != EINTR) {
+        int err = errno;
+        if (err == EINTR && PyErr_CheckSignals() == 0)
+            continue;
+        if (err != EINTR) {
+            errno = err;
             PyErr_SetFromErrno(PyExc_OSError);
-            return -1;
         }
-        if (PyErr_CheckSignals() < 0)
-            return -1;
+        let_go_lock();
+        return -1;
     }
 }
 
@@ -181,6 +221,39 @@ static void unlock_bus(int fd)
 {
     while (flock(fd, LOCK_UN) != 0 && errno == EINTR)
         ;
+    let_go_lock();
+}
+
+static PyObject *py_hold(PyObject *Py_UNUSED(mod), PyObject *Py_UNUSED(arg))
+{
+    hold_lock();
+    Py_RETURN_NONE;
+}
+
+static PyObject *py_let_go(PyObject *Py_UNUSED(mod), PyObject *Py_UNUSED(arg))
+{
+    let_go_lock();
+    Py_RETURN_NONE;
+}
+
+/* install on_tstp where SIGTSTP has its default action; True if it is (now) installed */
+static PyObject *defer_job_stop(PyObject *Py_UNUSED(mod), PyObject *Py_UNUSED(arg))
+{
+    struct sigaction now;
+    if (sigaction(SIGTSTP, NULL, &now) != 0)
+        return PyErr_SetFromErrno(PyExc_OSError);
+    if (now.sa_handler == on_tstp)
+        Py_RETURN_TRUE;
+    if (now.sa_handler != SIG_DFL)
+        Py_RETURN_FALSE; /* the program has its own: kept */
+    struct sigaction sa;
+    memset(&sa, 0, sizeof sa);
+    sa.sa_handler = on_tstp;
+    sa.sa_flags = SA_RESTART;
+    sigemptyset(&sa.sa_mask);
+    if (sigaction(SIGTSTP, &sa, NULL) != 0)
+        return PyErr_SetFromErrno(PyExc_OSError);
+    Py_RETURN_TRUE;
 }
 
 /* The lock's priority ceiling (rig/bus/embedded/ceiling.py): a thread on the normal
@@ -1692,6 +1765,12 @@ static PyMethodDef module_methods[] = {
      "classic_bits(arbitration_id, extended, remote, dlc, data) -> bits on the wire"},
     {"set_ceiling", set_ceiling, METH_O,
      "set_ceiling(priority): the bus lock's SCHED_FIFO ceiling for threads on the normal scheduler (0: off)"},
+    {"hold", py_hold, METH_NOARGS,
+     "hold(): this process is about to take a bus lock (a stop from the terminal waits for let_go)"},
+    {"let_go", py_let_go, METH_NOARGS,
+     "let_go(): this process let go of a bus lock it counted with hold()"},
+    {"defer_job_stop", defer_job_stop, METH_NOARGS,
+     "defer_job_stop() -> bool: SIGTSTP waits while a bus lock is held (where SIGTSTP has its default)"},
     {NULL, NULL, 0, NULL},
 };
 

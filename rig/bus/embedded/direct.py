@@ -64,7 +64,7 @@ import time
 from pathlib import Path
 from typing import Any, Iterator
 
-from rig.bus.embedded import ceiling, wire
+from rig.bus.embedded import ceiling, holding, wire
 from rig.errors import BusDeadError, BusError
 
 MAGIC = b"hilrigD3"
@@ -191,6 +191,7 @@ class DirectPort:
         self._server_died = False  # timed: its FIFO met EPIPE; every send fails from then on
         self.fast = wire.fast_module()  # the C path, or None
         ceiling.tell(self.fast)  # the lock's, for a holder on the normal scheduler
+        holding.defer(self.fast)  # Ctrl-Z waits until this process lets go of the lock
         self._sender: Any = None  # the C path's sender, told of each new member table
         self._generation = -1
         self._seen: dict[int, tuple[int, int]] = {}  # slot -> (pid, overruns) at the last look
@@ -226,12 +227,8 @@ class DirectPort:
     def _locked(self) -> Iterator[None]:
         """Hold the bus file's lock (membership changes) at the ceiling (rig.bus.embedded.ceiling);
         it sleeps while another holds it."""
-        with ceiling.boosted():
-            fcntl.flock(self._busfd, fcntl.LOCK_EX)  # EINTR is retried by Python (PEP 475)
-            try:
-                yield
-            finally:
-                fcntl.flock(self._busfd, fcntl.LOCK_UN)
+        with ceiling.boosted(), holding.locked(self._busfd, self.fast):
+            yield
 
     def _take_slot(self) -> int:
         m, pid = self._map, os.getpid()
@@ -373,18 +370,13 @@ class DirectPort:
         ``receive_own_messages``), in its place in the order.  ``timeout`` is
         python-can's; unused: a send never waits for a reader.
         """
-        busfd = self._busfd
-        with ceiling.boosted():
-            fcntl.flock(busfd, fcntl.LOCK_EX)
-            try:
-                if _GEN.unpack_from(self._map, 8)[0] != self._generation:
-                    self._refresh()
-                if self._server_died:
-                    raise BusDeadError(f"embedded bus channel {self.channel!r}: the bus server died")
-                now = self._stamp() if self.timed else time.monotonic()
-                self._deliver(now, flags, dlc, aid, data, own, None)
-            finally:
-                fcntl.flock(busfd, fcntl.LOCK_UN)
+        with ceiling.boosted(), holding.locked(self._busfd, self.fast):
+            if _GEN.unpack_from(self._map, 8)[0] != self._generation:
+                self._refresh()
+            if self._server_died:
+                raise BusDeadError(f"embedded bus channel {self.channel!r}: the bus server died")
+            now = self._stamp() if self.timed else time.monotonic()
+            self._deliver(now, flags, dlc, aid, data, own, None)
         return now
 
     def _stamp(self) -> float:
@@ -404,13 +396,9 @@ class DirectPort:
         send is strictly later.  (The lock is this port's own file
         description: a sending thread of this process excludes it too.)
         """
-        with ceiling.boosted():
-            fcntl.flock(self._syncfd, fcntl.LOCK_EX)
-            try:
-                now = self._stamp()
-                return now, self.drain()
-            finally:
-                fcntl.flock(self._syncfd, fcntl.LOCK_UN)
+        with ceiling.boosted(), holding.locked(self._syncfd, self.fast):
+            now = self._stamp()
+            return now, self.drain()
 
     def sync_args(self) -> tuple[int, mmap.mmap, int]:
         """What :meth:`sync` uses, for the C timeline (``_fast.Timed``): lock, map, stamp's offset."""
@@ -449,7 +437,7 @@ class DirectPort:
                 self._deliver(now, flags, dlc, aid, data, own,
                               [(tokens[i], self._peer_fds[i], err) for i, err in failed])
             finally:
-                fcntl.flock(self._busfd, fcntl.LOCK_UN)
+                holding.unlock(self._busfd, self.fast)  # the C path returned holding it
         return now
 
     def _deliver(self, now: float, flags: int, dlc: int, aid: int, data: bytes,
