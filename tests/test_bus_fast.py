@@ -456,3 +456,24 @@ def test_the_c_bit_count_refuses_what_is_no_classic_frame():
         _fast().classic_bits(0x800, False, False, 0, b"")  # an 11-bit ID past 0x7FF
     with pytest.raises(ValueError):
         _fast().classic_bits(0x100, False, False, 9, bytes(9))
+
+
+def test_the_built_module_is_of_this_source(monkeypatch):
+    fast = _fast()
+    monkeypatch.delenv(wire.PURE_ENV, raising=False)
+    assert fast.API == wire.FAST_API and wire.fast_module() is fast
+
+
+def test_a_module_built_from_another_source_is_not_used(monkeypatch):
+    """A source tree updated without a reinstall keeps the old .so: its Python path runs instead of
+    a C module that lacks what this source asks of it, and a warning says how to rebuild."""
+    import sys
+    import types
+    stale = types.ModuleType("rig.bus.embedded._fast")
+    stale.__file__ = "/somewhere/_fast.so"
+    monkeypatch.setitem(sys.modules, "rig.bus.embedded._fast", stale)
+    monkeypatch.setattr(sys.modules["rig.bus.embedded"], "_fast", stale, raising=False)
+    monkeypatch.delenv(wire.PURE_ENV, raising=False)
+    wire._warn_stale.cache_clear()
+    with pytest.warns(RuntimeWarning, match=r"_fast.so was built from another version .*reinstall hilrig"):
+        assert wire.fast_module() is None

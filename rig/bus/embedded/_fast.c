@@ -1795,7 +1795,9 @@ PyMODINIT_FUNC PyInit__fast(void)
     if (PyModule_AddObjectRef(m, "Parser", (PyObject *)&ParserType) < 0
             || PyModule_AddObjectRef(m, "Receiver", (PyObject *)&ReceiverType) < 0
             || PyModule_AddObjectRef(m, "Sender", (PyObject *)&SenderType) < 0
-            || PyModule_AddObjectRef(m, "Timed", (PyObject *)&TimedType) < 0) {
+            || PyModule_AddObjectRef(m, "Timed", (PyObject *)&TimedType) < 0
+            /* wire.FAST_API: raised with every change of what Python asks of this module */
+            || PyModule_AddIntConstant(m, "API", 2) < 0) {
         Py_DECREF(m);
         return NULL;
     }

@@ -24,6 +24,7 @@ Times on the wire are CLOCK_MONOTONIC seconds (``time.monotonic()``, the same cl
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 import os
 import re
@@ -31,6 +32,7 @@ import socket
 import stat
 import struct
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -64,6 +66,9 @@ TIMINGS = ("bitrate", "ideal")
 # set (non-empty): the per-frame path in Python even where its C module is built
 # (rig.bus.embedded._fast), to compare the two or to test the Python one
 PURE_ENV = "HILRIG_PURE_PYTHON"
+# the C module's interface (API in _fast.c); one built from another _fast.c (a source tree
+# updated without a reinstall) is not used: the Python path runs, and a warning says so
+FAST_API = 2
 _CHANNEL = re.compile(r"[A-Za-z0-9_.-]{1,64}\Z")
 _FD_LENGTH_SET = frozenset(FD_LENGTHS)
 _NOFOLLOW = getattr(os, "O_NOFOLLOW", 0)
@@ -82,7 +87,17 @@ def fast_module() -> Any:
         from rig.bus.embedded import _fast
     except ImportError:
         return None
+    if getattr(_fast, "API", None) != FAST_API:
+        _warn_stale(_fast)
+        return None
     return _fast
+
+
+@functools.cache
+def _warn_stale(fast: Any) -> None:
+    warnings.warn(f"{fast.__file__} was built from another version of _fast.c (API "
+                  f"{getattr(fast, 'API', 1)}, this source needs {FAST_API}): the embedded bus uses its Python "
+                  f"path, slower; reinstall hilrig (pip install -e .) to rebuild it", RuntimeWarning, stacklevel=3)
 
 
 def check_channel(channel: object) -> str:
