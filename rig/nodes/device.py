@@ -220,6 +220,10 @@ class DeviceFirmware:
             self._on_sync(len(msg.data))
         # every other frame belongs to another node: a real board ignores it
 
+    def is_sdo_request(self, msg: can.Message) -> bool:
+        """Whether ``msg`` is a request to this board's SDO server (0x600 + node ID)."""
+        return msg.arbitration_id == self._sdo_rx and not msg.is_extended_id
+
     def _on_sdo(self, data: bytes) -> None:
         if self.nmt not in (NmtState.PRE_OPERATIONAL, NmtState.OPERATIONAL):
             return  # CiA 301: no SDO in STOPPED (nor before boot-up)

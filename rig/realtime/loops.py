@@ -98,7 +98,9 @@ def device_loop(bus: can.BusABC, fw: DeviceFirmware, *, duration_s: float | None
     taken at once and what it made (the SYNC's TPDO, an SDO reply) is sent at
     once; on the board's own clock the loop sleeps to the tick and takes what
     arrived meanwhile first (a command is applied at the next tick either way),
-    so it wakes once per tick rather than once per frame as well.  A tick a period or
+    so it wakes once per tick rather than once per frame as well; SDO requests
+    it serves after the tick's frames are out, so a master's traffic does not
+    delay the tick.  A tick a period or
     more behind its deadline is a catch-up tick (this process was held up): the SYNC
     cycle's watchdog does not count it (:meth:`DeviceFirmware.tick`).  On the own clock
     the catch-up is paced by the loop, as the SYNC producer's: each tick due once the
@@ -138,14 +140,20 @@ def device_loop(bus: can.BusABC, fw: DeviceFirmware, *, duration_s: float | None
         if wait > 0:  # the own clock: what arrives waits for the tick, one wake-up per tick
             sleep(wait)
             waited = False
+        background: list[can.Message] = []
         if not waited:  # frames that arrived meanwhile (asleep, or behind schedule)
             while (msg := bus.recv(timeout=0)) is not None:
-                take(msg)
+                if fw.is_sdo_request(msg):  # served after the tick, as a board's background task
+                    background.append(msg)
+                else:
+                    take(msg)
         waited = False
         clock.begin_tick()
         for frame in fw.tick(clock.overrun):  # an overrun is a catch-up tick
             _send(bus, frame)
         clock.end_tick()
+        for msg in background:  # its reply goes out now, not with the next tick's frames
+            take(msg)
         if clock.remaining_s() <= 0 and not fw.sync_mode and fw.awaiting_command:
             await_answer(bus, clock, answered)  # catching up: paced by the loop
         if on_event is not None and len(fw.events) > seen_events:
