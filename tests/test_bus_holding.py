@@ -69,9 +69,11 @@ def _stops_holding(tmp_path, timing: str, mode: str) -> int:
     """How many of STOPS terminal stops of a busy sender left the bus lock held."""
     script = tmp_path / "sender.py"
     script.write_text(SENDER)
+    # a process group of its own whose parent (this test) is in the session: SIGTSTP's default
+    # stops it, as a shell's job (an orphaned group, pytest's own under nohup, ignores SIGTSTP)
     proc = subprocess.Popen([sys.executable, str(script), "h", timing, mode], stdout=subprocess.PIPE,
                             text=True, env=dict(os.environ, PYTHONPATH=str(ROOT),
-                                                **{ceiling.CEILING_ENV: "0"}))
+                                                **{ceiling.CEILING_ENV: "0"}), process_group=0)
     fd = -1
     try:
         assert proc.stdout.readline() == "ready\n"  # type: ignore[union-attr]
@@ -100,6 +102,25 @@ def test_a_terminal_stop_waits_until_the_lock_is_let_go(rt, tmp_path, timing):
 def test_without_the_deferral_some_stops_hold_the_lock(rt, tmp_path):
     """The must-fail case: SIGTSTP's default stops the sender inside its sends too."""
     assert _stops_holding(tmp_path, "ideal", "default") >= STOPS // 4
+
+
+def test_an_orphaned_process_group_is_not_stopped_as_by_the_default(rt, tmp_path):
+    """The deferred stop is SIGTSTP's default action again, so a group with no parent in its
+    session to continue it (here a session of its own) ignores it, as the kernel's default does."""
+    script = tmp_path / "sender.py"
+    script.write_text(SENDER)
+    proc = subprocess.Popen([sys.executable, str(script), "h", "ideal", "deferred"], stdout=subprocess.PIPE,
+                            text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)), start_new_session=True)
+    try:
+        assert proc.stdout.readline() == "ready\n"  # type: ignore[union-attr]
+        os.kill(proc.pid, signal.SIGTSTP)
+        deadline = time.monotonic() + 0.5
+        while time.monotonic() < deadline:
+            assert _state(proc.pid) not in "Tt"
+            time.sleep(0.01)
+    finally:
+        proc.kill()
+        proc.wait(10)
 
 
 def test_a_programs_own_sigtstp_handler_is_kept():

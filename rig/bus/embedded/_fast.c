@@ -70,6 +70,7 @@
 #include <errno.h>
 #include <math.h>
 #include <poll.h>
+#include <pthread.h>
 #include <sched.h>
 #include <signal.h>
 #include <stdint.h>
@@ -163,10 +164,25 @@ static int call_deadline(PyObject *args, PyObject *kwds, const char *name, int r
 static int held = 0;
 static int stop_pending = 0;
 
+/* the stop itself: SIGTSTP again at its default action (so that, as the kernel's default
+ * does, a process group with no parent in its session to continue it is not stopped), then
+ * this handler again once continued */
 static void stop_now(void)
 {
     int saved = errno;
-    kill(getpid(), SIGSTOP); /* as SIGTSTP's default would have: the shell sees the job stop */
+    struct sigaction dfl, mine;
+    memset(&dfl, 0, sizeof dfl);
+    dfl.sa_handler = SIG_DFL;
+    sigemptyset(&dfl.sa_mask);
+    sigset_t tstp, old;
+    sigemptyset(&tstp);
+    sigaddset(&tstp, SIGTSTP);
+    if (sigaction(SIGTSTP, &dfl, &mine) == 0) {
+        pthread_sigmask(SIG_UNBLOCK, &tstp, &old); /* blocked inside its own handler */
+        raise(SIGTSTP);
+        pthread_sigmask(SIG_SETMASK, &old, NULL);
+        sigaction(SIGTSTP, &mine, NULL);
+    }
     errno = saved;
 }
 

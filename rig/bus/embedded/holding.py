@@ -4,9 +4,10 @@ Every send, join and leave, and in ``bitrate`` timing a receiver's sync, holds o
 (``flock`` on the channel's bus file, :mod:`rig.bus.embedded.direct`). Ctrl-Z (SIGTSTP)
 stops a process wherever it is: stopped while it holds that lock, it would stop every
 member of the bus until it is continued. Where SIGTSTP has its default action, the C
-path (``_fast.defer_job_stop``) catches it and stops the process (SIGSTOP, as the default
-would have) once its last bus lock is let go, a few microseconds later; a program with a
-SIGTSTP handler of its own keeps it. SIGSTOP (``kill -STOP``, a debugger) cannot be
+path (``_fast.defer_job_stop``) catches it and, once the process's last bus lock is let
+go (a few microseconds later), raises it again at its default action: the process stops as
+it would have (and, as by the default, not in an orphaned process group), then takes the
+handler back when continued; a program with a SIGTSTP handler of its own keeps it. SIGSTOP (``kill -STOP``, a debugger) cannot be
 caught: such a stop still holds the bus. Without the C module nothing is deferred.
 """
 
