@@ -7,7 +7,9 @@ member of the bus until it is continued. Where SIGTSTP has its default action, t
 path (``_fast.defer_job_stop``) catches it and, once the process's last bus lock is let
 go (a few microseconds later), raises it again at its default action: the process stops as
 it would have (and, as by the default, not in an orphaned process group), then takes the
-handler back when continued; a program with a SIGTSTP handler of its own keeps it. SIGSTOP (``kill -STOP``, a debugger) cannot be
+handler back when continued; a program with a SIGTSTP handler of its own keeps it. A thread
+waiting for the lock counts as holding it (the lock may be granted as the stop comes): its
+process stops once it has had its turn, microseconds unless another holder is itself stopped. SIGSTOP (``kill -STOP``, a debugger) cannot be
 caught: such a stop still holds the bus. Without the C module nothing is deferred.
 """
 
