@@ -254,3 +254,43 @@ def test_cantools_monitor_decodes_with_the_project_dbc(env, tmp_path):
     screen = _under_tmux(env, tmp_path, ["cantools", "monitor", "-i", "hilrig", "-c", "M",
                                          str(DBC)], "M", frame, "HYD_Sensors")
     assert "Position" in screen
+
+
+def _state(pid: int) -> str:
+    with open(f"/proc/{pid}/stat") as f:
+        return f.read().rsplit(")", 1)[1].split()[0]
+
+
+def test_ctrl_z_and_fg_on_can_logger_in_a_shell(env, tmp_path):
+    """A user's Ctrl-Z on can.logger in an interactive shell stops that job alone: the other nodes
+    go on meanwhile, and after `fg` it prints what came while it was stopped (its FIFO kept it)."""
+    if shutil.which("tmux") is None or shutil.which("bash") is None:
+        pytest.skip("no tmux or bash here")
+    tx = EmbeddedBus("Z", linger=1.0)  # bitrate timing, the default: a receiver syncs under the lock
+    rx = EmbeddedBus("Z", linger=1.0)
+    tmux = _Tmux(tmp_path / "tmux.sock", ["bash", "--norc", "--noprofile", "-i"], env)
+    try:
+        tmux.keys(f"{sys.executable} -m can.logger -i hilrig -c Z", "Enter")
+        pid = next(iter(wait_for(lambda: _tools(tx), "can.logger joining the bus", 60.0)))
+
+        def shown(ident: int, text: str) -> bool:
+            tx.send(can.Message(arbitration_id=ident, is_extended_id=False, data=b"\x01"))
+            return text in tmux.screen()
+        wait_for(lambda: shown(0x101, " 101 "), "can.logger printing 0x101", 60.0, poll=0.2)
+        tmux.keys("C-z")
+        wait_for(lambda: "Stopped" in tmux.screen() and _state(pid) in "Tt", "the job stopped", 60.0)
+        while rx.recv(0) is not None:  # what came before the stop
+            pass
+        for k in range(20):  # the bus goes on without it
+            tx.send(can.Message(arbitration_id=0x300 + k, is_extended_id=False, data=b"\x02"))
+            got = rx.recv(5.0)
+            assert got is not None and got.arbitration_id == 0x300 + k
+        assert _state(pid) in "Tt"
+        tmux.keys("fg", "Enter")
+        wait_for(lambda: " 313 " in tmux.screen(), "can.logger printing what came while stopped", 60.0)
+        tmux.keys("C-c")
+        wait_for(lambda: not _tools(tx), "can.logger leaving the bus on Ctrl-C", 60.0)
+    finally:
+        tmux.close()
+        tx.shutdown()
+        rx.shutdown()
