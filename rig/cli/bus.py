@@ -107,6 +107,12 @@ def format_stats(st: dict) -> str:
         lines.append("  overruns  " + "  ".join(
             f"pid {pid}{' (server)' if int(pid) == st.get('server_pid') else ''}: {n}"
             for pid, n in st["rx_overruns_by_pid"].items()))
+    holder = st.get("lock_holder")
+    if holder:  # held across samples 8 ms apart: no send's hold, a member stopped or stuck in one
+        pid = holder["pid"]
+        lines.append(f"  lock      held by pid {pid} ({holder['comm']}), {holder['what']} ({holder['state']}): "
+                     f"every member waits for it" + (f"; continue it (kill -CONT {pid}) or end it"
+                                                      if holder["state"] in "Tt" else ""))
     if st["per_id"]:
         lines.append("  ID          frames")
         lines += [f"  {key:<10} {n:>7}" for key, n in st["per_id"].items()]

@@ -37,7 +37,7 @@ from collections import Counter, deque
 from pathlib import Path
 from typing import Any, Sequence
 
-from rig.bus.embedded import direct, messages, timeline, wire
+from rig.bus.embedded import direct, lockholder, messages, timeline, wire
 from rig.bus.embedded.timeline import TX_QUEUE_LIMIT
 from rig.errors import FrameError, RigError
 
@@ -501,6 +501,9 @@ class BusServer:
                            "protocol_errors": self.errors["protocol_errors"],
                            "rx_overruns": self.errors["rx_overruns"] + overruns},
                 "server_pid": os.getpid(),
+                # node to node, a member stopped inside a send stops the bus: say who
+                "lock_holder": (None if self._port is None
+                                else lockholder.stuck_holder(direct.bus_file(self.channel))),
                 "rx_overruns_by_pid": {str(pid): n for pid, n in sorted(self._overruns.items())
                                        if n},
                 "per_id": dict(sorted(self.per_id.most_common(2000)))}
