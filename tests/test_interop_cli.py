@@ -13,6 +13,7 @@ import fcntl
 import os
 import shutil
 import signal
+import statistics
 import struct
 import subprocess
 import sys
@@ -165,9 +166,12 @@ def test_can_player_replays_a_recording_with_its_timing(env, tmp_path, suffix):
     finally:
         rx.shutdown()
     assert [_key(m) for m in got] == [_key(m) for m in frames]
-    # the player sleeps until each frame is due: it can be late, never early (0.9: the
-    # first frame's own start-up lateness shortens the span at most by that much)
-    assert got[-1].timestamp - got[0].timestamp >= 0.9 * gap * (n - 1)
+    # the player sleeps until each frame is due: paced at the recording's gaps. By the median
+    # interval: a late frame (the first one's start-up, a stall of the loaded machine) lets the
+    # frames due meanwhile go out back to back, which shortened the span by 49 ms in one CI run;
+    # the median holds until a stall swallows half the frames
+    intervals = [b.timestamp - a.timestamp for a, b in zip(got, got[1:])]
+    assert statistics.median(intervals) >= 0.9 * gap, intervals
 
 
 def test_can_bridge_joins_two_hilrig_channels(env):
