@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -153,7 +154,13 @@ def test_bitrate_frames_go_node_to_node(per_frame_path, nodes, relay):
     finally:
         if server is not None:
             server.terminate()
-            assert server.wait(15) == 0
+            try:
+                assert server.wait(15) == 0
+            except subprocess.TimeoutExpired:  # seen once: its stack, to the test's output
+                server.send_signal(signal.SIGUSR1)
+                time.sleep(1.0)
+                server.kill()
+                raise
 
 
 def test_a_full_tx_fifo_makes_send_time_out(nodes):

@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import ctypes
+import faulthandler
 import json
 import os
 import select
@@ -570,6 +571,8 @@ def run_server(server: BusServer, ready_fd: int | None = None) -> None:
         raise SystemExit(0)
 
     signal.signal(signal.SIGTERM, _stop)
+    if hasattr(signal, "SIGUSR1"):  # `kill -USR1 PID`: every thread's stack to its log, and on
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
     _low_timer_slack()
     try:
         if ready_fd is None:
