@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from rig.bus.embedded import ceiling, direct, holding, wire
+from rig.bus.embedded import ceiling, direct, holding, lockholder, wire
 
 from conftest import ROOT, timeout_scale
 
@@ -40,8 +40,7 @@ STOPS = 40
 
 
 def _state(pid: int) -> str:
-    with open(f"/proc/{pid}/stat") as f:
-        return f.read().rsplit(")", 1)[1].split()[0]
+    return lockholder.process(pid)[1]
 
 
 def _wait_state(pid: int, want: bool) -> None:

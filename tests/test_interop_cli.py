@@ -24,7 +24,7 @@ from pathlib import Path
 import can
 import pytest
 
-from rig.bus.embedded import direct
+from rig.bus.embedded import direct, lockholder
 from rig.bus.embedded.client import EmbeddedBus
 from rig.protocol import load_protocol
 
@@ -261,8 +261,7 @@ def test_cantools_monitor_decodes_with_the_project_dbc(env, tmp_path):
 
 
 def _state(pid: int) -> str:
-    with open(f"/proc/{pid}/stat") as f:
-        return f.read().rsplit(")", 1)[1].split()[0]
+    return lockholder.process(pid)[1]
 
 
 def test_ctrl_z_and_fg_on_can_logger_in_a_shell(env, tmp_path):

@@ -214,7 +214,7 @@ class DeviceFirmware:
             self._on_command(bytes(msg.data))
         elif fid == self._nmt_id and not msg.is_extended_id:
             self._on_nmt(bytes(msg.data))
-        elif fid == self._sdo_rx and not msg.is_extended_id:
+        elif self.is_sdo_request(msg):
             self._on_sdo(bytes(msg.data))
         elif fid == SYNC_COB_ID and not msg.is_extended_id:
             self._on_sync(len(msg.data))

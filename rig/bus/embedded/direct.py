@@ -225,7 +225,8 @@ class DirectPort:
     # -- membership ------------------------------------------------------------
     @contextlib.contextmanager
     def _locked(self) -> Iterator[None]:
-        """Hold the bus file's lock (membership changes) at the ceiling (rig.bus.embedded.ceiling);
+        """Hold the bus file's lock (a send, a membership change) at the ceiling
+        (rig.bus.embedded.ceiling), counted for a terminal stop (rig.bus.embedded.holding);
         it sleeps while another holds it."""
         with ceiling.boosted(), holding.locked(self._busfd, self.fast):
             yield
@@ -370,7 +371,7 @@ class DirectPort:
         ``receive_own_messages``), in its place in the order.  ``timeout`` is
         python-can's; unused: a send never waits for a reader.
         """
-        with ceiling.boosted(), holding.locked(self._busfd, self.fast):
+        with self._locked():
             if _GEN.unpack_from(self._map, 8)[0] != self._generation:
                 self._refresh()
             if self._server_died:

@@ -58,13 +58,11 @@ def stuck_holder(path: Path, read: Callable[[], str] = _proc_locks,
     except OSError:
         return None
     pid = holder_in(read(), st.st_dev, st.st_ino)
+    if pid is None:
+        return None
     for _ in range(SAMPLES - 1):
-        if pid is None:
-            return None
         sleep(SAMPLE_GAP_S)
         if holder_in(read(), st.st_dev, st.st_ino) != pid:
             return None
-    if pid is None:
-        return None
     comm, state = process(pid)
     return {"pid": pid, "comm": comm, "state": state, "what": STATES.get(state, state)}
