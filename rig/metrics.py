@@ -156,6 +156,19 @@ class StatsRing:
         self._buf[self._n % len(self._buf)] = value_ns
         self._n += 1
 
+    def extend(self, values_ns: np.ndarray) -> None:
+        """Add samples in order (the ring keeps the last ``capacity`` of all it was given)."""
+        total = len(values_ns)
+        if not total:
+            return
+        cap = len(self._buf)
+        keep = values_ns[-cap:]
+        at = (self._n + total - len(keep)) % cap
+        first = min(len(keep), cap - at)
+        self._buf[at:at + first] = keep[:first]
+        self._buf[:len(keep) - first] = keep[first:]
+        self._n += total
+
     def __len__(self) -> int:
         return self._n
 

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from rig.realtime import clock as clock_mod
 from rig.realtime.clock import TickClock
@@ -162,6 +165,17 @@ def test_stats_ring_is_bounded(capacity: int, n: int) -> None:
     values = sorted(ring.values_us().tolist())
     assert len(values) == min(n, capacity)
     assert values == [float(i) for i in range(n - min(n, capacity), n)]  # the newest kept
+
+
+@given(st.integers(1, 9), st.lists(st.lists(st.integers(0, 10**9), max_size=20), max_size=6))
+def test_stats_ring_extend_keeps_what_adding_one_by_one_keeps(capacity, batches) -> None:
+    one, many = StatsRing(capacity), StatsRing(capacity)
+    for batch in batches:
+        for v in batch:
+            one.add(v)
+        many.extend(np.array(batch, dtype=np.int64))
+        assert len(one) == len(many)
+        assert sorted(one.values_ns().tolist()) == sorted(many.values_ns().tolist())
 
 
 @pytest.mark.parametrize("delay_ns,advance_ns", [(30_000, 30_000), (0, 0),

@@ -135,6 +135,29 @@ def test_passive_timing_from_bus_timestamps(period_ns, rt_ns):
     assert bus["frames"] == 200
 
 
+@pytest.mark.parametrize("every", [1, 7, 250, None])
+def test_a_runs_timing_does_not_depend_on_its_windows(every):
+    """Each frame is counted once, in its window; the run is its windows folded: the same rows
+    whether windows closed after every frame, now and then, or never."""
+    def rows(every):
+        timing = PassiveTiming({0x181: "hydraulic", 0x182: "gyro"}, {0x201: "hydraulic", 0x202: "gyro"},
+                               e2e_check=lambda fid, data: (data[0] != 0xEE, data[0] == 0xEE))
+        t = 10**18
+        for k in range(1_000):
+            t += 1_000_000 + (k * 7919) % 50_000
+            for fid, rt in ((0x181, 0), (0x201, 180_000 + k % 13 * 1000), (0x182, 5), (0x202, 400_000),
+                            (0x701, 410_000)):
+                timing.observe(t + rt, fid, bytes([0xEE if k % 97 == 0 else k % 200]) * 4, dlc=4)
+                if every and k % every == 0:
+                    timing.window(t + rt)
+        return timing.run(t + 500_000)
+    assert rows(every) == rows(None)
+    got = {r["device"]: r for r in rows(every)}
+    assert got[""]["frames"] == 5_000 and got["hydraulic"]["sensor_frames"] == 1_000
+    assert got["gyro"]["e2e_errors"] == 2 * 11  # sensor and command frames of every 97th tick
+    assert got["hydraulic"]["round_trip_max_us"] == pytest.approx(192.0)
+
+
 KILL_SCRIPT = r"""
 import os, sys, threading, time
 sys.path.insert(0, sys.argv[2])

@@ -71,8 +71,37 @@ class _Device:
         return out
 
 
+class _Acc:
+    """What a window (or a run) counted: bus-wide, and per device."""
+
+    __slots__ = ("frames", "bits", "bits_worst", "devices")
+
+    def __init__(self, devices: list[str]) -> None:
+        self.frames = 0
+        self.bits = 0.0
+        self.bits_worst = 0.0
+        self.devices = {d: _Device() for d in devices}
+
+    def fold(self, other: "_Acc") -> None:
+        """Add ``other``'s counts and samples (a window closed into the run)."""
+        self.frames += other.frames
+        self.bits += other.bits
+        self.bits_worst += other.bits_worst
+        for name, d in self.devices.items():
+            o = other.devices[name]
+            d.sensor_frames += o.sensor_frames
+            d.command_frames += o.command_frames
+            d.e2e_errors += o.e2e_errors
+            d.lost_frames += o.lost_frames
+            d.periods.extend(o.periods.values_ns())
+            d.round_trips.extend(o.round_trips.values_ns())
+
+
 class PassiveTiming:
-    """Accumulates statistics per window and per run.
+    """Accumulates statistics per window, and per run as the sum of its windows.
+
+    Each frame is counted once, in the window open (a run's figures are its closed windows folded
+    together, and the open one): half the per-frame work of counting it twice.
 
     Args:
         sensor_ids: sensor frame ID -> device.
@@ -89,17 +118,15 @@ class PassiveTiming:
         self.bitrate = float(bitrate)
         self.data_ratio = float(bitrate) / float(data_bitrate or bitrate)
         self.e2e_check = e2e_check
-        devices = sorted(set(self.sensor_ids.values()) | set(self.command_ids.values()))
-        self._window = self._fresh(devices)
-        self._run = self._fresh(devices)
+        self._devices = sorted(set(self.sensor_ids.values()) | set(self.command_ids.values()))
+        self._window = _Acc(self._devices)
+        self._run = _Acc(self._devices)
+        # frame ID -> (is a sensor frame, device): one lookup per frame
+        self._roles = {**{i: (False, d) for i, d in self.command_ids.items()},
+                       **{i: (True, d) for i, d in self.sensor_ids.items()}}
         self.window_start_ns: int | None = None
         self.run_start_ns: int | None = None
         self.last_ns: int | None = None
-
-    @staticmethod
-    def _fresh(devices: list[str]) -> dict[str, Any]:
-        return {"frames": 0, "bits": 0.0, "bits_worst": 0.0,
-                "devices": {d: _Device() for d in devices}}
 
     def observe(self, t_ns: int, frame_id: int, data: bytes, *, dlc: int, extended: bool = False,
                 remote: bool = False, fd: bool = False, brs: bool = False) -> None:
@@ -110,62 +137,62 @@ class PassiveTiming:
         bits, worst = frame_bit_bounds(len(data) if not remote else dlc, extended, remote, fd, brs)
         if brs:  # data-phase bits take less time: count them at the nominal rate
             bits, worst = bits * self.data_ratio, worst * self.data_ratio
-        sensor_dev = self.sensor_ids.get(frame_id)
-        command_dev = self.command_ids.get(frame_id)
-        e2e = None
-        if self.e2e_check is not None and (sensor_dev or command_dev):
-            e2e = self.e2e_check(frame_id, data)
-        for acc in (self._window, self._run):
-            acc["frames"] += 1
-            acc["bits"] += bits
-            acc["bits_worst"] += worst
-            if sensor_dev is not None:
-                d = acc["devices"][sensor_dev]
-                d.sensor_frames += 1
-                if d.last_sensor_ns is not None:
-                    d.periods.add(t_ns - d.last_sensor_ns)
-                d.last_sensor_ns = t_ns
-                d.awaiting_command = True
-            elif command_dev is not None:
-                d = acc["devices"][command_dev]
-                d.command_frames += 1
-                if d.awaiting_command and d.last_sensor_ns is not None:
-                    d.round_trips.add(t_ns - d.last_sensor_ns)
-                d.awaiting_command = False
-            else:
-                continue
-            if e2e is not None:
-                ok, lost = e2e
-                d.e2e_errors += 0 if ok else 1
-                d.lost_frames += lost
+        acc = self._window
+        acc.frames += 1
+        acc.bits += bits
+        acc.bits_worst += worst
+        role = self._roles.get(frame_id)
+        if role is None:
+            return
+        sensor, name = role
+        d = acc.devices[name]
+        if sensor:
+            d.sensor_frames += 1
+            if d.last_sensor_ns is not None:
+                d.periods.add(t_ns - d.last_sensor_ns)
+            d.last_sensor_ns = t_ns
+            d.awaiting_command = True
+        else:
+            d.command_frames += 1
+            if d.awaiting_command and d.last_sensor_ns is not None:
+                d.round_trips.add(t_ns - d.last_sensor_ns)
+            d.awaiting_command = False
+        if self.e2e_check is not None:
+            ok, lost = self.e2e_check(frame_id, data)
+            d.e2e_errors += 0 if ok else 1
+            d.lost_frames += lost
 
-    def _rows(self, acc: Mapping[str, Any], scope: str, start: int | None,
+    def _rows(self, acc: _Acc, scope: str, start: int | None,
               end: int) -> list[dict[str, Any]]:
         start = end if start is None else start
         span = max(end - start, 1) / 1e9
         bus = {"scope": scope, "source": "recorder", "device": "", "window_start_ns": start,
-               "window_end_ns": end, "frames": acc["frames"],
-               "bus_load": acc["bits"] / self.bitrate / span,
-               "bus_load_worst": acc["bits_worst"] / self.bitrate / span}
+               "window_end_ns": end, "frames": acc.frames,
+               "bus_load": acc.bits / self.bitrate / span,
+               "bus_load_worst": acc.bits_worst / self.bitrate / span}
         rows = [bus]
-        for name, dev in acc["devices"].items():
+        for name, dev in acc.devices.items():
             rows.append({"scope": scope, "source": "recorder", "device": name,
                          "window_start_ns": start, "window_end_ns": end, **dev.stats()})
         return rows
 
     def window(self, end_ns: int) -> list[dict[str, Any]]:
-        """Rows of the window ending at ``end_ns`` (one bus-wide, one per device); resets it."""
-        rows = self._rows(self._window, "window", self.window_start_ns, end_ns)
-        carry = {n: (d.last_sensor_ns, d.awaiting_command)
-                 for n, d in self._window["devices"].items()}
-        self._window = self._fresh(list(carry))
-        for n, (last, awaiting) in carry.items():  # a round trip may span two windows
-            self._window["devices"][n].last_sensor_ns = last
-            self._window["devices"][n].awaiting_command = awaiting
+        """Rows of the window ending at ``end_ns`` (one bus-wide, one per device); folds it into
+        the run and opens the next."""
+        closed = self._window
+        rows = self._rows(closed, "window", self.window_start_ns, end_ns)
+        self._run.fold(closed)
+        self._window = _Acc(self._devices)
+        for name, d in closed.devices.items():  # a round trip may span two windows
+            self._window.devices[name].last_sensor_ns = d.last_sensor_ns
+            self._window.devices[name].awaiting_command = d.awaiting_command
         self.window_start_ns = end_ns
         return rows
 
     def run(self, end_ns: int | None = None) -> list[dict[str, Any]]:
-        """Rows of the whole run so far."""
+        """Rows of the whole run so far (the closed windows and the open one)."""
         end = end_ns if end_ns is not None else (self.last_ns or 0)
-        return self._rows(self._run, "run", self.run_start_ns, end)
+        acc = _Acc(self._devices)
+        acc.fold(self._run)
+        acc.fold(self._window)
+        return self._rows(acc, "run", self.run_start_ns, end)

@@ -19,6 +19,7 @@ import can
 
 from rig.errors import FrameError, RecordingError
 from rig.recording.mcapfile import ChunkedWriter
+from rig.recording.pbwire import RawFrames, SignalValues
 from rig.recording.reader import seconds_to_ns
 from rig.recording.schemas import TIMING_FIELDS, rig_schemas
 from rig.recording.signals import SignalDecoders
@@ -95,13 +96,14 @@ class McapRecorder:
                                          compression=self.compression.value)
         w.start(profile=PROFILE, library="hilrig")
         fixed = rig_schemas()
-        self._frame_cls = fixed["CanFrame"].cls
+        self._raw_frames = RawFrames(fixed["CanFrame"].cls)
         self._raw = self._channel(RAW_TOPIC, fixed["CanFrame"])
         self._events = self._channel(EVENTS_TOPIC, fixed["RigEvent"])
         self._timing = self._channel(TIMING_TOPIC, fixed["TimingStats"])
         for entry in self.decoders.entries() if self.decoders else ():
             channel = self._channel(entry.topic, entry.schema, entry.channel_metadata())
-            self._decoded[entry.frame_id] = (channel, entry, entry.schema.cls)
+            self._decoded[entry.frame_id] = (channel, entry, SignalValues(
+                entry.schema.cls, entry.schema.fields, entry.signals))
         self._attach_dbcs()
         if self.metadata:
             w.add_metadata(PROFILE, {str(k): str(v) for k, v in self.metadata.items()})
@@ -163,26 +165,18 @@ class McapRecorder:
         t = seconds_to_ns(msg.timestamp) if timestamp_ns is None else timestamp_ns
         self.last_timestamp_ns = t
         data = bytes(msg.data)
-        raw = self._frame_cls(
-            timestamp_ns=t, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
-            is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame,
-            is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch,
-            error_state_indicator=msg.error_state_indicator, dlc=msg.dlc, data=data,
-            channel="" if msg.channel is None else str(msg.channel), is_rx=msg.is_rx)
-        w.add_message(self._raw, t, raw.SerializeToString(), self.frames)
+        w.add_message(self._raw, t, self._raw_frames.encode(t, msg, data), self.frames)
         self.frames += 1
         decoded = False
         target = self._decoded.get(msg.arbitration_id)
         if target is not None and not (msg.is_error_frame or msg.is_remote_frame):
-            channel, entry, cls = target
+            channel, entry, values = target
             try:
-                values = entry.codec.decode(data)
+                message = values.encode(entry.codec.decode(data))
             except (FrameError, ValueError, KeyError, IndexError):
                 self.decode_errors += 1  # bad DLC, bad value: the raw frame is kept
             else:
-                fields = {f: float(values[s]) for f, s in zip(entry.schema.fields, entry.signals)
-                          if s in values}
-                w.add_message(channel, t, cls(**fields).SerializeToString(), self.decoded)
+                w.add_message(channel, t, message, self.decoded)
                 self.decoded += 1
                 decoded = True
         self.flush_if_due()
