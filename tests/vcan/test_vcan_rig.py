@@ -200,7 +200,12 @@ def test_the_recording_replays_through_the_controller_bit_identically(runs, devi
     assert run.recording.is_file()
     proc = subprocess.run(_rig("replay", str(run.recording), "--through-controller"),
                           capture_output=True, text=True, timeout=_limit(60))
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    # on a difference, what the live controller did with the sensor frames (which of them a replay
+    # cannot know: lost at its socket, taken as stale), for the next run in the guest to tell
+    live = ((run.report.get("reports") or {}).get("controller") or {})
+    counters = {k: v for k, v in (live.get("counters") or {}).items() if k.startswith("sensor") or k == "bad_frames"}
+    assert proc.returncode == 0, (proc.stdout + proc.stderr + f"\nlive controller: {counters}, "
+                                  f"{len(live.get('skipped_timestamps') or ())} skip timestamps")
     assert "bit-identical to the recording" in proc.stdout
     answered = int(re.search(r"sensor frames answered: (\d+)", proc.stdout).group(1))
     assert answered > 0
