@@ -92,3 +92,13 @@ def test_a_signal_value_that_is_no_number_fails_as_before():
     with pytest.raises(ValueError):
         enc.encode(dict.fromkeys(SIGNALS, "not a number"))
     assert math.isclose(SCHEMA.cls.FromString(enc.encode(dict.fromkeys(SIGNALS, "1.5"))).Velocity, 1.5)
+
+
+def test_a_raw_frame_schema_in_another_order_is_refused(monkeypatch):
+    from rig.recording.schemas import RAW_FRAME
+    moved = RAW_FRAME[:9] + (RAW_FRAME[10], RAW_FRAME[9]) + RAW_FRAME[11:]  # channel before data
+    monkeypatch.setattr(pbwire, "RAW_FRAME", moved)
+    with pytest.raises(RuntimeError, match="not in the order"):
+        pbwire._raw_layout()
+    monkeypatch.setattr(pbwire, "RAW_FRAME", RAW_FRAME)
+    assert pbwire._raw_layout() == (b"\x08", b"\x52")

@@ -1,8 +1,8 @@
 """The recorder's two messages per frame, encoded without building a protobuf object.
 
 Every frame is written raw (``hilrig.CanFrame``) and, when its ID is known, decoded (one
-``double`` per signal). Building the message objects and serializing them was about a third of
-the recorder's own work per frame. Here what is the same for every frame of a kind is serialized
+``double`` per signal). Building the message objects and serializing them was about a quarter of
+the recorder's own work per frame (3.2 of ~14 us here). Here what is the same for every frame of a kind is serialized
 once, by protobuf itself, and kept: a frame's ID, flags and DLC; its channel; a message's field
 tags. Per frame only the timestamp, the data and the signal values are encoded.
 
@@ -22,13 +22,16 @@ from typing import Any, Mapping, Sequence
 
 import can
 
+from rig.recording.schemas import RAW_FRAME
+
 CACHE_MAX = 4096  # kinds of frame kept; a bus of ever new IDs empties it instead of growing it
-_TIMESTAMP_TAG = b"\x08"  # field 1, varint
-_DATA_TAG = b"\x52"  # field 10, length-delimited
 _LOW = 35  # a timestamp's low 35 bits are its varint's first 5 bytes; the rest changes every 34 s
 _LOW_MASK = (1 << _LOW) - 1
 _CONTINUED = 0x8080808080
-_DATA_PREFIX = tuple(_DATA_TAG + bytes((n,)) for n in range(128))  # tag and length, to 127 bytes
+# the raw frame's fields serialized once per kind of frame, and once per channel
+_KIND_FIELDS = ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "is_fd",
+                "bitrate_switch", "error_state_indicator", "dlc")
+_CHANNEL_FIELDS = ("channel", "is_rx")
 
 
 def varint(value: int) -> bytes:
@@ -43,20 +46,36 @@ def varint(value: int) -> bytes:
     return bytes(out)
 
 
+def _raw_layout() -> tuple[bytes, bytes]:
+    """The timestamp's and the data's tags, from the schema; the encoder's order checked there
+    (timestamp first, then the fields kept per kind, the data, the fields kept per channel)."""
+    number = {name: n for n, (name, _type) in enumerate(RAW_FRAME, start=1)}
+    kind = [number[f] for f in _KIND_FIELDS]
+    channel = [number[f] for f in _CHANNEL_FIELDS]
+    if not (number["timestamp_ns"] < min(kind) and max(kind) < number["data"] < min(channel)
+            and len(number) == len(kind) + len(channel) + 2):
+        raise RuntimeError("hilrig.CanFrame's fields are not in the order RawFrames writes them")
+    return varint(number["timestamp_ns"] << 3), varint(number["data"] << 3 | 2)  # varint, bytes
+
+
+_TIMESTAMP_TAG, _DATA_TAG = _raw_layout()
+_DATA_PREFIX = tuple(_DATA_TAG + bytes((n,)) for n in range(128))  # tag and length, to 127 bytes
+
+
 class RawFrames:
     """``hilrig.CanFrame`` bytes of a ``can.Message``; ``cls`` is its protobuf message class."""
 
     def __init__(self, cls: Any) -> None:
         self._cls = cls
-        # (ID, flags, DLC, channel, is_rx) -> (fields 2-9, fields 11-12)
+        # (_KIND_FIELDS, _CHANNEL_FIELDS) -> their serialized fields
         self._kinds: dict[tuple, tuple[bytes, bytes]] = {}
         self._high: int | None = None  # timestamp >> _LOW, and its varint: the timestamp's
         self._high_bytes = b""         # last bytes, the same for 34 s
 
     def encode(self, timestamp_ns: int, msg: can.Message, data: bytes) -> bytes:
         key = (msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame,
-               msg.is_fd, msg.bitrate_switch, msg.error_state_indicator, msg.dlc, msg.channel,
-               msg.is_rx)
+               msg.is_fd, msg.bitrate_switch, msg.error_state_indicator, msg.dlc,  # _KIND_FIELDS
+               msg.channel, msg.is_rx)  # _CHANNEL_FIELDS
         try:
             head, tail = self._kinds[key]
         except KeyError:
@@ -83,12 +102,10 @@ class RawFrames:
         return b"".join((stamp, head, body, tail))
 
     def _fields(self, key: tuple) -> tuple[bytes, bytes]:
-        aid, ext, rtr, err, fd, brs, esi, dlc, channel, rx = key
-        head = self._cls(arbitration_id=aid, is_extended_id=ext, is_remote_frame=rtr,
-                         is_error_frame=err, is_fd=fd, bitrate_switch=brs,
-                         error_state_indicator=esi, dlc=dlc).SerializeToString()
-        tail = self._cls(channel="" if channel is None else str(channel),
-                         is_rx=rx).SerializeToString()
+        n = len(_KIND_FIELDS)
+        head = self._cls(**dict(zip(_KIND_FIELDS, key[:n]))).SerializeToString()
+        channel, rx = key[n:]
+        tail = self._cls(channel="" if channel is None else str(channel), is_rx=rx).SerializeToString()
         return head, tail
 
     def _kind(self, key: tuple) -> tuple[bytes, bytes]:
