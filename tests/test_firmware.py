@@ -218,3 +218,35 @@ def test_controller_believes_only_intact_status_frames(device):
     believed = dict(node.device_state)
     node.on_message(can.Message(arbitration_id=good.arbitration_id, data=bytes(corrupt), is_extended_id=False))
     assert node.device_state == believed and node.counters.status_e2e_errors == 1
+
+
+def _sensor_frames(device: str, n: int) -> list[can.Message]:
+    fw, _, _ = started(device)
+    sid = fw.proto.sensors.frame_id
+    return [f for _ in range(n) for f in fw.tick() if f.arbitration_id == sid]
+
+
+@pytest.mark.parametrize("late_receiver", [False, True])
+def test_a_loss_is_told_from_a_late_frame_by_the_bus_times_not_the_receivers(late_receiver):
+    """Eight sensor frames lost on the bus, then the next: 9 ms of bus time since the last one
+    taken, so a loss, not a late frame, however soon after it a receiver behind the bus takes it
+    (``now``); lockstep and the replay of a recording, which have only the bus times, decide so."""
+    from rig.nodes.controller import ControllerNode
+    frames = _sensor_frames("hydraulic", 20)
+    node = ControllerNode("hydraulic", registry.make_controller("hydraulic"))
+    t0 = 1.8e9  # epoch seconds, as the buses stamp
+    for k in range(5):
+        frame = can.Message(arbitration_id=frames[k].arbitration_id, data=frames[k].data,
+                            is_extended_id=False, timestamp=t0 + k * 1e-3)
+        assert node.on_message(frame, now=100.0 + k * 1e-3)
+    after = frames[4 + 9]  # frames 5..12 never came
+    now = 100.0 + 4e-3 + (1e-4 if late_receiver else 9e-3)
+    answered = node.on_message(can.Message(arbitration_id=after.arbitration_id, data=after.data,
+                                           is_extended_id=False, timestamp=t0 + 13e-3), now=now)
+    assert answered and node.counters.sensor_stale == 0 and node.counters.sensor_lost == 8
+    # one of the eight, come now: late on the bus, whenever it is taken
+    old = frames[8]
+    assert node.on_message(can.Message(arbitration_id=old.arbitration_id, data=old.data,
+                                       is_extended_id=False, timestamp=t0 + 13.2e-3),
+                           now=now + 1e-4) == []
+    assert node.counters.sensor_stale == 1

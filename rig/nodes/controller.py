@@ -104,7 +104,7 @@ class ControllerNode:
         self._sensors_id = self.proto.sensors.frame_id
         self._decode_sensors = self.proto.sensors.decode
         self._cmd_seq = 0
-        self._last_good: tuple[float, bytes] | None = None  # (time, data) of the last new sensor frame
+        self._last_good: tuple[float, bytes] | None = None  # (bus time, data) of the last new sensor frame
         self.k = -1
         self.last_command: dict[str, float] | None = None
         self.device_state: dict[str, float] = {}
@@ -227,7 +227,10 @@ class ControllerNode:
         """Take one frame; return the frames to send in answer (never raises for a bad frame).
 
         ``now`` is the receiver's time in the base :meth:`poll` uses (default: the
-        frame's timestamp, as in lockstep).  ``answer=False`` takes a sensor frame
+        frame's timestamp, as in lockstep).  Whether a sensor frame after a counter jump is a late
+        one is told by the frames' own timestamps (``now`` for a frame without one): the time
+        between them on the bus, as lockstep and a replay of the recording see it, not when a
+        receiver that fell behind took them.  ``answer=False`` takes a sensor frame
         without answering it (a newer one is queued, or it is too old): its E2E
         counter and tick still count, the law does not step, and it is counted as
         skipped.
@@ -237,7 +240,7 @@ class ControllerNode:
             return []
         fid = msg.arbitration_id
         if fid == self._sensors_id:
-            return self._on_sensors(bytes(msg.data), now, answer)
+            return self._on_sensors(bytes(msg.data), now, msg.timestamp or now, answer)
         if fid == self._sdo_rx:
             return self._on_sdo_response(bytes(msg.data), now)
         if fid == SYNC_COB_ID:
@@ -315,7 +318,8 @@ class ControllerNode:
     def device_faults(self) -> set[FaultCode]:
         return faults_from_bits(int(self.device_state.get("FaultBits", 0)))
 
-    def _on_sensors(self, data: bytes, now: float, answer: bool = True) -> list[can.Message]:
+    def _on_sensors(self, data: bytes, now: float, stamp: float,
+                    answer: bool = True) -> list[can.Message]:
         try:
             result = self._rx.check(self._sensors_id, data)
         except FrameError:
@@ -334,12 +338,12 @@ class ControllerNode:
             self.counters.bad_frames += 1
             return self._hold() if answer else []
         if status is _WRONG_SEQUENCE and self._last_good is not None \
-                and is_stale(result.lost, (now - self._last_good[0]) / TICK_S):
+                and is_stale(result.lost, (stamp - self._last_good[0]) / TICK_S):
             self.counters.sensor_stale += 1
             self._rx.reset(self._sensors_id)  # back to the newest frame's counter
             self._rx.check(self._sensors_id, self._last_good[1])
             return []  # old data: its tick was answered (or missed) already
-        self._last_good = (now, data)
+        self._last_good = (stamp, data)
         if self.k < 0 or status is _INITIAL:
             self.k = 0
             self.controller.reset()
