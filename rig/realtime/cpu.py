@@ -4,19 +4,19 @@ from __future__ import annotations
 
 import os
 import time
-from pathlib import Path
 from typing import Iterable
+
+from rig import procfs
 
 _CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
 def cpu_seconds(pid: int) -> float | None:
     """User + system CPU seconds of a process from /proc/<pid>/stat (None once it is gone)."""
-    try:
-        text = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
+    got = procfs.stat(pid)
+    if got is None:
         return None
-    fields = text[text.rindex(")") + 2:].split()  # after "pid (comm) "
+    fields = got[1]  # from the state on: utime and stime are the 12th and 13th
     return (int(fields[11]) + int(fields[12])) / _CLK_TCK
 
 

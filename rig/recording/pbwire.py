@@ -1,10 +1,10 @@
 """The recorder's two messages per frame, encoded without building a protobuf object.
 
 Every frame is written raw (``hilrig.CanFrame``) and, when its ID is known, decoded (one
-``double`` per signal). Building the message objects and serializing them was about a quarter of
-the recorder's own work per frame (3.2 of ~14 us here). Here what is the same for every frame of a kind is serialized
-once, by protobuf itself, and kept: a frame's ID, flags and DLC; its channel; a message's field
-tags. Per frame only the timestamp, the data and the signal values are encoded.
+``double`` per signal). A protobuf object per message, built and serialized, costs about a quarter
+of the recorder's work per frame (3.2 of ~14 us here), so what is the same for every frame of a
+kind is serialized once, by protobuf itself, and kept: a frame's ID, flags and DLC; its channel; a
+message's field tags. Per frame only the timestamp, the data and the signal values are encoded.
 
 - :class:`RawFrames` gives the bytes ``CanFrame(...).SerializeToString()`` gives (proto3: fields
   in number order, a field at its default left out).
@@ -85,7 +85,7 @@ class RawFrames:
         n = len(data)
         body = (_DATA_PREFIX[n] if n < len(_DATA_PREFIX) else _DATA_TAG + varint(n)) + data if n else b""
         # field 1, the timestamp: its low 35 bits spread into 7-bit groups in one go, the high
-        # ones' varint kept (a varint byte by byte took half the encoding's time)
+        # ones' varint kept (a varint built byte by byte is half the encoding's time)
         t = timestamp_ns
         high = t >> _LOW
         if high != self._high:

@@ -100,8 +100,8 @@ class _Acc:
 class PassiveTiming:
     """Accumulates statistics per window, and per run as the sum of its windows.
 
-    Each frame is counted once, in the window open (a run's figures are its closed windows folded
-    together, and the open one): half the per-frame work of counting it twice.
+    Each frame is counted once, in the window open; a run's figures are its closed windows folded
+    together, and the open one (the recorder's per-frame work is one count, not two).
 
     Args:
         sensor_ids: sensor frame ID -> device.

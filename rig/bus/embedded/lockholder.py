@@ -14,6 +14,8 @@ import time
 from pathlib import Path
 from typing import Callable
 
+from rig import procfs
+
 SAMPLES = 5
 SAMPLE_GAP_S = 0.002  # five samples over 8 ms: a send's hold is microseconds
 STATES = {"R": "running", "S": "sleeping", "D": "in an uninterruptible wait", "T": "stopped",
@@ -39,13 +41,11 @@ def _proc_locks() -> str:
 
 def process(pid: int) -> tuple[str, str]:
     """``(command name, state letter)`` of ``pid`` from ``/proc/PID/stat`` ("?" where unknown)."""
-    try:
-        raw = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
+    got = procfs.stat(pid)
+    if got is None:
         return "?", "?"
-    comm = raw[raw.find("(") + 1:raw.rfind(")")]
-    rest = raw[raw.rfind(")") + 1:].split()
-    return comm, rest[0] if rest else "?"
+    comm, fields = got
+    return comm, fields[0] if fields else "?"
 
 
 def stuck_holder(path: Path, read: Callable[[], str] = _proc_locks,
