@@ -75,3 +75,56 @@ def test_cli_refuses_a_negative_cpu_latency(command: list[str], tmp_path, capsys
     assert "error: --cpu-latency must be >= 0 us, got -5" in capsys.readouterr().err
     from rig.bus.embedded import wire
     assert not wire.socket_path("rt-neg").exists()  # refused before any bus was opened
+
+
+_ARRAY_VMA = """
+import sys
+import numpy as np
+from rig.realtime.sched import apply_realtime
+if sys.argv[1] == "realtime":
+    print(apply_realtime(priority=None, freeze_gc=False).summary())
+a = np.ones(1 << 22)  # 32 MB: numpy asks for huge pages for it (madvise)
+start = a.ctypes.data + a.nbytes // 2  # numpy advises the aligned part: the VMA splits at its start
+lines = open("/proc/self/smaps").read().splitlines()
+for i, line in enumerate(lines):
+    lo, _, hi = line.split(" ", 1)[0].partition("-")
+    if hi and all(c in "0123456789abcdef" for c in lo + hi) and int(lo, 16) <= start < int(hi, 16):
+        rest = lines[i + 1:]
+        print(next(x for x in rest if x.startswith("THPeligible:")))
+        break
+"""
+
+
+def _thp_eligible(mode: str) -> tuple[str, str]:
+    import subprocess
+    import sys
+    proc = subprocess.run([sys.executable, "-c", _ARRAY_VMA, mode], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    return lines[0] if mode == "realtime" else "", lines[-1]
+
+
+def _thp_mode() -> str:
+    try:
+        text = open("/sys/kernel/mm/transparent_hugepage/enabled").read()
+    except OSError:
+        return "absent"
+    return text.split("[", 1)[1].split("]", 1)[0]
+
+
+@pytest.mark.skipif(_thp_mode() in ("absent", "never"), reason="no transparent huge pages on this kernel")
+def test_a_realtime_process_gives_khugepaged_nothing_to_collapse() -> None:
+    """A locked real-time process asks for no transparent huge pages: khugepaged, collapsing its
+    pages, would hold a page-table lock a loop woken on that CPU waits out (0.3-1 ms here).
+
+    In a process of its own: apply_realtime locks the memory of the process it runs in."""
+    summary, eligible = _thp_eligible("realtime")
+    assert "no transparent huge pages" in summary
+    assert eligible.split() == ["THPeligible:", "0"]
+
+
+@pytest.mark.skipif(_thp_mode() in ("absent", "never"), reason="no transparent huge pages on this kernel")
+def test_without_the_realtime_settings_numpys_big_array_is_a_huge_page_candidate() -> None:
+    """The must-fail twin: the same array in a process that did not ask is eligible."""
+    assert _thp_eligible("plain")[1].split() == ["THPeligible:", "1"]

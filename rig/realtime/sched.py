@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 _PR_SET_TIMERSLACK = 29
+_PR_SET_THP_DISABLE, _PR_GET_THP_DISABLE = 41, 42
 PM_QOS_DEVICE = "/dev/cpu_dma_latency"
 
 
@@ -38,6 +39,7 @@ class RealtimeReport:
     gc_frozen: bool = False
     timer_slack_ns: int | None = None
     cpu_latency_us: int | None = None
+    huge_pages_off: bool = False
     notes: list[str] = field(default_factory=list)
     _pm_qos_fd: int = field(default=-1, repr=False, compare=False)
 
@@ -50,6 +52,8 @@ class RealtimeReport:
             parts.append(f"timer slack {self.timer_slack_ns} ns")
         if self.cpu_latency_us is not None:
             parts.append(f"CPU latency target {self.cpu_latency_us} us")
+        if self.huge_pages_off:
+            parts.append("no transparent huge pages")
         text = ", ".join(parts)
         return text + (f" ({'; '.join(self.notes)})" if self.notes else "")
 
@@ -104,6 +108,12 @@ def apply_realtime(priority: int | None = 50, cpus: tuple[int, ...] | None = Non
         except (OSError, AttributeError) as exc:
             report.notes.append(f"CPU affinity not permitted: {exc}")
     if lock_memory and libc is not None:
+        # khugepaged collapsing this process's pages (numpy asks for huge pages for its big
+        # arrays) holds a page-table lock for 0.3-1 ms on whichever CPU it runs: a SCHED_FIFO
+        # loop woken there waits it out (kernel traces in docs/benchmarks.md); a locked,
+        # preallocated process gains nothing from huge pages anyway
+        if hasattr(libc, "prctl") and libc.prctl(_PR_SET_THP_DISABLE, 1, 0, 0, 0) == 0:
+            report.huge_pages_off = True
         if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
             report.memory_locked = True
         else:
