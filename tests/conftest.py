@@ -82,13 +82,34 @@ def pytest_xdist_make_scheduler(config: pytest.Config, log: object) -> object | 
     return FirstUnitsFirst(config, log)
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    if not hasattr(config, "workerinput") and sys.dont_write_bytecode:  # once, before any worker
+        _compile_the_packages()
+
+
+def _compile_the_packages() -> None:
+    """The rig's bytecode in its packages' ``__pycache__`` (gitignored), before the suite starts
+    its processes.
+
+    With bytecode writing off (``PYTHONDONTWRITEBYTECODE``) every process compiles each module it
+    imports from source again, and the suite starts several hundred ``rig`` processes: 15-20 % of
+    a ``rig run``'s start-up CPU (py-spy; about 0.45 s of CPU a run, docs/testing.md).  What
+    Python would have written on a first import, written once here and read by every process.
+    """
+    import compileall
+    for name in ("rig", "firmware_sim", "controllers"):
+        compileall.compile_dir(ROOT / name, quiet=1)
+
+
 def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
-    """``-n auto``: a worker per core and one more.
+    """``-n auto``: a worker per core and two more.
 
     The real-time tests spend most of their wall time waiting on the clock (their processes, at
-    SCHED_FIFO, run above the workers): with a worker per core only, a core idles meanwhile.
+    SCHED_FIFO, run above the workers): with a worker per core and one more the suite kept 1.62 of
+    this machine's 2 cores busy (531 s of CPU in 327 s), with two more 1.80 (535 s in 297 s;
+    docs/testing.md).
     """
-    return len(os.sched_getaffinity(0)) + 1
+    return len(os.sched_getaffinity(0)) + 2
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
