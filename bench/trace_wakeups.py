@@ -95,8 +95,19 @@ def _write(name: str, text: str) -> None:
 
 def record(argv: list[str], buffer_kb: int) -> tuple[int, str]:
     """Run ``argv`` with the scheduler events traced; its exit code and the trace."""
-    if not (TRACEFS / "trace").exists():
+    mounted = not (TRACEFS / "trace").exists()
+    if mounted:
         subprocess.run(["mount", "-t", "tracefs", "nodev", str(TRACEFS)], check=True)
+    try:
+        return _record(argv, buffer_kb)
+    finally:
+        if mounted:
+            subprocess.run(["umount", str(TRACEFS)], check=False)
+
+
+def _record(argv: list[str], buffer_kb: int) -> tuple[int, str]:
+    size = (TRACEFS / "buffer_size_kb").read_text()  # "1408", or "7 (expanded: 1408)" before first use
+    before_kb = (re.search(r"expanded: (\d+)", size) or re.match(r"\s*(\d+)", size)).group(1)
     _write("tracing_on", "0")
     _write("trace", "")
     _write("buffer_size_kb", str(buffer_kb))
@@ -109,6 +120,7 @@ def record(argv: list[str], buffer_kb: int) -> tuple[int, str]:
     text = (TRACEFS / "trace").read_text()
     _write("set_event", "")
     _write("trace", "")
+    _write("buffer_size_kb", before_kb)
     return code, text
 
 

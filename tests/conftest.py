@@ -98,7 +98,7 @@ def _compile_the_packages() -> None:
     """
     import compileall
     for name in ("rig", "firmware_sim", "controllers"):
-        compileall.compile_dir(ROOT / name, quiet=1)
+        compileall.compile_dir(ROOT / name, quiet=2)  # a read-only tree: compiled per process, as before
 
 
 def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:

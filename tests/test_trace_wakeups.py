@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import os
+import re
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
@@ -49,3 +53,25 @@ def test_the_cli_reads_a_saved_trace(tmp_path: Path) -> None:
                            "--min-wakeups", "1"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert "1 behind kdamond.0" in proc.stdout
+
+
+_FIFO_SLEEPER = """
+import os, time
+os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+for _ in range(300):
+    time.sleep(0.001)
+"""
+
+
+@pytest.mark.realtime
+@pytest.mark.skipif(os.geteuid() != 0 or not Path("/sys/kernel/tracing").is_dir(),
+                    reason="recording the scheduler trace needs root and tracefs")
+def test_the_script_records_a_sched_fifo_sleeper_as_the_kernel_sees_it(tmp_path: Path) -> None:
+    """The live path: tracefs mounted if need be, the events on while the command runs, the
+    trace read back and the tracing state put back."""
+    proc = subprocess.run([sys.executable, str(REPO / "bench" / "trace_wakeups.py"), "--min-wakeups", "250",
+                           "--buffer-kb", "4096", "--", sys.executable, "-c", _FIFO_SLEEPER],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert re.search(r"\(SCHED_FIFO 50\): (\d+) wake-ups", proc.stdout), proc.stdout
+    assert int(re.search(r"\(SCHED_FIFO 50\): (\d+) wake-ups", proc.stdout).group(1)) >= 300

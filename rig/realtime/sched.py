@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 _PR_SET_TIMERSLACK = 29
-_PR_SET_THP_DISABLE, _PR_GET_THP_DISABLE = 41, 42
+_PR_SET_THP_DISABLE = 41
 PM_QOS_DEVICE = "/dev/cpu_dma_latency"
 
 
