@@ -219,7 +219,7 @@ def run(args: argparse.Namespace) -> int:
                      "bus_flags": list(settings.bus_flags), "gains": settings.gains,
                      "gains_file": None if settings.gains_file is None else str(settings.gains_file)},
         "boards": report_boards(result), "cpu_percent": result.cpu, "pids": result.pids,
-        "reports": result.reports, "bus_stats": result.bus_stats, "problems": result.problems,
+        "reports": result.reports, "bus_stats": result.bus_stats, "host": result.host, "problems": result.problems,
         "wall_s": result.wall_s})
     return 0 if result.ok else 1
 

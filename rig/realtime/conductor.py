@@ -15,7 +15,7 @@ from pathlib import Path
 
 from rig.bus import EMBEDDED
 from rig.errors import BusError, ConfigError, RigError
-from rig.realtime import interrupts
+from rig.realtime import host, interrupts
 from rig.realtime.cpu import CpuMeter
 from rig.realtime.processes import Child, ChildDied, rig_argv, watch
 from rig.realtime.timeouts import scaled
@@ -132,6 +132,7 @@ class RunOutcome:
     wall_s: float = 0.0
     pids: dict[str, int] = field(default_factory=dict)  # process name -> pid
     cpu: dict[str, float] = field(default_factory=dict)  # process name -> % of one core, steady state
+    host: list[str] = field(default_factory=list)  # kernel threads that hold a CPU unpreempted (rig.realtime.host)
 
     @property
     def ok(self) -> bool:
@@ -229,7 +230,7 @@ class Rig:
 
     def _run(self) -> RunOutcome:
         s = self.s
-        outcome = RunOutcome(settings=s)
+        outcome = RunOutcome(settings=s, host=host.cpu_holders())
         t0 = time.monotonic()
         recorder: Child | None = None
         try:

@@ -115,6 +115,8 @@ def summary_rows(o: RunOutcome) -> list[tuple[str, str]]:
             if on_bus > recorded else f"  (all recorded, and {recorded - on_bus} sent after the bus's count)")
         rows.append(("frames", f"on the bus {_fmt(on_bus)}, recorded {_fmt(recorded)}{verdict}"))
     rows += _process_rows(o)
+    if o.host:
+        rows.append(("host", "; ".join(o.host)))
     rows.append(("recording", str(s.path)))
     return rows
 
