@@ -30,9 +30,13 @@ STALL_S = 0.2
 # made, not assumed
 STALL_SAMPLES = 150
 WATCHDOG_MS = 20
-# the EMCY follows the last command by the watchdog; the device is SCHED_FIFO where root,
-# and 10 ms covers a tick that a loaded 2-core host delays (still half the watchdog)
-EMCY_MARGIN_MS = 10.0
+# the EMCY follows the last command by the watchdog on the board's own clock (its ticks, exactly);
+# on the bus's clock the board's own delays add to it: a SCHED_FIFO board (root) is late by at
+# most a tick or so, and 10 ms covers a tick that a loaded 2-core host delays (still half the
+# watchdog); a SCHED_OTHER board (another user) waits its turn among the suite's busy workers,
+# one of the fair scheduler's periods or more (a run as uid 1000 tripped 31.4 ms after the last
+# command, its count of ticks still 20): 100 ms, four such periods
+EMCY_MARGIN_MS = {True: 10.0, False: 100.0}
 
 
 def test_stalled_controller_answers_only_fresh_samples_and_the_run_fails(tmp_path):
@@ -67,12 +71,15 @@ def test_stalled_controller_answers_only_fresh_samples_and_the_run_fails(tmp_pat
     stop_t, cont_t = (on_bus_clock(frames[0].timestamp, t) for t in (t_stop, t_cont))
     commands = [m.timestamp for m in frames if m.arbitration_id == proto.command.frame_id]
     sensors = [m.timestamp for m in frames if m.arbitration_id == proto.sensors.frame_id]
-    emcy = [m.timestamp for m in frames if m.arbitration_id == proto.emcy.frame_id
-            and int(proto.emcy.decode(bytes(m.data))["FaultCode"]) == FaultCode.WATCHDOG]
+    trips = [(m.timestamp, proto.emcy.decode(bytes(m.data))) for m in frames
+             if m.arbitration_id == proto.emcy.frame_id]
+    emcy = [(t, d) for t, d in trips if int(d["FaultCode"]) == FaultCode.WATCHDOG]
     before = [t for t in commands if t <= stop_t + 0.01]
     assert emcy and before
-    trip_ms = (emcy[0] - before[-1]) * 1e3
-    assert WATCHDOG_MS - 1 <= trip_ms <= WATCHDOG_MS + EMCY_MARGIN_MS, trip_ms
+    assert emcy[0][1]["FaultValue"] == WATCHDOG_MS  # the board's ticks without a command when it tripped
+    trip_ms = (emcy[0][0] - before[-1]) * 1e3
+    fifo = str(device.get("realtime", "")).startswith("SCHED_FIFO")
+    assert WATCHDOG_MS - 1 <= trip_ms <= WATCHDOG_MS + EMCY_MARGIN_MS[fifo], (trip_ms, device.get("realtime"))
 
     # each command after SIGCONT answers a distinct sensor frame at most a period old when
     # taken: never more commands than sensor frames sent since a little before SIGCONT
