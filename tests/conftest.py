@@ -9,12 +9,16 @@ import subprocess
 import sys
 import threading
 import time
+import tomllib
 from pathlib import Path
 from typing import Callable, Iterable, TypeVar
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+# the project's packages, as pyproject.toml's import-linter contracts name them
+PACKAGES: tuple[str, ...] = tuple(tomllib.loads((ROOT / "pyproject.toml").read_text())
+                                  ["tool"]["importlinter"]["root_packages"])
 NO_MF4_ENV = "HILRIG_NO_MF4"
 # The suite's own processes start without python-can's MF4 support (asammdf: sympy, pandas), as the
 # rig's CLI does (rig.lean): ~0.9 s of CPU less per process, and the suite starts hundreds.  The
@@ -97,7 +101,7 @@ def _compile_the_packages() -> None:
     Python would have written on a first import, written once here and read by every process.
     """
     import compileall
-    for name in ("rig", "firmware_sim", "controllers"):
+    for name in PACKAGES:
         compileall.compile_dir(ROOT / name, quiet=2)  # a read-only tree: compiled per process, as before
 
 

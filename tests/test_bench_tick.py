@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import timeout_scale
+from conftest import PACKAGES, timeout_scale
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "bench" / "bench_tick.py"
@@ -50,7 +50,7 @@ def test_quick_mode_prints_every_part_of_every_device() -> None:
 
 def test_compare_runs_the_other_tree_alternating(tmp_path) -> None:
     other = tmp_path / "other"  # another checkout: a copy of this one's packages
-    for pkg in ("rig", "firmware_sim", "controllers"):
+    for pkg in PACKAGES:
         shutil.copytree(REPO / pkg, other / pkg, ignore=shutil.ignore_patterns("__pycache__"))
     out = _run("--compare", str(other), "--ticks", "100", "--rounds", "2", "--devices", "gyro")
     assert out.count(f"[{REPO.name}] round 0 gyro") == 2, out  # 2 rounds x 2 trees, one process each

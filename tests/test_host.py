@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from rig import procfs
 from rig.realtime.conductor import RigSettings, RunOutcome
 from rig.realtime.host import cpu_holders
 from rig.realtime.summary import summary_rows
@@ -52,11 +53,11 @@ def test_this_hosts_proc_is_read_as_a_user_would_run_it(tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr
     lines = json.loads(proc.stdout)
     assert all("kernel thread" in line for line in lines)
-    assert bool(lines) == any(_comm(p).startswith("kdamond") for p in Path("/proc").iterdir() if p.name.isdigit())
+    assert bool(lines) == any(_comm(pid).startswith("kdamond") for pid in procfs.pids())
 
 
-def _comm(proc_dir: Path) -> str:
+def _comm(pid: int) -> str:
     try:
-        return (proc_dir / "comm").read_text()
+        return Path(f"/proc/{pid}/comm").read_text()
     except OSError:  # gone meanwhile
         return ""

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from conftest import PACKAGES
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -35,7 +37,7 @@ def _lint(root: Path) -> subprocess.CompletedProcess:
 ])
 def test_a_wrong_import_breaks_a_contract(tmp_path, module, line, contract):
     # the contracts can fail: the same tree with one upward import added
-    for pkg in ("rig", "firmware_sim", "controllers"):
+    for pkg in PACKAGES:
         shutil.copytree(ROOT / pkg, tmp_path / pkg, ignore=shutil.ignore_patterns("__pycache__", "*.so"))
     shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
     target = tmp_path / module

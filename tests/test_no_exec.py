@@ -9,6 +9,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+from conftest import PACKAGES
 from rig.protocol import load_protocol
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -17,7 +18,7 @@ CALL = re.compile(r"(?<![\w.])(exec|eval)\s*\(|(?<![\w.])compile\s*\(")
 
 def test_no_exec_eval_or_compile_in_the_package():
     hits = []
-    for pkg in ("rig", "firmware_sim", "controllers"):
+    for pkg in PACKAGES:
         for path in sorted((ROOT / pkg).rglob("*.py")):
             for n, line in enumerate(path.read_text().splitlines(), 1):
                 if CALL.search(line.split("#", 1)[0]):

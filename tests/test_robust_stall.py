@@ -71,9 +71,8 @@ def test_stalled_controller_answers_only_fresh_samples_and_the_run_fails(tmp_pat
     stop_t, cont_t = (on_bus_clock(frames[0].timestamp, t) for t in (t_stop, t_cont))
     commands = [m.timestamp for m in frames if m.arbitration_id == proto.command.frame_id]
     sensors = [m.timestamp for m in frames if m.arbitration_id == proto.sensors.frame_id]
-    trips = [(m.timestamp, proto.emcy.decode(bytes(m.data))) for m in frames
-             if m.arbitration_id == proto.emcy.frame_id]
-    emcy = [(t, d) for t, d in trips if int(d["FaultCode"]) == FaultCode.WATCHDOG]
+    emcy = [(m.timestamp, d) for m in frames if m.arbitration_id == proto.emcy.frame_id
+            and int((d := proto.emcy.decode(bytes(m.data)))["FaultCode"]) == FaultCode.WATCHDOG]
     before = [t for t in commands if t <= stop_t + 0.01]
     assert emcy and before
     assert emcy[0][1]["FaultValue"] == WATCHDOG_MS  # the board's ticks without a command when it tripped

@@ -78,31 +78,28 @@ def test_cli_refuses_a_negative_cpu_latency(command: list[str], tmp_path, capsys
 
 
 _ARRAY_VMA = """
-import sys
+import re, sys
 import numpy as np
 from rig.realtime.sched import apply_realtime
 if sys.argv[1] == "realtime":
     print(apply_realtime(priority=None, freeze_gc=False).summary())
 a = np.ones(1 << 22)  # 32 MB: numpy asks for huge pages for it (madvise)
-start = a.ctypes.data + a.nbytes // 2  # numpy advises the aligned part: the VMA splits at its start
-lines = open("/proc/self/smaps").read().splitlines()
-for i, line in enumerate(lines):
-    lo, _, hi = line.split(" ", 1)[0].partition("-")
-    if hi and all(c in "0123456789abcdef" for c in lo + hi) and int(lo, 16) <= start < int(hi, 16):
-        rest = lines[i + 1:]
-        print(next(x for x in rest if x.startswith("THPeligible:")))
-        break
+at = a.ctypes.data + a.nbytes // 2  # numpy advises the aligned part: the VMA splits at its start
+for vma in re.split(r"^(?=[0-9a-f]+-[0-9a-f]+ )", open("/proc/self/smaps").read(), flags=re.M)[1:]:
+    lo, hi = (int(x, 16) for x in vma.split(" ", 1)[0].split("-"))
+    if lo <= at < hi:
+        print(re.search(r"^THPeligible:.*$", vma, re.M).group())
 """
 
 
-def _thp_eligible(mode: str) -> tuple[str, str]:
+def _thp_eligible(mode: str) -> list[str]:
+    """The script's lines: the real-time summary (``realtime`` only), then the array's THPeligible."""
     import subprocess
     import sys
     proc = subprocess.run([sys.executable, "-c", _ARRAY_VMA, mode], capture_output=True, text=True,
                           timeout=60)
     assert proc.returncode == 0, proc.stderr
-    lines = proc.stdout.splitlines()
-    return lines[0] if mode == "realtime" else "", lines[-1]
+    return proc.stdout.splitlines()
 
 
 def _thp_mode() -> str:
@@ -127,4 +124,4 @@ def test_a_realtime_process_gives_khugepaged_nothing_to_collapse() -> None:
 @pytest.mark.skipif(_thp_mode() in ("absent", "never"), reason="no transparent huge pages on this kernel")
 def test_without_the_realtime_settings_numpys_big_array_is_a_huge_page_candidate() -> None:
     """The must-fail twin: the same array in a process that did not ask is eligible."""
-    assert _thp_eligible("plain")[1].split() == ["THPeligible:", "1"]
+    assert _thp_eligible("plain")[-1].split() == ["THPeligible:", "1"]

@@ -8,7 +8,6 @@ not move or stop them (they are the system's).
 
 from __future__ import annotations
 
-import os
 from typing import Callable, Iterable
 
 from rig import procfs
@@ -20,13 +19,6 @@ HOLDERS = {
 }
 
 
-def _pids() -> list[int]:
-    try:
-        return [int(name) for name in os.listdir("/proc") if name.isdigit()]
-    except OSError:
-        return []
-
-
 def cpu_holders(pids: Iterable[int] | None = None,
                 stat: Callable[[int], tuple[str, list[str]] | None] = procfs.stat) -> list[str]:
     """One line per kind of such kernel thread running now; empty where there is none.
@@ -34,7 +26,7 @@ def cpu_holders(pids: Iterable[int] | None = None,
     A kernel thread is a child of kthreadd: a user's process named like one is not counted.
     """
     count: dict[str, int] = {}
-    for pid in _pids() if pids is None else pids:
+    for pid in procfs.pids() if pids is None else pids:
         st = stat(pid)
         if st is None or len(st[1]) < 2 or st[1][1] != str(KTHREADD):
             continue

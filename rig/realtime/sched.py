@@ -97,10 +97,10 @@ def apply_realtime(priority: int | None = 50, cpus: tuple[int, ...] | None = Non
         raise ValueError(f"CPU latency target must be >= 0 us, got {cpu_latency_us}")
     report = RealtimeReport()
     libc = _libc()
-    if libc is not None and hasattr(libc, "prctl"):
-        # Linux rounds sleeps up by the timer slack (50 us by default): ask for 1 us.
-        if libc.prctl(_PR_SET_TIMERSLACK, 1000, 0, 0, 0) == 0:
-            report.timer_slack_ns = 1000
+    prctl = getattr(libc, "prctl", None)
+    # Linux rounds sleeps up by the timer slack (50 us by default): ask for 1 us.
+    if prctl is not None and prctl(_PR_SET_TIMERSLACK, 1000, 0, 0, 0) == 0:
+        report.timer_slack_ns = 1000
     if cpus:
         try:
             os.sched_setaffinity(0, cpus)
@@ -112,7 +112,7 @@ def apply_realtime(priority: int | None = 50, cpus: tuple[int, ...] | None = Non
         # arrays) holds a page-table lock for 0.3-1 ms on whichever CPU it runs: a SCHED_FIFO
         # loop woken there waits it out (kernel traces in docs/benchmarks.md); a locked,
         # preallocated process gains nothing from huge pages anyway
-        if hasattr(libc, "prctl") and libc.prctl(_PR_SET_THP_DISABLE, 1, 0, 0, 0) == 0:
+        if prctl is not None and prctl(_PR_SET_THP_DISABLE, 1, 0, 0, 0) == 0:
             report.huge_pages_off = True
         if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
             report.memory_locked = True
